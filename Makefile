@@ -1,0 +1,32 @@
+# Set-up and checks. Each target creates .venv and installs what it needs on first use.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PYTHON ?= python3
+
+.PHONY: setup demo test lint bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[generator,dev]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+# The main job for now: sample crops of the built-in synthetic region.
+demo: setup
+	$(VENV)/bin/hinted-crops --out crops --count 8
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+test: lint
+	$(VENV)/bin/pytest
+
+bench: setup
+	$(PY) benchmarks/render_bench.py
+
+clean:
+	rm -rf $(VENV) crops .pytest_cache .mypy_cache .ruff_cache

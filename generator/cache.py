@@ -1,0 +1,164 @@
+"""Prepared scenes on disk, as memory-mappable arrays shared through the page cache.
+
+An entry is a folder named by a hash of everything that determines its content
+(the source files' paths, sizes and modification times, the band selection, the
+conversion parameters and the target grid). It holds the 8-bit RGB image
+pyramid (``rgb_<k>.npy``), the validity mask and its pyramid, and ``scene.json``
+(the scene descriptor with its conversion record). Entries are written to a
+temporary folder and renamed into place when complete, so a crash never leaves
+a half-written entry and concurrent builders of the same entry are harmless.
+Several processes that open one entry share its pages.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from generator.pyramid import Validity, image_pyramid, validity_pyramid
+from generator.scenes import Grid
+from protocols import SceneDescriptor
+
+CACHE_FORMAT = 1
+ENV_CACHE_DIR = "HINTED_CACHE_DIR"
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get(ENV_CACHE_DIR)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "hinted-networks"
+
+
+def cache_key(parts: dict[str, object]) -> str:
+    blob = json.dumps({"format": CACHE_FORMAT, **parts}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def file_fingerprint(path: Path) -> list[object]:
+    """What identifies a source file's content cheaply: path, size and mtime."""
+    st = path.stat()
+    return [str(path.resolve()), st.st_size, st.st_mtime_ns]
+
+
+@dataclass(frozen=True)
+class PreparedScene:
+    """A scene ready to render: descriptor, RGB pyramid, validity (all memory-mapped)."""
+
+    descriptor: SceneDescriptor
+    levels: list[npt.NDArray[np.uint8]]  # level k: (H >> k, W >> k, 3)
+    valid: npt.NDArray[np.bool_]  # (H, W)
+    validity: Validity
+    path: Path | None = None  # the cache entry, when cached
+
+    @property
+    def id(self) -> str:
+        return self.descriptor.id
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.of(self.descriptor)
+
+
+def _save_arrays(folder: Path, arrays: dict[str, npt.NDArray[np.generic]]) -> None:
+    for name, a in arrays.items():
+        np.save(folder / f"{name}.npy", np.ascontiguousarray(a))
+
+
+def _load(folder: Path) -> PreparedScene:
+    meta = json.loads((folder / "scene.json").read_text())
+    n = int(meta["levels"])
+
+    def load(name: str) -> npt.NDArray[np.uint8]:
+        return np.load(folder / f"{name}.npy", mmap_mode="r")
+
+    valid = np.load(folder / "valid.npy", mmap_mode="r").view(np.bool_)
+    return PreparedScene(
+        descriptor=SceneDescriptor.model_validate(meta["descriptor"]),
+        levels=[load(f"rgb_{k}") for k in range(n)],
+        valid=valid,
+        validity=Validity(
+            [load(f"any_{k}") for k in range(n)], [load(f"frac_{k}") for k in range(n)]
+        ),
+        path=folder,
+    )
+
+
+def _entry_arrays(
+    rgb: npt.NDArray[np.uint8], valid: npt.NDArray[np.bool_]
+) -> tuple[int, dict[str, npt.NDArray[np.generic]]]:
+    levels = image_pyramid(rgb)
+    validity = validity_pyramid(valid)
+    arrays: dict[str, npt.NDArray[np.generic]] = {"valid": valid.astype(np.uint8)}
+    for k, lv in enumerate(levels):
+        arrays[f"rgb_{k}"] = lv
+    for k in range(validity.levels):
+        arrays[f"any_{k}"] = validity.any[k]
+        arrays[f"frac_{k}"] = validity.frac[k]
+    return len(levels), arrays
+
+
+def prepare_in_memory(
+    descriptor: SceneDescriptor, rgb: npt.NDArray[np.uint8], valid: npt.NDArray[np.bool_]
+) -> PreparedScene:
+    levels = image_pyramid(rgb)
+    return PreparedScene(descriptor, levels, valid, validity_pyramid(valid))
+
+
+class SceneCache:
+    """A folder of prepared scenes. ``get_or_build`` converts at most once per key."""
+
+    def __init__(self, root: Path | str | None = None) -> None:
+        self.root = Path(root) if root is not None else default_cache_dir()
+
+    def entry(self, key: str) -> Path:
+        return self.root / "scenes" / key
+
+    def get(self, key: str) -> PreparedScene | None:
+        folder = self.entry(key)
+        if not (folder / "scene.json").is_file():
+            return None
+        try:
+            return _load(folder)
+        except (OSError, ValueError, KeyError):
+            # An entry damaged after it was written (disk trouble, a manual edit): rebuild it.
+            shutil.rmtree(folder, ignore_errors=True)
+            return None
+
+    def get_or_build(
+        self,
+        key: str,
+        build: Callable[[], tuple[SceneDescriptor, npt.NDArray[np.uint8], npt.NDArray[np.bool_]]],
+    ) -> PreparedScene:
+        hit = self.get(key)
+        if hit is not None:
+            return hit
+        descriptor, rgb, valid = build()
+        n, arrays = _entry_arrays(rgb, valid)
+        (self.root / "scenes").mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=self.root / "scenes"))
+        try:
+            _save_arrays(tmp, arrays)
+            meta = {"levels": n, "descriptor": descriptor.model_dump(mode="json")}
+            (tmp / "scene.json").write_text(json.dumps(meta, indent=1))
+            try:
+                os.rename(tmp, self.entry(key))
+            except OSError:
+                # Another process finished the same entry first; theirs is as good as ours.
+                if not (self.entry(key) / "scene.json").is_file():
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        loaded = self.get(key)
+        assert loaded is not None
+        return loaded

@@ -1,0 +1,189 @@
+"""Regions: several scenes of one area on one CRS and pixel grid.
+
+The poses that may be sampled in a region are those whose footprint is valid in
+every scene, so the same pose shows the same ground in every season. A single
+scene is a region of one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from generator.cache import PreparedScene, SceneCache, cache_key, file_fingerprint
+from generator.convert import Conversion, to_uint8
+from generator.errors import EmptySceneError, RegionError
+from generator.pyramid import Validity, validity_pyramid
+from generator.scenes import (
+    Grid,
+    ResolvedSource,
+    SceneSource,
+    grid_for_bounds,
+    native_grid,
+    read_on_grid,
+    resolve,
+    source_bounds,
+)
+from protocols import Bounds, SceneDescriptor, Split
+
+
+@dataclass(frozen=True)
+class Region:
+    name: str
+    grid: Grid
+    scenes: tuple[PreparedScene, ...]
+    validity: Validity  # of the footprints valid in every scene
+
+    def scene(self, scene_id: str) -> PreparedScene:
+        for s in self.scenes:
+            if s.id == scene_id:
+                return s
+        known = ", ".join(s.id for s in self.scenes)
+        raise KeyError(f"region {self.name!r} has no scene {scene_id!r}; its scenes are: {known}")
+
+    def split(self, split: Split) -> tuple[PreparedScene, ...]:
+        return tuple(s for s in self.scenes if s.descriptor.split == split)
+
+
+def descriptor_for(
+    scene_id: str,
+    grid: Grid,
+    *,
+    date: object = None,
+    split: Split | None = None,
+    conversion: object = None,
+    sources: Sequence[str] = (),
+) -> SceneDescriptor:
+    left, bottom, right, top = grid.bounds
+    return SceneDescriptor.model_validate(
+        {
+            "id": scene_id,
+            "crs": grid.crs,
+            "bounds": Bounds(left=left, bottom=bottom, right=right, top=top),
+            "pixel_size": grid.pixel_size,
+            "width": grid.width,
+            "height": grid.height,
+            "date": date,
+            "split": split,
+            "conversion": conversion,
+            "sources": tuple(sources),
+        }
+    )
+
+
+def load_scene(
+    source: SceneSource | ResolvedSource,
+    *,
+    conversion: Conversion | None = None,
+    cache: SceneCache | None = None,
+    grid: Grid | None = None,
+    split: Split | None = None,
+) -> PreparedScene:
+    """Load one scene onto ``grid`` (default: its own metric grid), through the cache."""
+    resolved = source if isinstance(source, ResolvedSource) else resolve(source)
+    conversion = conversion or Conversion()
+    cache = cache or SceneCache()
+    grid = grid or native_grid(resolved)
+    key = cache_key(
+        {
+            "kind": resolved.kind,
+            "files": [file_fingerprint(f) for f in resolved.files],
+            "bands": [[b.url, b.index] for b in resolved.bands],
+            "quantification": resolved.quantification,
+            "offset": resolved.offset,
+            "conversion": None if resolved.eight_bit else conversion.__dict__,
+            "grid": grid.key(),
+            "id": resolved.scene_id,
+            "date": resolved.date,
+            "split": split,
+        }
+    )
+
+    def build() -> tuple[SceneDescriptor, np.ndarray, np.ndarray]:
+        dn, valid = read_on_grid(resolved, grid)
+        if resolved.eight_bit:
+            from protocols import ConversionRecord
+
+            rgb = np.ascontiguousarray(dn.transpose(1, 2, 0)).astype(np.uint8)
+            rgb[~valid] = 0
+            record = ConversionRecord(method="passthrough")
+        else:
+            rgb, record = to_uint8(dn, valid, conversion, resolved.quantification, resolved.offset)  # type: ignore[arg-type]
+        desc = descriptor_for(
+            resolved.scene_id,
+            grid,
+            date=resolved.date,
+            split=split,
+            conversion=record,
+            sources=[str(f) for f in resolved.files],
+        )
+        return desc, rgb, valid
+
+    return cache.get_or_build(key, build)
+
+
+def common_grid(resolved: Sequence[ResolvedSource]) -> Grid:
+    """One grid for all sources: the first one's CRS and resolution, over their common area.
+
+    Pixels stay aligned with the first source's when it is projected, so a
+    region of scenes already on one grid is read without resampling.
+    """
+    first = native_grid(resolved[0])
+    res = first.pixel_size
+    boxes = [source_bounds(r, first.crs) for r in resolved]
+    left = max(b[0] for b in boxes)
+    bottom = max(b[1] for b in boxes)
+    right = min(b[2] for b in boxes)
+    top = min(b[3] for b in boxes)
+    if not (left < right and bottom < top):
+        names = ", ".join(str(r.path) for r in resolved)
+        raise RegionError(
+            f"the scenes {names} do not overlap; a region's scenes must show one area"
+        )
+    ox, oy = first.transform.c, first.transform.f
+    left = ox + math.ceil((left - ox) / res - 1e-6) * res
+    top = oy - math.ceil((oy - top) / res - 1e-6) * res
+    return grid_for_bounds(first.crs, (left, bottom, right, top), res)
+
+
+def build_region(
+    name: str,
+    sources: Sequence[SceneSource],
+    *,
+    splits: Sequence[Split | None] | None = None,
+    conversion: Conversion | None = None,
+    cache: SceneCache | None = None,
+) -> Region:
+    """Load every source onto one common grid and intersect their validity."""
+    if not sources:
+        raise RegionError(f"region {name!r} has no scenes")
+    resolved = [resolve(s) for s in sources]
+    ids = [r.scene_id for r in resolved]
+    if len(set(ids)) != len(ids):
+        raise RegionError(
+            f"region {name!r} has repeated scene ids {ids}; give each scene a scene_id"
+        )
+    grid = common_grid(resolved)
+    splits = list(splits) if splits is not None else [None] * len(resolved)
+    cache = cache or SceneCache()
+    scenes = tuple(
+        load_scene(r, conversion=conversion, cache=cache, grid=grid, split=sp)
+        for r, sp in zip(resolved, splits, strict=True)
+    )
+    return region_of(name, grid, scenes)
+
+
+def region_of(name: str, grid: Grid, scenes: Sequence[PreparedScene]) -> Region:
+    if len(scenes) == 1:
+        return Region(name, grid, tuple(scenes), scenes[0].validity)
+    valid = np.logical_and.reduce([np.asarray(s.valid) for s in scenes])
+    if not valid.any():
+        raise EmptySceneError(
+            name,
+            "has no pixel that is valid in every scene",
+            "check that the scenes cover the same area",
+        )
+    return Region(name, grid, tuple(scenes), validity_pyramid(valid))

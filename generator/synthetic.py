@@ -1,0 +1,382 @@
+"""The built-in synthetic region: a procedural, georeferenced, 16-bit area on several dates.
+
+So that everything runs with no downloaded data. Deterministic from a seed. The
+default is 4096 x 4096 pixels at 10 m (41 km across, room for the default 2-3 km
+altitudes) in UTM zone 18N, with:
+
+* structure at several scales: fractal terrain (hills, valleys, lakes, a
+  river), forests, a lattice of fields with hedges and tracks, towns with
+  street grids, straight roads, and fine texture;
+* real visual ambiguity: the field lattice repeats, and ``lookalikes`` patches
+  (7.7 km squares) are exact copies of one source patch, terrain included, so
+  crops of the copies are nearly identical on every date;
+* seasons that differ from place to place: snow above a date's snowline (so it
+  depends on terrain height), each field in its own growth phase (crop type and
+  sowing date vary per field), deciduous forest turning and shedding, ice on
+  water, and the sun's elevation changing the hill shading.
+
+The digital numbers are reflectance x 10000 (quantification 10000, offset 0),
+like a Level-1C product before processing baseline 04.00. Scenes go through the
+same 8-bit conversion and cache as any real scene, so generation is paid once.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from affine import Affine
+
+from generator.cache import PreparedScene, SceneCache, cache_key
+from generator.convert import Conversion, to_uint8
+from generator.regions import Region, descriptor_for, region_of
+from generator.scenes import Grid
+from protocols import SceneDescriptor, Split
+
+SYNTHETIC_VERSION = 1
+F32 = npt.NDArray[np.float32]
+
+# Classes of the land-cover map.
+FIELD, FOREST, WATER, ROOF, STREET, HEDGE = range(6)
+
+
+@dataclass(frozen=True)
+class SeasonalDate:
+    """One acquisition of the synthetic area: its date, snowline and sun elevation."""
+
+    date: dt.date
+    snowline_m: float  # terrain above this is snow-covered (inf: no snow)
+    sun_elevation_deg: float
+    split: Split | None = None
+
+
+DEFAULT_DATES = (
+    SeasonalDate(dt.date(2021, 1, 20), 420.0, 22.0, Split.train),
+    SeasonalDate(dt.date(2021, 4, 18), 700.0, 48.0, Split.train),
+    SeasonalDate(dt.date(2021, 7, 6), math.inf, 63.0, Split.train),
+    SeasonalDate(dt.date(2021, 10, 14), 850.0, 33.0, Split.test),
+    SeasonalDate(dt.date(2022, 2, 9), 520.0, 28.0, Split.test),
+    SeasonalDate(dt.date(2022, 8, 17), math.inf, 56.0, Split.test),
+)
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    seed: int = 0
+    size: int = 4096  # pixels on a side
+    pixel_size: float = 10.0
+    crs: str = "EPSG:32618"
+    origin: tuple[float, float] = (480000.0, 5060000.0)  # top-left corner, metres
+    dates: tuple[SeasonalDate, ...] = DEFAULT_DATES
+    relief_m: float = 1000.0
+    field_size_px: tuple[int, int] = (40, 56)
+    lookalike_px: int = 768
+    n_lookalikes: int = 3  # the source patch and its copies
+    n_towns: int = 6
+    name: str = "synthetic"
+
+    @property
+    def grid(self) -> Grid:
+        t = Affine(self.pixel_size, 0.0, self.origin[0], 0.0, -self.pixel_size, self.origin[1])
+        return Grid(self.crs, t, self.size, self.size)
+
+    def key(self) -> dict[str, object]:
+        return {"synthetic": SYNTHETIC_VERSION, **asdict(self)}
+
+
+@dataclass
+class _Layers:
+    """Per-pixel inputs that every date renders from (copied together for look-alikes)."""
+
+    height: F32
+    cls: npt.NDArray[np.uint8]
+    crop: npt.NDArray[np.uint8]  # field crop type 0..3
+    shift: F32  # field sowing shift, days
+    tint: F32  # per-field / per-building brightness variation
+    conifer: F32  # 0..1 conifer share of forest
+    texture: F32  # fine texture, unit variance
+    mid: F32  # texture at 50-300 m: canopy, snow patches
+    lookalikes: list[tuple[int, int]] = field(default_factory=list)  # (row, col) top-left
+
+
+def _fractal(rng: np.random.Generator, n: int, base: int, octaves: int, persistence: float) -> F32:
+    acc = np.zeros((n, n), np.float32)
+    amp, total = 1.0, 0.0
+    for o in range(octaves):
+        g = base * 2**o + 1
+        grid = rng.standard_normal((g, g)).astype(np.float32)
+        acc += amp * cv2.resize(grid, (n, n), interpolation=cv2.INTER_CUBIC)
+        total += amp
+        amp *= persistence
+    acc /= total
+    return acc
+
+
+def _layers(cfg: SyntheticConfig) -> _Layers:
+    rng = np.random.default_rng(cfg.seed)
+    n = cfg.size
+    height = _fractal(rng, n, 3, 7, 0.5)
+    height = (height - height.min()) / (height.max() - height.min())
+    height = (height**1.3 * cfg.relief_m).astype(np.float32)
+    rows, cols = np.mgrid[0:n, 0:n].astype(np.float32)
+
+    cls = np.full((n, n), FIELD, np.uint8)
+    # Forest on hills and in scattered woods.
+    woods = _fractal(rng, n, 8, 5, 0.55)
+    cls[(height > 0.62 * cfg.relief_m) | (woods > 0.7)] = FOREST
+    conifer = np.clip(_fractal(rng, n, 6, 4, 0.5) * 2 + height / cfg.relief_m, 0, 1).astype(
+        np.float32
+    )
+
+    # Field lattice: rows of fields, each row of blocks shifted by its own offset.
+    fh, fw = cfg.field_size_px
+    frow = (rows // fh).astype(np.int64)
+    offsets = rng.integers(0, fw, size=n // fh + 2)
+    xs = cols + offsets[frow]
+    fcol = (xs // fw).astype(np.int64)
+    n_r, n_c = int(frow.max()) + 1, int(fcol.max()) + 1
+    crop_table = rng.integers(0, 4, size=(n_r, n_c)).astype(np.uint8)
+    shift_table = rng.uniform(-25, 25, size=(n_r, n_c)).astype(np.float32)
+    tint_table = rng.uniform(0.85, 1.15, size=(n_r, n_c)).astype(np.float32)
+    crop = crop_table[frow, fcol]
+    shift = shift_table[frow, fcol]
+    tint = tint_table[frow, fcol]
+    edge = ((rows % fh) < 1) | ((xs % fw) < 1)
+    cls[(cls == FIELD) & edge] = HEDGE
+
+    # Lakes in the lowest ground, and a meandering river.
+    cls[height < 0.04 * cfg.relief_m] = WATER
+    wiggle = cv2.resize(
+        rng.standard_normal((1, 24)).astype(np.float32), (n, 1), interpolation=cv2.INTER_CUBIC
+    )[0]
+    river_y = n * 0.55 + n * 0.08 * np.sin(np.arange(n) / n * 5.0 * math.pi) + n * 0.03 * wiggle
+    cls[np.abs(rows - river_y[None, :]) < 3.5] = WATER
+
+    # Towns: a street grid with building lots of varied roofs.
+    for _ in range(cfg.n_towns):
+        size = int(rng.integers(120, 260))
+        r0, c0 = (int(v) for v in rng.integers(0, n - size, size=2))
+        _town(rng, cls, tint, r0, c0, size)
+
+    # Straight roads across the area.
+    for _ in range(3):
+        ang = rng.uniform(0, math.pi)
+        r0, c0 = rng.uniform(0, n, size=2)
+        dist = np.abs((rows - r0) * math.cos(ang) - (cols - c0) * math.sin(ang))
+        cls[(dist < 1.2) & (cls != WATER)] = STREET
+
+    texture = rng.standard_normal((n, n)).astype(np.float32)
+    mid = _fractal(rng, n, 128, 3, 0.7) * 3.0
+    layers = _Layers(height, cls, crop, shift, tint, conifer, texture, mid)
+    _copy_lookalikes(rng, cfg, layers)
+    return layers
+
+
+def _town(
+    rng: np.random.Generator, cls: npt.NDArray[np.uint8], tint: F32, r0: int, c0: int, size: int
+) -> None:
+    block, street = 16, 2
+    sub = cls[r0 : r0 + size, c0 : c0 + size]
+    sub_tint = tint[r0 : r0 + size, c0 : c0 + size]
+    sub[:] = ROOF
+    for i in range(0, size, 4):
+        for j in range(0, size, 4):
+            sub_tint[i : i + 4, j : j + 4] = rng.uniform(0.6, 1.5)
+    rr, cc = np.mgrid[0:size, 0:size]
+    sub[((rr % block) < street) | ((cc % block) < street)] = STREET
+
+
+def _copy_lookalikes(rng: np.random.Generator, cfg: SyntheticConfig, layers: _Layers) -> None:
+    """Copy one patch, terrain and all, to places spread over the area."""
+    n, p = cfg.size, cfg.lookalike_px
+    if cfg.n_lookalikes < 2 or p * 2 > n:
+        return
+    # Corners on a coarse grid of cells, so patches never overlap.
+    cells = max(2, n // (p + p // 4))
+    picks = rng.choice(cells * cells, size=min(cfg.n_lookalikes, cells * cells), replace=False)
+    step = n // cells
+    corners = [
+        (int(k // cells) * step + (step - p) // 2, int(k % cells) * step + (step - p) // 2)
+        for k in picks
+    ]
+    (sr, sc), rest = corners[0], corners[1:]
+    for name in ("height", "cls", "crop", "shift", "tint", "conifer", "texture", "mid"):
+        a = getattr(layers, name)
+        for r, c in rest:
+            a[r : r + p, c : c + p] = a[sr : sr + p, sc : sc + p]
+    layers.lookalikes = corners
+
+
+def lookalike_centres(cfg: SyntheticConfig = SyntheticConfig()) -> list[tuple[float, float]]:
+    """(x, y) in metres of the look-alike patches' centres; the first is the source."""
+    corners = _layers_cached(cfg).lookalikes
+    left, top = cfg.origin
+    half = cfg.lookalike_px / 2
+    return [
+        (left + (c + half) * cfg.pixel_size, top - (r + half) * cfg.pixel_size) for r, c in corners
+    ]
+
+
+_LAYER_CACHE: dict[tuple[object, ...], _Layers] = {}
+
+
+def _layers_cached(cfg: SyntheticConfig) -> _Layers:
+    key = (repr(cfg.key()),)
+    if key not in _LAYER_CACHE:
+        _LAYER_CACHE.clear()  # one region's layers at a time: they are large
+        _LAYER_CACHE[key] = _layers(cfg)
+    return _LAYER_CACHE[key]
+
+
+# -- rendering one date -----------------------------------------------------------------
+
+_SOIL = np.array([0.17, 0.135, 0.10], np.float32)
+_GREEN = np.array([0.045, 0.095, 0.040], np.float32)
+_YELLOW = np.array([0.23, 0.19, 0.085], np.float32)
+_STUBBLE = np.array([0.21, 0.18, 0.13], np.float32)
+_GRASS_WINTER = np.array([0.11, 0.11, 0.07], np.float32)
+_FOREST_SUMMER = np.array([0.035, 0.065, 0.030], np.float32)
+_FOREST_AUTUMN = np.array([0.13, 0.075, 0.030], np.float32)
+_FOREST_BARE = np.array([0.085, 0.075, 0.060], np.float32)
+_CONIFER = np.array([0.025, 0.045, 0.028], np.float32)
+_WATER = np.array([0.020, 0.035, 0.055], np.float32)
+_ICE = np.array([0.45, 0.50, 0.55], np.float32)
+_SNOW = np.array([0.80, 0.82, 0.86], np.float32)
+_ROOF = np.array([0.16, 0.145, 0.14], np.float32)
+_STREET = np.array([0.095, 0.095, 0.10], np.float32)
+_HEDGE = np.array([0.05, 0.07, 0.04], np.float32)
+
+
+def _bump(doy: float, start: F32 | float, length: float) -> F32:
+    """A growth curve: 0 before ``start``, rising to 1 and back to 0 over ``length`` days."""
+    t = (doy - np.asarray(start, np.float32)) % 365.0 / length
+    return np.where(t < 1.0, np.sin(np.pi * np.clip(t, 0, 1)), 0.0).astype(np.float32)
+
+
+def _field_colour(doy: float, crop: npt.NDArray[np.uint8], shift: F32) -> F32:
+    """(H, W, 3) reflectance of fields on day ``doy``: each field in its own phase."""
+    out = np.empty((*crop.shape, 3), np.float32)
+    # crop 0: winter cereal, green in spring, ripe in early summer, stubble after harvest
+    # crop 1: maize, bare until late spring, green in summer, ripe in autumn
+    # crop 2: pasture, green except in winter
+    # crop 3: vegetables on bare soil with short green spells
+    plans = {
+        0: (60.0, 120.0, 170.0),
+        1: (140.0, 110.0, 250.0),
+        2: (80.0, 230.0, 300.0),
+        3: (120.0, 60.0, 190.0),
+    }
+    for c, (start, length, ripe) in plans.items():
+        m = crop == c
+        if not m.any():
+            continue
+        s = shift[m]
+        green = _bump(doy, start + s, length)[:, None]
+        ripeness = np.clip(1.0 - np.abs(doy - (ripe + s)) / 25.0, 0, 1)[:, None]
+        after = (((doy - (ripe + s)) % 365.0) < 90.0)[:, None]
+        base = np.where(after, _STUBBLE, _GRASS_WINTER if c == 2 else _SOIL)
+        col = base * (1 - green) + _GREEN * green
+        col = col * (1 - ripeness) + _YELLOW * ripeness
+        out[m] = col
+    return out
+
+
+def _hillshade(
+    height: F32,
+    pixel: float,
+    sun_elevation_deg: float,
+    azimuth_deg: float = 155.0,
+    exaggeration: float = 4.0,
+) -> F32:
+    dz_drow, dz_dcol = np.gradient(height * exaggeration, pixel)
+    el, az = math.radians(sun_elevation_deg), math.radians(azimuth_deg)
+    light = np.array(
+        [math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)], np.float32
+    )
+    # normal of z(E, N): (-dz/dE, -dz/dN, 1); rows grow southward so dz/dN = -dz/drow
+    nx, ny = -dz_dcol, dz_drow
+    shade = (nx * light[0] + ny * light[1] + light[2]) / np.sqrt(nx * nx + ny * ny + 1.0)
+    return np.clip(shade / light[2], 0.25, 1.8).astype(np.float32)
+
+
+def render_date(cfg: SyntheticConfig, date: SeasonalDate) -> npt.NDArray[np.uint16]:
+    """(3, H, W) uint16 DN (R, G, B; reflectance x 10000) of one date."""
+    L = _layers_cached(cfg)
+    doy = float(date.date.timetuple().tm_yday)
+    rgb = _field_colour(doy, L.crop, L.shift) * L.tint[..., None]
+
+    forest = L.cls == FOREST
+    leaf = _bump(doy, 110.0, 200.0)[()]  # leaves out from late April to early November
+    turning = float(np.clip(1.0 - abs(doy - 285.0) / 25.0, 0, 1))
+    decid = _FOREST_SUMMER * leaf + _FOREST_BARE * (1 - leaf)
+    decid = decid * (1 - turning) + _FOREST_AUTUMN * turning
+    con = L.conifer[forest][:, None]
+    canopy = np.clip(1.0 + 0.25 * L.mid[forest], 0.4, 1.8)[:, None]
+    rgb[forest] = (_CONIFER * con + decid * (1 - con)) * canopy
+
+    frozen = 1.0 if date.snowline_m < 300 else 0.0
+    rgb[L.cls == WATER] = _WATER * (1 - frozen) + _ICE * frozen
+    roof = L.cls == ROOF
+    rgb[roof] = _ROOF * L.tint[roof][:, None]
+    rgb[L.cls == STREET] = _STREET
+    rgb[L.cls == HEDGE] = _HEDGE * (0.6 + 0.6 * leaf)
+
+    rgb *= (1.0 + 0.03 * L.texture + 0.03 * L.mid)[..., None]
+    if math.isfinite(date.snowline_m):
+        depth = np.clip((L.height + 40.0 * L.mid - date.snowline_m) / 80.0, 0, 1)
+        hold = np.where(forest, 0.45, np.where(roof | (L.cls == STREET), 0.7, 1.0)).astype(
+            np.float32
+        )
+        snow = (depth * hold)[..., None]
+        rgb = rgb * (1 - snow) + _SNOW * snow
+    rgb *= _hillshade(L.height, cfg.pixel_size, date.sun_elevation_deg)[..., None]
+    haze = 0.012 + 0.01 * math.sin(doy / 365.0 * 2 * math.pi)
+    rgb += haze
+    dn = np.clip(np.rint(rgb * 10000.0), 1, 65535).astype(np.uint16)
+    return np.ascontiguousarray(dn.transpose(2, 0, 1))
+
+
+def scene_id(cfg: SyntheticConfig, date: SeasonalDate) -> str:
+    return f"{cfg.name}-{date.date.isoformat()}"
+
+
+def synthetic_scene(
+    cfg: SyntheticConfig,
+    date: SeasonalDate,
+    conversion: Conversion | None = None,
+    cache: SceneCache | None = None,
+) -> PreparedScene:
+    conversion = conversion or Conversion()
+    cache = cache or SceneCache()
+    key = cache_key({"source": cfg.key(), "date": asdict(date), "conversion": conversion.__dict__})
+
+    def build() -> tuple[SceneDescriptor, npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+        dn = render_date(cfg, date)
+        valid = np.ones(dn.shape[1:], np.bool_)
+        rgb, record = to_uint8(dn, valid, conversion, 10000.0, 0.0)
+        desc = descriptor_for(
+            scene_id(cfg, date),
+            cfg.grid,
+            date=date.date,
+            split=date.split,
+            conversion=record,
+            sources=["synthetic"],
+        )
+        return desc, rgb, valid
+
+    return cache.get_or_build(key, build)
+
+
+def synthetic_region(
+    cfg: SyntheticConfig | None = None,
+    conversion: Conversion | None = None,
+    cache: SceneCache | None = None,
+) -> Region:
+    """The built-in region: one scene per date, converted and cached like any other."""
+    cfg = cfg or SyntheticConfig()
+    scenes = [synthetic_scene(cfg, d, conversion, cache) for d in cfg.dates]
+    return region_of(cfg.name, cfg.grid, scenes)

@@ -1,0 +1,99 @@
+"""Fixtures: rasters generated in the tests, never downloaded."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.transform import from_origin
+
+from generator.cache import SceneCache
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+FAKE_ORIGIN = (600000.0, 5000000.0)  # top-left corner, EPSG:32632
+
+
+def write_tif(
+    path: Path,
+    bands: np.ndarray,
+    *,
+    crs: str | None = "EPSG:32632",
+    transform: object = None,
+    nodata: float | None = None,
+    descriptions: tuple[str, ...] | None = None,
+    **profile: object,
+) -> Path:
+    """Write (B, H, W) to a GeoTIFF; the default transform is 10 m pixels at FAKE_ORIGIN."""
+    if bands.ndim == 2:
+        bands = bands[None]
+    count, height, width = bands.shape
+    with rasterio.open(
+        path,
+        "w",
+        driver=str(profile.pop("driver", "GTiff")),
+        width=width,
+        height=height,
+        count=count,
+        dtype=bands.dtype,
+        crs=crs,
+        transform=transform or from_origin(*FAKE_ORIGIN, 10.0, 10.0),
+        nodata=nodata,
+        **profile,
+    ) as ds:
+        ds.write(bands)
+        if descriptions:
+            for i, d in enumerate(descriptions, start=1):
+                ds.set_band_description(i, d)
+    return path
+
+
+@pytest.fixture
+def fake_dn() -> np.ndarray:
+    """(3, 100, 100) uint16 DN: smooth gradients plus noise, no zeros."""
+    rng = np.random.default_rng(7)
+    rows, cols = np.mgrid[0:100, 0:100]
+    base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
+    return (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
+
+
+@pytest.fixture
+def fake_tile(tmp_path: Path, fake_dn: np.ndarray) -> Path:
+    """The fake 100 x 100 16-bit GeoTIFF: EPSG:32632, 10 m pixels, nodata 65535 in one corner."""
+    dn = fake_dn.copy()
+    dn[:, :5, :5] = 65535
+    return write_tif(tmp_path / "fake.tif", dn, nodata=65535, descriptions=("B04", "B03", "B02"))
+
+
+@pytest.fixture
+def corrupt_tile(tmp_path: Path, fake_tile: Path) -> Path:
+    """A GeoTIFF cut short, as an interrupted download leaves it."""
+    data = fake_tile.read_bytes()
+    path = tmp_path / "corrupt.tif"
+    path.write_bytes(data[:200])
+    return path
+
+
+@pytest.fixture
+def cache(tmp_path: Path) -> SceneCache:
+    return SceneCache(tmp_path / "cache")
+
+
+@pytest.fixture
+def make_bands(tmp_path: Path) -> Callable[..., Path]:
+    """A folder of single-band Sentinel-2-named files, optionally with a dates.txt."""
+
+    def make(
+        dn: np.ndarray, name: str = "imgs_1", suffix: str = ".tif", date: str | None = "20150704"
+    ) -> Path:
+        folder = tmp_path / "area" / name
+        folder.mkdir(parents=True)
+        for band, arr in zip(("B04", "B03", "B02"), dn, strict=True):
+            write_tif(folder / f"T32TPP_20180211T102141_{band}{suffix}", arr)
+        if date:
+            (tmp_path / "area" / "dates.txt").write_text(f"date_1: {date}\ndate_2: 20180211\n")
+        return folder
+
+    return make

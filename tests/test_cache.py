@@ -1,0 +1,71 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import generator.regions
+from generator.cache import SceneCache
+from generator.convert import Conversion
+from generator.regions import load_scene
+from generator.scenes import SceneSource
+
+
+@pytest.fixture
+def reads(monkeypatch: pytest.MonkeyPatch) -> list[Path]:
+    """Counts how often a source is actually read and converted."""
+    calls: list[Path] = []
+    real = generator.regions.read_on_grid
+
+    def counting(resolved, grid):  # type: ignore[no-untyped-def]
+        calls.append(resolved.path)
+        return real(resolved, grid)
+
+    monkeypatch.setattr(generator.regions, "read_on_grid", counting)
+    return calls
+
+
+def test_second_load_reuses_the_memory_mapped_entry(
+    fake_tile: Path, cache: SceneCache, reads: list[Path]
+) -> None:
+    a = load_scene(SceneSource(fake_tile), cache=cache)
+    b = load_scene(SceneSource(fake_tile), cache=cache)
+    assert len(reads) == 1 and a.path == b.path
+    assert isinstance(b.levels[0], np.memmap) and isinstance(b.validity.any[0], np.memmap)
+    assert np.array_equal(np.asarray(a.levels[0]), np.asarray(b.levels[0]))
+    # a restart (a new cache object on the same folder) does not convert again
+    load_scene(SceneSource(fake_tile), cache=SceneCache(cache.root))
+    assert len(reads) == 1
+    # nothing half-written is left beside the entry
+    assert [p.name for p in (cache.root / "scenes").iterdir()] == [a.path.name]  # type: ignore[union-attr]
+
+
+def test_other_conversion_or_changed_source_is_a_new_entry(
+    fake_tile: Path, cache: SceneCache, reads: list[Path]
+) -> None:
+    a = load_scene(SceneSource(fake_tile), cache=cache)
+    b = load_scene(SceneSource(fake_tile), conversion=Conversion(high=0.2), cache=cache)
+    assert a.path != b.path and len(reads) == 2
+    assert b.descriptor.conversion is not None and b.descriptor.conversion.high == 0.2
+    st = fake_tile.stat()
+    os.utime(fake_tile, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    c = load_scene(SceneSource(fake_tile), cache=cache)
+    assert c.path not in (a.path, b.path) and len(reads) == 3
+
+
+def test_damaged_entry_is_rebuilt(fake_tile: Path, cache: SceneCache, reads: list[Path]) -> None:
+    a = load_scene(SceneSource(fake_tile), cache=cache)
+    assert a.path is not None
+    (a.path / "rgb_0.npy").write_bytes(b"junk")
+    b = load_scene(SceneSource(fake_tile), cache=cache)
+    assert len(reads) == 2 and np.asarray(b.levels[0]).shape == (100, 100, 3)
+
+
+def test_failed_build_leaves_no_entry(tmp_path: Path, cache: SceneCache) -> None:
+    from generator.errors import EmptySceneError
+    from tests.conftest import write_tif
+
+    path = write_tif(tmp_path / "empty.tif", np.zeros((3, 20, 20), np.uint16))
+    with pytest.raises(EmptySceneError):
+        load_scene(SceneSource(path), cache=cache)
+    assert not (cache.root / "scenes").exists() or not any((cache.root / "scenes").iterdir())

@@ -1,0 +1,40 @@
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+
+from generator.crops import main
+
+
+def test_crops_command_writes_pngs_and_poses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "crops"
+    args = [
+        "--out",
+        str(out),
+        "--count",
+        "2",
+        "--synthetic-size",
+        "512",
+        "--altitude",
+        "300",
+        "400",
+    ]
+    assert main([*args, "--cache", str(tmp_path / "cache"), "--size", "64", "48"]) == 0
+    meta = json.loads((out / "poses.json").read_text())
+    assert len(meta["poses"]) == 2 and len(meta["scenes"]) == 6
+    first = meta["scenes"][0]["id"]
+    img = cv2.imread(str(out / f"{first}_000.png"))
+    assert img.shape == (48, 64, 3) and img.std() > 3
+    assert cv2.imread(str(out / "sheet.png")).shape == (6 * 48, 2 * 64, 3)
+    assert str(out.resolve()) in capsys.readouterr().out
+
+
+def test_crops_command_explains_an_impossible_altitude(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["--out", str(tmp_path / "c"), "--synthetic-size", "256", "--altitude", "5000", "6000"]
+    assert main([*args, "--cache", str(tmp_path / "cache")]) == 1
+    assert "use altitudes below" in capsys.readouterr().err
