@@ -87,17 +87,17 @@ def max_altitude(camera: Camera, grid: Grid) -> float:
 def check_inside(pose: Pose, camera: Camera, grid: Grid, scene: str) -> None:
     """Raise unless the whole rotated footprint lies inside the grid's bounds."""
     left, bottom, right, top = grid.bounds
-    corners = footprint_corners(pose, camera)
+    # scalar arithmetic: this runs once per rendered crop, where numpy's overhead would show
+    ex, ey = half_extent(camera, pose.altitude, pose.yaw)
     inside = (
-        (corners[:, 0] >= left - 1e-6).all()
-        and (corners[:, 0] <= right + 1e-6).all()
-        and (corners[:, 1] >= bottom - 1e-6).all()
-        and (corners[:, 1] <= top + 1e-6).all()
+        pose.x - ex >= left - 1e-6
+        and pose.x + ex <= right + 1e-6
+        and pose.y - ey >= bottom - 1e-6
+        and pose.y + ey <= top + 1e-6
     )
     if inside:
         return
     w, h = camera.footprint(pose.altitude)
-    ex, ey = half_extent(camera, pose.altitude, pose.yaw)
     if 2 * ex > right - left or 2 * ey > top - bottom:
         raise FootprintTooLargeError(
             f"{_describe(pose)}: its {w:.0f} x {h:.0f} m footprint is larger than scene {scene!r} "

@@ -9,6 +9,7 @@ bilinearly from level 0.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import cv2
@@ -22,6 +23,12 @@ from protocols import Camera, Pose
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 
 
+def _corners(cam: Camera) -> npt.NDArray[np.float64]:
+    """(4, 3) homogeneous output-pixel coordinates of the image's outer corners."""
+    w, h = cam.width - 0.5, cam.height - 0.5
+    return np.array([[-0.5, -0.5, 1.0], [w, -0.5, 1.0], [-0.5, h, 1.0], [w, h, 1.0]])
+
+
 class Renderer:
     """Renders crops of one scene; ``max_invalid`` None skips the no-data check (poses pre-checked)."""
 
@@ -29,6 +36,9 @@ class Renderer:
         self.scene = scene
         self.camera = camera or Camera()
         self.grid = scene.grid
+        # plain ndarray views of the memory maps: no subclass overhead per call
+        self._levels = [np.asarray(lv) for lv in scene.levels]
+        self._corners = _corners(self.camera)
 
     def render(
         self, pose: Pose, out: npt.NDArray[np.uint8] | None = None, max_invalid: float | None = 0.0
@@ -39,12 +49,23 @@ class Renderer:
             check_inside(pose, cam, self.grid, scene.id)
         else:
             check_valid(pose, cam, self.grid, scene.validity, max_invalid, scene.id)
-        level = level_for(cam, pose.altitude, self.grid.pixel_size, len(scene.levels))
+        level = level_for(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
         m = warp_matrix(pose, cam, self.grid, level)
+        src = self._levels[level]
+        # Copy the footprint's bounding box out of the big level first: the rotated walk
+        # through a few hundred KB stays in cache, where walking the whole level's rows
+        # misses on nearly every pixel (about 2x faster on a 10980^2 scene).
+        c = self._corners @ m.T
+        x0 = max(math.floor(c[:, 0].min()) - 1, 0)
+        y0 = max(math.floor(c[:, 1].min()) - 1, 0)
+        x1 = min(math.ceil(c[:, 0].max()) + 2, src.shape[1])
+        y1 = min(math.ceil(c[:, 1].max()) + 2, src.shape[0])
+        m[0, 2] -= x0
+        m[1, 2] -= y0
         if out is None:
             out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         cv2.warpAffine(
-            scene.levels[level],
+            np.ascontiguousarray(src[y0:y1, x0:x1]),
             m,
             (cam.width, cam.height),
             dst=out,
