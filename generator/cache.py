@@ -145,20 +145,49 @@ class SceneCache:
             return hit
         descriptor, rgb, valid = build()
         n, arrays = _entry_arrays(rgb, valid)
-        (self.root / "scenes").mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=self.root / "scenes"))
-        try:
-            _save_arrays(tmp, arrays)
-            meta = {"levels": n, "descriptor": descriptor.model_dump(mode="json")}
-            (tmp / "scene.json").write_text(json.dumps(meta, indent=1))
-            try:
-                os.rename(tmp, self.entry(key))
-            except OSError:
-                # Another process finished the same entry first; theirs is as good as ours.
-                if not (self.entry(key) / "scene.json").is_file():
-                    raise
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        meta = {"levels": n, "descriptor": descriptor.model_dump(mode="json")}
+        self._publish(self.entry(key), arrays, meta, "scene.json")
         loaded = self.get(key)
         assert loaded is not None
         return loaded
+
+    def validity(self, key: str, build: Callable[[], npt.NDArray[np.bool_]]) -> Validity:
+        """The validity pyramid of a region (the pixels valid in all its scenes), cached like a scene."""
+        folder = self.root / "regions" / key
+        meta_file = folder / "validity.json"
+        if not meta_file.is_file():
+            v = validity_pyramid(build())
+            arrays: dict[str, npt.NDArray[np.generic]] = {}
+            for k in range(v.levels):
+                arrays[f"any_{k}"] = v.any[k]
+                arrays[f"frac_{k}"] = v.frac[k]
+            self._publish(folder, arrays, {"levels": v.levels}, "validity.json")
+        n = int(json.loads(meta_file.read_text())["levels"])
+        return Validity(
+            [np.load(folder / f"any_{k}.npy", mmap_mode="r") for k in range(n)],
+            [np.load(folder / f"frac_{k}.npy", mmap_mode="r") for k in range(n)],
+        )
+
+    @staticmethod
+    def _publish(
+        final: Path,
+        arrays: dict[str, npt.NDArray[np.generic]],
+        meta: dict[str, object],
+        meta_name: str,
+    ) -> None:
+        """Write an entry into a temporary folder, then rename it into place in one step."""
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+        try:
+            _save_arrays(tmp, arrays)
+            (tmp / meta_name).write_text(
+                json.dumps(meta, indent=1)
+            )  # written last: marks completion
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                # Another process finished the same entry first; theirs is as good as ours.
+                if not (final / meta_name).is_file():
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -199,15 +199,18 @@ class PoseSampler:
         ex, ey = half_extent(self.camera, alt, yaw)
         exact = self.max_invalid <= 0
         if 2 * ex <= right - left and 2 * ey <= top - bottom:
-            xs = rng.uniform(left + ex, right - ex, self.max_tries)
-            ys = rng.uniform(bottom + ey, top - ey, self.max_tries)
-            for x, y in zip(xs, ys, strict=True):
-                pose = Pose(x=float(x), y=float(y), altitude=alt, yaw=yaw)
-                if (
-                    invalid_fraction(pose, self.camera, self.grid, self.validity, exact)
-                    <= self.max_invalid
-                ):
-                    return pose
+            tries = 0
+            while tries < self.max_tries:
+                # a few candidates per draw: most land on valid ground in a mostly valid scene
+                n = min(8, self.max_tries - tries)
+                xs = rng.uniform(left + ex, right - ex, n)
+                ys = rng.uniform(bottom + ey, top - ey, n)
+                tries += n
+                for x, y in zip(xs.tolist(), ys.tolist(), strict=True):
+                    pose = Pose(x=x, y=y, altitude=alt, yaw=yaw)
+                    frac = invalid_fraction(pose, self.camera, self.grid, self.validity, exact)
+                    if frac <= self.max_invalid:
+                        return pose
         raise NoValidPoseError(
             f"no valid footprint in {self.name!r} at altitude {alt:.0f} m, yaw {math.degrees(yaw):.0f} deg "
             f"after {self.max_tries} draws; lower the altitude range {self.altitude_range}, allow more "

@@ -173,17 +173,28 @@ def build_region(
         load_scene(r, conversion=conversion, cache=cache, grid=grid, split=sp)
         for r, sp in zip(resolved, splits, strict=True)
     )
-    return region_of(name, grid, scenes)
+    return region_of(name, grid, scenes, cache)
 
 
-def region_of(name: str, grid: Grid, scenes: Sequence[PreparedScene]) -> Region:
+def region_of(
+    name: str, grid: Grid, scenes: Sequence[PreparedScene], cache: SceneCache | None = None
+) -> Region:
+    """A region of prepared scenes on ``grid``; its validity is cached when the scenes are."""
     if len(scenes) == 1:
         return Region(name, grid, tuple(scenes), scenes[0].validity)
-    valid = np.logical_and.reduce([np.asarray(s.valid) for s in scenes])
-    if not valid.any():
-        raise EmptySceneError(
-            name,
-            "has no pixel that is valid in every scene",
-            "check that the scenes cover the same area",
-        )
-    return Region(name, grid, tuple(scenes), validity_pyramid(valid))
+
+    def common() -> np.ndarray:
+        valid = np.logical_and.reduce([np.asarray(s.valid) for s in scenes])
+        if not valid.any():
+            raise EmptySceneError(
+                name,
+                "has no pixel that is valid in every scene",
+                "check that the scenes cover the same area",
+            )
+        return valid
+
+    paths = [s.path for s in scenes]
+    if cache is None or any(p is None for p in paths):
+        return Region(name, grid, tuple(scenes), validity_pyramid(common()))
+    key = cache_key({"region": sorted(p.name for p in paths if p is not None)})
+    return Region(name, grid, tuple(scenes), cache.validity(key, common))

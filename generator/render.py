@@ -30,7 +30,10 @@ def _corners(cam: Camera) -> npt.NDArray[np.float64]:
 
 
 class Renderer:
-    """Renders crops of one scene; ``max_invalid`` None skips the no-data check (poses pre-checked)."""
+    """Renders crops of one scene; ``max_invalid`` None skips the no-data check (poses pre-checked).
+
+    Holds a scratch buffer: use one Renderer per thread.
+    """
 
     def __init__(self, scene: PreparedScene, camera: Camera | None = None) -> None:
         self.scene = scene
@@ -39,6 +42,8 @@ class Renderer:
         # plain ndarray views of the memory maps: no subclass overhead per call
         self._levels = [np.asarray(lv) for lv in scene.levels]
         self._corners = _corners(self.camera)
+        # Reused for every crop: a fresh 0.5 MB array each time costs an mmap and page faults.
+        self._tile = np.empty(0, np.uint8)
 
     def render(
         self, pose: Pose, out: npt.NDArray[np.uint8] | None = None, max_invalid: float | None = 0.0
@@ -62,10 +67,15 @@ class Renderer:
         y1 = min(math.ceil(c[:, 1].max()) + 2, src.shape[0])
         m[0, 2] -= x0
         m[1, 2] -= y0
+        h, w = y1 - y0, x1 - x0
+        if self._tile.size < h * w * 3:
+            self._tile = np.empty(h * w * 3, np.uint8)
+        tile = self._tile[: h * w * 3].reshape(h, w, 3)
+        np.copyto(tile, src[y0:y1, x0:x1])
         if out is None:
             out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         cv2.warpAffine(
-            np.ascontiguousarray(src[y0:y1, x0:x1]),
+            tile,
             m,
             (cam.width, cam.height),
             dst=out,
@@ -76,10 +86,22 @@ class Renderer:
         return out
 
     def render_batch(
-        self, poses: Sequence[Pose], max_invalid: float | None = 0.0
+        self,
+        poses: Sequence[Pose],
+        max_invalid: float | None = 0.0,
+        out: npt.NDArray[np.uint8] | None = None,
     ) -> npt.NDArray[np.uint8]:
-        """(N, H, W, 3) uint8, one contiguous buffer (the layout a frame sends)."""
-        batch = np.empty((len(poses), self.camera.height, self.camera.width, 3), dtype=np.uint8)
+        """(N, H, W, 3) uint8, one contiguous buffer (the layout a frame sends).
+
+        Pass ``out`` to reuse a batch buffer: a new one costs page faults on first touch.
+        """
+        shape = (len(poses), self.camera.height, self.camera.width, 3)
+        if out is None:
+            out = np.empty(shape, dtype=np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8:
+            raise ValueError(
+                f"out must be a uint8 array of shape {shape}, got {out.dtype} {out.shape}"
+            )
         for i, p in enumerate(poses):
-            self.render(p, out=batch[i], max_invalid=max_invalid)
-        return batch
+            self.render(p, out=out[i], max_invalid=max_invalid)
+        return out

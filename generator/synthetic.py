@@ -378,5 +378,6 @@ def synthetic_region(
 ) -> Region:
     """The built-in region: one scene per date, converted and cached like any other."""
     cfg = cfg or SyntheticConfig()
+    cache = cache or SceneCache()
     scenes = [synthetic_scene(cfg, d, conversion, cache) for d in cfg.dates]
-    return region_of(cfg.name, cfg.grid, scenes)
+    return region_of(cfg.name, cfg.grid, scenes, cache)

@@ -69,3 +69,22 @@ def test_failed_build_leaves_no_entry(tmp_path: Path, cache: SceneCache) -> None
     with pytest.raises(EmptySceneError):
         load_scene(SceneSource(path), cache=cache)
     assert not (cache.root / "scenes").exists() or not any((cache.root / "scenes").iterdir())
+
+
+def test_region_validity_is_cached_and_shared(
+    tmp_path: Path, fake_dn: np.ndarray, cache: SceneCache
+) -> None:
+    from generator.regions import build_region
+    from tests.conftest import write_tif
+
+    a = fake_dn.copy()
+    a[:, 10:20, 10:20] = 0
+    p1 = write_tif(tmp_path / "d1.tif", a)
+    p2 = write_tif(tmp_path / "d2.tif", fake_dn)
+    sources = [SceneSource(p1, scene_id="a"), SceneSource(p2, scene_id="b")]
+    first = build_region("r", sources, cache=cache)
+    again = build_region("r", sources, cache=cache)
+    assert isinstance(again.validity.frac[0], np.memmap)
+    assert np.array_equal(np.asarray(first.validity.frac[0]), np.asarray(again.validity.frac[0]))
+    assert again.validity.frac[0][15, 15] == 255 and again.validity.frac[0][50, 50] == 0
+    assert len(list((cache.root / "regions").iterdir())) == 1
