@@ -3,6 +3,22 @@
 pydantic and numpy only: no sockets, no rasterio, no torch.
 """
 
+from protocols.frames import (
+    Batch,
+    BatchHeader,
+    ErrorReply,
+    FrameError,
+    RemoteError,
+    RenderRequest,
+    SampleInfo,
+    decode_batch,
+    decode_reply,
+    decode_request,
+    encode_batch,
+    encode_error,
+    encode_request,
+    poses_array,
+)
 from protocols.pose import (
     PROTOCOL_VERSION,
     Bounds,
@@ -15,10 +31,24 @@ from protocols.pose import (
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "Batch",
+    "BatchHeader",
     "Bounds",
     "Camera",
     "ConversionRecord",
+    "ErrorReply",
+    "FrameError",
     "Pose",
+    "RemoteError",
+    "RenderRequest",
+    "SampleInfo",
     "SceneDescriptor",
     "Split",
+    "decode_batch",
+    "decode_reply",
+    "decode_request",
+    "encode_batch",
+    "encode_error",
+    "encode_request",
+    "poses_array",
 ]

@@ -1,0 +1,137 @@
+"""Samples and batches: each sample (scene, pose) is drawn from its own seed, then rendered.
+
+A sample's seed alone reproduces it (which scene of the split, which pose), so a
+header that records the seeds makes every batch reproducible. A replica's
+stream of seeds derives from the global seed, the replica's identity and the
+batch number, so two replicas never draw the same stream and the same identity
+replays the same batches.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+import socket
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from generator.cache import PreparedScene
+from generator.camera import PoseSampler
+from generator.errors import RegionError
+from generator.regions import Region
+from generator.render import Renderer
+from protocols import BatchHeader, Camera, SampleInfo, Split, poses_array
+
+
+def new_replica_id() -> str:
+    """A replica identity unique to this start: host name, process id and a random nonce.
+
+    Replicas scaled by ``docker compose`` share their environment but not their host
+    name; a restarted container keeps its host name but draws a new nonce, so it
+    never replays the stream it already sent.
+    """
+    return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def batch_seeds(stream_seed: int, replica: str, sequence: int, n: int) -> list[int]:
+    """The per-sample seeds of batch ``sequence`` of a replica's stream."""
+    key = int.from_bytes(hashlib.blake2b(replica.encode(), digest_size=8).digest(), "little")
+    ss = np.random.SeedSequence([stream_seed, key, sequence])
+    return [int(s) for s in ss.generate_state(n, dtype=np.uint64)]
+
+
+def eval_seeds(seed: int, count: int) -> list[int]:
+    """The seeds of a fixed evaluation set: the same for the same (seed, count) everywhere."""
+    ss = np.random.SeedSequence([seed, 0x5EED])
+    return [int(s) for s in ss.generate_state(count, dtype=np.uint64)]
+
+
+class BatchMaker:
+    """Draws samples from seeds over a set of scenes and renders them into batches."""
+
+    def __init__(
+        self,
+        region: Region,
+        camera: Camera,
+        altitude_range: tuple[float, float],
+        *,
+        split: Split | None = Split.train,
+        max_invalid: float = 0.0,
+    ) -> None:
+        scenes: Sequence[PreparedScene] = (
+            region.split(split) if split is not None else region.scenes
+        )
+        if not scenes:
+            raise RegionError(
+                f"region {region.name!r} has no {split.value if split else ''} scenes; "
+                "give some scenes that split in the manifest, or let the split be drawn"
+            )
+        self.region = region
+        self.camera = camera
+        self.scenes = tuple(scenes)
+        self.sampler = PoseSampler(
+            camera, region.grid, region.validity, altitude_range, max_invalid, name=region.name
+        )
+        self.renderers = {s.id: Renderer(s, camera) for s in region.scenes}
+
+    def sample(self, seed: int) -> SampleInfo:
+        rng = np.random.default_rng(seed)
+        scene = self.scenes[int(rng.integers(len(self.scenes)))]
+        return SampleInfo(scene_id=scene.id, pose=self.sampler.sample(rng), seed=seed)
+
+    def render(self, samples: Sequence[SampleInfo], out: npt.NDArray[np.uint8]) -> None:
+        for i, s in enumerate(samples):
+            # poses from the sampler are valid in every scene of the region: no second check
+            self.renderers[s.scene_id].render(s.pose, out=out[i], max_invalid=None)
+
+    def batch(
+        self,
+        seeds: Sequence[int],
+        out: npt.NDArray[np.uint8],
+        *,
+        replica: str,
+        sequence: int,
+        stream_seed: int = 0,
+        request_id: str | None = None,
+    ) -> tuple[BatchHeader, npt.NDArray[np.float64]]:
+        samples = [self.sample(s) for s in seeds]
+        self.render(samples, out)
+        return self.header(samples, replica, sequence, stream_seed, request_id), poses_array(
+            [s.pose for s in samples]
+        )
+
+    def header(
+        self,
+        samples: Sequence[SampleInfo],
+        replica: str,
+        sequence: int,
+        stream_seed: int = 0,
+        request_id: str | None = None,
+    ) -> BatchHeader:
+        return make_header(
+            self.region.name, samples, self.camera, replica, sequence, stream_seed, request_id
+        )
+
+
+def make_header(
+    region: str,
+    samples: Sequence[SampleInfo],
+    camera: Camera,
+    replica: str,
+    sequence: int,
+    stream_seed: int = 0,
+    request_id: str | None = None,
+) -> BatchHeader:
+    return BatchHeader(
+        region=region,
+        replica=replica,
+        stream_seed=stream_seed,
+        sequence=sequence,
+        batch_size=len(samples),
+        image_shape=(len(samples), camera.height, camera.width, 3),
+        samples=tuple(samples),
+        request_id=request_id,
+    )

@@ -1,0 +1,312 @@
+"""ZeroMQ: the PUSH stream of training batches and the request/reply renderer.
+
+The stream renders batches from the training scenes and sends them as batch
+frames (``protocols.frames``) on a PUSH socket with a bounded high-water mark:
+when the trainer is slow, ``send`` blocks and the generator stops rendering, so
+memory stays bounded. The socket connects (the default: many replicas feed one
+trainer that binds) or binds. Images are sent without copying: each batch is
+rendered into a pool buffer that is reused only once ZeroMQ reports it sent.
+
+The render server answers ``RenderRequest`` frames on a REP socket: explicit
+poses on one scene, or a seeded evaluation set drawn from the test scenes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import zmq
+
+from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
+from generator.errors import GeneratorError
+from generator.regions import Region
+from generator.render import Renderer
+from protocols import (
+    Camera,
+    FrameError,
+    RenderRequest,
+    SampleInfo,
+    Split,
+    decode_request,
+    encode_batch,
+    encode_error,
+    poses_array,
+)
+
+log = logging.getLogger("hinted.stream")
+
+
+@dataclass
+class StreamStats:
+    """Counters shared by the stream, the log and ``/health``; updated from one thread."""
+
+    started: float = field(default_factory=time.monotonic)
+    batches: int = 0
+    crops: int = 0
+    blocked_s: float = 0.0
+    render_s: float = 0.0
+    requests: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def add_batch(self, crops: int, render_s: float, blocked_s: float) -> None:
+        with self._lock:
+            self.batches += 1
+            self.crops += crops
+            self.render_s += render_s
+            self.blocked_s += blocked_s
+
+    def reject(self, reason: str) -> None:
+        with self._lock:
+            self.rejected[reason] += 1
+
+    def snapshot(self) -> dict[str, object]:
+        with self._lock:
+            up = time.monotonic() - self.started
+            return {
+                "uptime_s": round(up, 1),
+                "batches_sent": self.batches,
+                "crops_sent": self.crops,
+                "crops_per_s": round(self.crops / up, 1) if up > 0 else 0.0,
+                "render_s": round(self.render_s, 2),
+                "blocked_s": round(self.blocked_s, 2),
+                "requests_served": self.requests,
+                "rejected": dict(self.rejected),
+            }
+
+
+@dataclass(frozen=True)
+class SocketOptions:
+    address: str
+    bind: bool = False
+    hwm: int = 4  # batches queued before send blocks
+    sndbuf: int = 0  # kernel buffer bytes; 0 keeps the OS default
+    linger_ms: int = 0
+
+
+def _open(ctx: zmq.Context[zmq.Socket[bytes]], kind: int, opts: SocketOptions) -> zmq.Socket[bytes]:
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, opts.linger_ms)
+    if kind == zmq.PUSH:
+        sock.setsockopt(zmq.SNDHWM, opts.hwm)
+        if opts.sndbuf:
+            sock.setsockopt(zmq.SNDBUF, opts.sndbuf)
+    try:
+        if opts.bind:
+            sock.bind(opts.address)
+        else:
+            sock.connect(opts.address)
+    except zmq.ZMQError as e:
+        sock.close(0)
+        verb = "bind" if opts.bind else "connect"
+        raise GeneratorError(
+            f"cannot {verb} {opts.address!r}: {e}; check the address and port"
+        ) from e
+    return sock
+
+
+class SampleStream:
+    """Renders training batches and pushes them until stopped (or ``max_batches`` are sent)."""
+
+    def __init__(
+        self,
+        maker: BatchMaker,
+        socket_opts: SocketOptions,
+        *,
+        batch_size: int = 64,
+        stream_seed: int = 0,
+        replica: str,
+        max_batches: int | None = None,
+        log_interval_s: float = 10.0,
+        flush_ms: int = 30_000,
+        stats: StreamStats | None = None,
+        context: zmq.Context[zmq.Socket[bytes]] | None = None,
+    ) -> None:
+        self.maker = maker
+        self.flush_ms = flush_ms
+        self.opts = socket_opts
+        self.batch_size = batch_size
+        self.stream_seed = stream_seed
+        self.replica = replica
+        self.max_batches = max_batches
+        self.log_interval_s = log_interval_s
+        self.stats = stats or StreamStats()
+        self.ctx = context or zmq.Context.instance()
+        cam = maker.camera
+        # hwm batches may sit in the queue and one more in flight: that many buffers plus two
+        self._pool = [
+            np.empty((batch_size, cam.height, cam.width, 3), np.uint8)
+            for _ in range(socket_opts.hwm + 2)
+        ]
+        self._trackers: list[zmq.MessageTracker | None] = [None] * len(self._pool)
+
+    def _buffer(self, i: int, stop: threading.Event) -> npt.NDArray[np.uint8] | None:
+        k = i % len(self._pool)
+        tracker = self._trackers[k]
+        while tracker is not None and not tracker.done:
+            if stop.is_set():
+                return None
+            with contextlib.suppress(zmq.NotDone):
+                tracker.wait(0.1)
+        return self._pool[k]
+
+    def run(self, stop: threading.Event | None = None) -> int:
+        """Send batches; returns how many were sent."""
+        stop = stop or threading.Event()
+        sock = _open(self.ctx, zmq.PUSH, self.opts)
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLOUT)
+        sent, last_log = 0, time.monotonic()
+        log.info(
+            "stream %s: replica %s, seed %d, %s %s, batches of %d",
+            self.maker.region.name,
+            self.replica,
+            self.stream_seed,
+            "bound to" if self.opts.bind else "connected to",
+            self.opts.address,
+            self.batch_size,
+        )
+        try:
+            while not stop.is_set() and (self.max_batches is None or sent < self.max_batches):
+                buf = self._buffer(sent, stop)
+                if buf is None:
+                    break
+                t0 = time.perf_counter()
+                seeds = batch_seeds(self.stream_seed, self.replica, sent, self.batch_size)
+                header, poses = self.maker.batch(
+                    seeds, buf, replica=self.replica, sequence=sent, stream_seed=self.stream_seed
+                )
+                t1 = time.perf_counter()
+                # Wait for room in the queue: this is the back-pressure, timed and interruptible.
+                while not stop.is_set() and not poller.poll(100):
+                    pass
+                if stop.is_set():
+                    break
+                t2 = time.perf_counter()
+                parts = encode_batch(header, buf, poses)
+                frame = zmq.Frame(parts[1], copy=False, track=True)
+                sock.send_multipart([parts[0], frame, parts[2]], copy=False)
+                self._trackers[sent % len(self._pool)] = frame.tracker
+                sent += 1
+                self.stats.add_batch(self.batch_size, t1 - t0, t2 - t1)
+                now = time.monotonic()
+                if now - last_log >= self.log_interval_s:
+                    s = self.stats.snapshot()
+                    log.info(
+                        "sent %d batches, %.0f crops/s, blocked %.1f s on back-pressure",
+                        s["batches_sent"],
+                        s["crops_per_s"],
+                        s["blocked_s"],
+                    )
+                    last_log = now
+        finally:
+            # A finished stream flushes what is queued; a stopped one drops it at once.
+            sock.close(self.flush_ms if not stop.is_set() else self.opts.linger_ms)
+        return sent
+
+
+class RenderServer:
+    """Answers render requests on a REP socket until stopped."""
+
+    def __init__(
+        self,
+        region: Region,
+        camera: Camera,
+        altitude_range: tuple[float, float],
+        socket_opts: SocketOptions,
+        *,
+        max_invalid: float = 0.0,
+        max_count: int = 4096,
+        stats: StreamStats | None = None,
+        context: zmq.Context[zmq.Socket[bytes]] | None = None,
+    ) -> None:
+        self.region = region
+        self.camera = camera
+        self.altitude_range = altitude_range
+        self.opts = socket_opts
+        self.max_invalid = max_invalid
+        self.max_count = max_count
+        self.stats = stats or StreamStats()
+        self.ctx = context or zmq.Context.instance()
+        self._makers: dict[tuple[Split, Camera], BatchMaker] = {}
+        self.endpoint = socket_opts.address
+
+    def _maker(self, split: Split, camera: Camera) -> BatchMaker:
+        key = (split, camera)
+        if key not in self._makers:
+            self._makers[key] = BatchMaker(
+                self.region, camera, self.altitude_range, split=split, max_invalid=self.max_invalid
+            )
+        return self._makers[key]
+
+    def handle(self, parts: list[zmq.Frame]) -> list[bytes | memoryview]:
+        """One request's reply frames: a batch, or an error naming what was wrong."""
+        try:
+            req = decode_request(parts)
+        except FrameError as e:
+            self.stats.reject(e.reason)
+            log.warning("rejected a render request: %s", e)
+            return list(encode_error(e.reason, str(e)))
+        try:
+            return self._render(req)
+        except KeyError as e:
+            return list(encode_error("unknown-scene", str(e.args[0]), req.request_id))
+        except (GeneratorError, ValueError) as e:
+            return list(encode_error("bad-request", str(e), req.request_id))
+
+    def _render(self, req: RenderRequest) -> list[bytes | memoryview]:
+        camera = req.camera or self.camera
+        if req.poses is not None and req.scene_id is not None:
+            images = Renderer(self.region.scene(req.scene_id), camera).render_batch(
+                req.poses, max_invalid=self.max_invalid
+            )
+            samples = [SampleInfo(scene_id=req.scene_id, pose=p, seed=0) for p in req.poses]
+            header = make_header(
+                self.region.name, samples, camera, "render-server", 0, request_id=req.request_id
+            )
+            return encode_batch(header, images, poses_array(req.poses))
+        assert req.seed is not None and req.count is not None
+        if req.count > self.max_count:
+            raise ValueError(f"count {req.count} is above this server's limit of {self.max_count}")
+        maker = self._maker(req.split, camera)
+        out = np.empty((req.count, camera.height, camera.width, 3), np.uint8)
+        header, poses = maker.batch(
+            eval_seeds(req.seed, req.count),
+            out,
+            replica="render-server",
+            sequence=0,
+            stream_seed=req.seed,
+            request_id=req.request_id,
+        )
+        return encode_batch(header, out, poses)
+
+    def run(
+        self, stop: threading.Event | None = None, ready: threading.Event | None = None
+    ) -> None:
+        stop = stop or threading.Event()
+        sock = _open(self.ctx, zmq.REP, self.opts)
+        # the bound address, with the port filled in when the address asked for "*"
+        self.endpoint = (
+            sock.getsockopt_string(zmq.LAST_ENDPOINT) if self.opts.bind else self.opts.address
+        )
+        if ready is not None:
+            ready.set()
+        log.info("render server on %s", self.endpoint)
+        try:
+            while not stop.is_set():
+                if not sock.poll(100, zmq.POLLIN):
+                    continue
+                parts = sock.recv_multipart(copy=False)
+                reply = self.handle(parts)
+                sock.send_multipart(reply, copy=False)
+                with self.stats._lock:
+                    self.stats.requests += 1
+        finally:
+            sock.close(self.opts.linger_ms)

@@ -1,0 +1,260 @@
+"""Wire frames between generators and trainers: headers and zero-copy encode/decode.
+
+A batch frame is a ZeroMQ multipart message of three parts:
+
+1. a JSON header (``BatchHeader``): protocol version, region, the sending
+   replica's identity and sequence number, image shape and dtype, and per
+   sample its scene id, pose and seed;
+2. one contiguous uint8 buffer of shape (N, H, W, 3), sent without copying;
+3. the poses as a little-endian float64 array of shape (N, 4): x, y,
+   altitude, yaw (the conventions of ``protocols.pose``).
+
+A render request (``RenderRequest``) is a single JSON part; its reply is a batch
+frame, or an ``ErrorReply`` JSON part. Nothing here touches a socket, and
+nothing that crosses a socket is pickled. Decoding never trusts the sender:
+every inconsistency raises ``FrameError`` with a reason a receiver can count.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+
+from protocols.pose import PROTOCOL_VERSION, Camera, Pose, Split
+
+POSE_FIELDS = ("x", "y", "altitude", "yaw")
+POSE_DTYPE = np.dtype("<f8")
+Buffer = bytes | bytearray | memoryview | Any  # anything with the buffer protocol (zmq.Frame too)
+
+
+class FrameError(ValueError):
+    """A frame that cannot be accepted. ``reason`` is a short, countable category."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class SampleInfo(_Model):
+    scene_id: str
+    pose: Pose
+    seed: int = Field(ge=0, description="reproduces this sample: scene choice and pose")
+
+
+class BatchHeader(_Model):
+    version: Literal[1] = PROTOCOL_VERSION
+    kind: Literal["batch"] = "batch"
+    region: str
+    replica: str = Field(description="the sending stream's identity: unique per replica start")
+    stream_seed: int = Field(
+        0, ge=0, description="the global seed the replica's stream derives from"
+    )
+    sequence: int = Field(ge=0, description="batch number within this replica's stream")
+    batch_size: int = Field(ge=1)
+    image_shape: tuple[int, int, int, int]
+    image_dtype: Literal["uint8"] = "uint8"
+    pose_fields: tuple[str, str, str, str] = POSE_FIELDS
+    samples: tuple[SampleInfo, ...]
+    request_id: str | None = Field(None, description="set on the reply to a render request")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> BatchHeader:
+        n, h, w, c = self.image_shape
+        if n != self.batch_size or len(self.samples) != self.batch_size:
+            raise ValueError(
+                f"batch_size {self.batch_size}, image_shape {self.image_shape} and "
+                f"{len(self.samples)} samples disagree"
+            )
+        if c != 3 or h < 1 or w < 1:
+            raise ValueError(f"image_shape must be (N, H, W, 3), got {self.image_shape}")
+        if self.pose_fields != POSE_FIELDS:
+            raise ValueError(f"pose_fields must be {POSE_FIELDS}, got {self.pose_fields}")
+        return self
+
+
+class RenderRequest(_Model):
+    """Render explicit poses on one scene, or ``count`` poses drawn from ``seed`` on a split."""
+
+    version: Literal[1] = PROTOCOL_VERSION
+    kind: Literal["render"] = "render"
+    request_id: str = ""
+    scene_id: str | None = None
+    poses: tuple[Pose, ...] | None = None
+    seed: int | None = Field(None, ge=0)
+    count: int | None = Field(None, ge=1, le=4096)
+    split: Split = Split.test
+    camera: Camera | None = None
+
+    @model_validator(mode="after")
+    def _one_way(self) -> RenderRequest:
+        explicit = self.poses is not None
+        drawn = self.seed is not None or self.count is not None
+        if explicit == drawn:
+            raise ValueError("give either scene_id and poses, or seed and count")
+        if explicit and (self.scene_id is None or not self.poses):
+            raise ValueError("explicit poses need a scene_id and at least one pose")
+        if drawn and (self.seed is None or self.count is None):
+            raise ValueError("a drawn evaluation set needs both seed and count")
+        return self
+
+
+class ErrorReply(_Model):
+    version: Literal[1] = PROTOCOL_VERSION
+    kind: Literal["error"] = "error"
+    request_id: str = ""
+    reason: str
+    message: str
+
+
+_HEADER = TypeAdapter(BatchHeader)
+_REQUEST = TypeAdapter(RenderRequest)
+_ERROR = TypeAdapter(ErrorReply)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A decoded batch: ``images`` and ``poses`` are views of the received buffers, not copies."""
+
+    header: BatchHeader
+    images: npt.NDArray[np.uint8]  # (N, H, W, 3)
+    poses: npt.NDArray[np.float64]  # (N, 4): x, y, altitude, yaw
+
+
+def poses_array(poses: Sequence[Pose]) -> npt.NDArray[np.float64]:
+    return np.array([[p.x, p.y, p.altitude, p.yaw] for p in poses], dtype=POSE_DTYPE).reshape(-1, 4)
+
+
+def encode_batch(
+    header: BatchHeader, images: npt.NDArray[np.uint8], poses: npt.NDArray[np.float64]
+) -> list[bytes | memoryview]:
+    """The three parts of a batch frame; the image part is a view of ``images``, not a copy."""
+    if images.dtype != np.uint8 or images.shape != header.image_shape:
+        raise ValueError(
+            f"images must be uint8 {header.image_shape}, got {images.dtype} {images.shape}"
+        )
+    if not images.flags.c_contiguous:
+        raise ValueError(
+            "images must be one C-contiguous buffer (render into a preallocated batch)"
+        )
+    poses = np.ascontiguousarray(poses, dtype=POSE_DTYPE)
+    if poses.shape != (header.batch_size, 4):
+        raise ValueError(f"poses must have shape ({header.batch_size}, 4), got {poses.shape}")
+    return [
+        header.model_dump_json().encode(),
+        images.data.cast("B"),
+        poses.data.cast("B"),
+    ]
+
+
+def _version_of(raw: bytes) -> tuple[object, object]:
+    try:
+        doc = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FrameError("bad-json", f"header is not JSON ({e})") from e
+    if not isinstance(doc, dict):
+        raise FrameError("bad-header", "header is not a JSON object")
+    return doc.get("version"), doc.get("kind")
+
+
+def _check_version(version: object) -> None:
+    if version != PROTOCOL_VERSION:
+        raise FrameError(
+            "wrong-version",
+            f"frame has protocol version {version!r}, this side speaks {PROTOCOL_VERSION}; "
+            "run the same release of generator and trainer",
+        )
+
+
+def decode_batch(parts: Sequence[Buffer]) -> Batch:
+    """Check and decode a batch frame; arrays are read-only views of the parts' buffers."""
+    if len(parts) != 3:
+        raise FrameError("bad-parts", f"a batch frame has 3 parts, got {len(parts)}")
+    raw = bytes(memoryview(parts[0]))
+    version, kind = _version_of(raw)
+    _check_version(version)
+    if kind == "error":
+        raise FrameError("not-a-batch", "got an error reply where a batch was expected")
+    try:
+        header = _HEADER.validate_json(raw)
+    except ValidationError as e:
+        raise FrameError("bad-header", _short(e)) from e
+    n, h, w, c = header.image_shape
+    img_buf, pose_buf = memoryview(parts[1]), memoryview(parts[2])
+    if img_buf.nbytes != n * h * w * c:
+        raise FrameError(
+            "bad-size", f"image part has {img_buf.nbytes} bytes, header says {n}x{h}x{w}x{c}"
+        )
+    if pose_buf.nbytes != n * 4 * POSE_DTYPE.itemsize:
+        raise FrameError(
+            "bad-size", f"pose part has {pose_buf.nbytes} bytes, expected {n} x 4 float64"
+        )
+    images = np.frombuffer(img_buf, dtype=np.uint8).reshape(n, h, w, c)
+    poses = np.frombuffer(pose_buf, dtype=POSE_DTYPE).reshape(n, 4)
+    if not np.isfinite(poses).all():
+        raise FrameError("bad-poses", "pose array holds NaN or infinity")
+    expected = poses_array([s.pose for s in header.samples])
+    if not np.allclose(poses, expected, rtol=0, atol=1e-6):
+        raise FrameError("bad-poses", "pose array disagrees with the header's poses")
+    return Batch(header, images, poses)
+
+
+def encode_request(request: RenderRequest) -> list[bytes]:
+    return [request.model_dump_json().encode()]
+
+
+def decode_request(parts: Sequence[Buffer]) -> RenderRequest:
+    if len(parts) != 1:
+        raise FrameError("bad-parts", f"a render request has 1 part, got {len(parts)}")
+    raw = bytes(memoryview(parts[0]))
+    version, _ = _version_of(raw)
+    _check_version(version)
+    try:
+        return _REQUEST.validate_json(raw)
+    except ValidationError as e:
+        raise FrameError("bad-request", _short(e)) from e
+
+
+def encode_error(reason: str, message: str, request_id: str = "") -> list[bytes]:
+    return [
+        ErrorReply(reason=reason, message=message, request_id=request_id).model_dump_json().encode()
+    ]
+
+
+class RemoteError(RuntimeError):
+    """The other side answered a request with an error."""
+
+    def __init__(self, reply: ErrorReply) -> None:
+        self.reply = reply
+        super().__init__(f"{reply.reason}: {reply.message}")
+
+
+def decode_reply(parts: Sequence[Buffer]) -> Batch:
+    """A render reply: the batch, or ``RemoteError`` carrying the server's message."""
+    if len(parts) == 1:
+        raw = bytes(memoryview(parts[0]))
+        version, kind = _version_of(raw)
+        _check_version(version)
+        if kind == "error":
+            try:
+                raise RemoteError(_ERROR.validate_json(raw))
+            except ValidationError as e:
+                raise FrameError("bad-header", _short(e)) from e
+    return decode_batch(parts)
+
+
+def _short(e: ValidationError) -> str:
+    errs = e.errors()
+    first = errs[0]
+    where = ".".join(str(p) for p in first.get("loc", ())) or "frame"
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{where}: {first.get('msg')}{more}"

@@ -1,0 +1,102 @@
+"""Batch frames: zero-copy round trip and every way a frame can be refused."""
+
+import json
+
+import numpy as np
+import pytest
+
+from protocols import (
+    BatchHeader,
+    FrameError,
+    Pose,
+    RemoteError,
+    RenderRequest,
+    SampleInfo,
+    decode_batch,
+    decode_reply,
+    decode_request,
+    encode_batch,
+    encode_error,
+    encode_request,
+    poses_array,
+)
+
+
+def _batch(n: int = 3) -> tuple[BatchHeader, np.ndarray, np.ndarray]:
+    poses = [Pose(x=1000.0 + i, y=2000.0, altitude=2500.0, yaw=0.1 * i) for i in range(n)]
+    header = BatchHeader(
+        region="r",
+        replica="host-1-abcd",
+        sequence=7,
+        batch_size=n,
+        image_shape=(n, 8, 6, 3),
+        samples=tuple(SampleInfo(scene_id="s", pose=p, seed=i) for i, p in enumerate(poses)),
+    )
+    images = np.random.default_rng(0).integers(0, 256, size=(n, 8, 6, 3), dtype=np.uint8)
+    return header, images, poses_array(poses)
+
+
+def test_round_trip_is_zero_copy() -> None:
+    header, images, poses = _batch()
+    parts = encode_batch(header, images, poses)
+    assert isinstance(parts[1], memoryview) and np.shares_memory(np.asarray(parts[1]), images)
+    wire = [bytes(p) for p in parts]  # what arrives
+    batch = decode_batch(wire)
+    assert batch.header == header
+    assert np.array_equal(batch.images, images) and np.array_equal(batch.poses, poses)
+    assert not batch.images.flags.writeable  # a view of the received bytes, not a copy
+    assert np.shares_memory(batch.images, np.frombuffer(wire[1], np.uint8))
+
+
+def _parts() -> list[bytes]:
+    return [bytes(p) for p in encode_batch(*_batch())]
+
+
+def _with_header(change: dict[str, object]) -> list[bytes]:
+    parts = _parts()
+    doc = json.loads(parts[0])
+    doc.update(change)
+    return [json.dumps(doc).encode(), parts[1], parts[2]]
+
+
+@pytest.mark.parametrize(
+    ("parts", "reason"),
+    [
+        (_parts()[:2], "bad-parts"),
+        ([b"{not json", *_parts()[1:]], "bad-json"),
+        ([b"[1, 2]", *_parts()[1:]], "bad-header"),
+        (_with_header({"version": 99}), "wrong-version"),
+        (_with_header({"batch_size": 4}), "bad-header"),
+        (_with_header({"image_dtype": "float32"}), "bad-header"),
+        (_with_header({"image_shape": [3, 8, 6, 4]}), "bad-header"),
+        ([_parts()[0], _parts()[1][:-1], _parts()[2]], "bad-size"),
+        ([_parts()[0], _parts()[1], _parts()[2][:-8]], "bad-size"),
+        ([_parts()[0], _parts()[1], np.zeros((3, 4)).tobytes()], "bad-poses"),
+        ([_parts()[0], _parts()[1], np.full((3, 4), np.nan).tobytes()], "bad-poses"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else "",
+)
+def test_malformed_frames_are_refused_with_a_reason(parts: list[bytes], reason: str) -> None:
+    with pytest.raises(FrameError) as e:
+        decode_batch(parts)
+    assert e.value.reason == reason
+
+
+def test_wrong_version_message_says_what_to_do() -> None:
+    with pytest.raises(FrameError, match="run the same release of generator and trainer"):
+        decode_batch(_with_header({"version": 2}))
+
+
+def test_requests_and_error_replies() -> None:
+    req = RenderRequest(seed=3, count=10, request_id="q1")
+    assert decode_request(encode_request(req)) == req
+    with pytest.raises(ValueError, match="either scene_id and poses, or seed and count"):
+        RenderRequest(seed=3, count=10, scene_id="s", poses=(Pose(x=0, y=0, altitude=1),))
+    with pytest.raises(FrameError) as e:
+        decode_request([b'{"version": 1, "kind": "render", "count": -1}'])
+    assert e.value.reason == "bad-request"
+    with pytest.raises(RemoteError, match="unknown-scene: no scene 'x'") as r:
+        decode_reply(encode_error("unknown-scene", "no scene 'x'", "q1"))
+    assert r.value.reply.request_id == "q1"
+    header, images, poses = _batch()
+    assert decode_reply([bytes(p) for p in encode_batch(header, images, poses)]).header == header
