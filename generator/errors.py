@@ -46,6 +46,17 @@ class RegionError(GeneratorError):
     """Scenes cannot be combined into one region."""
 
 
+class UnknownSceneError(GeneratorError, KeyError):
+    """No scene of that id in the region (a KeyError too, for lookups)."""
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0]) if self.args else ""
+
+
+class ConfigError(GeneratorError):
+    """A region manifest or setting cannot be used."""
+
+
 class PoseError(GeneratorError):
     """A pose cannot be rendered or sampled in a scene."""
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from generator.cache import PreparedScene, SceneCache, cache_key, file_fingerprint
 from generator.convert import Conversion, to_uint8
-from generator.errors import EmptySceneError, RegionError
+from generator.errors import EmptySceneError, RegionError, UnknownSceneError
 from generator.pyramid import Validity, validity_pyramid
 from generator.scenes import (
     Grid,
@@ -42,7 +42,9 @@ class Region:
             if s.id == scene_id:
                 return s
         known = ", ".join(s.id for s in self.scenes)
-        raise KeyError(f"region {self.name!r} has no scene {scene_id!r}; its scenes are: {known}")
+        raise UnknownSceneError(
+            f"region {self.name!r} has no scene {scene_id!r}; its scenes are: {known}"
+        )
 
     def split(self, split: Split) -> tuple[PreparedScene, ...]:
         return tuple(s for s in self.scenes if s.descriptor.split == split)
@@ -151,7 +153,7 @@ def common_grid(resolved: Sequence[ResolvedSource]) -> Grid:
 
 def build_region(
     name: str,
-    sources: Sequence[SceneSource],
+    sources: Sequence[SceneSource | ResolvedSource],
     *,
     splits: Sequence[Split | None] | None = None,
     conversion: Conversion | None = None,
@@ -160,7 +162,7 @@ def build_region(
     """Load every source onto one common grid and intersect their validity."""
     if not sources:
         raise RegionError(f"region {name!r} has no scenes")
-    resolved = [resolve(s) for s in sources]
+    resolved = [s if isinstance(s, ResolvedSource) else resolve(s) for s in sources]
     ids = [r.scene_id for r in resolved]
     if len(set(ids)) != len(ids):
         raise RegionError(

@@ -25,7 +25,7 @@ import numpy.typing as npt
 import zmq
 
 from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
-from generator.errors import GeneratorError
+from generator.errors import GeneratorError, UnknownSceneError
 from generator.regions import Region
 from generator.render import Renderer
 from protocols import (
@@ -256,8 +256,8 @@ class RenderServer:
             return list(encode_error(e.reason, str(e)))
         try:
             return self._render(req)
-        except KeyError as e:
-            return list(encode_error("unknown-scene", str(e.args[0]), req.request_id))
+        except UnknownSceneError as e:
+            return list(encode_error("unknown-scene", str(e), req.request_id))
         except (GeneratorError, ValueError) as e:
             return list(encode_error("bad-request", str(e), req.request_id))
 

@@ -61,7 +61,10 @@ DEFAULT_DATES = (
     SeasonalDate(dt.date(2021, 10, 14), 850.0, 33.0, Split.test),
     SeasonalDate(dt.date(2022, 2, 9), 520.0, 28.0, Split.test),
     SeasonalDate(dt.date(2022, 8, 17), math.inf, 56.0, Split.test),
+    SeasonalDate(dt.date(2022, 5, 12), 860.0, 55.0, Split.test),
+    SeasonalDate(dt.date(2021, 11, 3), 720.0, 26.0, Split.train),
 )
+"""Two dates per season, one for training and one for test, as the paper splits its scenes."""
 
 
 @dataclass(frozen=True)

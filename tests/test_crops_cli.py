@@ -24,11 +24,11 @@ def test_crops_command_writes_pngs_and_poses(
     ]
     assert main([*args, "--cache", str(tmp_path / "cache"), "--size", "64", "48"]) == 0
     meta = json.loads((out / "poses.json").read_text())
-    assert len(meta["poses"]) == 2 and len(meta["scenes"]) == 6
+    assert len(meta["poses"]) == 2 and len(meta["scenes"]) == 8
     first = meta["scenes"][0]["id"]
     img = cv2.imread(str(out / f"{first}_000.png"))
     assert img.shape == (48, 64, 3) and img.std() > 3
-    assert cv2.imread(str(out / "sheet.png")).shape == (6 * 48, 2 * 64, 3)
+    assert cv2.imread(str(out / "sheet.png")).shape == (8 * 48, 2 * 64, 3)
     assert str(out.resolve()) in capsys.readouterr().out
 
 

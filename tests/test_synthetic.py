@@ -26,6 +26,16 @@ def test_default_region_is_large_enough_for_default_altitudes() -> None:
     cfg = SyntheticConfig()
     assert cfg.size * cfg.pixel_size >= 40_000
     assert len(cfg.dates) >= 4 and {d.split for d in cfg.dates} == {Split.train, Split.test}
+    # every season is in both splits, as the paper splits its scenes
+    from generator.tiles import season_of
+
+    for split in (Split.train, Split.test):
+        assert {season_of(d.date) for d in cfg.dates if d.split == split} == {
+            "winter",
+            "spring",
+            "summer",
+            "autumn",
+        }
     # the rotated footprint at 3 km (diagonal about 3.4 x altitude) has room to move
     assert cfg.size * cfg.pixel_size / 3 > 3.4 * 3000
 

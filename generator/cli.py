@@ -1,0 +1,193 @@
+"""``hinted-generator``: the generator service.
+
+Commands:
+  run       render training batches onto the ZeroMQ stream and answer render requests
+  preview   serve the REST preview (FastAPI on uvicorn)
+  scenes    print the region's scenes, dates and splits
+  regions   list the regions of the tiles folder
+
+Settings come from the defaults, then ``--config FILE`` (YAML or JSON), then
+``HINTED_*`` environment variables, then flags (``--batch-size 32``; every
+setting has one, see ``--help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import typing
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from generator.batches import BatchMaker, new_replica_id
+from generator.cache import SceneCache
+from generator.errors import GeneratorError
+from generator.regions import Region
+from generator.settings import GeneratorSettings, load_settings
+from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
+from generator.synthetic import SyntheticConfig, synthetic_region
+from generator.tiles import list_regions, region_from_tiles, synthetic_setup
+from protocols import Split
+
+log = logging.getLogger("hinted.generator")
+
+
+def open_region(settings: GeneratorSettings) -> Region:
+    """The configured region: a tiles-folder region, or the built-in synthetic one."""
+    cache = SceneCache(settings.cache_dir)
+    if settings.tiles is None or settings.region == "synthetic":
+        cfg = SyntheticConfig(size=settings.synthetic_size)
+        if cfg.size != SyntheticConfig().size:
+            cfg = replace(cfg, lookalike_px=max(64, cfg.size * 3 // 16))
+        return synthetic_region(synthetic_setup(cfg, settings.setup), settings.conversion, cache)
+    return region_from_tiles(
+        settings.tiles, settings.region, settings.setup, conversion=settings.conversion, cache=cache
+    )
+
+
+def _add_setting_flags(p: argparse.ArgumentParser) -> None:
+    for name, field in GeneratorSettings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        ann = field.annotation
+        args = typing.get_args(ann)
+        helptext = (field.description or "") + f" (env {('HINTED_' + name).upper()})"
+        if ann is bool:
+            p.add_argument(
+                flag,
+                dest=name,
+                action=argparse.BooleanOptionalAction,
+                default=argparse.SUPPRESS,
+                help=helptext,
+            )
+        elif typing.get_origin(ann) is tuple or any(typing.get_origin(a) is tuple for a in args):
+            p.add_argument(flag, dest=name, nargs="+", default=argparse.SUPPRESS, help=helptext)
+        else:
+            p.add_argument(flag, dest=name, default=argparse.SUPPRESS, help=helptext)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hinted-generator",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("command", choices=["run", "preview", "scenes", "regions"])
+    p.add_argument("--config", type=Path, default=None, help="YAML or JSON settings file")
+    p.add_argument("--log-level", default="INFO")
+    _add_setting_flags(p)
+    return p
+
+
+def _run(settings: GeneratorSettings, region: Region) -> int:
+    stats = StreamStats()
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    camera = settings.camera
+    server_thread = None
+    if settings.reply_address:
+        server = RenderServer(
+            region,
+            camera,
+            settings.altitude,
+            SocketOptions(settings.reply_address, bind=True),
+            max_invalid=settings.max_invalid,
+            max_count=settings.max_eval_count,
+            stats=stats,
+        )
+        server_thread = threading.Thread(
+            target=server.run, args=(stop,), name="render-server", daemon=True
+        )
+        server_thread.start()
+    maker = BatchMaker(
+        region, camera, settings.altitude, split=Split.train, max_invalid=settings.max_invalid
+    )
+    stream = SampleStream(
+        maker,
+        SocketOptions(
+            settings.stream_address,
+            bind=settings.stream_bind,
+            hwm=settings.send_hwm,
+            sndbuf=settings.sndbuf,
+        ),
+        batch_size=settings.batch_size,
+        stream_seed=settings.seed,
+        replica=settings.replica_id or new_replica_id(),
+        max_batches=settings.max_batches,
+        log_interval_s=settings.log_interval_s,
+        stats=stats,
+    )
+    sent = stream.run(stop)
+    stop.set()
+    if server_thread is not None:
+        server_thread.join(5)
+    log.info("stopped after %d batches (%d crops)", sent, stats.crops)
+    return 0
+
+
+def _preview(settings: GeneratorSettings, region: Region) -> int:
+    import uvicorn
+
+    from generator.api import create_app
+
+    app = create_app(
+        region,
+        settings.camera,
+        settings.altitude,
+        max_size=settings.preview_max_size,
+        max_invalid=settings.max_invalid,
+    )
+    uvicorn.run(
+        app, host=settings.preview_host, port=settings.preview_port, workers=1, log_level="info"
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    flags = {k: v for k, v in vars(args).items() if k not in ("command", "config", "log_level")}
+    try:
+        settings = load_settings(args.config, **flags)
+        if args.command == "regions":
+            if settings.tiles is None:
+                print("synthetic (built in; set --tiles to list a tiles folder)")
+            else:
+                for name in list_regions(settings.tiles):
+                    print(name)
+            return 0
+        region = open_region(settings)
+        if args.command == "scenes":
+            print(
+                f"region {region.name}: {region.grid.width} x {region.grid.height} px at {region.grid.pixel_size} m, {region.grid.crs}"
+            )
+            for s in region.scenes:
+                d = s.descriptor
+                print(f"  {d.id:<48} {d.date!s:<12} {d.split.value if d.split else '-':<6}")
+            return 0
+        if args.command == "run":
+            return _run(settings, region)
+        return _preview(settings, region)
+    except ValidationError as e:
+        print(f"hinted-generator: invalid settings:\n{e}", file=sys.stderr)
+        return 2
+    except (GeneratorError, FileNotFoundError, ValueError) as e:
+        print(f"hinted-generator: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

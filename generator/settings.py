@@ -1,0 +1,163 @@
+"""The generator's settings: defaults < config file (YAML or JSON) < HINTED_* environment < flags.
+
+Every field is an environment variable with the ``HINTED_`` prefix
+(``HINTED_BATCH_SIZE=32``, ``HINTED_ALTITUDE=high`` or ``HINTED_ALTITUDE=[1000,2000]``),
+so ``docker-compose.yml`` can list them all, and a ``--flag`` of the same name.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import (
+    BaseSettings,
+    NoDecode,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    YamlConfigSettingsSource,
+)
+
+from generator.convert import Conversion
+from generator.tiles import Season, Setup
+from protocols import Camera
+
+# The paper's altitude ranges, metres.
+ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
+    "default": (2000.0, 3000.0),
+    "low": (1000.0, 2000.0),
+    "high": (3000.0, 5000.0),
+    "wide": (1000.0, 5000.0),
+}
+ENV_PREFIX = "HINTED_"
+
+
+class GeneratorSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", validate_default=True)
+
+    # where the scenes come from
+    tiles: Path | None = Field(
+        None, description="tiles folder; unset: the built-in synthetic region"
+    )
+    region: str = Field("synthetic", description="region (a sub-folder of the tiles folder)")
+    cache_dir: Path | None = Field(
+        None, description="scene cache (default ~/.cache/hinted-networks)"
+    )
+    synthetic_size: int = Field(4096, ge=256, description="synthetic region side, pixels")
+    # 16 to 8 bits
+    stretch: Literal["range", "percentile"] = "range"
+    reflectance_low: float = 0.0
+    reflectance_high: float = 0.3
+    gamma: float = Field(1.0, gt=0)
+    percentiles: Annotated[tuple[float, float], NoDecode] = (2.0, 98.0)
+    # camera and sampling
+    width: int = Field(224, ge=8, le=2048)
+    height: int = Field(224, ge=8, le=2048)
+    hfov_deg: float = 100.0
+    altitude: Annotated[tuple[float, float], NoDecode] = Field(
+        ALTITUDE_PRESETS["default"], description="min and max metres, or default/low/high/wide"
+    )
+    max_invalid: float = Field(
+        0.0, ge=0, le=1, description="allowed fraction of no-data pixels per crop"
+    )
+    # which scenes train and test (the paper's setups)
+    train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
+    test_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
+    max_cloud_cover: float | None = Field(None, ge=0, le=100)
+    split_seed: int | None = None
+    # the stream
+    seed: int = Field(0, ge=0, description="global seed; each replica derives its own stream")
+    replica_id: str | None = Field(None, description="unset: host name, pid and a random nonce")
+    batch_size: int = Field(64, ge=1, le=4096)
+    stream_address: str = "tcp://127.0.0.1:5555"
+    stream_bind: bool = Field(False, description="bind instead of connecting (one generator)")
+    send_hwm: int = Field(4, ge=1, description="batches queued before back-pressure blocks")
+    sndbuf: int = Field(0, ge=0, description="kernel send buffer bytes; 0: OS default")
+    max_batches: int | None = Field(
+        None, ge=1, description="stop after this many (tests, benchmarks)"
+    )
+    log_interval_s: float = Field(10.0, gt=0)
+    # the request/reply renderer
+    reply_address: str | None = Field("tcp://127.0.0.1:5556", description="bound; unset: off")
+    max_eval_count: int = Field(4096, ge=1)
+    # the REST preview
+    preview_host: str = "127.0.0.1"
+    preview_port: int = Field(8000, ge=0, le=65535)
+    preview_max_size: int = Field(1024, ge=8, le=4096, description="largest preview side, pixels")
+
+    @field_validator("altitude", mode="before")
+    @classmethod
+    def _preset(cls, v: Any) -> Any:
+        if isinstance(v, str) and v.strip().lower() in ALTITUDE_PRESETS:
+            return ALTITUDE_PRESETS[v.strip().lower()]
+        if isinstance(v, list | tuple) and len(v) == 1 and str(v[0]).lower() in ALTITUDE_PRESETS:
+            return ALTITUDE_PRESETS[str(v[0]).lower()]
+        return _listish(v)
+
+    @field_validator("percentiles", "train_seasons", "test_seasons", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return _listish(v)
+
+    @field_validator("altitude")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError(f"altitude must be min and max metres with 0 < min <= max, got {v}")
+        return v
+
+    @property
+    def camera(self) -> Camera:
+        return Camera(width=self.width, height=self.height, hfov_deg=self.hfov_deg)
+
+    @property
+    def conversion(self) -> Conversion:
+        return Conversion(
+            method=self.stretch,
+            low=self.reflectance_low,
+            high=self.reflectance_high,
+            gamma=self.gamma,
+            percentiles=self.percentiles,
+        )
+
+    @property
+    def setup(self) -> Setup:
+        return Setup(self.train_seasons, self.test_seasons, self.max_cloud_cover, self.split_seed)
+
+
+def _listish(v: Any) -> Any:
+    """Accept '[a, b]' (JSON) or 'a,b' from the environment, as well as real lists."""
+    if not isinstance(v, str):
+        return v
+    text = v.strip()
+    if text.startswith("["):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            text = text.strip("[]")
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:
+    """Settings from the defaults, then ``config_file``, then the environment, then ``flags``."""
+    if config_file is not None and not config_file.is_file():
+        raise FileNotFoundError(f"config file {config_file} does not exist")
+
+    class _Settings(GeneratorSettings):
+        @classmethod
+        def settings_customise_sources(
+            cls,
+            settings_cls: type[BaseSettings],
+            init_settings: PydanticBaseSettingsSource,
+            env_settings: PydanticBaseSettingsSource,
+            dotenv_settings: PydanticBaseSettingsSource,
+            file_secret_settings: PydanticBaseSettingsSource,
+        ) -> tuple[PydanticBaseSettingsSource, ...]:
+            sources = [init_settings, env_settings]
+            if config_file is not None:
+                sources.append(YamlConfigSettingsSource(settings_cls, yaml_file=config_file))
+            return tuple(sources)
+
+    return _Settings(**flags)

@@ -1,0 +1,75 @@
+"""Settings precedence and the hinted-generator command, in-process."""
+
+from pathlib import Path
+
+import pytest
+import zmq
+from pydantic import ValidationError
+
+from generator.cli import main
+from generator.settings import load_settings
+from protocols import decode_batch
+
+
+def test_settings_precedence_file_env_flags(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("batch_size: 16\naltitude: low\nseed: 3\nwidth: 128\n")
+    s = load_settings(cfg)
+    assert (s.batch_size, s.altitude, s.seed, s.width) == (16, (1000.0, 2000.0), 3, 128)
+    monkeypatch.setenv("HINTED_BATCH_SIZE", "24")
+    monkeypatch.setenv("HINTED_ALTITUDE", "3000,5000")
+    s = load_settings(cfg)
+    assert (s.batch_size, s.altitude, s.seed) == (24, (3000.0, 5000.0), 3)
+    s = load_settings(cfg, batch_size="8", altitude=["wide"])
+    assert (s.batch_size, s.altitude) == (8, (1000.0, 5000.0))
+
+
+def test_bad_settings_are_named(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="altitude must be min and max metres"):
+        load_settings(altitude="5000,1000")
+    with pytest.raises(ValidationError, match="batch_size"):
+        load_settings(batch_size="lots")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_settings(tmp_path / "missing.yaml")
+
+
+def test_run_streams_batches_to_a_bound_trainer(tmp_path: Path) -> None:
+    ctx = zmq.Context.instance()
+    pull = ctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        args = [
+            "run",
+            "--synthetic-size", "512",
+            "--cache-dir", str(tmp_path / "cache"),
+            "--width", "32", "--height", "32",
+            "--altitude", "300", "400",
+            "--batch-size", "4",
+            "--max-batches", "3",
+            "--stream-address", f"tcp://127.0.0.1:{port}",
+            "--reply-address", "tcp://127.0.0.1:*",
+            "--replica-id", "test-replica",
+            "--seed", "9",
+        ]  # fmt: skip
+        assert main(args) == 0
+        got = []
+        for _ in range(3):
+            assert pull.poll(20_000)
+            got.append(decode_batch(pull.recv_multipart(copy=False)))
+        assert [b.header.sequence for b in got] == [0, 1, 2]
+        assert {b.header.replica for b in got} == {"test-replica"} and got[
+            0
+        ].header.stream_seed == 9
+        assert got[0].images.shape == (4, 32, 32, 3)
+    finally:
+        pull.close(0)
+
+
+def test_commands_report_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scenes", "--tiles", str(tmp_path), "--region", "nope"]) == 1
+    assert "no region 'nope'" in capsys.readouterr().err
+    assert main(["scenes", "--batch-size", "0"]) == 2
+    assert "batch_size" in capsys.readouterr().err
