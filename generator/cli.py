@@ -19,10 +19,12 @@ import signal
 import sys
 import threading
 import typing
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import uvicorn
 from pydantic import ValidationError
 
 from generator.batches import BatchMaker, new_replica_id
@@ -92,8 +94,9 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
         log.info("signal %d: stopping", signum)
         stop.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    if threading.current_thread() is threading.main_thread():  # tests run it in a thread
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
     camera = settings.camera
     server_thread = None
     if settings.reply_address:
@@ -110,6 +113,11 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
             target=server.run, args=(stop,), name="render-server", daemon=True
         )
         server_thread.start()
+    web = _preview_server(settings, region, stats.snapshot) if settings.serve_preview else None
+    web_thread = None
+    if web is not None:
+        web_thread = threading.Thread(target=web.run, name="preview", daemon=True)
+        web_thread.start()
     maker = BatchMaker(
         region, camera, settings.altitude, split=Split.train, max_invalid=settings.max_invalid
     )
@@ -132,13 +140,18 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
     stop.set()
     if server_thread is not None:
         server_thread.join(5)
+    if web is not None and web_thread is not None:
+        web.should_exit = True
+        web_thread.join(5)
     log.info("stopped after %d batches (%d crops)", sent, stats.crops)
     return 0
 
 
-def _preview(settings: GeneratorSettings, region: Region) -> int:
-    import uvicorn
-
+def _preview_server(
+    settings: GeneratorSettings,
+    region: Region,
+    health: Callable[[], dict[str, object]] | None = None,
+) -> uvicorn.Server:
     from generator.api import create_app
 
     app = create_app(
@@ -147,10 +160,16 @@ def _preview(settings: GeneratorSettings, region: Region) -> int:
         settings.altitude,
         max_size=settings.preview_max_size,
         max_invalid=settings.max_invalid,
+        health=health,
     )
-    uvicorn.run(
+    config = uvicorn.Config(
         app, host=settings.preview_host, port=settings.preview_port, workers=1, log_level="info"
     )
+    return uvicorn.Server(config)
+
+
+def _preview(settings: GeneratorSettings, region: Region) -> int:
+    _preview_server(settings, region).run()
     return 0
 
 

@@ -83,6 +83,9 @@ class GeneratorSettings(BaseSettings):
     reply_address: str | None = Field("tcp://127.0.0.1:5556", description="bound; unset: off")
     max_eval_count: int = Field(4096, ge=1)
     # the REST preview
+    serve_preview: bool = Field(
+        False, description="with `run`: also serve the preview, /health shows the stream"
+    )
     preview_host: str = "127.0.0.1"
     preview_port: int = Field(8000, ge=0, le=65535)
     preview_max_size: int = Field(1024, ge=8, le=4096, description="largest preview side, pixels")

@@ -73,3 +73,53 @@ def test_commands_report_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "no region 'nope'" in capsys.readouterr().err
     assert main(["scenes", "--batch-size", "0"]) == 2
     assert "batch_size" in capsys.readouterr().err
+
+
+def test_run_with_preview_reports_the_stream_in_health(tmp_path: Path) -> None:
+    import socket
+    import threading
+    import time
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        web_port = s.getsockname()[1]
+    ctx = zmq.Context.instance()
+    pull = ctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    # a receiver that does not read yet holds the stream on back-pressure, so the
+    # service is still up while /health is asked (98 kB batches, 16 kB buffers)
+    pull.setsockopt(zmq.RCVHWM, 1)
+    pull.setsockopt(zmq.RCVBUF, 16384)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    args = [
+        "run", "--synthetic-size", "512", "--cache-dir", str(tmp_path / "cache"),
+        "--width", "64", "--height", "64", "--altitude", "300", "400", "--batch-size", "8",
+        "--send-hwm", "1", "--sndbuf", "16384",
+        "--max-batches", "5", "--stream-address", f"tcp://127.0.0.1:{port}",
+        "--reply-address", "tcp://127.0.0.1:*", "--serve-preview", "--preview-port", str(web_port),
+    ]  # fmt: skip
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(args)), daemon=True)
+    t.start()
+    try:
+        deadline = time.monotonic() + 60
+        health: dict[str, object] = {}
+        while time.monotonic() < deadline:
+            try:
+                health = httpx.get(f"http://127.0.0.1:{web_port}/health", timeout=2).json()
+                if int(health.get("batches_sent", 0)) >= 1:  # type: ignore[call-overload]
+                    break
+            except httpx.HTTPError:
+                pass  # not up yet
+            time.sleep(0.1)
+        assert health.get("status") == "ok" and int(health["batches_sent"]) >= 1  # type: ignore[call-overload]
+        assert {"crops_per_s", "blocked_s", "rejected"} <= set(health)
+        for _ in range(5):
+            assert pull.poll(20_000)
+            decode_batch(pull.recv_multipart(copy=False))
+        t.join(30)
+        assert rc == [0]
+    finally:
+        pull.close(0)
