@@ -17,7 +17,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +28,7 @@ from generator.pyramid import Validity, image_pyramid, validity_pyramid
 from generator.scenes import Grid
 from protocols import SceneDescriptor
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 ENV_CACHE_DIR = "HINTED_CACHE_DIR"
 
 
@@ -88,7 +88,9 @@ def _load(folder: Path) -> PreparedScene:
         levels=[load(f"rgb_{k}") for k in range(n)],
         valid=valid,
         validity=Validity(
-            [load(f"any_{k}") for k in range(n)], [load(f"frac_{k}") for k in range(n)]
+            [load(f"any_{k}") for k in range(n)],
+            [load(f"frac_{k}") for k in range(n)],
+            all_valid=bool(meta["all_valid"]),
         ),
         path=folder,
     )
@@ -96,7 +98,7 @@ def _load(folder: Path) -> PreparedScene:
 
 def _entry_arrays(
     rgb: npt.NDArray[np.uint8], valid: npt.NDArray[np.bool_]
-) -> tuple[int, dict[str, npt.NDArray[np.generic]]]:
+) -> tuple[int, bool, dict[str, npt.NDArray[np.generic]]]:
     levels = image_pyramid(rgb)
     validity = validity_pyramid(valid)
     arrays: dict[str, npt.NDArray[np.generic]] = {"valid": valid.astype(np.uint8)}
@@ -105,7 +107,7 @@ def _entry_arrays(
     for k in range(validity.levels):
         arrays[f"any_{k}"] = validity.any[k]
         arrays[f"frac_{k}"] = validity.frac[k]
-    return len(levels), arrays
+    return len(levels), validity.all_valid, arrays
 
 
 def prepare_in_memory(
@@ -144,8 +146,12 @@ class SceneCache:
         if hit is not None:
             return hit
         descriptor, rgb, valid = build()
-        n, arrays = _entry_arrays(rgb, valid)
-        meta = {"levels": n, "descriptor": descriptor.model_dump(mode="json")}
+        n, all_valid, arrays = _entry_arrays(rgb, valid)
+        meta = {
+            "levels": n,
+            "all_valid": all_valid,
+            "descriptor": descriptor.model_dump(mode="json"),
+        }
         self._publish(self.entry(key), arrays, meta, "scene.json")
         loaded = self.get(key)
         assert loaded is not None
@@ -161,18 +167,21 @@ class SceneCache:
             for k in range(v.levels):
                 arrays[f"any_{k}"] = v.any[k]
                 arrays[f"frac_{k}"] = v.frac[k]
-            self._publish(folder, arrays, {"levels": v.levels}, "validity.json")
-        n = int(json.loads(meta_file.read_text())["levels"])
+            meta = {"levels": v.levels, "all_valid": v.all_valid}
+            self._publish(folder, arrays, meta, "validity.json")
+        meta = json.loads(meta_file.read_text())
+        n = int(meta["levels"])
         return Validity(
             [np.load(folder / f"any_{k}.npy", mmap_mode="r") for k in range(n)],
             [np.load(folder / f"frac_{k}.npy", mmap_mode="r") for k in range(n)],
+            all_valid=bool(meta["all_valid"]),
         )
 
     @staticmethod
     def _publish(
         final: Path,
         arrays: dict[str, npt.NDArray[np.generic]],
-        meta: dict[str, object],
+        meta: Mapping[str, object],
         meta_name: str,
     ) -> None:
         """Write an entry into a temporary folder, then rename it into place in one step."""

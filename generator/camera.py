@@ -119,6 +119,16 @@ def invalid_fraction(
     footprint (a conservative test: a pose within one block of invalid pixels
     counts as touching them) and 1.0 otherwise.
     """
+    if validity.all_valid:
+        left, bottom, right, top = grid.bounds
+        ex, ey = half_extent(camera, pose.altitude, pose.yaw)
+        inside = (
+            left <= pose.x - ex
+            and pose.x + ex <= right
+            and bottom <= pose.y - ey
+            and pose.y + ey <= top
+        )
+        return 0.0 if inside else 1.0
     w, h = camera.footprint(pose.altitude)
     p = grid.pixel_size
     n = 16
@@ -193,8 +203,10 @@ class PoseSampler:
             )
 
     def sample(self, rng: np.random.Generator) -> Pose:
-        yaw = float(rng.uniform(-math.pi, math.pi))
-        alt = float(rng.uniform(*self.altitude_range))
+        u_yaw, u_alt = rng.random(2).tolist()
+        yaw = -math.pi + 2.0 * math.pi * u_yaw
+        lo, hi = self.altitude_range
+        alt = lo + (hi - lo) * u_alt
         left, bottom, right, top = self.grid.bounds
         ex, ey = half_extent(self.camera, alt, yaw)
         exact = self.max_invalid <= 0
@@ -203,11 +215,12 @@ class PoseSampler:
             while tries < self.max_tries:
                 # a few candidates per draw: most land on valid ground in a mostly valid scene
                 n = min(8, self.max_tries - tries)
-                xs = rng.uniform(left + ex, right - ex, n)
-                ys = rng.uniform(bottom + ey, top - ey, n)
+                ux, uy = rng.random((2, n))
                 tries += n
-                for x, y in zip(xs.tolist(), ys.tolist(), strict=True):
-                    pose = Pose(x=x, y=y, altitude=alt, yaw=yaw)
+                x0, sx = left + ex, right - left - 2 * ex
+                y0, sy = bottom + ey, top - bottom - 2 * ey
+                for a, b in zip(ux.tolist(), uy.tolist(), strict=True):
+                    pose = Pose(x=x0 + sx * a, y=y0 + sy * b, altitude=alt, yaw=yaw)
                     frac = invalid_fraction(pose, self.camera, self.grid, self.validity, exact)
                     if frac <= self.max_invalid:
                         return pose

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import uvicorn
+import zmq
 from pydantic import ValidationError
 
 from generator.batches import BatchMaker, new_replica_id
@@ -98,6 +99,8 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
     camera = settings.camera
+    # our own context: terminating it at the end waits for queued batches to go out
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
     server_thread = None
     if settings.reply_address:
         server = RenderServer(
@@ -108,6 +111,7 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
             max_invalid=settings.max_invalid,
             max_count=settings.max_eval_count,
             stats=stats,
+            context=ctx,
         )
         server_thread = threading.Thread(
             target=server.run, args=(stop,), name="render-server", daemon=True
@@ -135,6 +139,7 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
         max_batches=settings.max_batches,
         log_interval_s=settings.log_interval_s,
         stats=stats,
+        context=ctx,
     )
     sent = stream.run(stop)
     stop.set()
@@ -143,6 +148,7 @@ def _run(settings: GeneratorSettings, region: Region) -> int:
     if web is not None and web_thread is not None:
         web.should_exit = True
         web_thread.join(5)
+    ctx.term()
     log.info("stopped after %d batches (%d crops)", sent, stats.crops)
     return 0
 

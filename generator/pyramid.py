@@ -49,6 +49,7 @@ def image_pyramid(rgb: npt.NDArray[np.uint8]) -> list[npt.NDArray[np.uint8]]:
 class Validity:
     any: list[npt.NDArray[np.uint8]]
     frac: list[npt.NDArray[np.uint8]]
+    all_valid: bool = False  # no invalid pixel at all: any footprint inside the bounds is valid
 
     @property
     def levels(self) -> int:
@@ -80,4 +81,4 @@ def validity_pyramid(valid: npt.NDArray[np.bool_]) -> Validity:
         )
         anys.append(np.asarray(cv2.dilate(raw, kernel), dtype=np.uint8))
         fracs.append(frac)
-    return Validity(anys, fracs)
+    return Validity(anys, fracs, all_valid=bool(valid.all()))

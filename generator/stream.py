@@ -207,7 +207,9 @@ class SampleStream:
                     )
                     last_log = now
         finally:
-            # A finished stream flushes what is queued; a stopped one drops it at once.
+            # A finished stream lingers to deliver what is queued; a stopped one drops it.
+            # The buffers are lent to ZeroMQ without copying: terminate the context before
+            # the process exits (the CLI does), so that no send outlives them.
             sock.close(self.flush_ms if not stop.is_set() else self.opts.linger_ms)
         return sent
 

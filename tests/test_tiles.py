@@ -153,3 +153,17 @@ def test_shared_samples_work_as_a_tiles_folder() -> None:
     assert list_regions(OSCD) == ["dubai", "lasvegas", "mumbai", "pisa"]
     manifest, _ = load_manifest(OSCD, "mumbai")
     assert [e.path for e in manifest.scenes] == ["imgs_1", "imgs_2"]
+
+
+def test_the_manifest_example_in_tiles_readme_is_valid() -> None:
+    import re
+
+    import yaml
+
+    from generator.tiles import RegionManifest
+
+    text = (Path(__file__).resolve().parents[1] / "tiles" / "README.md").read_text()
+    block = re.search(r"```yaml\n(.*?)```", text, re.S)
+    assert block is not None
+    m = RegionManifest.model_validate({"name": "montreal", **yaml.safe_load(block.group(1))})
+    assert m.scenes[1].band_order == (3, 2, 1) and m.scenes[1].date == D(2022, 2, 9)
