@@ -27,6 +27,7 @@ test: lint
 
 bench: setup
 	$(PY) benchmarks/render_bench.py
+	$(PY) benchmarks/service_bench.py
 
 clean:
 	rm -rf $(VENV) crops .pytest_cache .mypy_cache .ruff_cache

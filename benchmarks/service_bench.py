@@ -26,6 +26,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zmq
@@ -99,7 +100,7 @@ def pinned(core: int, *args: str) -> list[str]:
     return ["taskset", "-c", str(core), sys.executable, __file__, *args]
 
 
-def stream_rate(batches: int) -> dict[str, float]:
+def stream_rate(batches: int) -> dict[str, Any]:
     ctx = zmq.Context()
     pull = ctx.socket(zmq.PULL)
     pull.setsockopt(zmq.RCVHWM, 4)
@@ -109,18 +110,14 @@ def stream_rate(batches: int) -> dict[str, float]:
         stdout=subprocess.PIPE,
         text=True,
     )
-    t0 = None
-    for i in range(batches):
+    for _ in range(ROUNDS * batches):  # every frame is received and decoded
         if not pull.poll(300_000):
             raise RuntimeError("the replica sent nothing for 5 minutes")
         decode_batch(pull.recv_multipart(copy=False))
-        if i == 0:
-            t0 = time.perf_counter()
-    received = (batches - 1) * 64 / (time.perf_counter() - t0)  # type: ignore[operator]
     out = json.loads(proc.communicate(timeout=120)[0].strip().splitlines()[-1])
     pull.close(0)
     ctx.term()
-    return {**out, "received": received}
+    return out
 
 
 def receive_rate(addr_kind: str, batches: int) -> float:
@@ -251,13 +248,14 @@ def main() -> None:
     print(f"synthetic region ready in {time.perf_counter() - t:.1f} s (cache {CACHE})")
 
     s = stream_rate(args.batches)
+    off, st = s["offline"], s["streamed"]
     print(
-        f"\n1. one replica on one core, 224 x 224, batches of 64, tcp loopback, {args.batches} batches"
+        f"\n1. one replica on one core, 224 x 224, batches of 64, tcp loopback, {ROUNDS} x {args.batches} batches"
     )
-    print(f"   sample + render, no socket:   {s['offline']:8.0f} crops/s")
-    print(
-        f"   streamed (received, decoded): {s['received']:8.0f} crops/s   ratio {s['received'] / s['offline']:.2f}"
-    )
+    print(f"   {'':34}{'best':>8}{'median':>8}  crops/s")
+    print(f"   {'sample + render, no socket':34}{max(off):8.0f}{statistics.median(off):8.0f}")
+    print(f"   {'streamed to a decoding receiver':34}{max(st):8.0f}{statistics.median(st):8.0f}")
+    print(f"   streamed / no socket, best against best: {max(st) / max(off):.2f}")
     print(f"   time blocked on back-pressure in the replica: {s['blocked_s']:.2f} s")
 
     tcp = receive_rate("tcp", 200)
