@@ -2,13 +2,16 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTHON ?= python3
+# The machine's local PyTorch build (a CUDA build that runs on the CPU too); set TORCH= to skip.
+TORCH ?= torch==2.14.1 torchvision==0.29.1
 
 .PHONY: setup demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[generator,dev]'
+	$(if $(TORCH),$(PY) -m pip install -q $(TORCH))
+	$(PY) -m pip install -q -e '.[generator,trainer,dev]'
 	touch $@
 
 setup: $(VENV)/.installed

@@ -1,0 +1,308 @@
+"""The trainer: whitening, loss, hints, refinement, the two-hills toy, training, resume, evaluation."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from trainer.hints import HintNoise, RefineConfig, refine
+from trainer.loss import PoseLoss
+from trainer.models import ModelConfig, PoseNet, mlp
+from trainer.whitening import Whitening, targets
+
+
+def _poses(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xy = rng.normal(size=(n, 2)) @ np.array([[300.0, 0.0], [120.0, 50.0]]) + [500000.0, 5000000.0]
+    z = rng.uniform(2000, 3000, size=(n, 1))
+    yaw = rng.uniform(-math.pi, math.pi, size=(n, 1))
+    return np.hstack([xy, z, yaw])
+
+
+def test_whitening_is_blockwise_pca() -> None:
+    p = _poses(20000)
+    w = Whitening.fit(p)
+    t = targets(torch.from_numpy(p))
+    tw = w.whiten(t)
+    cov = np.cov(tw.numpy(), rowvar=False)
+    assert np.allclose(tw.numpy().mean(axis=0), 0, atol=1e-9)
+    for block in (
+        [0, 1],
+        [2],
+        [3, 4],
+    ):  # each block exactly white; across blocks only sampling noise
+        assert np.allclose(cov[np.ix_(block, block)], np.eye(len(block)), atol=1e-6)
+    assert np.abs(cov - np.eye(5)).max() < 0.03
+    assert np.allclose(w.dewhiten64(tw).numpy(), t.numpy(), atol=1e-6)
+    # the matrix is block-diagonal: (x, y), z, (cos, sin)
+    m = w.w.numpy()
+    assert np.all(m[np.ix_([0, 1], [2, 3, 4])] == 0) and np.all(m[2, [0, 1, 3, 4]] == 0)
+    # the altitude block by hand: 1 / std of a uniform 2000..3000
+    assert abs(m[2, 2]) == pytest.approx(1 / (1000 / math.sqrt(12)), rel=0.02)
+    with pytest.raises(ValueError, match="at least 10000 poses"):
+        Whitening.fit(p[:500])
+
+
+def test_loss_matches_hand_computed_values() -> None:
+    w = Whitening()  # identity: whitened = metric targets
+    loss = PoseLoss(w, in_metres=True)
+    with torch.no_grad():
+        loss.s_x.fill_(0.0)
+        loss.s_z.fill_(math.log(2.0))
+        loss.s_q.fill_(0.0)
+    poses = torch.tensor(
+        [[0.0, 0.0, 100.0, 0.0], [10.0, 10.0, 200.0, math.pi / 2]], dtype=torch.float64
+    )
+    pred = torch.tensor([[3.0, 4.0, 110.0, 1.0, 0.0], [10.0, 10.0, 180.0, 0.0, 0.0]])
+    total, parts = loss(pred, poses, w)
+    # planar: 5 and 0 -> 2.5; altitude: 10 and 20 -> 15, weighted by exp(-log 2) = 1/2, plus log 2;
+    # heading: 0 and |(0, 0) - (0, 1)| = 1 -> 0.5
+    assert parts["l_x"] == pytest.approx(2.5) and parts["l_z"] == pytest.approx(15.0)
+    assert parts["l_q"] == pytest.approx(0.5)
+    assert float(total.detach()) == pytest.approx(2.5 + 7.5 + math.log(2.0) + 0.5, rel=1e-6)
+
+
+def test_loss_starts_balanced_in_metres() -> None:
+    w = Whitening.fit(_poses(20000))
+    loss = PoseLoss(w)
+    sx, _ = w.position_scale()
+    assert float(loss.s_x) == pytest.approx(math.log(sx), rel=1e-6) and 5 < float(loss.s_x) < 7
+    assert float(loss.s_z) == pytest.approx(math.log(1000 / math.sqrt(12)), rel=0.02)
+    assert float(PoseLoss(w, in_metres=False).s_x) == 0.0
+
+
+def test_hint_noise_has_the_stated_spread() -> None:
+    gen = torch.Generator().manual_seed(0)
+    zero = torch.zeros(40000, 5)
+    h = HintNoise().sample(zero, gen)
+    assert np.allclose(h.std(dim=0).numpy(), [0.2, 0.2, 0.2, 0.5, 0.5], rtol=0.03)
+    assert np.allclose(h.mean(dim=0).numpy(), 0, atol=0.01)
+    mixed = HintNoise(mixture=(1.0, 5.0)).sample(zero, gen)
+    expected = np.array([0.2, 0.2, 0.2, 0.5, 0.5]) * math.sqrt((1 + 25) / 2)
+    assert np.allclose(mixed.std(dim=0).numpy(), expected, rtol=0.04)
+
+
+class Counting(nn.Module):
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner, self.calls = inner, 0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        return self.inner(x)
+
+
+def test_refinement_computes_the_embedding_once() -> None:
+    from trainer.evaluate import evaluate
+
+    torch.manual_seed(0)
+    model = PoseNet(
+        ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
+        Whitening.fit(_poses(10000)),
+    )
+    model.backbone = Counting(model.backbone)
+    images = torch.randint(0, 256, (10, 32, 32, 3), dtype=torch.uint8)
+    r = evaluate(model, images, _poses(10, seed=1), RefineConfig(max_iter=20, tol=0.0, n_hints=3))
+    assert model.backbone.calls == 1  # one batch of images, however many iterations and hints
+    assert len(r.per_iteration) == 21 and r.predictions.shape == (30, 5)
+
+
+def test_two_hills_toy() -> None:
+    """Two identical landmarks at 3 and 7: the maximum-likelihood baseline predicts the midpoint,
+    the hinted residual network converges to the landmark its hint is near."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def world(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        x = rng.uniform(1.0, 9.0, n)
+        d = x - np.where(x < 5.0, 3.0, 7.0)  # what the "camera" sees: the offset to a landmark
+        poses = np.stack([x, np.zeros(n), np.full(n, 100.0), np.zeros(n)], axis=1)
+        return torch.tensor(d[:, None], dtype=torch.float32), torch.from_numpy(poses)
+
+    w = Whitening.fit(world(10000)[1].numpy())
+
+    def trained(kind: str) -> PoseNet:
+        model = PoseNet(ModelConfig(kind=kind, backbone="small", hidden=(64, 64)), w)  # type: ignore[arg-type]
+        model.backbone = nn.Identity()
+        model.head = mlp([1 + (5 if model.cfg.hinted else 0), 64, 64, 5])
+        opt = torch.optim.Adam(model.head.parameters(), lr=3e-3)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(1500):
+            obs, poses = world(256)
+            tw = w.whiten(targets(poses)).float()
+            hint = HintNoise().sample(tw, gen) if model.cfg.hinted else None
+            loss = ((model.predict(obs, hint) - tw) ** 2).mean()  # maximum likelihood, Gaussian
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return model.eval()
+
+    def x_of(tw: torch.Tensor) -> float:
+        return float(w.dewhiten64(tw)[0, 0])
+
+    obs = torch.zeros(1, 1)  # standing right over a landmark: which one?
+    base = trained("posenet2")
+    with torch.no_grad():
+        assert abs(x_of(base.predict(obs)) - 5.0) < 0.4
+    hinted = trained("hinted_residual")
+
+    def hint_at(x: float) -> torch.Tensor:
+        return w.whiten(targets(torch.tensor([[x, 0.0, 100.0, 0.0]], dtype=torch.float64))).float()
+
+    for start, landmark in ((2.4, 3.0), (3.6, 3.0), (6.4, 7.0), (7.7, 7.0)):
+        r = refine(hinted, obs, hint_at(start), tol=1e-4, max_iter=50)
+        assert abs(x_of(r.final) - landmark) < 0.3, (start, x_of(r.final))
+
+
+# -- training on the fake tile, through the generator wired in-process ---------------------------
+
+
+@pytest.fixture
+def fake_source(fake_tile: Path, tmp_path: Path):  # type: ignore[no-untyped-def]
+    from generator.batches import BatchMaker, batch_seeds
+    from generator.cache import SceneCache
+    from generator.regions import build_region
+    from generator.scenes import SceneSource
+    from protocols import Batch, Camera, decode_batch, encode_batch
+
+    region = build_region(
+        "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
+    )
+    maker = BatchMaker(region, Camera(width=32, height=32), (120.0, 200.0), split=None)
+
+    def make(i: int) -> Batch:
+        buf = np.empty((16, 32, 32, 3), np.uint8)
+        header, poses = maker.batch(
+            batch_seeds(0, "local", i, 16), buf, replica="local", sequence=i
+        )
+        return decode_batch([bytes(p) for p in encode_batch(header, buf, poses)])
+
+    return region, make
+
+
+def _cfg(steps: int, **kw: object):  # type: ignore[no-untyped-def]
+    from trainer.train import TrainConfig
+
+    return TrainConfig(
+        model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(64,)),
+        steps=steps,
+        lr=1e-3,
+        whitening_poses=2000,
+        eval_every=0,
+        log_every=1,
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    from trainer.data import LocalSource
+    from trainer.train import Trainer
+
+    _, make = fake_source
+    # the fake tile's colours are gradients, so position can be read off a crop: PoseNet2 learns fast
+    cfg = replace(
+        _cfg(80, checkpoint_every=1000),
+        model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
+    )
+    rows = Trainer(cfg, LocalSource(make), tmp_path / "run").train()
+    first, last = rows[:10], rows[-10:]
+    assert np.mean([r["loss"] for r in last]) < np.mean([r["loss"] for r in first]) - 0.3
+    assert np.mean([r["l_x"] for r in last]) < 0.7 * np.mean([r["l_x"] for r in first])
+    assert (tmp_path / "run" / "checkpoint.pt").exists() and (
+        tmp_path / "run" / "train_log.csv"
+    ).exists()
+
+
+def test_resume_gives_identical_parameters_and_the_same_next_batch(
+    fake_source, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    from trainer.data import LocalSource
+    from trainer.train import Trainer
+
+    _, make = fake_source
+    straight = Trainer(_cfg(6, checkpoint_every=3), LocalSource(make), tmp_path / "a")
+    straight.train()
+    first = Trainer(_cfg(3, checkpoint_every=3), LocalSource(make), tmp_path / "b")
+    first.train()  # "killed" after step 3: only the checkpoint survives
+    src = LocalSource(make)
+    resumed = Trainer(_cfg(6, checkpoint_every=3), src, tmp_path / "b")
+    assert resumed.step == 3 and src.position == first.source.position  # type: ignore[union-attr]
+    nxt = src.make(src.position)
+    assert np.array_equal(nxt.images, make(first.source.position).images)  # type: ignore[union-attr]
+    resumed.train()
+    for (k, a), (_, b) in zip(
+        straight.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    assert float(straight.loss.s_x) == float(resumed.loss.s_x)
+
+
+def test_hinted_eval_on_a_checkpoint(
+    fake_source, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # type: ignore[no-untyped-def]
+    from generator.stream import RenderServer, SocketOptions
+    from protocols import Camera, Split
+    from trainer.cli import eval_main
+    from trainer.data import LocalSource
+    from trainer.train import Trainer
+
+    region, make = fake_source
+    Trainer(_cfg(5, checkpoint_every=5), LocalSource(make), tmp_path / "run").train()
+    # the fake region's one scene serves as its test split
+    object.__setattr__(
+        region.scenes[0],
+        "descriptor",
+        region.scenes[0].descriptor.model_copy(update={"split": Split.test}),
+    )
+    srv = RenderServer(
+        region,
+        Camera(width=32, height=32),
+        (120.0, 200.0),
+        SocketOptions("tcp://127.0.0.1:*", bind=True),
+    )
+    stop, ready = threading.Event(), threading.Event()
+    t = threading.Thread(target=srv.run, args=(stop, ready), daemon=True)
+    t.start()
+    assert ready.wait(10)
+    try:
+        out = tmp_path / "eval"
+        rc = eval_main(
+            [
+                str(tmp_path / "run" / "checkpoint.pt"),
+                "--eval-address",
+                srv.endpoint,
+                "--eval-count",
+                "24",
+                "--max-iter",
+                "5",
+                "--out",
+                str(out),
+            ]
+        )
+        assert rc == 0
+        text = capsys.readouterr().out
+        assert "mean pose (trivial)" in text and "hinted_residual" in text
+        assert (out / "results.json").exists() and (out / "median_vs_iteration.png").exists()
+    finally:
+        stop.set()
+        t.join(10)
+    assert (
+        eval_main(
+            [
+                str(tmp_path / "missing.pt"),
+                "--eval-address",
+                "tcp://127.0.0.1:9",
+                "--eval-count",
+                "0",
+            ]
+        )
+        == 1
+    )

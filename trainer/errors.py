@@ -1,0 +1,17 @@
+"""The trainer's exceptions: each message names the offending input and the fix."""
+
+
+class TrainerError(Exception):
+    """Base class of the trainer's errors on bad input or a missing peer."""
+
+
+class NoDataError(TrainerError):
+    """No generator sent a batch within the timeout."""
+
+
+class WeightsError(TrainerError):
+    """Pretrained weights could not be fetched or loaded."""
+
+
+class CheckpointError(TrainerError):
+    """A checkpoint is missing, corrupt or of another model."""

@@ -1,0 +1,154 @@
+"""Evaluation as in the paper: median lateral, altitude and heading errors, per refinement iteration.
+
+Heading error is the wrapped difference in [0, 180] degrees. The trivial
+baseline always predicts the mean training pose.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from trainer.hints import RefineConfig, first_hints, refine
+from trainer.models import PoseNet
+from trainer.whitening import Whitening
+
+F64 = npt.NDArray[np.float64]
+
+
+def errors(pred_t: F64, poses: F64) -> dict[str, F64]:
+    """Per-sample errors of (N, 5) metric targets against (N, 4) true poses."""
+    lateral = np.hypot(pred_t[:, 0] - poses[:, 0], pred_t[:, 1] - poses[:, 1])
+    altitude = np.abs(pred_t[:, 2] - poses[:, 2])
+    yaw = np.arctan2(pred_t[:, 4], pred_t[:, 3])
+    d = (yaw - poses[:, 3] + math.pi) % (2 * math.pi) - math.pi
+    return {"lateral_m": lateral, "altitude_m": altitude, "heading_deg": np.degrees(np.abs(d))}
+
+
+def medians(e: dict[str, F64]) -> dict[str, float]:
+    return {k: float(np.median(v)) for k, v in e.items()}
+
+
+@dataclass
+class EvalResult:
+    name: str
+    median: dict[str, float]
+    per_iteration: list[dict[str, float]]  # index 0: the first hint itself
+    mean_iterations: float
+    wall_s: float
+    predictions: F64  # (N * n_hints, 5) final metric targets
+    errors: dict[str, F64] = field(default_factory=dict)
+
+
+@torch.no_grad()
+def evaluate(
+    model: PoseNet,
+    images: torch.Tensor,
+    poses: F64,
+    cfg: RefineConfig | None = None,
+    *,
+    name: str = "model",
+    batch_size: int = 64,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+) -> EvalResult:
+    """Refine from ``cfg.start`` on every image (``cfg.n_hints`` first hints each)."""
+    cfg = cfg or RefineConfig()
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)
+    w = model.whitening
+    t0 = time.perf_counter()
+    trajs, iters = [], []
+    pose_rows = []
+    for i in range(0, len(images), batch_size):
+        img = images[i : i + batch_size].to(device)
+        p = torch.from_numpy(poses[i : i + batch_size])
+        emb = model.embed(img)  # once per image, however many iterations and hints
+        for _ in range(cfg.n_hints):
+            h0 = first_hints(cfg, w.cpu(), len(img), gen, p)
+            r = refine(model, emb, h0.to(device), cfg.tol, cfg.max_iter)
+            trajs.append(r.trajectory.cpu())
+            iters.append(r.iterations.cpu())
+            pose_rows.append(p.numpy())
+    wall = time.perf_counter() - t0
+    depth = max(t.shape[0] for t in trajs)
+    # converged samples carry their estimate forward to every later iteration
+    padded = [torch.cat([t, t[-1:].expand(depth - t.shape[0], -1, -1)]) for t in trajs]
+    traj = torch.cat(padded, dim=1)  # (T + 1, N * n_hints, 5)
+    all_poses = np.concatenate(pose_rows)
+    wc = w.cpu()
+    per_iter = [medians(errors(wc.dewhiten64(traj[k]).numpy(), all_poses)) for k in range(depth)]
+    final = wc.dewhiten64(traj[-1]).numpy()
+    e = errors(final, all_poses)
+    return EvalResult(
+        name, medians(e), per_iter, float(torch.cat(iters).float().mean()), wall, final, e
+    )
+
+
+def trivial_baseline(whitening: Whitening, poses: F64) -> EvalResult:
+    """Always the mean training pose."""
+    mean = whitening.mean.cpu().numpy()[None, :].repeat(len(poses), axis=0)
+    e = errors(mean, poses)
+    m = medians(e)
+    return EvalResult("mean pose (trivial)", m, [m], 0.0, 0.0, mean, e)
+
+
+def fmt(m: dict[str, float]) -> str:
+    """The paper's format: '640 m, 1.44°, 12 m' (lateral, heading, altitude)."""
+    return f"{m['lateral_m']:.0f} m, {m['heading_deg']:.2f}°, {m['altitude_m']:.0f} m"
+
+
+def table(results: list[EvalResult]) -> str:
+    rows = [
+        f"{'model':<34} {'lateral':>10} {'heading':>9} {'altitude':>10} {'iters':>6} {'wall s':>7}"
+    ]
+    for r in results:
+        m = r.median
+        rows.append(
+            f"{r.name:<34} {m['lateral_m']:>8.0f} m {m['heading_deg']:>7.2f}° {m['altitude_m']:>8.0f} m "
+            f"{r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
+        )
+    return "\n".join(rows)
+
+
+def plot(results: list[EvalResult], out_dir: Path) -> list[Path]:
+    """Error distributions and median error against refinement iteration, as PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for key, ax in zip(("lateral_m", "heading_deg", "altitude_m"), axes, strict=True):
+        for r in results:
+            v = np.sort(r.errors[key])
+            ax.plot(v, np.linspace(0, 1, len(v)), label=r.name)
+        ax.set_xlabel(key.replace("_", " (") + ")")
+        ax.set_ylabel("fraction of samples")
+        ax.set_xscale("log")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "error_distributions.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for key, ax in zip(("lateral_m", "heading_deg", "altitude_m"), axes, strict=True):
+        for r in results:
+            ax.plot([m[key] for m in r.per_iteration], marker=".", label=r.name)
+        ax.set_xlabel("refinement iteration (0: the first hint)")
+        ax.set_ylabel(f"median {key}")
+        ax.set_yscale("log")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "median_vs_iteration.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths

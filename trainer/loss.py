@@ -1,0 +1,66 @@
+"""The PoseNet2 loss with learned homoscedastic uncertainties, aerial variant.
+
+    L = |x - x^| exp(-s_x) + s_x + |z - z^| exp(-s_z) + s_z + |q - q^| exp(-s_q) + s_q
+
+with Euclidean norms (gamma = 2), x the planar position, z the altitude and q
+the heading as a (cos, sin) unit vector (the prediction is not normalized).
+s_x, s_z, s_q are three learned scalars, not per-sample heads.
+
+Initial values. For a fixed error e, e exp(-s) + s is smallest at s = log(e),
+and Adam at lr 1e-4 moves s by about 1e-4 per step: started at 0 with errors of
+thousands of metres, s would need tens of thousands of steps to reach the
+balance, and a short run never weighs the terms correctly. So, with the loss in
+metres, s_x and s_z start at the log of the error of the mean pose (the rms
+planar and altitude spread of the training poses, from the whitening), and s_q
+at log(sqrt(2)), the error of a random heading. In whitened units every error
+starts near 1 and the s start at 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from trainer.whitening import Whitening, targets
+
+
+class PoseLoss(nn.Module):
+    def __init__(self, whitening: Whitening, in_metres: bool = True) -> None:
+        super().__init__()
+        self.in_metres = in_metres
+        if in_metres:
+            sx, sz = whitening.position_scale()
+            init = (math.log(max(sx, 1e-3)), math.log(max(sz, 1e-3)), math.log(math.sqrt(2.0)))
+        else:
+            init = (0.0, 0.0, 0.0)
+        self.s_x = nn.Parameter(torch.tensor(init[0]))
+        self.s_z = nn.Parameter(torch.tensor(init[1]))
+        self.s_q = nn.Parameter(torch.tensor(init[2]))
+
+    def errors(
+        self, pred_w: Tensor, poses: Tensor, whitening: Whitening
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-sample (planar, altitude, heading-vector) errors, in metres or whitened units."""
+        tgt = targets(poses.double())
+        if self.in_metres:
+            diff = (whitening.dewhiten64(pred_w) - tgt).to(
+                pred_w.dtype
+            )  # float64 around UTM offsets
+        else:
+            diff = pred_w - whitening.whiten(tgt).to(pred_w.dtype)
+        return diff[:, :2].norm(dim=1), diff[:, 2].abs(), diff[:, 3:].norm(dim=1)
+
+    def forward(
+        self, pred_w: Tensor, poses: Tensor, whitening: Whitening
+    ) -> tuple[Tensor, dict[str, float]]:
+        ex, ez, eq = self.errors(pred_w, poses, whitening)
+        lx, lz, lq = ex.mean(), ez.mean(), eq.mean()
+        loss = (
+            lx * torch.exp(-self.s_x) + self.s_x
+            + lz * torch.exp(-self.s_z) + self.s_z
+            + lq * torch.exp(-self.s_q) + self.s_q
+        )  # fmt: skip
+        parts = {"l_x": float(lx), "l_z": float(lz), "l_q": float(lq)}
+        return loss, parts

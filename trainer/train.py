@@ -1,0 +1,283 @@
+"""The training loop: lean and linear, with exact resume.
+
+Adam (lr 1e-4), the paper's hint noise, periodic evaluation, a CSV log and
+atomic checkpoints that carry everything needed to resume and to evaluate:
+model config and weights, whitening, loss s-values, optimizer state, step, RNG
+states, the data source's position and the full run config.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trainer.data import LocalSource, StreamSource, TrainBatch, collect_poses
+from trainer.errors import CheckpointError
+from trainer.evaluate import EvalResult, evaluate
+from trainer.hints import HintNoise, RefineConfig
+from trainer.loss import PoseLoss
+from trainer.models import ModelConfig, PoseNet
+from trainer.whitening import MIN_POSES, Whitening, targets
+
+log = logging.getLogger("hinted.train")
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    steps: int = 1000
+    lr: float = 1e-4
+    seed: int = 0
+    loss_in_whitened: bool = False  # the paper: metres
+    hint_noise: HintNoise = field(default_factory=HintNoise)
+    augment: bool = False  # photometric: brightness, contrast, colour balance, haze
+    whitening_poses: int = MIN_POSES
+    eval_every: int = 500
+    checkpoint_every: int = 500
+    log_every: int = 50
+    refine: RefineConfig = field(default_factory=RefineConfig)
+
+
+def to_dict(cfg: Any) -> Any:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict[str, Any]) -> TrainConfig:
+    d = dict(d)
+    d["model"] = ModelConfig(
+        **{
+            **d["model"],
+            "hidden": tuple(d["model"]["hidden"]) if d["model"].get("hidden") else None,
+        }
+    )
+    hn = d["hint_noise"]
+    d["hint_noise"] = HintNoise(
+        tuple(hn["sigma"]), tuple(hn["mixture"]) if hn.get("mixture") else None
+    )
+    r = d["refine"]
+    r = {k: tuple(v) if isinstance(v, list) else v for k, v in r.items()}
+    d["refine"] = RefineConfig(**r)
+    return TrainConfig(**d)
+
+
+def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Photometric changes a season or an atmosphere makes, on [-1, 1] images (B, 3, H, W)."""
+    b = x.shape[0]
+
+    def u(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return (lo + (hi - lo) * torch.rand(b, *shape, generator=gen)).to(x.device)
+
+    x = x * u(0.7, 1.3, 1, 1, 1) + u(-0.2, 0.2, 1, 1, 1)  # contrast, brightness
+    x = x * u(0.9, 1.1, 3, 1, 1)  # colour balance
+    haze = u(0.0, 0.3, 1, 1, 1)
+    x = x * (1 - haze) + 0.6 * haze  # a bright, flat veil
+    return x.clamp(-1, 1)
+
+
+class Trainer:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        source: StreamSource | LocalSource,
+        out_dir: Path,
+        *,
+        eval_set: tuple[torch.Tensor, np.ndarray] | None = None,
+        device: str | None = None,
+        weights_file: Path | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.source = source
+        self.out = out_dir
+        self.eval_set = eval_set
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt_path = self.out / CHECKPOINT
+        torch.manual_seed(cfg.seed)
+        random.seed(cfg.seed)
+        self.hint_gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.aug_gen = torch.Generator().manual_seed(cfg.seed + 2)
+        self.step = 0
+        if self.ckpt_path.exists():
+            state = load_checkpoint(self.ckpt_path)
+            if state["config"]["model"] != to_dict(cfg)["model"]:
+                raise CheckpointError(
+                    f"{self.ckpt_path} holds a {state['config']['model']} model, not {to_dict(cfg)['model']}; "
+                    "use another --out folder or the same model settings"
+                )
+            whitening = Whitening()
+        else:
+            state = None
+            log.info("fitting the whitening on %d training poses", cfg.whitening_poses)
+            whitening = Whitening.fit(
+                collect_poses(source, cfg.whitening_poses), cfg.whitening_poses
+            )
+        self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)
+        if self.device.type == "cuda":
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_in_whitened).to(
+            self.device
+        )
+        self.opt = torch.optim.Adam([*self.model.parameters(), *self.loss.parameters()], lr=cfg.lr)
+        if state is not None:
+            self._restore(state)
+
+    # -- checkpoints -----------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": 1,
+            "step": self.step,
+            "config": to_dict(self.cfg),
+            "model": self.model.state_dict(),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "python": random.getstate(),
+                "hint": self.hint_gen.get_state(),
+                "augment": self.aug_gen.get_state(),
+            },
+            "source": self.source.state_dict(),
+        }
+
+    def save(self) -> Path:
+        tmp = self.ckpt_path.with_suffix(f".tmp-{os.getpid()}")
+        torch.save(self.state(), tmp)
+        os.replace(tmp, self.ckpt_path)  # a kill mid-write never leaves a half checkpoint
+        return self.ckpt_path
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.loss.load_state_dict(state["loss"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        random.setstate(rng["python"])
+        self.hint_gen.set_state(rng["hint"])
+        self.aug_gen.set_state(rng["augment"])
+        self.source.load_state_dict(state["source"])
+        log.info("resumed from %s at step %d", self.ckpt_path, self.step)
+
+    # -- one step ----------------------------------------------------------------------------
+
+    def train_step(self, b: TrainBatch) -> dict[str, float]:
+        model, w = self.model, self.model.whitening
+        model.train()
+        images = b.images.to(self.device, non_blocking=True)
+        poses = b.poses.to(self.device, non_blocking=True)
+        hint = None
+        if model.cfg.hinted:
+            target_w = w.whiten(targets(poses.double())).float()  # (B, 5)
+            hint = self.cfg.hint_noise.sample(target_w.cpu(), self.hint_gen).to(self.device)
+        with torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
+        ):
+            x = model.normalize(images)
+            if self.cfg.augment:
+                x = augment(x, self.aug_gen)
+            if self.device.type == "cuda":
+                x = x.contiguous(memory_format=torch.channels_last)
+            emb = model.backbone(x)  # (B, D)
+            pred_w = model.predict(emb, hint).float()  # (B, 5) whitened
+        loss, parts = self.loss(pred_w, poses, w)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return {
+            "loss": float(loss),
+            **parts,
+            "s_x": float(self.loss.s_x),
+            "s_z": float(self.loss.s_z),
+            "s_q": float(self.loss.s_q),
+        }
+
+    def run_eval(self) -> EvalResult | None:
+        if self.eval_set is None:
+            return None
+        images, poses = self.eval_set
+        r = evaluate(
+            self.model, images, poses, self.cfg.refine, name=self.cfg.model.kind, device=self.device
+        )
+        self.model.train()
+        return r
+
+    def train(self) -> list[dict[str, float]]:
+        """Train to ``cfg.steps``; returns the logged rows."""
+        log_path = self.out / "train_log.csv"
+        fields = ["step", "loss", "l_x", "l_z", "l_q", "s_x", "s_z", "s_q", "images_per_s", "wait_fraction",
+                  "eval_lateral_m", "eval_heading_deg", "eval_altitude_m"]  # fmt: skip
+        new = not log_path.exists()
+        rows: list[dict[str, float]] = []
+        with log_path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            t_last, wait, seen = time.perf_counter(), 0.0, 0
+            while self.step < self.cfg.steps:
+                b = self.source.next()
+                wait += b.wait_s
+                seen += len(b.poses)
+                m = self.train_step(b)
+                self.step += 1
+                last = self.step == self.cfg.steps
+                if self.step % self.cfg.log_every == 0 or last:
+                    dt = time.perf_counter() - t_last
+                    row: dict[str, float] = {
+                        "step": self.step,
+                        **m,
+                        "images_per_s": seen / dt,
+                        "wait_fraction": wait / dt,
+                    }
+                    if self.cfg.eval_every and (self.step % self.cfg.eval_every == 0 or last):
+                        r = self.run_eval()
+                        if r is not None:
+                            row.update({f"eval_{k}": v for k, v in r.median.items()})
+                    writer.writerow(row)
+                    fh.flush()
+                    rows.append(row)
+                    msg = " ".join(
+                        f"{k}={v:.4g}" for k, v in row.items() if k != "step" and not math.isnan(v)
+                    )
+                    print(
+                        f"[{self.cfg.model.kind}] step {self.step}/{self.cfg.steps} {msg}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    t_last, wait, seen = time.perf_counter(), 0.0, 0
+                if self.step % self.cfg.checkpoint_every == 0 or last:
+                    self.save()
+        return rows
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as e:
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint ({e}); train again or restore a backup"
+        ) from e
+    if not isinstance(state, dict) or state.get("format") != 1:
+        raise CheckpointError(f"{path}: not a hinted-train checkpoint")
+    return state
+
+
+def model_from_checkpoint(path: Path, device: str = "cpu") -> tuple[PoseNet, TrainConfig, int]:
+    state = load_checkpoint(path)
+    cfg = from_dict(state["config"])
+    model = PoseNet(cfg.model, Whitening())
+    model.load_state_dict(state["model"])
+    return model.to(device).eval(), cfg, int(state["step"])

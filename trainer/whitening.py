@@ -1,0 +1,81 @@
+"""Pose targets and their PCA whitening.
+
+A pose (x, y, altitude, yaw) becomes the 5-vector target (x, y, z, cos yaw, sin yaw).
+Whitening is PCA fitted in float64 in three blocks, (x, y) jointly, z, and
+(cos, sin) jointly, so that each block has zero mean and identity covariance.
+The networks work in whitened coordinates; predictions are de-whitened before
+the loss (in metres) and at query time. The whitening is saved with the model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+BLOCKS = ((0, 1), (2,), (3, 4))
+POSE_DIM = 5
+MIN_POSES = 10_000
+
+
+def targets(poses: Tensor) -> Tensor:
+    """(N, 4) poses (x, y, altitude, yaw) to (N, 5) targets (x, y, z, cos, sin)."""
+    return torch.cat([poses[:, :3], torch.cos(poses[:, 3:4]), torch.sin(poses[:, 3:4])], dim=1)
+
+
+def targets_np(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    return np.concatenate([poses[:, :3], np.cos(poses[:, 3:4]), np.sin(poses[:, 3:4])], axis=1)
+
+
+class Whitening(nn.Module):
+    """t -> (t - mean) W^T, block-diagonal W; buffers, so they travel in the state dict."""
+
+    mean: Tensor
+    w: Tensor
+    w_inv: Tensor
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(POSE_DIM, dtype=torch.float64))
+        self.register_buffer("w", torch.eye(POSE_DIM, dtype=torch.float64))
+        self.register_buffer("w_inv", torch.eye(POSE_DIM, dtype=torch.float64))
+
+    @classmethod
+    def fit(cls, poses: npt.NDArray[np.float64], min_poses: int = MIN_POSES) -> Whitening:
+        """Fit on (N, 4) training poses, N >= ``min_poses``, in float64."""
+        if len(poses) < min_poses:
+            raise ValueError(f"whitening needs at least {min_poses} poses, got {len(poses)}")
+        t = targets_np(np.asarray(poses, np.float64))
+        mean = t.mean(axis=0)
+        w = np.zeros((POSE_DIM, POSE_DIM))
+        w_inv = np.zeros((POSE_DIM, POSE_DIM))
+        for block in BLOCKS:
+            idx = np.array(block)
+            cov = np.atleast_2d(np.cov(t[:, idx], rowvar=False))
+            vals, vecs = np.linalg.eigh(cov)
+            # a constant axis (a fixed altitude, say) keeps unit scale instead of dividing by zero
+            vals = np.where(vals > 1e-12, vals, 1.0)
+            w[np.ix_(idx, idx)] = np.diag(vals**-0.5) @ vecs.T
+            w_inv[np.ix_(idx, idx)] = vecs @ np.diag(vals**0.5)
+        out = cls()
+        out.mean.copy_(torch.from_numpy(mean))
+        out.w.copy_(torch.from_numpy(w))
+        out.w_inv.copy_(torch.from_numpy(w_inv))
+        return out
+
+    def whiten(self, t: Tensor) -> Tensor:
+        """(N, 5) targets to whitened (N, 5), in t's dtype."""
+        return ((t.double() - self.mean) @ self.w.T).to(t.dtype)
+
+    def dewhiten(self, w: Tensor) -> Tensor:
+        """(N, 5) whitened to targets (N, 5); float64 inside, so metres keep their precision."""
+        return (w.double() @ self.w_inv.T + self.mean).to(w.dtype)
+
+    def dewhiten64(self, w: Tensor) -> Tensor:
+        return w.double() @ self.w_inv.T + self.mean
+
+    def position_scale(self) -> tuple[float, float]:
+        """The error of always predicting the mean: (planar rms metres, altitude rms metres)."""
+        cov = self.w_inv @ self.w_inv.T
+        return float(torch.sqrt(cov[0, 0] + cov[1, 1])), float(torch.sqrt(cov[2, 2]))
