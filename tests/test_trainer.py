@@ -72,9 +72,9 @@ def test_loss_starts_balanced_in_metres() -> None:
     w = Whitening.fit(_poses(20000))
     loss = PoseLoss(w)
     sx, _ = w.position_scale()
-    assert float(loss.s_x) == pytest.approx(math.log(sx), rel=1e-6) and 5 < float(loss.s_x) < 7
-    assert float(loss.s_z) == pytest.approx(math.log(1000 / math.sqrt(12)), rel=0.02)
-    assert float(PoseLoss(w, in_metres=False).s_x) == 0.0
+    assert loss.s_x.item() == pytest.approx(math.log(sx), rel=1e-6) and 5 < loss.s_x.item() < 7
+    assert loss.s_z.item() == pytest.approx(math.log(1000 / math.sqrt(12)), rel=0.02)
+    assert PoseLoss(w, in_metres=False).s_x.item() == 0.0
 
 
 def test_hint_noise_has_the_stated_spread() -> None:
