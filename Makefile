@@ -31,6 +31,7 @@ test: lint
 bench: setup
 	$(PY) benchmarks/render_bench.py
 	$(PY) benchmarks/service_bench.py
+	$(PY) benchmarks/trainer_bench.py
 
 clean:
 	rm -rf $(VENV) crops .pytest_cache .mypy_cache .ruff_cache

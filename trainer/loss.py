@@ -62,5 +62,5 @@ class PoseLoss(nn.Module):
             + lz * torch.exp(-self.s_z) + self.s_z
             + lq * torch.exp(-self.s_q) + self.s_q
         )  # fmt: skip
-        parts = {"l_x": float(lx), "l_z": float(lz), "l_q": float(lq)}
+        parts = {"l_x": lx.item(), "l_z": lz.item(), "l_q": lq.item()}
         return loss, parts

@@ -198,7 +198,7 @@ class Trainer:
         loss.backward()
         self.opt.step()
         return {
-            "loss": float(loss),
+            "loss": loss.item(),
             **parts,
             "s_x": float(self.loss.s_x),
             "s_z": float(self.loss.s_z),

@@ -1,0 +1,111 @@
+"""Trainer benchmark: CPU training images/s per backbone, and time waiting for data.
+
+1. ``Trainer.train_step`` on pre-made 224 x 224 batches (no data wait), for the
+   small CNN and GoogLeNet, Hinted Residual head, in one process;
+2. the small CNN trained from the stream of one local generator replica
+   (``hinted-generator run``, 224 x 224) on the same machine: the fraction of
+   step time spent waiting for the next batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from protocols import Batch, BatchHeader, Pose, SampleInfo, poses_array  # noqa: E402
+from trainer.data import LocalSource, StreamSource  # noqa: E402
+from trainer.models import ModelConfig  # noqa: E402
+from trainer.train import TrainConfig, Trainer  # noqa: E402
+
+
+def fixed_batch(n: int, size: int = 224) -> Batch:
+    rng = np.random.default_rng(0)
+    poses = [
+        Pose(
+            x=float(500000 + rng.uniform(0, 40000)),
+            y=float(5e6 + rng.uniform(0, 40000)),
+            altitude=2500.0,
+            yaw=float(rng.uniform(-3, 3)),
+        )
+        for _ in range(n)
+    ]
+    header = BatchHeader(region="bench", replica="b", sequence=0, batch_size=n, image_shape=(n, size, size, 3),
+                         samples=tuple(SampleInfo(scene_id="s", pose=p, seed=0) for p in poses))  # fmt: skip
+    images = rng.integers(0, 256, size=(n, size, size, 3), dtype=np.uint8)
+    return Batch(header, images, poses_array(poses))
+
+
+def step_rate(backbone: str, batch: int, steps: int, tmp: Path) -> float:
+    b = fixed_batch(batch)
+    cfg = TrainConfig(
+        model=ModelConfig(kind="hinted_residual", backbone=backbone),
+        steps=10**9,
+        whitening_poses=batch,
+        eval_every=0,
+    )
+    trainer = Trainer(cfg, LocalSource(lambda i: b), tmp / backbone)
+    tb = trainer.source.next()
+    trainer.train_step(tb)  # warm-up
+    t = time.perf_counter()
+    for _ in range(steps):
+        trainer.train_step(tb)
+    return steps * batch / (time.perf_counter() - t)
+
+
+def stream_wait(steps: int, batch: int, tmp: Path) -> tuple[float, float]:
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=600)
+    cmd = [sys.executable, "-m", "generator.cli", "run", "--stream-address", src.endpoint, "--batch-size", str(batch),
+           "--reply-address", "", "--log-level", "WARNING"]  # fmt: skip
+    gen = subprocess.Popen(cmd)
+    try:
+        cfg = TrainConfig(
+            model=ModelConfig(kind="hinted_residual", backbone="small"),
+            steps=10**9,
+            whitening_poses=batch,
+            eval_every=0,
+        )
+        trainer = Trainer(cfg, src, tmp / "stream")
+        for _ in range(3):
+            trainer.train_step(src.next())  # warm-up
+        waited, t = 0.0, time.perf_counter()
+        for _ in range(steps):
+            b = src.next()
+            waited += b.wait_s
+            trainer.train_step(b)
+        total = time.perf_counter() - t
+        return waited / total, steps * batch / total
+    finally:
+        gen.terminate()
+        gen.wait(30)
+        src.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--tmp", type=Path, default=Path("/tmp/hinted-bench/trainer"))
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    small = step_rate("small", 32, args.steps, args.tmp)
+    goog = step_rate("googlenet", 16, max(3, args.steps // 2), args.tmp)
+    print("\n1. training step, Hinted Residual head, 224 x 224, pre-made batches")
+    print(f"   small CNN, batch 32:  {small:7.1f} images/s")
+    print(f"   GoogLeNet, batch 16:  {goog:7.1f} images/s   small / GoogLeNet {small / goog:.1f}x")
+    frac, rate = stream_wait(args.steps * 3, 32, args.tmp)
+    print("\n2. small CNN fed by one local generator replica (same 2 cores), 224 x 224, batch 32")
+    print(
+        f"   {rate:.1f} images/s, {100 * frac:.0f} % of step time waiting for data ({rate / small:.2f} of the no-wait rate)"
+    )
+
+
+if __name__ == "__main__":
+    main()
