@@ -242,7 +242,7 @@ def test_resume_gives_identical_parameters_and_the_same_next_batch(
         straight.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
     ):
         assert torch.equal(a, b), k
-    assert float(straight.loss.s_x) == float(resumed.loss.s_x)
+    assert straight.loss.s_x.item() == resumed.loss.s_x.item()
 
 
 def test_hinted_eval_on_a_checkpoint(

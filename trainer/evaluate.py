@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -117,6 +119,9 @@ def table(results: list[EvalResult]) -> str:
     return "\n".join(rows)
 
 
+KEYS = ("lateral_m", "heading_deg", "altitude_m")
+
+
 def plot(results: list[EvalResult], out_dir: Path) -> list[Path]:
     """Error distributions and median error against refinement iteration, as PNGs."""
     import matplotlib
@@ -125,30 +130,39 @@ def plot(results: list[EvalResult], out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for key, ax in zip(("lateral_m", "heading_deg", "altitude_m"), axes, strict=True):
-        for r in results:
-            v = np.sort(r.errors[key])
-            ax.plot(v, np.linspace(0, 1, len(v)), label=r.name)
-        ax.set_xlabel(key.replace("_", " (") + ")")
+
+    def figure(
+        name: str, draw: Callable[[Any, str, EvalResult], None], xlabel: str, log_x: bool
+    ) -> Path:
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+        for key, ax in zip(KEYS, axes, strict=True):
+            for r in results:
+                draw(ax, key, r)
+            ax.set_xlabel(xlabel.format(key=key))
+            ax.set_xscale("log" if log_x else "linear")
+            ax.set_yscale("linear" if log_x else "log")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        path = out_dir / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+
+    def cdf(ax: Any, key: str, r: EvalResult) -> None:
+        v = np.sort(r.errors[key])
+        ax.plot(v, np.linspace(0, 1, len(v)), label=r.name)
         ax.set_ylabel("fraction of samples")
-        ax.set_xscale("log")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out_dir / "error_distributions.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for key, ax in zip(("lateral_m", "heading_deg", "altitude_m"), axes, strict=True):
-        for r in results:
-            ax.plot([m[key] for m in r.per_iteration], marker=".", label=r.name)
-        ax.set_xlabel("refinement iteration (0: the first hint)")
+
+    def per_iter(ax: Any, key: str, r: EvalResult) -> None:
+        ax.plot([m[key] for m in r.per_iteration], marker=".", label=r.name)
         ax.set_ylabel(f"median {key}")
-        ax.set_yscale("log")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out_dir / "median_vs_iteration.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-    return paths
+
+    return [
+        figure("error_distributions.png", cdf, "{key}", log_x=True),
+        figure(
+            "median_vs_iteration.png",
+            per_iter,
+            "refinement iteration (0: the first hint)",
+            log_x=False,
+        ),
+    ]

@@ -200,9 +200,9 @@ class Trainer:
         return {
             "loss": loss.item(),
             **parts,
-            "s_x": float(self.loss.s_x),
-            "s_z": float(self.loss.s_z),
-            "s_q": float(self.loss.s_q),
+            "s_x": self.loss.s_x.item(),
+            "s_z": self.loss.s_z.item(),
+            "s_q": self.loss.s_q.item(),
         }
 
     def run_eval(self) -> EvalResult | None:
