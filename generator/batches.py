@@ -77,9 +77,11 @@ class BatchMaker:
         )
         self.renderers = {s.id: Renderer(s, camera) for s in region.scenes}
 
-    def sample(self, seed: int) -> SampleInfo:
+    def sample(self, seed: int, scene_index: int | None = None) -> SampleInfo:
+        """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""
         rng = np.random.default_rng(seed)
-        scene = self.scenes[int(rng.integers(len(self.scenes)))]
+        k = int(rng.integers(len(self.scenes)))
+        scene = self.scenes[k if scene_index is None else scene_index % len(self.scenes)]
         return SampleInfo(scene_id=scene.id, pose=self.sampler.sample(rng), seed=seed)
 
     def render(self, samples: Sequence[SampleInfo], out: npt.NDArray[np.uint8]) -> None:
@@ -96,8 +98,10 @@ class BatchMaker:
         sequence: int,
         stream_seed: int = 0,
         request_id: str | None = None,
+        even: bool = False,
     ) -> tuple[BatchHeader, npt.NDArray[np.float64]]:
-        samples = [self.sample(s) for s in seeds]
+        """Render the samples of ``seeds``; ``even`` spreads them over the scenes in turn."""
+        samples = [self.sample(s, i if even else None) for i, s in enumerate(seeds)]
         self.render(samples, out)
         return self.header(samples, replica, sequence, stream_seed, request_id), poses_array(
             [s.pose for s in samples]

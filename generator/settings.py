@@ -80,7 +80,10 @@ class GeneratorSettings(BaseSettings):
     )
     log_interval_s: float = Field(10.0, gt=0)
     # the request/reply renderer
-    reply_address: str | None = Field("tcp://127.0.0.1:5556", description="bound; unset: off")
+    reply_address: str | None = Field(
+        "tcp://127.0.0.1:5554",
+        description="bound; unset: off (below the stream port: ranks add 1 each)",
+    )
     max_eval_count: int = Field(4096, ge=1)
     # the REST preview
     serve_preview: bool = Field(

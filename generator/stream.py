@@ -286,6 +286,7 @@ class RenderServer:
             sequence=0,
             stream_seed=req.seed,
             request_id=req.request_id,
+            even=True,  # an evaluation set covers every test scene equally
         )
         return encode_batch(header, out, poses)
 

@@ -39,7 +39,10 @@ TIMEOUT_MS = 20_000
 @pytest.fixture(scope="module")
 def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
     cfg = SyntheticConfig(
-        size=512, lookalike_px=100, n_towns=1, dates=(DEFAULT_DATES[2], DEFAULT_DATES[3])
+        size=512,
+        lookalike_px=100,
+        n_towns=1,
+        dates=(DEFAULT_DATES[2], DEFAULT_DATES[3], DEFAULT_DATES[4]),
     )
     return synthetic_region(cfg, cache=SceneCache(tmp_path_factory.mktemp("cache")))
 
@@ -201,6 +204,9 @@ def test_render_server_draws_a_fixed_evaluation_set_from_test_scenes(
     assert a.header.samples != c.header.samples
     test_ids = {s.id for s in region.split(Split.test)}
     assert {s.scene_id for s in a.header.samples} <= test_ids
+    # spread evenly over the test scenes
+    counts = [sum(s.scene_id == t for s in a.header.samples) for t in test_ids]
+    assert len(test_ids) == 2 and max(counts) - min(counts) <= 1
     big = ask(req, RenderRequest(seed=5, count=3, camera=Camera(width=32, height=32)))
     assert big.images.shape == (3, 32, 32, 3)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from trainer.data import StreamSource, request_eval_set
 from trainer.errors import TrainerError
@@ -33,7 +35,7 @@ KINDS = ("posenet2", "hinted_embedding", "hinted_residual", "posenet2_deep")
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stream-address", default="tcp://127.0.0.1:5555", help="bound PULL address")
     p.add_argument(
-        "--eval-address", default="tcp://127.0.0.1:5556", help="a generator's render server"
+        "--eval-address", default="tcp://127.0.0.1:5554", help="a generator's render server"
     )
     p.add_argument("--eval-count", type=int, default=2000)
     p.add_argument("--eval-seed", type=int, default=12345)
@@ -60,9 +62,19 @@ def spawn_generators(
     procs = []
     for i in range(n):
         cmd = [sys.executable, "-m", "generator.cli", "run", "--stream-address", stream, *extra]
-        cmd += ["--reply-address", reply] if i == 0 else ["--reply-address", ""]
+        cmd += ["--reply-address", reply if i == 0 else ""]
         procs.append(subprocess.Popen(cmd))
     return procs
+
+
+def offset_port(address: str, rank: int) -> str:
+    """tcp://host:5555 for rank 0, tcp://host:5556 for rank 1, ...: one stream per rank."""
+    head, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise TrainerError(
+            f"with several ranks --stream-address needs an explicit port, got {address!r}"
+        )
+    return f"{head}:{int(port) + rank}"
 
 
 def stop(procs: list[subprocess.Popen[bytes]]) -> None:
@@ -133,12 +145,20 @@ def train_main(argv: list[str] | None = None) -> int:
     )
     source = None
     procs: list[subprocess.Popen[bytes]] = []
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
     try:
+        if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
+            local = int(os.environ.get("LOCAL_RANK", rank))
+            if torch.cuda.is_available():
+                torch.cuda.set_device(local)
+                args.device = args.device or f"cuda:{local}"
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+            args.stream_address = offset_port(args.stream_address, rank)
         source = StreamSource(args.stream_address, timeout_s=args.timeout)
-        procs = spawn_generators(
-            args.generators, source.endpoint, args.eval_address, args.generator_arg
-        )
-        eval_set = _eval_set(args) if args.eval_count > 0 else None
+        reply = args.eval_address if rank == 0 else ""
+        procs = spawn_generators(args.generators, source.endpoint, reply, args.generator_arg)
+        eval_set = _eval_set(args) if args.eval_count > 0 and rank == 0 else None
         trainer = Trainer(
             cfg, source, args.out, eval_set=eval_set, device=args.device, weights_file=args.weights
         )
@@ -164,6 +184,8 @@ def train_main(argv: list[str] | None = None) -> int:
         stop(procs)
         if source is not None:
             source.close()
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def eval_main(argv: list[str] | None = None) -> int:
@@ -248,3 +270,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         stop(procs)
+
+
+if __name__ == "__main__":  # torchrun --nproc_per_node N -m trainer.cli ...
+    raise SystemExit(train_main())

@@ -22,6 +22,10 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
 
 from trainer.data import LocalSource, StreamSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError
@@ -87,6 +91,28 @@ def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return x.clamp(-1, 1)
 
 
+class Objective(nn.Module):
+    """Model and loss in one module, so that DistributedDataParallel syncs the s-values too."""
+
+    def __init__(self, model: PoseNet, loss: PoseLoss) -> None:
+        super().__init__()
+        self.model = model
+        self.loss = loss
+
+    def forward(
+        self, x: torch.Tensor, hint: torch.Tensor | None, poses: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        emb = self.model.backbone(x)  # (B, D)
+        pred_w = self.model.predict(emb, hint).float()  # (B, 5) whitened
+        # metres around UTM offsets need float64: no reduced precision in the loss
+        with torch.autocast(x.device.type, enabled=False):
+            return self.loss(pred_w, poses, self.model.whitening)
+
+
+def rank() -> int:
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
 class Trainer:
     def __init__(
         self,
@@ -131,6 +157,14 @@ class Trainer:
             self.device
         )
         self.opt = torch.optim.Adam([*self.model.parameters(), *self.loss.parameters()], lr=cfg.lr)
+        self.objective = Objective(self.model, self.loss)
+        self.net: nn.Module = self.objective
+        if dist.is_available() and dist.is_initialized():
+            # parameters and buffers (whitening, s-values) are broadcast from rank 0 here
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = DistributedDataParallel(self.objective, device_ids=ids)
+            self.hint_gen.manual_seed(cfg.seed + 1 + 1000 * rank())  # each rank its own hint noise
+            self.aug_gen.manual_seed(cfg.seed + 2 + 1000 * rank())
         if state is not None:
             self._restore(state)
 
@@ -154,6 +188,8 @@ class Trainer:
         }
 
     def save(self) -> Path:
+        if rank() != 0:
+            return self.ckpt_path  # one writer; every rank holds the same weights
         tmp = self.ckpt_path.with_suffix(f".tmp-{os.getpid()}")
         torch.save(self.state(), tmp)
         os.replace(tmp, self.ckpt_path)  # a kill mid-write never leaves a half checkpoint
@@ -191,9 +227,7 @@ class Trainer:
                 x = augment(x, self.aug_gen)
             if self.device.type == "cuda":
                 x = x.contiguous(memory_format=torch.channels_last)
-            emb = model.backbone(x)  # (B, D)
-            pred_w = model.predict(emb, hint).float()  # (B, 5) whitened
-        loss, parts = self.loss(pred_w, poses, w)
+            loss, parts = self.net(x, hint, poses)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -216,23 +250,32 @@ class Trainer:
         return r
 
     def train(self) -> list[dict[str, float]]:
-        """Train to ``cfg.steps``; returns the logged rows."""
-        log_path = self.out / "train_log.csv"
+        """Train to ``cfg.steps``; returns the logged rows (rank 0 logs, evaluates and saves)."""
+        main = rank() == 0
         fields = ["step", "loss", "l_x", "l_z", "l_q", "s_x", "s_z", "s_q", "images_per_s", "wait_fraction",
                   "eval_lateral_m", "eval_heading_deg", "eval_altitude_m"]  # fmt: skip
-        new = not log_path.exists()
+        log_path = self.out / "train_log.csv"
+        fh = log_path.open("a", newline="") if main else open(os.devnull, "w")  # noqa: SIM115
+        writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        if main and fh.tell() == 0:
+            writer.writeheader()
+        # a bar on a terminal; on a log file, one line per log interval
+        bar = tqdm(
+            total=self.cfg.steps,
+            initial=self.step,
+            disable=not (main and sys.stderr.isatty()),
+            desc=self.cfg.model.kind,
+        )
         rows: list[dict[str, float]] = []
-        with log_path.open("a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            t_last, wait, seen = time.perf_counter(), 0.0, 0
+        t_last, wait, seen = time.perf_counter(), 0.0, 0
+        try:
             while self.step < self.cfg.steps:
                 b = self.source.next()
                 wait += b.wait_s
                 seen += len(b.poses)
                 m = self.train_step(b)
                 self.step += 1
+                bar.update(1)
                 last = self.step == self.cfg.steps
                 if self.step % self.cfg.log_every == 0 or last:
                     dt = time.perf_counter() - t_last
@@ -242,24 +285,41 @@ class Trainer:
                         "images_per_s": seen / dt,
                         "wait_fraction": wait / dt,
                     }
-                    if self.cfg.eval_every and (self.step % self.cfg.eval_every == 0 or last):
+                    if (
+                        main
+                        and self.cfg.eval_every
+                        and (self.step % self.cfg.eval_every == 0 or last)
+                    ):
                         r = self.run_eval()
                         if r is not None:
                             row.update({f"eval_{k}": v for k, v in r.median.items()})
                     writer.writerow(row)
                     fh.flush()
                     rows.append(row)
-                    msg = " ".join(
-                        f"{k}={v:.4g}" for k, v in row.items() if k != "step" and not math.isnan(v)
-                    )
-                    print(
-                        f"[{self.cfg.model.kind}] step {self.step}/{self.cfg.steps} {msg}",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+                    shown = {
+                        k: v
+                        for k, v in row.items()
+                        if k in ("loss", "l_x", "images_per_s", "wait_fraction")
+                        or k.startswith("eval_")
+                    }
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()})
+                    if main and bar.disable:
+                        msg = " ".join(
+                            f"{k}={v:.4g}"
+                            for k, v in row.items()
+                            if k != "step" and not math.isnan(v)
+                        )
+                        print(
+                            f"[{self.cfg.model.kind}] step {self.step}/{self.cfg.steps} {msg}",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                     t_last, wait, seen = time.perf_counter(), 0.0, 0
                 if self.step % self.cfg.checkpoint_every == 0 or last:
                     self.save()
+        finally:
+            bar.close()
+            fh.close()
         return rows
 
 
