@@ -14,6 +14,7 @@ convention is the corner coordinate minus 0.5.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ from generator.scenes import Grid
 from protocols import Camera, Pose
 
 TWO_PI = 2.0 * math.pi
+log = logging.getLogger("hinted.camera")
 
 
 def level_for(camera: Camera, altitude: float, pixel_size: float, n_levels: int) -> int:
@@ -168,6 +170,20 @@ def check_valid(
         )
 
 
+_warned: set[str] = set()
+
+
+def _warn_truncated(name: str, altitudes: tuple[float, float]) -> None:
+    if name not in _warned:
+        _warned.add(name)
+        log.warning(
+            "region %r is too small for some headings at altitudes %s: those poses are redrawn, "
+            "so high altitudes are under-represented; lower the altitude range to sample uniformly",
+            name,
+            altitudes,
+        )
+
+
 @dataclass(frozen=True)
 class PoseSampler:
     """Random poses whose whole rotated footprint lies on valid ground, reproducible from a seed.
@@ -203,31 +219,36 @@ class PoseSampler:
             )
 
     def sample(self, rng: np.random.Generator) -> Pose:
-        u_yaw, u_alt = rng.random(2).tolist()
-        yaw = -math.pi + 2.0 * math.pi * u_yaw
+        """One pose. Where the scene is too small for some (yaw, altitude) pairs, those are
+        redrawn (logged once): the service keeps running on the poses that do fit."""
         lo, hi = self.altitude_range
-        alt = lo + (hi - lo) * u_alt
         left, bottom, right, top = self.grid.bounds
-        ex, ey = half_extent(self.camera, alt, yaw)
         exact = self.max_invalid <= 0
-        if 2 * ex <= right - left and 2 * ey <= top - bottom:
+        for _attempt in range(64):
+            u_yaw, u_alt = rng.random(2).tolist()
+            yaw = -math.pi + 2.0 * math.pi * u_yaw
+            alt = lo + (hi - lo) * u_alt
+            ex, ey = half_extent(self.camera, alt, yaw)
+            if 2 * ex > right - left or 2 * ey > top - bottom:
+                _warn_truncated(self.name, self.altitude_range)
+                continue
+            x0, sx = left + ex, right - left - 2 * ex
+            y0, sy = bottom + ey, top - bottom - 2 * ey
             tries = 0
             while tries < self.max_tries:
                 # a few candidates per draw: most land on valid ground in a mostly valid scene
                 n = min(8, self.max_tries - tries)
                 ux, uy = rng.random((2, n))
                 tries += n
-                x0, sx = left + ex, right - left - 2 * ex
-                y0, sy = bottom + ey, top - bottom - 2 * ey
                 for a, b in zip(ux.tolist(), uy.tolist(), strict=True):
                     pose = Pose(x=x0 + sx * a, y=y0 + sy * b, altitude=alt, yaw=yaw)
                     frac = invalid_fraction(pose, self.camera, self.grid, self.validity, exact)
                     if frac <= self.max_invalid:
                         return pose
         raise NoValidPoseError(
-            f"no valid footprint in {self.name!r} at altitude {alt:.0f} m, yaw {math.degrees(yaw):.0f} deg "
-            f"after {self.max_tries} draws; lower the altitude range {self.altitude_range}, allow more "
-            "invalid pixels (max_invalid), or use a scene with more valid area"
+            f"no valid footprint in {self.name!r} for altitudes {self.altitude_range} after "
+            f"{64 * self.max_tries} draws; lower the altitude range, allow more invalid pixels "
+            "(max_invalid), or use a scene with more valid area"
         )
 
     def sample_many(self, seed: int | np.random.Generator, count: int) -> list[Pose]:

@@ -174,3 +174,21 @@ def test_sampling_altitudes_too_high_for_the_scene_is_a_clear_error() -> None:
         FootprintTooLargeError, match=r"does not fit in 'region'.*use altitudes below 4\d\d m"
     ):
         PoseSampler(CAM, scene.grid, scene.validity, altitude_range=(1000.0, 1200.0))
+
+
+def test_altitudes_that_fit_only_some_headings_are_redrawn_not_fatal(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    g = grid(100)
+    rgb_valid = scene_of(np.full((100, 100, 3), 100, np.uint8))
+    # at 380-400 m the 64 px footprint (~900 m) fits a 1 km scene upright, not at 45 degrees
+    sampler = PoseSampler(CAM, g, rgb_valid.validity, altitude_range=(380.0, 400.0), name="tight")
+    poses = sampler.sample_many(0, 40)
+    for p in poses:
+        c = footprint_corners(p, CAM)
+        assert (c[:, 0] >= LEFT - 1e-6).all() and (c[:, 0] <= LEFT + 1000 + 1e-6).all()
+    folded = [
+        abs(((math.degrees(p.yaw) + 45) % 90) - 45) for p in poses
+    ]  # distance to the nearest axis
+    assert max(folded) < 20  # diagonal headings never fit
+    assert "too small for some headings" in caplog.text

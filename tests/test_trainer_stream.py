@@ -54,3 +54,44 @@ def test_stream_source_receives_counts_rejects_and_times_out(tmp_path) -> None: 
     finally:
         src.close()
         ctx.destroy(linger=0)
+
+
+def test_offset_port_gives_each_rank_its_stream() -> None:
+    from trainer.cli import offset_port
+    from trainer.errors import TrainerError
+
+    assert offset_port("tcp://10.0.0.5:5555", 0) == "tcp://10.0.0.5:5555"
+    assert offset_port("tcp://10.0.0.5:5555", 3) == "tcp://10.0.0.5:5558"
+    with pytest.raises(TrainerError, match="needs an explicit port"):
+        offset_port("tcp://10.0.0.5:*", 1)
+
+
+@pytest.mark.slow
+def test_torchrun_two_ranks_train_from_their_own_generators(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    import torch
+
+    with socket.socket() as s:  # a free pair of ports for the two ranks' streams
+        s.bind(("127.0.0.1", 0))
+        base = s.getsockname()[1]
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(base + 7),
+        "-m", "trainer.cli", "--out", str(out), "--model", "hinted_residual", "--backbone", "small",
+        "--steps", "6", "--log-every", "3", "--eval-every", "6", "--checkpoint-every", "6",
+        "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{base + 5}",
+        "--generators", "1", "--eval-count", "32", "--max-iter", "3", "--whitening-poses", "1000",
+        "--generator-arg=--width=32", "--generator-arg=--height=32", "--generator-arg=--batch-size=16",
+        "--generator-arg=--synthetic-size=512", "--timeout", "240",
+    ]  # fmt: skip
+    env = {**os.environ, "HINTED_CACHE_DIR": str(tmp_path / "cache"), "HINTED_ALTITUDE": "300,400"}
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    state = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert state["step"] == 6
+    rows = (out / "train_log.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 and "eval_lateral_m" in rows[0]  # header, step 3, step 6 (rank 0 only)
