@@ -306,3 +306,43 @@ def test_hinted_eval_on_a_checkpoint(
         )
         == 1
     )
+
+
+def test_pretrained_weights_that_cannot_be_fetched_get_a_clear_message(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import urllib.error
+
+    import torchvision
+
+    from trainer.errors import WeightsError
+    from trainer.models import make_backbone
+
+    def offline(*a: object, **k: object) -> None:
+        raise urllib.error.URLError("no network")
+
+    monkeypatch.setattr(torchvision.models._api.WeightsEnum, "get_state_dict", offline)
+    with pytest.raises(
+        WeightsError, match=r"could not fetch the ImageNet weights of googlenet .*--weights FILE"
+    ):
+        make_backbone("googlenet", pretrained=True)
+    # a local file works instead, and a wrong one is named
+    net, dim = make_backbone("resnet18")
+    torch.save(net.state_dict(), tmp_path / "r18.pt")
+    loaded, _ = make_backbone("resnet18", weights_file=tmp_path / "r18.pt")
+    assert dim == 512 and torch.equal(
+        loaded.state_dict()["conv1.weight"], net.state_dict()["conv1.weight"]
+    )
+    torch.save({"x": torch.zeros(1)}, tmp_path / "bad.pt")
+    with pytest.raises(WeightsError, match=r"bad\.pt: not resnet18 weights"):
+        make_backbone("resnet18", weights_file=tmp_path / "bad.pt")
+
+
+def test_googlenet_backbone_gives_the_1024_d_embedding_with_transform_input_off() -> None:
+    from trainer.models import make_backbone
+
+    net, dim = make_backbone("googlenet")
+    assert dim == 1024 and net.transform_input is False and net.aux1 is None
+    net.eval()
+    with torch.no_grad():
+        assert net(torch.zeros(2, 3, 96, 96)).shape == (2, 1024)

@@ -9,6 +9,7 @@ scenes. On a farm, generators are started elsewhere and connect to
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -49,6 +50,34 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tol", type=float, default=1e-3)
     p.add_argument("--max-iter", type=int, default=50)
     p.add_argument("--n-hints", type=int, default=1)
+    p.add_argument(
+        "--uniform-bounds",
+        type=float,
+        nargs=4,
+        metavar=("LEFT", "BOTTOM", "RIGHT", "TOP"),
+        default=None,
+        help="for --start uniform: the region's bounds, metres",
+    )
+    p.add_argument(
+        "--uniform-altitude",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=None,
+        help="for --start uniform",
+    )
+    p.add_argument(
+        "--informed-sigma",
+        type=float,
+        default=300.0,
+        help="for --start informed: position error, metres",
+    )
+    p.add_argument(
+        "--informed-heading",
+        type=float,
+        default=30.0,
+        help="for --start informed: heading error, degrees",
+    )
     p.add_argument("--device", default=None)
     p.add_argument(
         "--timeout", type=float, default=300.0, help="seconds without data before giving up"
@@ -141,13 +170,14 @@ def train_main(argv: list[str] | None = None) -> int:
         eval_every=args.eval_every,
         checkpoint_every=args.checkpoint_every,
         log_every=args.log_every,
-        refine=_refine_cfg(args),
+        refine=RefineConfig(),  # replaced below, where a bad option is reported cleanly
     )
     source = None
     procs: list[subprocess.Popen[bytes]] = []
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     try:
+        cfg = dataclasses.replace(cfg, refine=_refine_cfg(args))
         if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
             local = int(os.environ.get("LOCAL_RANK", rank))
             if torch.cuda.is_available():

@@ -51,15 +51,18 @@ def _torchvision(name: str, pretrained: bool, weights_file: Path | None) -> tupl
     if name == "googlenet":
         weights = torchvision.models.GoogLeNet_Weights.IMAGENET1K_V1 if pretrained else None
         # inputs are already in [-1, 1]: torchvision's own input transform must stay off
-        net = _fetch(
-            name,
-            lambda: torchvision.models.googlenet(
-                weights=weights,
-                aux_logits=False,
-                transform_input=False,
-                init_weights=weights is None,
-            ),
-        )
+        if weights is None:
+            net = torchvision.models.googlenet(
+                weights=None, aux_logits=False, transform_input=False, init_weights=True
+            )
+        else:
+            # torchvision loads ImageNet weights with the auxiliary heads; drop them afterwards
+            net = _fetch(
+                name, lambda: torchvision.models.googlenet(weights=weights, transform_input=False)
+            )
+            net.aux_logits = False  # type: ignore[assignment]
+            net.aux1 = None  # type: ignore[assignment]
+            net.aux2 = None  # type: ignore[assignment]
         dim = 1024
     else:
         builders = {
