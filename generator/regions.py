@@ -27,7 +27,7 @@ from generator.scenes import (
     resolve,
     source_bounds,
 )
-from protocols import Bounds, SceneDescriptor, Split
+from protocols import Bounds, ConversionRecord, SceneDescriptor, Split
 
 
 @dataclass(frozen=True)
@@ -107,8 +107,6 @@ def load_scene(
     def build() -> tuple[SceneDescriptor, np.ndarray, np.ndarray]:
         dn, valid = read_on_grid(resolved, grid)
         if resolved.eight_bit:
-            from protocols import ConversionRecord
-
             rgb = np.ascontiguousarray(dn.transpose(1, 2, 0)).astype(np.uint8)
             rgb[~valid] = 0
             record = ConversionRecord(method="passthrough")

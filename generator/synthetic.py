@@ -383,4 +383,7 @@ def synthetic_region(
     cfg = cfg or SyntheticConfig()
     cache = cache or SceneCache()
     scenes = [synthetic_scene(cfg, d, conversion, cache) for d in cfg.dates]
+    # the layers (about 0.5 GB at the default size) only serve generation: a service
+    # that keeps running holds the cached scenes, not them
+    _LAYER_CACHE.clear()
     return region_of(cfg.name, cfg.grid, scenes, cache)

@@ -166,13 +166,16 @@ def _version_of(raw: bytes) -> tuple[object, object]:
     return doc.get("version"), doc.get("kind")
 
 
-def _check_version(version: object) -> None:
+def _checked_kind(raw: bytes) -> object:
+    """The frame's kind, once its protocol version is known to be ours."""
+    version, kind = _version_of(raw)
     if version != PROTOCOL_VERSION:
         raise FrameError(
             "wrong-version",
             f"frame has protocol version {version!r}, this side speaks {PROTOCOL_VERSION}; "
             "run the same release of generator and trainer",
         )
+    return kind
 
 
 def decode_batch(parts: Sequence[Buffer]) -> Batch:
@@ -180,8 +183,7 @@ def decode_batch(parts: Sequence[Buffer]) -> Batch:
     if len(parts) != 3:
         raise FrameError("bad-parts", f"a batch frame has 3 parts, got {len(parts)}")
     raw = bytes(memoryview(parts[0]))
-    version, kind = _version_of(raw)
-    _check_version(version)
+    kind = _checked_kind(raw)
     if kind == "error":
         raise FrameError("not-a-batch", "got an error reply where a batch was expected")
     try:
@@ -216,8 +218,7 @@ def decode_request(parts: Sequence[Buffer]) -> RenderRequest:
     if len(parts) != 1:
         raise FrameError("bad-parts", f"a render request has 1 part, got {len(parts)}")
     raw = bytes(memoryview(parts[0]))
-    version, _ = _version_of(raw)
-    _check_version(version)
+    _checked_kind(raw)
     try:
         return _REQUEST.validate_json(raw)
     except ValidationError as e:
@@ -242,9 +243,7 @@ def decode_reply(parts: Sequence[Buffer]) -> Batch:
     """A render reply: the batch, or ``RemoteError`` carrying the server's message."""
     if len(parts) == 1:
         raw = bytes(memoryview(parts[0]))
-        version, kind = _version_of(raw)
-        _check_version(version)
-        if kind == "error":
+        if _checked_kind(raw) == "error":
             try:
                 raise RemoteError(_ERROR.validate_json(raw))
             except ValidationError as e:

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from protocols import (
     Batch,
+    BatchHeader,
     FrameError,
     RemoteError,
     RenderRequest,
@@ -209,8 +210,6 @@ def request_eval_set(
 
 
 def concat_batches(parts: list[Batch]) -> Batch:
-    from protocols import BatchHeader
-
     if len(parts) == 1:
         return parts[0]
     h0 = parts[0].header
