@@ -35,7 +35,10 @@ ENV_PREFIX = "HINTED_"
 
 
 class GeneratorSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", validate_default=True)
+    # empty variables count as unset, so docker-compose.yml can list every one as ${HINTED_X:-}
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, extra="forbid", validate_default=True, env_ignore_empty=True
+    )
 
     # where the scenes come from
     tiles: Path | None = Field(

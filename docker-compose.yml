@@ -1,0 +1,133 @@
+# The online training farm: generator replicas feeding one trainer, and the REST preview.
+#
+#   docker compose up                              # CPU host: 2 generators, trainer on the CPU
+#   docker compose up --scale generator=4          # more replicas (each draws its own stream)
+#   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up   # trainer on a GPU
+#
+# With nothing in ./tiles it trains on the built-in synthetic region. Every setting is an
+# environment variable below: set it in the shell or in a .env file beside this one; an empty
+# value means the default (see `hinted-generator --help` and `hinted-train --help`).
+# These images are not built by this project's CI (no Docker engine there); see the README.
+name: hinted-networks
+
+x-generator-env: &generator-env
+  HINTED_TILES: /tiles
+  HINTED_CACHE_DIR: /cache
+  HINTED_REGION: ${HINTED_REGION:-}
+  HINTED_SYNTHETIC_SIZE: ${HINTED_SYNTHETIC_SIZE:-}
+  HINTED_STRETCH: ${HINTED_STRETCH:-}
+  HINTED_REFLECTANCE_LOW: ${HINTED_REFLECTANCE_LOW:-}
+  HINTED_REFLECTANCE_HIGH: ${HINTED_REFLECTANCE_HIGH:-}
+  HINTED_GAMMA: ${HINTED_GAMMA:-}
+  HINTED_PERCENTILES: ${HINTED_PERCENTILES:-}
+  HINTED_WIDTH: ${HINTED_WIDTH:-}
+  HINTED_HEIGHT: ${HINTED_HEIGHT:-}
+  HINTED_HFOV_DEG: ${HINTED_HFOV_DEG:-}
+  HINTED_ALTITUDE: ${HINTED_ALTITUDE:-}
+  HINTED_MAX_INVALID: ${HINTED_MAX_INVALID:-}
+  HINTED_TRAIN_SEASONS: ${HINTED_TRAIN_SEASONS:-}
+  HINTED_TEST_SEASONS: ${HINTED_TEST_SEASONS:-}
+  HINTED_MAX_CLOUD_COVER: ${HINTED_MAX_CLOUD_COVER:-}
+  HINTED_SPLIT_SEED: ${HINTED_SPLIT_SEED:-}
+  HINTED_SEED: ${HINTED_SEED:-}
+  # leave empty: each replica then derives a unique identity (host name, pid, nonce)
+  HINTED_REPLICA_ID: ""
+  HINTED_BATCH_SIZE: ${HINTED_BATCH_SIZE:-}
+  HINTED_SEND_HWM: ${HINTED_SEND_HWM:-}
+  HINTED_SNDBUF: ${HINTED_SNDBUF:-}
+  HINTED_MAX_BATCHES: ${HINTED_MAX_BATCHES:-}
+  HINTED_LOG_INTERVAL_S: ${HINTED_LOG_INTERVAL_S:-}
+  HINTED_MAX_EVAL_COUNT: ${HINTED_MAX_EVAL_COUNT:-}
+  # replicas connect to the trainer, which binds
+  HINTED_STREAM_ADDRESS: tcp://trainer:5555
+  HINTED_STREAM_BIND: "false"
+  # every replica answers render requests; the trainer reaches one through the service name
+  HINTED_REPLY_ADDRESS: tcp://0.0.0.0:5554
+  HINTED_SERVE_PREVIEW: "false"
+  HINTED_PREVIEW_HOST: 127.0.0.1
+  HINTED_PREVIEW_PORT: "8000"
+  HINTED_PREVIEW_MAX_SIZE: ${HINTED_PREVIEW_MAX_SIZE:-}
+
+services:
+  generator:
+    build:
+      context: .
+      dockerfile: docker/generator.Dockerfile
+    image: hinted-networks/generator:latest
+    command: ["hinted-generator", "run"]
+    environment:
+      <<: *generator-env
+      # /health on the replica's own loopback, for the health check
+      HINTED_SERVE_PREVIEW: "true"
+    volumes:
+      - ./tiles:/tiles:ro
+      - cache:/cache
+    deploy:
+      replicas: 2
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=5)"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 180s
+
+  trainer:
+    build:
+      context: .
+      dockerfile: docker/trainer.Dockerfile
+    image: hinted-networks/trainer:latest
+    command:
+      - hinted-train
+      - --out=/runs/${HINTED_MODEL:-hinted_residual}
+      - --model=${HINTED_MODEL:-hinted_residual}
+      - --backbone=${HINTED_BACKBONE:-googlenet}
+      - --steps=${HINTED_STEPS:-500000}
+      - --lr=${HINTED_LR:-0.0001}
+      - --seed=${HINTED_TRAIN_SEED:-0}
+      - --eval-every=${HINTED_EVAL_EVERY:-5000}
+      - --checkpoint-every=${HINTED_CHECKPOINT_EVERY:-1000}
+      - --eval-count=${HINTED_EVAL_COUNT:-2000}
+      - --max-iter=${HINTED_MAX_ITER:-50}
+      - --stream-address=tcp://0.0.0.0:5555
+      - --eval-address=tcp://generator:5554
+      - --timeout=${HINTED_DATA_TIMEOUT:-600}
+    environment:
+      HINTED_MODEL: ${HINTED_MODEL:-hinted_residual}
+    volumes:
+      - runs:/runs
+    depends_on:
+      - generator
+    # a restarted trainer resumes from /runs/<model>/checkpoint.pt
+    restart: on-failure
+    healthcheck:
+      test: ["CMD-SHELL", "test -f /runs/$${HINTED_MODEL}/train_log.csv"]
+      interval: 60s
+      timeout: 10s
+      retries: 3
+      start_period: 900s
+
+  preview:
+    image: hinted-networks/generator:latest
+    command: ["hinted-generator", "preview"]
+    environment:
+      <<: *generator-env
+      HINTED_PREVIEW_HOST: 0.0.0.0
+    ports:
+      - "127.0.0.1:${PREVIEW_PORT:-8000}:8000"
+    volumes:
+      - ./tiles:/tiles:ro
+      - cache:/cache
+    depends_on:
+      - generator
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=5)"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 180s
+
+volumes:
+  cache:
+  runs:
