@@ -5,7 +5,7 @@ PYTHON ?= python3
 # The machine's local PyTorch build (a CUDA build that runs on the CPU too); set TORCH= to skip.
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup farm demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,7 +16,12 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-# The main job for now: sample crops of the built-in synthetic region.
+# The main job: train Hinted Residual and PoseNet2 on the built-in synthetic region for a few
+# minutes each on the CPU, fed by two local generators, and print the evaluation table.
+farm: setup
+	$(VENV)/bin/hinted-farm up --generators 2 --minutes 3
+
+# Sample crops of the built-in synthetic region into ./crops.
 demo: setup
 	$(VENV)/bin/hinted-crops --out crops --count 8
 

@@ -139,6 +139,9 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--pretrained", action="store_true", help="ImageNet weights through torchvision")
     p.add_argument("--weights", type=Path, default=None, help="backbone state_dict file")
     p.add_argument("--steps", type=int, default=1000)
+    p.add_argument(
+        "--max-minutes", type=float, default=None, help="also stop after this much wall time"
+    )
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -159,6 +162,7 @@ def train_main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(
         model=ModelConfig(kind=args.model, backbone=args.backbone, pretrained=args.pretrained),
         steps=args.steps,
+        max_minutes=args.max_minutes,
         lr=args.lr,
         seed=args.seed,
         loss_in_whitened=args.loss_whitened,
@@ -243,7 +247,9 @@ def eval_main(argv: list[str] | None = None) -> int:
                 args.generators,
                 "tcp://127.0.0.1:1",
                 args.eval_address,
-                [*args.generator_arg, "--max-batches", "1"],
+                # nobody reads this stream: it blocks on back-pressure at once, and the
+                # process stays up to answer render requests until it is stopped
+                args.generator_arg,
             )
             if args.generators
             else []

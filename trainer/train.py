@@ -43,6 +43,7 @@ CHECKPOINT = "checkpoint.pt"
 class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     steps: int = 1000
+    max_minutes: float | None = None  # a wall-clock budget: stop (and checkpoint) when it is spent
     lr: float = 1e-4
     seed: int = 0
     loss_in_whitened: bool = False  # the paper: metres
@@ -107,6 +108,18 @@ class Objective(nn.Module):
         # metres around UTM offsets need float64: no reduced precision in the loss
         with torch.autocast(x.device.type, enabled=False):
             return self.loss(pred_w, poses, self.model.whitening)
+
+
+def _agree(flag: bool) -> bool:
+    """Rank 0's decision, on every rank (a no-op without torch.distributed)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return flag
+    device = (
+        torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    )
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.broadcast(t, src=0)
+    return bool(t.item())
 
 
 def rank() -> int:
@@ -268,6 +281,9 @@ class Trainer:
         )
         rows: list[dict[str, float]] = []
         t_last, wait, seen = time.perf_counter(), 0.0, 0
+        deadline = (
+            time.monotonic() + 60 * self.cfg.max_minutes if self.cfg.max_minutes else math.inf
+        )
         try:
             while self.step < self.cfg.steps:
                 b = self.source.next()
@@ -276,7 +292,9 @@ class Trainer:
                 m = self.train_step(b)
                 self.step += 1
                 bar.update(1)
-                last = self.step == self.cfg.steps
+                # every rank must stop at the same step: rank 0's clock decides
+                out_of_time = bool(self.cfg.max_minutes) and _agree(time.monotonic() > deadline)
+                last = self.step == self.cfg.steps or out_of_time
                 if self.step % self.cfg.log_every == 0 or last:
                     dt = time.perf_counter() - t_last
                     row: dict[str, float] = {
@@ -317,6 +335,8 @@ class Trainer:
                     t_last, wait, seen = time.perf_counter(), 0.0, 0
                 if self.step % self.cfg.checkpoint_every == 0 or last:
                     self.save()
+                if out_of_time:
+                    break
         finally:
             bar.close()
             fh.close()

@@ -1,0 +1,32 @@
+"""hinted-farm up, the Docker-free launcher, at a tiny budget."""
+
+from pathlib import Path
+
+import pytest
+
+from trainer.farm import main
+
+
+@pytest.mark.slow
+def test_farm_trains_both_models_and_prints_the_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import socket
+
+    monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("HINTED_ALTITUDE", "300,400")
+    monkeypatch.setenv("HINTED_SYNTHETIC_SIZE", "512")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = [
+            "up", "--generators", "1", "--minutes", "0.05", "--out", str(tmp_path / "farm"),
+            "--size", "32", "--batch-size", "32", "--eval-count", "32",
+            "--stream-address", f"tcp://127.0.0.1:{port}", "--eval-address", f"tcp://127.0.0.1:{port + 1}",
+    ]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "mean pose (trivial)" in out and "hinted_residual" in out and "posenet2" in out
+    for model in ("hinted_residual", "posenet2"):
+        assert (tmp_path / "farm" / model / "checkpoint.pt").exists()
+    assert (tmp_path / "farm" / "eval" / "results.json").exists()
