@@ -111,6 +111,8 @@ def test_refinement_computes_the_embedding_once() -> None:
     r = evaluate(model, images, _poses(10, seed=1), RefineConfig(max_iter=20, tol=0.0, n_hints=3))
     assert model.backbone.calls == 1  # one batch of images, however many iterations and hints
     assert len(r.per_iteration) == 21 and r.predictions.shape == (30, 5)
+    # each prediction row sits beside its own image's true pose, hints included
+    assert np.array_equal(r.truth, np.concatenate([_poses(10, seed=1)] * 3))
 
 
 def test_two_hills_toy() -> None:
@@ -291,6 +293,8 @@ def test_hinted_eval_on_a_checkpoint(
         text = capsys.readouterr().out
         assert "mean pose (trivial)" in text and "hinted_residual" in text
         assert (out / "results.json").exists() and (out / "median_vs_iteration.png").exists()
+        rows = (out / "predictions_1.csv").read_text().strip().splitlines()
+        assert rows[0].startswith("x,y,altitude,yaw,pred_x") and len(rows) == 1 + 24
     finally:
         stop.set()
         t.join(10)

@@ -291,10 +291,11 @@ def eval_main(argv: list[str] | None = None) -> int:
                     indent=1,
                 )
             )
-            for r in results[1:]:
+            for k, r in enumerate(results[1:], start=1):
+                # one row per (image, first hint): every hint's final prediction beside its truth
                 np.savetxt(
-                    args.out / f"predictions_{results.index(r)}.csv",
-                    np.column_stack([poses, r.predictions[: len(poses)]]),
+                    args.out / f"predictions_{k}.csv",
+                    np.column_stack([r.truth, r.predictions]),
                     delimiter=",",
                     header="x,y,altitude,yaw,pred_x,pred_y,pred_z,pred_cos,pred_sin",
                     comments="",

@@ -45,6 +45,7 @@ class EvalResult:
     mean_iterations: float
     wall_s: float
     predictions: F64  # (N * n_hints, 5) final metric targets
+    truth: F64  # (N * n_hints, 4) the true pose of each prediction's row
     errors: dict[str, F64] = field(default_factory=dict)
 
 
@@ -89,7 +90,14 @@ def evaluate(
     final = wc.dewhiten64(traj[-1]).numpy()
     e = errors(final, all_poses)
     return EvalResult(
-        name, medians(e), per_iter, float(torch.cat(iters).float().mean()), wall, final, e
+        name,
+        medians(e),
+        per_iter,
+        float(torch.cat(iters).float().mean()),
+        wall,
+        final,
+        all_poses,
+        e,
     )
 
 
@@ -98,7 +106,7 @@ def trivial_baseline(whitening: Whitening, poses: F64) -> EvalResult:
     mean = whitening.mean.cpu().numpy()[None, :].repeat(len(poses), axis=0)
     e = errors(mean, poses)
     m = medians(e)
-    return EvalResult("mean pose (trivial)", m, [m], 0.0, 0.0, mean, e)
+    return EvalResult("mean pose (trivial)", m, [m], 0.0, 0.0, mean, poses, e)
 
 
 def fmt(m: dict[str, float]) -> str:
