@@ -27,4 +27,6 @@ models:
   - {label: Hinted Residual, kind: hinted_residual}
   - {label: PoseNet2 (three-layer head), kind: posenet2_deep}
   - {label: Hinted Residual (hint mixture 0.2/1/3), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_mixture: [0.2, 1.0, 3.0]}
+  # tuned by the hint-scale sweep (hinted-experiment sweep): scale 1 on every output learned most
+  - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
 sweep_steps: 1500

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import pytest
 import yaml
 
 from trainer.errors import TrainerError
-from trainer.experiment import load_config, main
+from trainer.experiment import load_config, main, merge
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -45,7 +46,11 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "out"
-    assert main(["run", str(cfg), "--out", str(out)]) == 0
+    # one seed, then another into the same --out: the second adds to the first
+    assert main(["run", str(cfg), "--out", str(out), "--seeds", "0"]) == 0
+    assert "over 1 seed(s) (0)" in (out / "table.md").read_text()
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(out), "--seeds", "1"]) == 0
     printed = capsys.readouterr().out
     table = (out / "table.md").read_text()
     assert table in printed or table.strip() in printed
@@ -69,7 +74,7 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
         "error_distributions.png",
         "median_vs_iteration.png",
         "convergence.png",
-        "footprints.png",
+        "footprints.jpg",
     ):
         assert (out / plot).stat().st_size > 1000, plot
     assert (out / "config.yaml").is_file() and (out / "runs.json").is_file()
@@ -79,6 +84,46 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     assert main(["table", str(out), "--check"]) == 0
     (out / "table.md").write_text(table.replace("| PoseNet2 |", "| PoseNet-2 |"))
     assert main(["table", str(out), "--check"]) == 1
+    (out / "table.md").write_text(table)
+    check_merge(tmp_path, out, table, rows)
+
+
+def _split(src: Path, dst: Path, rows: list[dict[str, str]], seed: str) -> None:
+    """A copy of ``src`` holding one seed, as a run of that seed alone would have written."""
+    dst.mkdir()
+    (dst / "config.yaml").write_text((src / "config.yaml").read_text())
+    runs = json.loads((src / "runs.json").read_text())
+    runs["seeds"] = {seed: runs["seeds"][seed]}
+    (dst / "runs.json").write_text(json.dumps(runs))
+    with (dst / "predictions.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(r for r in rows if r["seed"] == seed)
+
+
+def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]]) -> None:
+    a, b = tmp_path / "seed-0", tmp_path / "seed-1"
+    _split(out, a, rows, "0")
+    _split(out, b, rows, "1")
+    merged = tmp_path / "merged"
+    assert main(["merge", str(merged), str(a), str(b)]) == 0
+    assert (merged / "table.md").read_text() == table
+    assert main(["table", str(merged), "--check"]) == 0
+    assert (merged / "convergence.png").stat().st_size > 1000  # the curves travel in runs.json
+    # the same seed twice is refused, and nothing is written
+    before = (merged / "predictions.csv").read_bytes()
+    assert main(["merge", str(merged), str(b)]) == 1
+    assert (merged / "predictions.csv").read_bytes() == before
+    # other samples, or another config, are refused with the folder named
+    other = tmp_path / "other"
+    _split(out, other, [r | {"x": str(float(r["x"]) + 5)} for r in rows], "1")
+    with pytest.raises(TrainerError, match=r"other: its \w+ sample 0 is not the one"):
+        merge(tmp_path / "m2", [a, other])
+    cfg = yaml.safe_load((b / "config.yaml").read_text())
+    (b / "config.yaml").write_text(yaml.safe_dump({**cfg, "steps": 99}))
+    with pytest.raises(TrainerError, match=r"seed-1: its config differs .* in steps"):
+        merge(tmp_path / "m3", [a, b])
+    assert not (tmp_path / "m2").exists() and not (tmp_path / "m3").exists()
 
 
 def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
   hinted-experiment run experiments/synthetic.yaml --out runs/exp-synthetic
   hinted-experiment sweep experiments/synthetic.yaml --out runs/sweep-synthetic
   hinted-experiment table runs/exp-synthetic            # recompute from the predictions
+  hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
 Residual, the capacity control and any tuned rows) for the same number of steps
@@ -16,7 +17,11 @@ sample's truth, prediction, errors and iterations), ``table.md``, the training
 logs (median error against training steps) and plots. ``table`` recomputes the
 tables from ``predictions.csv`` and ``runs.json`` alone. ``sweep`` trains one
 model kind at each training-hint noise scale (and a mixture), the paper's
-hint-scale figure. A rerun resumes from the checkpoints in ``--out``.
+hint-scale figure. A rerun resumes from the checkpoints in ``--out``; a run
+with other ``--seeds`` (or ``--models``) into the same ``--out`` adds them to the
+results already there, and ``merge`` joins runs made in separate folders (or on
+separate machines) into one table, after checking that they share the config and
+the evaluation samples.
 
 A model whose mean median lateral error is not below ``BEATS`` times the mean
 pose's is marked "not trained" in the table rather than reported as a result.
@@ -203,6 +208,7 @@ class Runner:
         stats = {
             "steps": trainer.step,
             "train_wall_s": old["train_wall_s"] + (wall if trainer.step > before else 0.0),
+            "convergence": read_convergence(run_dir / "train_log.csv"),
         }
         stats_path.write_text(json.dumps(stats))
         self.model = trainer.model
@@ -218,12 +224,13 @@ class Runner:
         )
 
     def run(self, specs: list[ModelSpec], seeds: list[int], steps: int) -> dict[str, Any]:
-        (self.out / "config.yaml").write_text(
-            yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False)
-        )
+        path = self.out / "config.yaml"
+        cfg = self.cfg
+        if path.is_file():  # results (and checkpoints) of another config must not mix in
+            cfg = compatible_configs([(path, _read_config(path)), (self.out, self.cfg)])
+        write_config(path, cfg)
         runs: dict[str, Any] = {"models": [s.label for s in specs], "seeds": {}}
         rows: list[dict[str, Any]] = []
-        results0: list[EvalResult] = []
         flags = generator_flags(self.cfg.generator)
         for seed in seeds:
             procs = spawn_generators(
@@ -249,8 +256,6 @@ class Runner:
                         rows += self._rows(
                             seed, TRIVIAL, "uninformed-train", t_train, held_out[2], None
                         )
-                        if seed == seeds[0]:
-                            results0.append(trivial)
                     for start in STARTS:
                         imgs, ps, scn = (
                             held_out if start.endswith("-train") else (images, poses, scenes)
@@ -272,20 +277,17 @@ class Runner:
                             rows += self._rows(seed, FIX, start, fix, scenes, None)
                         stats[f"eval_wall_s_{start}"] = r.wall_s
                         stats[f"per_iteration_{start}"] = r.per_iteration
-                        if seed == seeds[0] and start == "uninformed":
-                            results0.append(r)
                     per_seed[spec.label] = stats
                 runs["seeds"][str(seed)] = per_seed
             finally:
                 stop(procs)
-        write_csv(self.out / "predictions.csv", rows)
-        (self.out / "runs.json").write_text(json.dumps(runs, indent=1))
-        text = render_tables(summarize(rows, runs), runs)
-        (self.out / "table.md").write_text(text)
-        print(text)
-        plot(results0, self.out)
-        plot_convergence(self.out, specs, seeds)
-        self._footprints(results0, scenes)
+        parts = [(self.out, rows, runs)]
+        if (self.out / "runs.json").is_file():  # earlier seeds or models in this --out stay
+            parts.insert(
+                0, (self.out, read_csv(self.out / "predictions.csv"), _read_runs(self.out))
+            )
+        rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=True)
+        write_results(self.out, cfg, rows, runs)
         return runs
 
     @staticmethod
@@ -309,43 +311,254 @@ class Runner:
             })  # fmt: skip
         return out
 
-    def _footprints(self, results: list[EvalResult], scenes: list[str]) -> None:
-        """A few predicted (red) and true (green) footprints on a test scene, per model."""
-        try:
-            draw_footprints(self.cfg, results, scenes, self.out / "footprints.png")
-        except Exception as e:  # a plot must not lose the results written above
-            log.warning("footprint plot skipped: %s: %s", type(e).__name__, e)
-
     def sweep(self, seeds: list[int], steps: int) -> str:
-        c = self.cfg
-        specs = [
-            ModelSpec(
-                label=f"{c.sweep_kind} sigma {s:g}", kind=c.sweep_kind, hint_sigma=(s, s, s, s, s)
-            )
-            for s in c.sweep_scales
-        ]
-        specs.append(
-            ModelSpec(
-                label=f"{c.sweep_kind} mixture {'/'.join(f'{s:g}' for s in c.sweep_mixture)}",
-                kind=c.sweep_kind,
-                hint_sigma=(1.0, 1.0, 1.0, 1.0, 1.0),
-                hint_mixture=c.sweep_mixture,
-            )
-        )
-        self.run(specs, seeds, steps)
-        summary = summarize(
-            read_csv(self.out / "predictions.csv"), json.loads((self.out / "runs.json").read_text())
-        )
-        plot_sweep(self.out, c.sweep_scales, specs, summary)
+        self.run(sweep_specs(self.cfg), seeds, steps)
         return (self.out / "table.md").read_text()
+
+
+def sweep_specs(c: ExperimentConfig) -> list[ModelSpec]:
+    """The sweep's rows: one per training-hint noise scale, then the mixture of scales."""
+    specs = [
+        ModelSpec(
+            label=f"{c.sweep_kind} sigma {s:g}", kind=c.sweep_kind, hint_sigma=(s, s, s, s, s)
+        )
+        for s in c.sweep_scales
+    ]
+    specs.append(
+        ModelSpec(
+            label=f"{c.sweep_kind} mixture {'/'.join(f'{s:g}' for s in c.sweep_mixture)}",
+            kind=c.sweep_kind,
+            hint_sigma=(1.0, 1.0, 1.0, 1.0, 1.0),
+            hint_mixture=c.sweep_mixture,
+        )
+    )
+    return specs
+
+
+def read_convergence(log_path: Path) -> list[list[float]]:
+    """[step, lateral, heading, altitude] at each convergence eval of one training log."""
+    if not log_path.is_file():
+        return []
+    with log_path.open(newline="") as fh:
+        return [
+            [float(r["step"]), float(r["eval_lateral_m"]), float(r["eval_heading_deg"]),
+             float(r["eval_altitude_m"])]
+            for r in csv.DictReader(fh)
+            if r.get("eval_lateral_m")
+        ]  # fmt: skip
+
+
+# -- results: merging, writing -----------------------------------------------------------
+
+# a config's fields that may differ between runs joined into one table
+MAY_DIFFER = {"seeds", "models", "description"}
+
+
+def write_config(path: Path, cfg: ExperimentConfig) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    tmp.replace(path)
+
+
+def _read_config(path: Path) -> ExperimentConfig:
+    try:
+        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+    except (OSError, yaml.YAMLError, ValidationError) as e:
+        raise TrainerError(f"{path}: not a readable experiment config ({e})") from e
+
+
+def _read_runs(folder: Path) -> dict[str, Any]:
+    path = folder / "runs.json"
+    try:
+        runs = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise TrainerError(f"{path}: not readable ({e}); run hinted-experiment run first") from e
+    if not isinstance(runs, dict) or not {"models", "seeds"} <= runs.keys():
+        raise TrainerError(f"{path}: not a hinted-experiment runs.json (no models and seeds)")
+    return runs
+
+
+def compatible_configs(configs: list[tuple[Path, ExperimentConfig]]) -> ExperimentConfig:
+    """One config for runs that may be joined: the same settings but for seeds and models.
+
+    Models with the same label must be the same model. The result is the last config with
+    every model of the others added (in the last config's order, then theirs) and the union
+    of the seeds.
+    """
+    (first_path, first), *_ = configs
+    base = first.model_dump(mode="json", exclude=MAY_DIFFER)
+    specs: dict[str, ModelSpec] = {}
+    for path, c in configs:
+        d = c.model_dump(mode="json", exclude=MAY_DIFFER)
+        diff = sorted(k for k in base.keys() | d.keys() if base.get(k) != d.get(k))
+        if diff:
+            raise TrainerError(
+                f"{path}: its config differs from {first_path}'s in {', '.join(diff)}: "
+                "runs of different settings cannot share one table; use another --out"
+            )
+        for m in c.models:
+            if m.label in specs and specs[m.label] != m:
+                raise TrainerError(
+                    f"{path}: model {m.label!r} is not the same model as in an earlier run "
+                    f"({specs[m.label].model_dump()} against {m.model_dump()}); rename one of them"
+                )
+            specs.setdefault(m.label, m)
+    last = configs[-1][1]
+    order = [m.label for m in last.models] + [
+        k for k in specs if k not in {m.label for m in last.models}
+    ]
+    seeds = sorted({s for _, c in configs for s in c.seeds})
+    return last.model_copy(update={"models": [specs[k] for k in order], "seeds": seeds})
+
+
+def _truth(r: dict[str, Any]) -> tuple[Any, ...]:
+    return (*(float(r[k]) for k in ("x", "y", "altitude", "yaw")), str(r["scene"]))
+
+
+def merge_results(
+    parts: list[tuple[Path, list[dict[str, Any]], dict[str, Any]]],
+    order: list[str],
+    *,
+    replace: bool,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Join the rows and runs of several runs (``(where, rows, runs)``, earliest first).
+
+    Every part must have evaluated the same samples (the same truth at each row index of
+    each row set), or the medians would not be comparable. A (seed, model) in several
+    parts: with ``replace``, the later part's evaluation wins (a rerun into the same
+    folder); without, it is an error for a trained model, and the first part's mean pose
+    and fix rows are kept (they differ only by each run's whitening sample).
+    """
+    truth: dict[tuple[str, int], tuple[Any, ...]] = {}
+    owner: dict[tuple[str, str], int] = {}
+    for i, (where, rows, _) in enumerate(parts):
+        for r in rows:
+            key = (str(r["start"]), int(r["index"]))
+            t = _truth(r)
+            ref = truth.setdefault(key, t)
+            if ref[4] != t[4] or not np.allclose(ref[:4], t[:4], rtol=1e-9, atol=1e-6):
+                raise TrainerError(
+                    f"{where}: its {key[0]} sample {key[1]} is not the one the other runs "
+                    "evaluated (another eval_seed, eval_count or scene set?): runs on different "
+                    "samples cannot share one table"
+                )
+        for seed_model in {(str(r["seed"]), str(r["model"])) for r in rows}:
+            if seed_model in owner and not replace:
+                if seed_model[1] in (TRIVIAL, FIX):
+                    continue
+                raise TrainerError(
+                    f"{where}: seed {seed_model[0]} of {seed_model[1]!r} is also in "
+                    f"{parts[owner[seed_model]][0]}; keep one of the two runs"
+                )
+            owner[seed_model] = i
+    merged = [
+        r for i, (_, rows, _) in enumerate(parts) for r in rows
+        if owner[(str(r["seed"]), str(r["model"]))] == i
+    ]  # fmt: skip
+    seeds: dict[str, dict[str, Any]] = {}
+    labels: list[str] = []
+    for _, _, runs in parts:
+        labels += [m for m in runs["models"] if m not in labels]
+        for seed, per_model in runs["seeds"].items():
+            for model, stats in per_model.items():
+                if replace or model not in seeds.get(seed, {}):
+                    seeds.setdefault(seed, {})[model] = stats
+    labels.sort(key=lambda m: order.index(m) if m in order else len(order))
+    merged.sort(key=lambda r: (int(r["seed"]), str(r["start"]), int(r["index"])))
+    return merged, {
+        "models": labels,
+        "seeds": dict(sorted(seeds.items(), key=lambda kv: int(kv[0]))),
+    }
+
+
+def write_results(
+    out: Path, cfg: ExperimentConfig, rows: list[dict[str, Any]], runs: dict[str, Any]
+) -> str:
+    """predictions, runs.json, table.md (rendered from what was written) and the plots."""
+    gz = out / "predictions.csv.gz"
+    plain = out / "predictions.csv"
+    # keep the folder's format: gzip where the predictions were committed compressed
+    path = gz if gz.is_file() and not plain.is_file() else plain
+    write_csv(path, rows)
+    (gz if path == plain else plain).unlink(missing_ok=True)
+    tmp = out / "runs.json.tmp"
+    tmp.write_text(json.dumps(runs, indent=1))
+    tmp.replace(out / "runs.json")
+    text = recompute(out)
+    (out / "table.md").write_text(text)
+    print(text)
+    draw_plots(out, cfg, rows, runs)
+    return text
+
+
+def results_from_rows(
+    rows: list[dict[str, Any]], runs: dict[str, Any], start: str = "uninformed"
+) -> tuple[list[EvalResult], list[str], str]:
+    """The EvalResults of the lowest seed (the plots' seed), rebuilt from the predictions."""
+    rows = [r for r in rows if r["start"] == start]
+    if not rows:
+        return [], [], ""
+    seed = min({str(r["seed"]) for r in rows}, key=int)
+    by_model: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        if str(r["seed"]) == seed:
+            by_model[str(r["model"])].append(r)
+    results, scenes = [], []
+    for model in [TRIVIAL, *runs["models"]]:
+        group = sorted(by_model.get(model, []), key=lambda r: int(r["index"]))
+        if not group:
+            continue
+
+        def col(*keys: str, group: list[dict[str, Any]] = group) -> np.ndarray:
+            return np.array([[float(r[k]) for k in keys] for r in group])
+
+        e = {k: col(k)[:, 0] for k in KEYS}
+        median = {k: float(np.median(v)) for k, v in e.items()}
+        stats = runs["seeds"].get(seed, {}).get(model, {})
+        iters = col("iterations")[:, 0].astype(np.int64)
+        results.append(
+            EvalResult(
+                model,
+                median,
+                stats.get(f"per_iteration_{start}") or [median],
+                float(iters.mean()),
+                float(stats.get(f"eval_wall_s_{start}", 0.0)),
+                col("pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin"),
+                col("x", "y", "altitude", "yaw"),
+                e,
+                iters,
+            )
+        )
+        scenes = [str(r["scene"]) for r in group]
+    return results, scenes, seed
+
+
+def draw_plots(
+    out: Path, cfg: ExperimentConfig, rows: list[dict[str, Any]], runs: dict[str, Any]
+) -> None:
+    """Every plot, from the written results alone (so a merged folder gets them too)."""
+    results, scenes, seed = results_from_rows(rows, runs)
+    try:
+        if results:
+            plot(results, out)
+        plot_convergence(out, runs)
+        sweep = sweep_specs(cfg)
+        if [s.label for s in sweep] == runs["models"]:
+            plot_sweep(out, cfg.sweep_scales, sweep, summarize(rows, runs))
+        if results:
+            draw_footprints(cfg, results, scenes, out / "footprints.jpg", title=f"seed {seed}")
+    except Exception as e:  # a plot must not lose the results written above
+        log.warning("a plot was skipped: %s: %s", type(e).__name__, e)
 
 
 # -- tables -------------------------------------------------------------------------------
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """The per-sample predictions, gzipped when ``path`` ends in ``.gz``; atomically."""
     tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(tmp, "wt", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
         for r in rows:
@@ -477,28 +690,26 @@ def _plt() -> Any:
 
 def _save(fig: Any, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    # JPEG for the scene photographs (a fifth of the PNG), PNG for line plots
+    fig.savefig(path, dpi=110, **({"pil_kwargs": {"quality": 85}} if path.suffix == ".jpg" else {}))
     _plt().close(fig)
     return path
 
 
-def plot_convergence(out: Path, specs: list[ModelSpec], seeds: list[int]) -> Path | None:
-    """Median lateral and heading error against training steps (the paper's convergence figure)."""
+def plot_convergence(out: Path, runs: dict[str, Any]) -> Path | None:
+    """Median lateral and heading error against training steps (the paper's convergence figure),
+    averaged over the seeds that have the curve (runs.json, else the training log in --out)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     drew = False
-    for spec in specs:
+    for label in runs["models"]:
         curves: dict[int, list[tuple[float, float]]] = defaultdict(list)
-        for seed in seeds:
-            log_path = out / "runs" / f"seed-{seed}" / slug(spec.label) / "train_log.csv"
-            if not log_path.exists():
-                continue
-            with log_path.open() as fh:
-                for row in csv.DictReader(fh):
-                    if row.get("eval_lateral_m"):
-                        curves[int(row["step"])].append(
-                            (float(row["eval_lateral_m"]), float(row["eval_heading_deg"]))
-                        )
+        for seed, per_model in runs["seeds"].items():
+            points = per_model.get(label, {}).get("convergence") or read_convergence(
+                out / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
+            )
+            for step, lateral, heading, *_ in points:
+                curves[int(step)].append((lateral, heading))
         if not curves:
             continue
         steps = sorted(curves)
@@ -507,7 +718,7 @@ def plot_convergence(out: Path, specs: list[ModelSpec], seeds: list[int]) -> Pat
                 steps,
                 [np.mean([v[k] for v in curves[s]]) for s in steps],
                 marker=".",
-                label=spec.label,
+                label=label,
             )
         drew = True
     if not drew:
@@ -542,7 +753,12 @@ def plot_sweep(
 
 
 def draw_footprints(
-    cfg: ExperimentConfig, results: list[EvalResult], scenes: list[str], path: Path, n: int = 4
+    cfg: ExperimentConfig,
+    results: list[EvalResult],
+    scenes: list[str],
+    path: Path,
+    n: int = 4,
+    title: str = "",
 ) -> Path:
     from generator.camera import footprint_corners
     from generator.cli import open_region
@@ -580,7 +796,7 @@ def draw_footprints(
                 ring = np.vstack([poly, poly[:1]])
                 ax.plot(ring[:, 0], ring[:, 1], color=color, lw=1.2)
                 ax.plot(poly[:2, 0], poly[:2, 1], color=color, lw=2.5)  # the heading edge
-        ax.set_title(f"{r.name}\n(green: truth, red: prediction)", fontsize=8)
+        ax.set_title(f"{r.name}, {title}\n(green: truth, red: prediction)", fontsize=8)
         ax.set_xlim(extent[0], extent[1])
         ax.set_ylim(extent[2], extent[3])
         ax.tick_params(labelsize=6)
@@ -590,18 +806,36 @@ def draw_footprints(
 # -- the command --------------------------------------------------------------------------
 
 
+def merge(out: Path, sources: list[Path]) -> str:
+    """Join several runs' results into ``out`` (its own results, if any, first)."""
+    if not sources:
+        raise TrainerError("merge: name the --out folders to join after the folder to write")
+    folders = ([out] if (out / "runs.json").is_file() else []) + sources
+    for f in folders:
+        if not (f / "config.yaml").is_file() or not (f / "runs.json").is_file():
+            raise TrainerError(f"{f}: no config.yaml and runs.json; not a hinted-experiment --out")
+    cfg = compatible_configs([(f, _read_config(f / "config.yaml")) for f in folders])
+    parts = [(f, read_csv(f / "predictions.csv"), _read_runs(f)) for f in folders]
+    rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=False)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(out / "config.yaml", cfg)
+    return write_results(out, cfg, rows, runs)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="hinted-experiment",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("command", choices=["run", "sweep", "table"])
+    p.add_argument("command", choices=["run", "sweep", "table", "merge"])
     p.add_argument(
         "target",
         type=Path,
-        help="run, sweep: a config (experiments/*.yaml); table: an --out folder",
+        help="run, sweep: a config (experiments/*.yaml); table: an --out folder; "
+        "merge: the folder to write (existing results there are kept)",
     )
+    p.add_argument("sources", type=Path, nargs="*", help="merge: the --out folders to join")
     p.add_argument("--out", type=Path, default=None, help="default: runs/<config name>[-sweep]")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
     p.add_argument("--models", default=None, help="comma-separated labels to run (default: all)")
@@ -619,6 +853,11 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 return 1
             return 0
+        if args.command == "merge":
+            merge(args.target, args.sources)
+            return 0
+        if args.sources:
+            p.error(f"{args.command} takes one target; extra arguments: {args.sources}")
         cfg = load_config(args.target)
         seeds = args.seeds if args.seeds is not None else cfg.seeds
         if args.command == "sweep":
