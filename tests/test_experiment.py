@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 import yaml
 
 from trainer.errors import TrainerError
-from trainer.experiment import load_config, main, merge
+from trainer.experiment import load_config, main, merge, slug
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -94,6 +95,12 @@ def _split(src: Path, dst: Path, rows: list[dict[str, str]], seed: str) -> None:
     (dst / "config.yaml").write_text((src / "config.yaml").read_text())
     runs = json.loads((src / "runs.json").read_text())
     runs["seeds"] = {seed: runs["seeds"][seed]}
+    if seed == "0":  # as written before runs.json kept the curves: only the training logs have them
+        for label, stats in runs["seeds"][seed].items():
+            if stats.pop("convergence", None):
+                log = src / "runs" / "seed-0" / slug(label) / "train_log.csv"
+                (dst / log.relative_to(src)).parent.mkdir(parents=True)
+                shutil.copy(log, dst / log.relative_to(src))
     (dst / "runs.json").write_text(json.dumps(runs))
     with (dst / "predictions.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
@@ -109,7 +116,10 @@ def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]
     assert main(["merge", str(merged), str(a), str(b)]) == 0
     assert (merged / "table.md").read_text() == table
     assert main(["table", str(merged), "--check"]) == 0
-    assert (merged / "convergence.png").stat().st_size > 1000  # the curves travel in runs.json
+    # the curves travel in runs.json, also those read from a source's training logs
+    assert (merged / "convergence.png").stat().st_size > 1000
+    curves = json.loads((merged / "runs.json").read_text())["seeds"]
+    assert all(curves[seed]["Hinted Residual"]["convergence"] for seed in ("0", "1"))
     # the same seed twice is refused, and nothing is written
     before = (merged / "predictions.csv").read_bytes()
     assert main(["merge", str(merged), str(b)]) == 1

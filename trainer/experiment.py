@@ -806,6 +806,18 @@ def draw_footprints(
 # -- the command --------------------------------------------------------------------------
 
 
+def _with_curves(folder: Path, runs: dict[str, Any]) -> dict[str, Any]:
+    """Convergence curves into runs.json from the training logs of a run written before they
+    were kept there (the logs stay behind in the source folder)."""
+    for seed, per_model in runs["seeds"].items():
+        for label, stats in per_model.items():
+            if "convergence" not in stats:
+                log_path = folder / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
+                if curve := read_convergence(log_path):
+                    stats["convergence"] = curve
+    return runs
+
+
 def merge(out: Path, sources: list[Path]) -> str:
     """Join several runs' results into ``out`` (its own results, if any, first)."""
     if not sources:
@@ -815,7 +827,7 @@ def merge(out: Path, sources: list[Path]) -> str:
         if not (f / "config.yaml").is_file() or not (f / "runs.json").is_file():
             raise TrainerError(f"{f}: no config.yaml and runs.json; not a hinted-experiment --out")
     cfg = compatible_configs([(f, _read_config(f / "config.yaml")) for f in folders])
-    parts = [(f, read_csv(f / "predictions.csv"), _read_runs(f)) for f in folders]
+    parts = [(f, read_csv(f / "predictions.csv"), _with_curves(f, _read_runs(f))) for f in folders]
     rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=False)
     out.mkdir(parents=True, exist_ok=True)
     write_config(out / "config.yaml", cfg)
