@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import rasterio
+import zmq
 from rasterio.transform import from_origin
 
 from generator.cache import SceneCache
+from generator.regions import Region
+from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FAKE_ORIGIN = (600000.0, 5000000.0)  # top-left corner, EPSG:32632
@@ -79,6 +82,22 @@ def corrupt_tile(tmp_path: Path, fake_tile: Path) -> Path:
 @pytest.fixture
 def cache(tmp_path: Path) -> SceneCache:
     return SceneCache(tmp_path / "cache")
+
+
+def small_region(tmp_path_factory: pytest.TempPathFactory, n_dates: int) -> Region:
+    """A 512 px synthetic region with one town and ``n_dates`` dates from the third default."""
+    cfg = SyntheticConfig(
+        size=512, lookalike_px=100, n_towns=1, dates=DEFAULT_DATES[2 : 2 + n_dates]
+    )
+    return synthetic_region(cfg, cache=SceneCache(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture
+def ctx() -> Iterator[zmq.Context[zmq.Socket[bytes]]]:
+    """A ZeroMQ context of the test's own, destroyed with linger 0."""
+    c: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    yield c
+    c.destroy(linger=0)
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import logging
 import shutil
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +14,11 @@ import pytest
 import zmq
 
 from generator.batches import BatchMaker
-from generator.cache import SceneCache
 from generator.regions import Region
 from generator.stream import RenderServer, SampleStream, SocketOptions
-from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 from protocols import Camera, Split
 from protocols.curve import CurveError, create_keys, load_keys, start_authenticator
+from tests.conftest import small_region
 from trainer.data import StreamSource, request_eval_set
 from trainer.errors import NoDataError
 from trainer.farm import main as farm_main
@@ -37,17 +36,7 @@ def wait_for(cond: Callable[[], bool], what: str, timeout: float = 60.0) -> None
 
 @pytest.fixture(scope="module")
 def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
-    cfg = SyntheticConfig(
-        size=512, lookalike_px=100, n_towns=1, dates=(DEFAULT_DATES[2], DEFAULT_DATES[3])
-    )
-    return synthetic_region(cfg, cache=SceneCache(tmp_path_factory.mktemp("cache")))
-
-
-@pytest.fixture
-def ctx() -> Iterator[zmq.Context[zmq.Socket[bytes]]]:
-    c: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
-    yield c
-    c.destroy(linger=0)
+    return small_region(tmp_path_factory, n_dates=2)
 
 
 def start_stream(

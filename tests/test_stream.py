@@ -14,11 +14,9 @@ import pytest
 import zmq
 
 from generator.batches import BatchMaker
-from generator.cache import SceneCache
 from generator.regions import Region
 from generator.render import Renderer
 from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
-from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 from protocols import (
     Batch,
     Camera,
@@ -30,6 +28,7 @@ from protocols import (
     decode_reply,
     encode_request,
 )
+from tests.conftest import small_region
 
 CAM = Camera(width=64, height=48)
 ALT = (300.0, 400.0)
@@ -38,20 +37,7 @@ TIMEOUT_MS = 20_000
 
 @pytest.fixture(scope="module")
 def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
-    cfg = SyntheticConfig(
-        size=512,
-        lookalike_px=100,
-        n_towns=1,
-        dates=(DEFAULT_DATES[2], DEFAULT_DATES[3], DEFAULT_DATES[4]),
-    )
-    return synthetic_region(cfg, cache=SceneCache(tmp_path_factory.mktemp("cache")))
-
-
-@pytest.fixture
-def ctx() -> Iterator[zmq.Context[zmq.Socket[bytes]]]:
-    c: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
-    yield c
-    c.destroy(linger=0)
+    return small_region(tmp_path_factory, n_dates=3)
 
 
 def pull(
