@@ -51,6 +51,12 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     assert main(["run", str(cfg), "--out", str(out), "--seeds", "0"]) == 0
     assert "over 1 seed(s) (0)" in (out / "table.md").read_text()
     capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(out), "--seeds", "1", "--models", "PoseNet2"]) == 0
+    partial = (out / "table.md").read_text()
+    assert "over 2 seed(s) (0, 1)" in partial
+    assert next(x for x in partial.splitlines() if x.startswith("| Hinted Residual |")).endswith(
+        "seed(s) 0 only |"
+    )
     assert main(["run", str(cfg), "--out", str(out), "--seeds", "1"]) == 0
     printed = capsys.readouterr().out
     table = (out / "table.md").read_text()

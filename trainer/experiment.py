@@ -659,6 +659,9 @@ def render_tables(summary: dict[str, dict[str, Any]], runs: dict[str, Any]) -> s
                 note = "**not trained**: does not clearly beat the mean pose"
             elif fix is not None and s["lateral_m"] >= fix["lateral_m"]:
                 note = "does not improve on the fix"
+            if len(s["seeds"]) < len(seeds):  # a model run for only some of the seeds
+                have = ", ".join(sorted(s["seeds"], key=int))
+                note = "; ".join(x for x in (note, f"seed(s) {have} only") if x)
             lines.append(
                 f"| {model} | {_pm(s['lateral_m'], s['lateral_m_sd'], 0)} | {_pm(s['heading_deg'], s['heading_deg_sd'], 1)} "
                 f"| {_pm(s['altitude_m'], s['altitude_m_sd'], 0)} | {s['iterations']:.1f} | {s['steps']:,} "
