@@ -875,9 +875,14 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"{args.command} takes one target; extra arguments: {args.sources}")
         cfg = load_config(args.target)
         seeds = args.seeds if args.seeds is not None else cfg.seeds
+        if args.steps is not None:  # config.yaml records the budget the models trained for
+            if args.steps < 1:
+                raise TrainerError(f"--steps {args.steps}: train for at least one step")
+            key = "sweep_steps" if args.command == "sweep" else "steps"
+            cfg = cfg.model_copy(update={key: args.steps})
         if args.command == "sweep":
             out = args.out or Path("runs") / f"{cfg.name}-sweep"
-            Runner(cfg, out).sweep(seeds, args.steps or cfg.sweep_steps or cfg.steps)
+            Runner(cfg, out).sweep(seeds, cfg.sweep_steps or cfg.steps)
             return 0
         specs = cfg.models
         if args.models:
@@ -889,7 +894,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             specs = [s for s in specs if s.label in wanted]
         out = args.out or Path("runs") / cfg.name
-        Runner(cfg, out).run(specs, seeds, args.steps or cfg.steps)
+        Runner(cfg, out).run(specs, seeds, cfg.steps)
         return 0
     except TrainerError as e:
         print(f"hinted-experiment: {e}", file=sys.stderr)
