@@ -183,3 +183,23 @@ def test_tiny_sweep_trains_each_hint_scale_and_a_mixture(
         assert row in table
     assert (out / "hint_scale.png").stat().st_size > 1000
     assert main(["table", str(out), "--check"]) == 0
+
+
+def test_a_run_refuses_an_out_folder_of_other_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "config.yaml").write_text(yaml.safe_dump({**TINY, "eval_count": 99}))
+    # refused before any generator starts, with the setting named
+    assert main(["run", str(cfg), "--out", str(out)]) == 1
+    assert "differs from" in capsys.readouterr().err
+    # --steps is part of the settings: another budget is another folder
+    (out / "config.yaml").write_text(yaml.safe_dump(TINY))
+    assert main(["run", str(cfg), "--out", str(out), "--steps", "7"]) == 1
+    assert "in steps" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--out", str(out), "--steps", "0"]) == 1
+    assert "at least one step" in capsys.readouterr().err
+    assert not (out / "runs.json").exists()

@@ -227,7 +227,10 @@ class Runner:
         path = self.out / "config.yaml"
         cfg = self.cfg
         if path.is_file():  # results (and checkpoints) of another config must not mix in
-            cfg = compatible_configs([(path, _read_config(path)), (self.out, self.cfg)])
+            try:
+                cfg = compatible_configs([(path, _read_config(path)), (Path("this run"), cfg)])
+            except TrainerError as e:
+                raise TrainerError(f"--out {self.out} holds results of other settings: {e}") from e
         write_config(path, cfg)
         runs: dict[str, Any] = {"models": [s.label for s in specs], "seeds": {}}
         rows: list[dict[str, Any]] = []
