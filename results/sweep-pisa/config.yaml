@@ -82,6 +82,16 @@ models:
   - 1.0
   - 3.0
   lr: null
+- label: Hinted Residual (hint noise 1)
+  kind: hinted_residual
+  hint_sigma:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  hint_mixture: null
+  lr: null
 sweep_kind: hinted_residual
 sweep_scales:
 - 0.05
