@@ -86,7 +86,11 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
         assert (out / plot).stat().st_size > 1000, plot
     assert (out / "config.yaml").is_file() and (out / "runs.json").is_file()
     log = (out / "runs" / "seed-1" / "hinted-residual" / "train_log.csv").read_text()
-    assert "eval_lateral_m" in log.splitlines()[0] and len(log.splitlines()) >= 3
+    header = log.splitlines()[0]
+    assert "eval_lateral_m" in header and len(log.splitlines()) >= 3
+    assert "eval_train_lateral_m" in header  # the convergence on held-out training poses too
+    curve = json.loads((out / "runs.json").read_text())["seeds"]["1"]["PoseNet2"]["convergence"]
+    assert [len(p) for p in curve] == [7, 7] and all(p[4] > 0 for p in curve)
     # the table from the per-sample predictions alone equals the one written
     assert main(["table", str(out), "--check"]) == 0
     (out / "table.md").write_text(table.replace("| PoseNet2 |", "| PoseNet-2 |"))

@@ -179,7 +179,7 @@ class Runner:
         return torch.from_numpy(images), poses, scenes
 
     def train(
-        self, spec: ModelSpec, seed: int, steps: int, run_dir: Path, eval_set: Any
+        self, spec: ModelSpec, seed: int, steps: int, run_dir: Path, eval_set: Any, held_out: Any
     ) -> dict[str, Any]:
         cfg = TrainConfig(
             model=ModelConfig(
@@ -197,7 +197,14 @@ class Runner:
         )
         source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s)
         try:
-            trainer = Trainer(cfg, source, run_dir, eval_set=eval_set, device=self.device)
+            trainer = Trainer(
+                cfg,
+                source,
+                run_dir,
+                eval_set=eval_set,
+                more_evals={"train": held_out},
+                device=self.device,
+            )
             before, t = trainer.step, time.perf_counter()
             trainer.train()
             wall = time.perf_counter() - t
@@ -250,7 +257,7 @@ class Runner:
                         file=sys.stderr,
                         flush=True,
                     )
-                    stats = self.train(spec, seed, steps, run_dir, (images, poses))
+                    stats = self.train(spec, seed, steps, run_dir, (images, poses), held_out[:2])
                     if spec is specs[0]:
                         trivial = trivial_baseline(self.model.whitening.cpu(), poses)
                         rows += self._rows(seed, TRIVIAL, "uninformed", trivial, scenes, None)
@@ -339,16 +346,17 @@ def sweep_specs(c: ExperimentConfig) -> list[ModelSpec]:
 
 
 def read_convergence(log_path: Path) -> list[list[float]]:
-    """[step, lateral, heading, altitude] at each convergence eval of one training log."""
+    """[step, lateral, heading, altitude on the test scenes, then the same three on held-out
+    poses of the training scenes (NaN where not logged)] at each convergence eval of a log."""
     if not log_path.is_file():
         return []
+    cols = [f"eval_{k}" for k in KEYS] + [f"eval_train_{k}" for k in KEYS]
     with log_path.open(newline="") as fh:
         return [
-            [float(r["step"]), float(r["eval_lateral_m"]), float(r["eval_heading_deg"]),
-             float(r["eval_altitude_m"])]
+            [float(r["step"]), *(float(r.get(c) or "nan") for c in cols)]
             for r in csv.DictReader(fh)
             if r.get("eval_lateral_m")
-        ]  # fmt: skip
+        ]
 
 
 # -- results: merging, writing -----------------------------------------------------------
@@ -703,39 +711,43 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def plot_convergence(out: Path, runs: dict[str, Any]) -> Path | None:
-    """Median lateral and heading error against training steps (the paper's convergence figure),
-    averaged over the seeds that have the curve (runs.json, else the training log in --out)."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    drew = False
+    """Median lateral and heading error against training steps (the paper's convergence
+    figure): on the test scenes, and below on held-out poses of the training scenes where
+    the logs have them; averaged over the seeds that have the curve (runs.json, else the
+    training log in --out)."""
+    # the convergence columns: (lateral, heading) on the test scenes, then on the training ones
+    sets = {"test scenes": (1, 2), "training scenes, held-out poses": (4, 5)}
+    curves: dict[str, dict[int, list[list[float]]]] = {}
     for label in runs["models"]:
-        curves: dict[int, list[tuple[float, float]]] = defaultdict(list)
         for seed, per_model in runs["seeds"].items():
             points = per_model.get(label, {}).get("convergence") or read_convergence(
                 out / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
             )
-            for step, lateral, heading, *_ in points:
-                curves[int(step)].append((lateral, heading))
-        if not curves:
-            continue
-        steps = sorted(curves)
-        for ax, k in zip(axes, (0, 1), strict=True):
-            ax.plot(
-                steps,
-                [np.mean([v[k] for v in curves[s]]) for s in steps],
-                marker=".",
-                label=label,
-            )
-        drew = True
-    if not drew:
-        plt.close(fig)
+            for p in points:  # curves kept before the training-scene columns have 4 values
+                p = [*p, *[math.nan] * (7 - len(p))]
+                curves.setdefault(label, defaultdict(list))[int(p[0])].append(p)
+    shown = [
+        (name, cols)
+        for name, cols in sets.items()
+        if any(not math.isnan(p[cols[0]]) for c in curves.values() for ps in c.values() for p in ps)
+    ]
+    if not shown:
         return None
-    axes[0].set_ylabel("median lateral error (m)")
-    axes[1].set_ylabel("median heading error (°)")
-    for ax in axes:
-        ax.set_xlabel("training step")
-        ax.set_yscale("log")
-    axes[0].legend(fontsize=7)
+    plt = _plt()
+    fig, axes = plt.subplots(len(shown), 2, figsize=(10, 3.4 * len(shown)), squeeze=False)
+    for row, (name, cols) in zip(axes, shown, strict=True):
+        for i, label in enumerate(runs["models"]):
+            by_step = curves.get(label, {})
+            steps = [s for s in sorted(by_step) if not math.isnan(by_step[s][0][cols[0]])]
+            for ax, c in zip(row, cols, strict=True):
+                ys = [np.nanmean([p[c] for p in by_step[s]]) for s in steps]
+                ax.plot(steps, ys, marker=".", color=f"C{i % 10}", label=label)
+        row[0].set_ylabel(f"median lateral error (m)\n{name}")
+        row[1].set_ylabel(f"median heading error (°)\n{name}")
+        for ax in row:
+            ax.set_xlabel("training step")
+        row[0].set_yscale("log")
+    axes[0][0].legend(fontsize=7)
     return _save(fig, out / "convergence.png")
 
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from trainer.data import LocalSource, StreamSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError
-from trainer.evaluate import EvalResult, evaluate
+from trainer.evaluate import KEYS, EvalResult, evaluate
 from trainer.hints import HintNoise, RefineConfig
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet
@@ -134,13 +134,18 @@ class Trainer:
         out_dir: Path,
         *,
         eval_set: tuple[torch.Tensor, np.ndarray] | None = None,
+        more_evals: dict[str, tuple[torch.Tensor, np.ndarray]] | None = None,
         device: str | None = None,
         weights_file: Path | None = None,
     ) -> None:
+        """``eval_set`` is evaluated every ``cfg.eval_every`` steps into the log's ``eval_*``
+        columns; each of ``more_evals`` (for example held-out poses of the training scenes)
+        beside it, into ``eval_NAME_*`` columns."""
         self.cfg = cfg
         self.source = source
         self.out = out_dir
         self.eval_set = eval_set
+        self.more_evals = dict(more_evals or {})
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.out / CHECKPOINT
@@ -252,10 +257,12 @@ class Trainer:
             "s_q": self.loss.s_q.item(),
         }
 
-    def run_eval(self) -> EvalResult | None:
-        if self.eval_set is None:
+    def run_eval(self, which: tuple[torch.Tensor, np.ndarray] | None = None) -> EvalResult | None:
+        """The eval set (or ``which``), refined as ``cfg.refine`` says."""
+        which = self.eval_set if which is None else which
+        if which is None:
             return None
-        images, poses = self.eval_set
+        images, poses = which
         r = evaluate(
             self.model, images, poses, self.cfg.refine, name=self.cfg.model.kind, device=self.device
         )
@@ -267,6 +274,7 @@ class Trainer:
         main = rank() == 0
         fields = ["step", "loss", "l_x", "l_z", "l_q", "s_x", "s_z", "s_q", "images_per_s", "wait_fraction",
                   "eval_lateral_m", "eval_heading_deg", "eval_altitude_m"]  # fmt: skip
+        fields += [f"eval_{name}_{k}" for name in self.more_evals for k in KEYS]
         log_path = self.out / "train_log.csv"
         fh = log_path.open("a", newline="") if main else open(os.devnull, "w")  # noqa: SIM115
         writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
@@ -311,6 +319,9 @@ class Trainer:
                         r = self.run_eval()
                         if r is not None:
                             row.update({f"eval_{k}": v for k, v in r.median.items()})
+                        for name, held_out in self.more_evals.items():
+                            if (r := self.run_eval(held_out)) is not None:
+                                row.update({f"eval_{name}_{k}": v for k, v in r.median.items()})
                     writer.writerow(row)
                     fh.flush()
                     rows.append(row)
