@@ -239,6 +239,12 @@ class Runner:
             except TrainerError as e:
                 raise TrainerError(f"--out {self.out} holds results of other settings: {e}") from e
         write_config(path, cfg)
+        # earlier seeds or models in this --out stay; read now, so that a broken folder fails
+        # before the training rather than after it
+        parts = []
+        if (self.out / "runs.json").is_file():
+            earlier = _with_curves(self.out, _read_runs(self.out))
+            parts.append((self.out, read_csv(self.out / "predictions.csv"), earlier))
         runs: dict[str, Any] = {"models": [s.label for s in specs], "seeds": {}}
         rows: list[dict[str, Any]] = []
         flags = generator_flags(self.cfg.generator)
@@ -291,11 +297,7 @@ class Runner:
                 runs["seeds"][str(seed)] = per_seed
             finally:
                 stop(procs)
-        parts = [(self.out, rows, runs)]
-        if (self.out / "runs.json").is_file():  # earlier seeds or models in this --out stay
-            parts.insert(
-                0, (self.out, read_csv(self.out / "predictions.csv"), _read_runs(self.out))
-            )
+        parts.append((self.out, rows, runs))
         rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=True)
         write_results(self.out, cfg, rows, runs)
         return runs
@@ -357,6 +359,18 @@ def read_convergence(log_path: Path) -> list[list[float]]:
             for r in csv.DictReader(fh)
             if r.get("eval_lateral_m")
         ]
+
+
+def _with_curves(folder: Path, runs: dict[str, Any]) -> dict[str, Any]:
+    """Convergence curves into runs.json from the training logs of a run written before they
+    were kept there (the logs stay behind in the source folder)."""
+    for seed, per_model in runs["seeds"].items():
+        for label, stats in per_model.items():
+            if "convergence" not in stats:
+                log_path = folder / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
+                if curve := read_convergence(log_path):
+                    stats["convergence"] = curve
+    return runs
 
 
 # -- results: merging, writing -----------------------------------------------------------
@@ -713,17 +727,15 @@ def _save(fig: Any, path: Path) -> Path:
 def plot_convergence(out: Path, runs: dict[str, Any]) -> Path | None:
     """Median lateral and heading error against training steps (the paper's convergence
     figure): on the test scenes, and below on held-out poses of the training scenes where
-    the logs have them; averaged over the seeds that have the curve (runs.json, else the
-    training log in --out)."""
+    the logs have them; averaged over the seeds that have the curve in runs.json."""
     # the convergence columns: (lateral, heading) on the test scenes, then on the training ones
     sets = {"test scenes": (1, 2), "training scenes, held-out poses": (4, 5)}
     curves: dict[str, dict[int, list[list[float]]]] = {}
     for label in runs["models"]:
-        for seed, per_model in runs["seeds"].items():
-            points = per_model.get(label, {}).get("convergence") or read_convergence(
-                out / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
-            )
-            for p in points:  # curves kept before the training-scene columns have 4 values
+        for per_model in runs["seeds"].values():
+            for p in per_model.get(label, {}).get(
+                "convergence", []
+            ):  # curves kept before the training-scene columns have 4 values
                 p = [*p, *[math.nan] * (7 - len(p))]
                 curves.setdefault(label, defaultdict(list))[int(p[0])].append(p)
     shown = [
@@ -822,18 +834,6 @@ def draw_footprints(
 
 
 # -- the command --------------------------------------------------------------------------
-
-
-def _with_curves(folder: Path, runs: dict[str, Any]) -> dict[str, Any]:
-    """Convergence curves into runs.json from the training logs of a run written before they
-    were kept there (the logs stay behind in the source folder)."""
-    for seed, per_model in runs["seeds"].items():
-        for label, stats in per_model.items():
-            if "convergence" not in stats:
-                log_path = folder / "runs" / f"seed-{seed}" / slug(label) / "train_log.csv"
-                if curve := read_convergence(log_path):
-                    stats["convergence"] = curve
-    return runs
 
 
 def merge(out: Path, sources: list[Path]) -> str:
