@@ -7,7 +7,8 @@
 #
 # With nothing in ./tiles it trains on the built-in synthetic region. Every setting is an
 # environment variable below: set it in the shell or in a .env file beside this one; an empty
-# value means the default (see `hinted-generator --help` and `hinted-train --help`).
+# value means the default (see `hinted-generator run --help` and `hinted-train --help`):
+# HINTED_* for the generators and the preview, HINTED_TRAINER_* for the trainer.
 # These images are not built by this project's CI (no Docker engine there); see the README.
 name: hinted-networks
 
@@ -80,30 +81,48 @@ services:
       context: .
       dockerfile: docker/trainer.Dockerfile
     image: hinted-networks/trainer:latest
-    command:
-      - hinted-train
-      - --out=/runs/${HINTED_MODEL:-hinted_residual}
-      - --model=${HINTED_MODEL:-hinted_residual}
-      - --backbone=${HINTED_BACKBONE:-googlenet}
-      - --steps=${HINTED_STEPS:-500000}
-      - --lr=${HINTED_LR:-0.0001}
-      - --seed=${HINTED_TRAIN_SEED:-0}
-      - --eval-every=${HINTED_EVAL_EVERY:-5000}
-      - --checkpoint-every=${HINTED_CHECKPOINT_EVERY:-1000}
-      - --eval-count=${HINTED_EVAL_COUNT:-2000}
-      - --max-iter=${HINTED_MAX_ITER:-50}
-      - --log-every=${HINTED_LOG_EVERY:-50}
-      - --whitening-poses=${HINTED_WHITENING_POSES:-10000}
-      - --stream-address=tcp://0.0.0.0:5555
-      - --eval-address=tcp://generator:5554
-      # no batch at all for this long: the trainer stops and says so
-      - --timeout=${HINTED_DATA_TIMEOUT:-600}
-      # one replica silent for this long: a warning, training goes on with the others
-      - --replica-timeout=${HINTED_REPLICA_TIMEOUT:-60}
+    command: ["hinted-train"]
+    # every trainer setting is a HINTED_TRAINER_* variable (hinted-train --help lists them)
     environment:
-      HINTED_MODEL: ${HINTED_MODEL:-hinted_residual}
+      HINTED_TRAINER_OUT: /runs/${HINTED_TRAINER_MODEL:-hinted_residual}
+      HINTED_TRAINER_MODEL: ${HINTED_TRAINER_MODEL:-hinted_residual}
+      HINTED_TRAINER_BACKBONE: ${HINTED_TRAINER_BACKBONE:-}
+      HINTED_TRAINER_PRETRAINED: ${HINTED_TRAINER_PRETRAINED:-}
+      HINTED_TRAINER_WEIGHTS: ${HINTED_TRAINER_WEIGHTS:-}
+      HINTED_TRAINER_STEPS: ${HINTED_TRAINER_STEPS:-500000}
+      HINTED_TRAINER_MAX_MINUTES: ${HINTED_TRAINER_MAX_MINUTES:-}
+      HINTED_TRAINER_LR: ${HINTED_TRAINER_LR:-}
+      HINTED_TRAINER_SEED: ${HINTED_TRAINER_SEED:-}
+      HINTED_TRAINER_LOSS_WHITENED: ${HINTED_TRAINER_LOSS_WHITENED:-}
+      HINTED_TRAINER_HINT_SIGMA: ${HINTED_TRAINER_HINT_SIGMA:-}
+      HINTED_TRAINER_HINT_MIXTURE: ${HINTED_TRAINER_HINT_MIXTURE:-}
+      HINTED_TRAINER_AUGMENT: ${HINTED_TRAINER_AUGMENT:-}
+      HINTED_TRAINER_EVAL_EVERY: ${HINTED_TRAINER_EVAL_EVERY:-5000}
+      HINTED_TRAINER_CHECKPOINT_EVERY: ${HINTED_TRAINER_CHECKPOINT_EVERY:-1000}
+      HINTED_TRAINER_LOG_EVERY: ${HINTED_TRAINER_LOG_EVERY:-}
+      HINTED_TRAINER_WHITENING_POSES: ${HINTED_TRAINER_WHITENING_POSES:-}
+      # one replica silent for this long: a warning, training goes on with the others
+      HINTED_TRAINER_REPLICA_TIMEOUT: ${HINTED_TRAINER_REPLICA_TIMEOUT:-}
+      HINTED_TRAINER_STREAM_ADDRESS: tcp://0.0.0.0:5555
+      HINTED_TRAINER_EVAL_ADDRESS: tcp://generator:5554
+      HINTED_TRAINER_EVAL_COUNT: ${HINTED_TRAINER_EVAL_COUNT:-}
+      HINTED_TRAINER_EVAL_SEED: ${HINTED_TRAINER_EVAL_SEED:-}
+      # generators are services here, not local processes
+      HINTED_TRAINER_GENERATORS: "0"
+      HINTED_TRAINER_GENERATOR_ARG: ""
+      # no batch at all for this long: the trainer stops and says so
+      HINTED_TRAINER_TIMEOUT: ${HINTED_TRAINER_TIMEOUT:-600}
       # the trainer's CURVE key folder: set by docker-compose.curve.yml (off by default)
       HINTED_TRAINER_CURVE_KEYS: ${HINTED_TRAINER_CURVE_KEYS:-}
+      HINTED_TRAINER_START: ${HINTED_TRAINER_START:-}
+      HINTED_TRAINER_TOL: ${HINTED_TRAINER_TOL:-}
+      HINTED_TRAINER_MAX_ITER: ${HINTED_TRAINER_MAX_ITER:-}
+      HINTED_TRAINER_N_HINTS: ${HINTED_TRAINER_N_HINTS:-}
+      HINTED_TRAINER_UNIFORM_BOUNDS: ${HINTED_TRAINER_UNIFORM_BOUNDS:-}
+      HINTED_TRAINER_UNIFORM_ALTITUDE: ${HINTED_TRAINER_UNIFORM_ALTITUDE:-}
+      HINTED_TRAINER_INFORMED_SIGMA: ${HINTED_TRAINER_INFORMED_SIGMA:-}
+      HINTED_TRAINER_INFORMED_HEADING: ${HINTED_TRAINER_INFORMED_HEADING:-}
+      HINTED_TRAINER_DEVICE: ${HINTED_TRAINER_DEVICE:-}
     volumes:
       - runs:/runs
     depends_on:
@@ -111,7 +130,7 @@ services:
     # a restarted trainer resumes from /runs/<model>/checkpoint.pt
     restart: on-failure
     healthcheck:
-      test: ["CMD-SHELL", "test -f /runs/$${HINTED_MODEL}/train_log.csv"]
+      test: ["CMD-SHELL", "test -f $${HINTED_TRAINER_OUT}/train_log.csv"]
       interval: 60s
       timeout: 10s
       retries: 3

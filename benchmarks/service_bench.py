@@ -73,7 +73,7 @@ def child_replica(addr: str, batches: int) -> None:
 
 
 def child_blaster(addr: str, batches: int) -> None:
-    from protocols import BatchHeader, Pose, SampleInfo, encode_batch, poses_array
+    from protocols import BatchHeader, Camera, Pose, SampleInfo, encode_batch, poses_array
 
     poses = [Pose(x=1.0, y=2.0, altitude=2500.0, yaw=0.0)] * 64
     header = BatchHeader(
@@ -81,8 +81,9 @@ def child_blaster(addr: str, batches: int) -> None:
         replica="blaster",
         sequence=0,
         batch_size=64,
+        camera=Camera(),
         image_shape=(64, 224, 224, 3),
-        samples=tuple(SampleInfo(scene_id="s", pose=p, seed=0) for p in poses),
+        samples=tuple(SampleInfo(scene_id="s", seed=0) for _ in poses),
     )
     images = np.random.default_rng(0).integers(0, 256, size=(64, 224, 224, 3), dtype=np.uint8)
     parts = encode_batch(header, images, poses_array(poses))

@@ -21,7 +21,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocols import Batch, BatchHeader, Pose, SampleInfo, poses_array  # noqa: E402
+from protocols import Batch, BatchHeader, Camera, Pose, SampleInfo, poses_array  # noqa: E402
 from trainer.data import LocalSource, StreamSource  # noqa: E402
 from trainer.models import ModelConfig  # noqa: E402
 from trainer.train import TrainConfig, Trainer  # noqa: E402
@@ -38,8 +38,9 @@ def fixed_batch(n: int, size: int = 224) -> Batch:
         )
         for _ in range(n)
     ]
-    header = BatchHeader(region="bench", replica="b", sequence=0, batch_size=n, image_shape=(n, size, size, 3),
-                         samples=tuple(SampleInfo(scene_id="s", pose=p, seed=0) for p in poses))  # fmt: skip
+    header = BatchHeader(region="bench", replica="b", sequence=0, batch_size=n,
+                         camera=Camera(width=size, height=size), image_shape=(n, size, size, 3),
+                         samples=tuple(SampleInfo(scene_id="s", seed=0) for _ in poses))  # fmt: skip
     images = rng.integers(0, 256, size=(n, size, size, 3), dtype=np.uint8)
     return Batch(header, images, poses_array(poses))
 

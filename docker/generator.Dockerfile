@@ -5,6 +5,7 @@ COPY pyproject.toml README.md ./
 COPY protocols protocols
 COPY generator generator
 COPY trainer trainer
+COPY orchestration orchestration
 RUN pip wheel --no-cache-dir --wheel-dir /wheels ".[generator]"
 
 FROM python:3.11-slim

@@ -14,7 +14,7 @@ import numpy.typing as npt
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 
-from generator.camera import PoseSampler, footprint_corners, half_extent, max_altitude
+from generator.camera import PoseSampler, half_extent, max_altitude
 from generator.errors import (
     FootprintOutsideSceneError,
     FootprintTooLargeError,
@@ -25,7 +25,8 @@ from generator.errors import (
 )
 from generator.regions import Region
 from generator.render import Renderer
-from protocols import Camera, Pose
+from generator.render import overview as overview_image
+from protocols import Camera, Pose, footprint_corners
 
 DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     UnknownSceneError: 404,
@@ -178,18 +179,7 @@ def create_app(
         if scene is None:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
         d = scene.descriptor
-        # the smallest pyramid level at least `size` wide, then an exact resize
-        k = max(0, min(len(scene.levels) - 1, math.floor(math.log2(max(d.width, d.height) / size))))
-        level = np.asarray(scene.levels[k])
-        scale = size / max(level.shape[:2])
-        img = np.asarray(
-            cv2.resize(
-                level,
-                (round(level.shape[1] * scale), round(level.shape[0] * scale)),
-                interpolation=cv2.INTER_AREA,
-            ),
-            dtype=np.uint8,
-        )
+        img = overview_image(scene, size)
         headers = {"X-Scene": scene_id}
         if x is not None and y is not None and altitude is not None:
             pose = Pose(x=x, y=y, altitude=altitude, yaw=yaw)

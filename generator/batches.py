@@ -14,6 +14,7 @@ import os
 import secrets
 import socket
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -23,7 +24,21 @@ from generator.camera import PoseSampler
 from generator.errors import RegionError
 from generator.regions import Region
 from generator.render import Renderer
-from protocols import BatchHeader, Camera, SampleInfo, Split, poses_array
+from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, poses_array
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One drawn sample: the scene, the pose (sent in the pose array) and the seed."""
+
+    scene_id: str
+    pose: Pose
+    seed: int
+
+    @property
+    def info(self) -> SampleInfo:
+        """What the header records of it (the pose goes in the pose array)."""
+        return SampleInfo(scene_id=self.scene_id, seed=self.seed)
 
 
 def new_replica_id() -> str:
@@ -77,14 +92,14 @@ class BatchMaker:
         )
         self.renderers = {s.id: Renderer(s, camera) for s in region.scenes}
 
-    def sample(self, seed: int, scene_index: int | None = None) -> SampleInfo:
+    def sample(self, seed: int, scene_index: int | None = None) -> Sample:
         """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""
         rng = np.random.default_rng(seed)
         k = int(rng.integers(len(self.scenes)))
         scene = self.scenes[k if scene_index is None else scene_index % len(self.scenes)]
-        return SampleInfo(scene_id=scene.id, pose=self.sampler.sample(rng), seed=seed)
+        return Sample(scene_id=scene.id, pose=self.sampler.sample(rng), seed=seed)
 
-    def render(self, samples: Sequence[SampleInfo], out: npt.NDArray[np.uint8]) -> None:
+    def render(self, samples: Sequence[Sample], out: npt.NDArray[np.uint8]) -> None:
         for i, s in enumerate(samples):
             # poses from the sampler are valid in every scene of the region: no second check
             self.renderers[s.scene_id].render(s.pose, out=out[i], max_invalid=None)
@@ -109,14 +124,20 @@ class BatchMaker:
 
     def header(
         self,
-        samples: Sequence[SampleInfo],
+        samples: Sequence[Sample],
         replica: str,
         sequence: int,
         stream_seed: int = 0,
         request_id: str | None = None,
     ) -> BatchHeader:
         return make_header(
-            self.region.name, samples, self.camera, replica, sequence, stream_seed, request_id
+            self.region.name,
+            [s.info for s in samples],
+            self.camera,
+            replica,
+            sequence,
+            stream_seed,
+            request_id,
         )
 
 
@@ -135,6 +156,7 @@ def make_header(
         stream_seed=stream_seed,
         sequence=sequence,
         batch_size=len(samples),
+        camera=camera,
         image_shape=(len(samples), camera.height, camera.width, 3),
         samples=tuple(samples),
         request_id=request_id,

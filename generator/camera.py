@@ -51,17 +51,6 @@ def warp_matrix(pose: Pose, camera: Camera, grid: Grid, level: int = 0) -> npt.N
     return np.array([[s * cos, -s * sin, cx], [s * sin, s * cos, cy]])
 
 
-def footprint_corners(pose: Pose, camera: Camera) -> npt.NDArray[np.float64]:
-    """(4, 2) ground (E, N) of the footprint corners: top-left, top-right, bottom-right, bottom-left."""
-    w, h = camera.footprint(pose.altitude)
-    u = np.array([-w, w, w, -w]) / 2.0
-    v = np.array([-h, -h, h, h]) / 2.0
-    cos, sin = math.cos(pose.yaw), math.sin(pose.yaw)
-    e = pose.x + u * cos - v * sin
-    n = pose.y - u * sin - v * cos
-    return np.stack([e, n], axis=1)
-
-
 def half_extent(camera: Camera, altitude: float, yaw: float) -> tuple[float, float]:
     """Half the east and north extent of the rotated footprint."""
     w, h = camera.footprint(altitude)

@@ -9,7 +9,7 @@ Commands:
 
 Settings come from the defaults, then ``--config FILE`` (YAML or JSON), then
 ``HINTED_*`` environment variables, then flags (``--batch-size 32``; every
-setting has one, see ``--help``).
+setting has one: ``hinted-generator COMMAND --help`` lists a command's).
 """
 
 from __future__ import annotations
@@ -19,61 +19,52 @@ import logging
 import signal
 import sys
 import threading
-import typing
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import uvicorn
 import zmq
-from pydantic import ValidationError
 
 from generator.batches import BatchMaker, new_replica_id
-from generator.cache import SceneCache
 from generator.errors import GeneratorError
+from generator.loader import open_region
 from generator.regions import Region
-from generator.settings import GeneratorSettings, load_settings
+from generator.settings import (
+    CAMERA_FIELDS,
+    PREVIEW_FIELDS,
+    REPLY_FIELDS,
+    SOURCE_FIELDS,
+    STREAM_FIELDS,
+    GeneratorSettings,
+    load_settings,
+)
 from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
-from generator.synthetic import SyntheticConfig, synthetic_region
-from generator.tiles import list_regions, region_from_tiles, synthetic_setup
+from generator.tiles import list_regions
 from protocols import Split
 from protocols.curve import CurveError, load_keys, start_authenticator
+from protocols.settings import SettingsError, add_setting_flags, flags_of
 
 log = logging.getLogger("hinted.generator")
 
 
-def open_region(settings: GeneratorSettings) -> Region:
-    """The configured region: a tiles-folder region, or the built-in synthetic one."""
-    cache = SceneCache(settings.cache_dir)
-    if settings.tiles is None or settings.region == "synthetic":
-        cfg = SyntheticConfig(size=settings.synthetic_size)
-        if cfg.size != SyntheticConfig().size:
-            cfg = replace(cfg, lookalike_px=max(64, cfg.size * 3 // 16))
-        return synthetic_region(synthetic_setup(cfg, settings.setup), settings.conversion, cache)
-    return region_from_tiles(
-        settings.tiles, settings.region, settings.setup, conversion=settings.conversion, cache=cache
-    )
-
-
-def _add_setting_flags(p: argparse.ArgumentParser) -> None:
-    for name, field in GeneratorSettings.model_fields.items():
-        flag = "--" + name.replace("_", "-")
-        ann = field.annotation
-        args = typing.get_args(ann)
-        helptext = (field.description or "") + f" (env {('HINTED_' + name).upper()})"
-        if ann is bool:
-            p.add_argument(
-                flag,
-                dest=name,
-                action=argparse.BooleanOptionalAction,
-                default=argparse.SUPPRESS,
-                help=helptext,
-            )
-        elif typing.get_origin(ann) is tuple or any(typing.get_origin(a) is tuple for a in args):
-            p.add_argument(flag, dest=name, nargs="+", default=argparse.SUPPRESS, help=helptext)
-        else:
-            p.add_argument(flag, dest=name, default=argparse.SUPPRESS, help=helptext)
+COMMANDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "run": (
+        "render training batches onto the ZeroMQ stream and answer render requests",
+        (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS),
+    ),
+    "serve": (
+        "answer render requests only (evaluation sets, explicit poses, overviews); it takes "
+        "run's settings, so one set of flags starts either, and ignores the stream's",
+        (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS),
+    ),
+    "preview": (
+        "serve the REST preview (FastAPI on uvicorn)",
+        (*SOURCE_FIELDS, *CAMERA_FIELDS, *PREVIEW_FIELDS[1:]),
+    ),
+    "scenes": ("print the region's scenes, dates and splits", SOURCE_FIELDS),
+    "regions": ("list the regions of the tiles folder", ("tiles",)),
+}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -82,10 +73,12 @@ def _parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("command", choices=["run", "serve", "preview", "scenes", "regions"])
-    p.add_argument("--config", type=Path, default=None, help="YAML or JSON settings file")
-    p.add_argument("--log-level", default="INFO")
-    _add_setting_flags(p)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (helptext, fields) in COMMANDS.items():
+        c = sub.add_parser(name, help=helptext, description=helptext)
+        c.add_argument("--config", type=Path, default=None, help="YAML or JSON settings file")
+        c.add_argument("--log-level", default="INFO", help="default INFO")
+        add_setting_flags(c, GeneratorSettings, only=fields)
     return p
 
 
@@ -205,9 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    flags = {k: v for k, v in vars(args).items() if k not in ("command", "config", "log_level")}
     try:
-        settings = load_settings(args.config, **flags)
+        settings = load_settings(args.config, **flags_of(args, GeneratorSettings))
         if args.command == "regions":
             if settings.tiles is None:
                 print("synthetic (built in; set --tiles to list a tiles folder)")
@@ -229,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("run", "serve"):
             return _run(settings, region, stream_batches=args.command == "run")
         return _preview(settings, region)
-    except ValidationError as e:
-        print(f"hinted-generator: invalid settings:\n{e}", file=sys.stderr)
+    except SettingsError as e:
+        print(f"hinted-generator {args.command}: {e}", file=sys.stderr)
         return 2
     except (GeneratorError, CurveError, FileNotFoundError, ValueError) as e:
         print(f"hinted-generator: {e}", file=sys.stderr)

@@ -1,7 +1,11 @@
 """``hinted-crops``: render sample crops of a region into a folder.
 
-The same random poses are rendered on every scene of the region, so the images
-show one place on each date. By default the region is the built-in synthetic one.
+The same random poses (drawn from ``--seed``) are rendered on every scene of the region,
+so the images show one place on each date. The region and camera settings are the
+generator's (the same names, ``HINTED_*`` variables and ``--config`` file), so the same
+settings render the same region as ``hinted-generator``; by default the built-in
+synthetic one. ``--size W H``, ``--hfov`` and ``--cache`` are the older spellings of
+``--width W --height H``, ``--hfov-deg`` and ``--cache-dir``.
 """
 
 from __future__ import annotations
@@ -12,7 +16,6 @@ import logging
 import math
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -20,39 +23,51 @@ import numpy as np
 
 from generator.cache import SceneCache
 from generator.camera import PoseSampler
-from generator.convert import Conversion
 from generator.errors import GeneratorError
+from generator.loader import open_region
 from generator.regions import Region, build_region
 from generator.render import Renderer
 from generator.scenes import SceneSource
-from generator.synthetic import SyntheticConfig, synthetic_region
-from protocols import Camera
+from generator.settings import CAMERA_FIELDS, SOURCE_FIELDS, GeneratorSettings, load_settings
+from protocols.settings import SettingsError, add_setting_flags, flags_of
 
 log = logging.getLogger("hinted.crops")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hinted-crops", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="hinted-crops",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument(
         "--out", type=Path, default=Path("crops"), help="output folder (default: ./crops)"
     )
     p.add_argument("--count", type=int, default=8, help="poses to render (default: 8)")
-    p.add_argument("--seed", type=int, default=0, help="pose seed (default: 0)")
     p.add_argument(
         "--source",
         type=Path,
         action="append",
         help="a scene source (GeoTIFF, band folder, SAFE folder or zip, 8-bit RGB); repeat for "
-        "several dates of one area. Default: the built-in synthetic region",
+        "several dates of one area. Default: the region of the settings below (--tiles and "
+        "--region, else the built-in synthetic region)",
+    )
+    p.add_argument("--config", type=Path, default=None, help="YAML or JSON generator settings")
+    # the generator's settings, with the generator's names: the same settings, the same region
+    add_setting_flags(
+        p,
+        GeneratorSettings,
+        only=(*SOURCE_FIELDS, *CAMERA_FIELDS, "seed"),
+        aliases={"hfov_deg": ["--hfov"], "cache_dir": ["--cache"]},
     )
     p.add_argument(
-        "--altitude", type=float, nargs=2, metavar=("MIN", "MAX"), default=(2000.0, 3000.0)
+        "--size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        default=None,
+        help="deprecated: --width W --height H",
     )
-    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=(224, 224))
-    p.add_argument("--hfov", type=float, default=100.0, help="horizontal field of view, degrees")
-    p.add_argument("--cache", type=Path, default=None, help="scene cache folder")
-    p.add_argument("--synthetic-size", type=int, default=None, help="synthetic region side, pixels")
-    p.add_argument("--stretch", choices=["range", "percentile"], default="range")
     return p
 
 
@@ -62,31 +77,39 @@ def main(argv: list[str] | None = None) -> int:
     if args.count < 1:
         print("hinted-crops: --count must be at least 1", file=sys.stderr)
         return 2
-    cache = SceneCache(args.cache)
-    conversion = Conversion(method=args.stretch)
+    flags = flags_of(args, GeneratorSettings)
+    if args.size is not None:
+        flags.setdefault("width", args.size[0])
+        flags.setdefault("height", args.size[1])
+    try:
+        settings = load_settings(args.config, **flags)
+    except SettingsError as e:
+        print(f"hinted-crops: {e}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     try:
-        camera = Camera(width=args.size[0], height=args.size[1], hfov_deg=args.hfov)
+        camera = settings.camera
         region: Region
         if args.source:
             region = build_region(
-                "custom", [SceneSource(s) for s in args.source], conversion=conversion, cache=cache
+                "custom",
+                [SceneSource(s) for s in args.source],
+                conversion=settings.conversion,
+                cache=SceneCache(settings.cache_dir),
             )
         else:
-            cfg = SyntheticConfig()
-            if args.synthetic_size:
-                cfg = replace(
-                    cfg, size=args.synthetic_size, lookalike_px=max(64, args.synthetic_size // 5)
-                )
-            log.info(
-                "loading the built-in synthetic region (%d dates; first run generates it)",
-                len(cfg.dates),
-            )
-            region = synthetic_region(cfg, conversion, cache)
+            if settings.tiles is None:
+                log.info("loading the built-in synthetic region (the first run generates it)")
+            region = open_region(settings)
         sampler = PoseSampler(
-            camera, region.grid, region.validity, tuple(args.altitude), name=region.name
+            camera,
+            region.grid,
+            region.validity,
+            settings.altitude,
+            settings.max_invalid,
+            name=region.name,
         )
-        poses = sampler.sample_many(args.seed, args.count)
+        poses = sampler.sample_many(settings.seed, args.count)
         args.out.mkdir(parents=True, exist_ok=True)
         rows = []
         for scene in region.scenes:

@@ -105,3 +105,14 @@ class Renderer:
         for i, p in enumerate(poses):
             self.render(p, out=out[i], max_invalid=max_invalid)
         return out
+
+
+def overview(scene: PreparedScene, max_side: int) -> npt.NDArray[np.uint8]:
+    """The whole scene, its largest side ``max_side`` pixels: the smallest pyramid level at
+    least that large, then an exact area resize. Its corners are the scene's bounds."""
+    d = scene.descriptor
+    k = max(0, min(len(scene.levels) - 1, math.floor(math.log2(max(d.width, d.height) / max_side))))
+    level = np.asarray(scene.levels[k])
+    scale = max_side / max(level.shape[:2])
+    size = (max(1, round(level.shape[1] * scale)), max(1, round(level.shape[0] * scale)))
+    return np.ascontiguousarray(cv2.resize(level, size, interpolation=cv2.INTER_AREA), np.uint8)

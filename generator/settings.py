@@ -12,21 +12,17 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator
-from pydantic_settings import (
-    BaseSettings,
-    NoDecode,
-    PydanticBaseSettingsSource,
-    SettingsConfigDict,
-    YamlConfigSettingsSource,
-)
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from generator.convert import Conversion
 from generator.tiles import Season, Setup
 from protocols import Camera
+from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
+from protocols.settings import load
 
 # The paper's altitude ranges, metres.
 ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
-    "default": (2000.0, 3000.0),
+    "default": ALTITUDE_RANGE,
     "low": (1000.0, 2000.0),
     "high": (3000.0, 5000.0),
     "wide": (1000.0, 5000.0),
@@ -58,7 +54,7 @@ class GeneratorSettings(BaseSettings):
     # camera and sampling
     width: int = Field(224, ge=8, le=2048)
     height: int = Field(224, ge=8, le=2048)
-    hfov_deg: float = 100.0
+    hfov_deg: float = HFOV_DEG
     altitude: Annotated[tuple[float, float], NoDecode] = Field(
         ALTITUDE_PRESETS["default"], description="min and max metres, or default/low/high/wide"
     )
@@ -74,7 +70,7 @@ class GeneratorSettings(BaseSettings):
     seed: int = Field(0, ge=0, description="global seed; each replica derives its own stream")
     replica_id: str | None = Field(None, description="unset: host name, pid and a random nonce")
     batch_size: int = Field(64, ge=1, le=4096)
-    stream_address: str = "tcp://127.0.0.1:5555"
+    stream_address: str = STREAM_ADDRESS
     stream_bind: bool = Field(False, description="bind instead of connecting (one generator)")
     send_hwm: int = Field(4, ge=1, description="batches queued before back-pressure blocks")
     sndbuf: int = Field(0, ge=0, description="kernel send buffer bytes; 0: OS default")
@@ -88,7 +84,7 @@ class GeneratorSettings(BaseSettings):
     )
     # the request/reply renderer
     reply_address: str | None = Field(
-        "tcp://127.0.0.1:5554",
+        REPLY_ADDRESS,
         description="bound; unset: off (below the stream port: ranks add 1 each)",
     )
     max_eval_count: int = Field(4096, ge=1)
@@ -97,7 +93,7 @@ class GeneratorSettings(BaseSettings):
         False, description="with `run`: also serve the preview, /health shows the stream"
     )
     preview_host: str = "127.0.0.1"
-    preview_port: int = Field(8000, ge=0, le=65535)
+    preview_port: int = Field(PREVIEW_PORT, ge=0, le=65535)
     preview_max_size: int = Field(1024, ge=8, le=4096, description="largest preview side, pixels")
 
     @field_validator("altitude", mode="before")
@@ -140,6 +136,21 @@ class GeneratorSettings(BaseSettings):
         return Setup(self.train_seasons, self.test_seasons, self.max_cloud_cover, self.split_seed)
 
 
+# Which settings each command reads (its --help lists these only).
+SOURCE_FIELDS = (
+    "tiles", "region", "cache_dir", "synthetic_size", "stretch", "reflectance_low",
+    "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
+    "max_cloud_cover", "split_seed",
+)  # fmt: skip
+CAMERA_FIELDS = ("width", "height", "hfov_deg", "altitude", "max_invalid")
+STREAM_FIELDS = (
+    "seed", "replica_id", "batch_size", "stream_address", "stream_bind", "send_hwm", "sndbuf",
+    "max_batches", "log_interval_s", "curve_keys",
+)  # fmt: skip
+REPLY_FIELDS = ("reply_address", "max_eval_count")
+PREVIEW_FIELDS = ("serve_preview", "preview_host", "preview_port", "preview_max_size")
+
+
 def _listish(v: Any) -> Any:
     """Accept '[a, b]' (JSON) or 'a,b' from the environment, as well as real lists."""
     if not isinstance(v, str):
@@ -154,23 +165,6 @@ def _listish(v: Any) -> Any:
 
 
 def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:
-    """Settings from the defaults, then ``config_file``, then the environment, then ``flags``."""
-    if config_file is not None and not config_file.is_file():
-        raise FileNotFoundError(f"config file {config_file} does not exist")
-
-    class _Settings(GeneratorSettings):
-        @classmethod
-        def settings_customise_sources(
-            cls,
-            settings_cls: type[BaseSettings],
-            init_settings: PydanticBaseSettingsSource,
-            env_settings: PydanticBaseSettingsSource,
-            dotenv_settings: PydanticBaseSettingsSource,
-            file_secret_settings: PydanticBaseSettingsSource,
-        ) -> tuple[PydanticBaseSettingsSource, ...]:
-            sources = [init_settings, env_settings]
-            if config_file is not None:
-                sources.append(YamlConfigSettingsSource(settings_cls, yaml_file=config_file))
-            return tuple(sources)
-
-    return _Settings(**flags)
+    """Settings from the defaults, then ``config_file``, then the environment, then ``flags``;
+    a bad value raises ``SettingsError`` (one line naming the setting)."""
+    return load(GeneratorSettings, config_file, **flags)

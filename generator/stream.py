@@ -8,7 +8,9 @@ trainer that binds) or binds. Images are sent without copying: each batch is
 rendered into a pool buffer that is reused only once ZeroMQ reports it sent.
 
 The render server answers ``RenderRequest`` frames on a REP socket: explicit
-poses on one scene, or a seeded evaluation set drawn from the test scenes.
+poses on one scene, or a seeded evaluation set drawn from the test scenes; and
+``OverviewRequest`` frames with a scene's thumbnail, so that a trainer-side plot
+draws footprints without opening the region itself.
 """
 
 from __future__ import annotations
@@ -29,16 +31,19 @@ from zmq.utils.monitor import recv_monitor_message
 from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
 from generator.errors import GeneratorError, UnknownSceneError
 from generator.regions import Region
-from generator.render import Renderer
+from generator.render import Renderer, overview
 from protocols import (
     Camera,
     FrameError,
+    OverviewHeader,
+    OverviewRequest,
     RenderRequest,
     SampleInfo,
     Split,
     decode_request,
     encode_batch,
     encode_error,
+    encode_overview,
     poses_array,
 )
 from protocols.curve import CurveKeys, secure
@@ -311,11 +316,21 @@ class RenderServer:
             log.warning("rejected a render request: %s", e)
             return list(encode_error(e.reason, str(e)))
         try:
+            if isinstance(req, OverviewRequest):
+                return self._overview(req)
             return self._render(req)
         except UnknownSceneError as e:
             return list(encode_error("unknown-scene", str(e), req.request_id))
         except (GeneratorError, ValueError) as e:
             return list(encode_error("bad-request", str(e), req.request_id))
+
+    def _overview(self, req: OverviewRequest) -> list[bytes | memoryview]:
+        scene = self.region.scene(req.scene_id)
+        img = overview(scene, req.max_side)
+        header = OverviewHeader(
+            request_id=req.request_id, scene=scene.descriptor, image_shape=img.shape
+        )
+        return encode_overview(header, img)
 
     def _render(self, req: RenderRequest) -> list[bytes | memoryview]:
         camera = req.camera or self.camera
@@ -323,7 +338,7 @@ class RenderServer:
             images = Renderer(self.region.scene(req.scene_id), camera).render_batch(
                 req.poses, max_invalid=self.max_invalid
             )
-            samples = [SampleInfo(scene_id=req.scene_id, pose=p, seed=0) for p in req.poses]
+            samples = [SampleInfo(scene_id=req.scene_id, seed=0) for _ in req.poses]
             header = make_header(
                 self.region.name, samples, camera, "render-server", 0, request_id=req.request_id
             )

@@ -90,6 +90,15 @@ class SyntheticConfig:
     def key(self) -> dict[str, object]:
         return {"synthetic": SYNTHETIC_VERSION, **asdict(self)}
 
+    @classmethod
+    def of_size(cls, size: int) -> SyntheticConfig:
+        """The region at ``size`` pixels a side, its look-alike patches scaled with it (the one
+        rule every command uses, so one size is one region and one cache entry)."""
+        default = cls()
+        if size == default.size:
+            return default
+        return cls(size=size, lookalike_px=max(64, size * default.lookalike_px // default.size))
+
 
 @dataclass
 class _Layers:

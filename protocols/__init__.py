@@ -1,37 +1,68 @@
-"""What crosses the wire between the generator and the trainer.
+"""What crosses the wire between the generator and the trainer, and what both must agree on.
 
 pydantic and numpy only: no sockets, no rasterio, no torch (``protocols.curve``, the
-CURVE keys both sides share, needs pyzmq; it is not imported here).
+CURVE keys both sides share, needs pyzmq, and ``protocols.settings``, the settings
+machinery both sides' commands share, needs pydantic-settings; neither is imported here).
 """
 
+from protocols.defaults import (
+    HINT_SIGMA,
+    HINTED_KINDS,
+    MODEL_KINDS,
+    REPLY_ADDRESS,
+    STREAM_ADDRESS,
+    ModelKind,
+)
 from protocols.frames import (
     Batch,
     BatchHeader,
     ErrorReply,
     FrameError,
+    Overview,
+    OverviewHeader,
+    OverviewRequest,
     RemoteError,
     RenderRequest,
+    Request,
     SampleInfo,
     decode_batch,
+    decode_overview,
     decode_reply,
     decode_request,
     encode_batch,
     encode_error,
+    encode_overview,
     encode_request,
-    poses_array,
 )
 from protocols.pose import (
+    POSE_FIELDS,
     PROTOCOL_VERSION,
+    TARGET_FIELDS,
     Bounds,
     Camera,
     ConversionRecord,
     Pose,
     SceneDescriptor,
     Split,
+    footprint_corners,
+    from_targets,
+    heading_error_deg,
+    poses_array,
+    poses_from_array,
+    to_targets,
+    wrap_angle,
+    wrap_angles,
 )
 
 __all__ = [
+    "HINTED_KINDS",
+    "HINT_SIGMA",
+    "MODEL_KINDS",
+    "POSE_FIELDS",
     "PROTOCOL_VERSION",
+    "REPLY_ADDRESS",
+    "STREAM_ADDRESS",
+    "TARGET_FIELDS",
     "Batch",
     "BatchHeader",
     "Bounds",
@@ -39,17 +70,31 @@ __all__ = [
     "ConversionRecord",
     "ErrorReply",
     "FrameError",
+    "ModelKind",
+    "Overview",
+    "OverviewHeader",
+    "OverviewRequest",
     "Pose",
     "RemoteError",
     "RenderRequest",
+    "Request",
     "SampleInfo",
     "SceneDescriptor",
     "Split",
     "decode_batch",
+    "decode_overview",
     "decode_reply",
     "decode_request",
     "encode_batch",
     "encode_error",
+    "encode_overview",
     "encode_request",
+    "footprint_corners",
+    "from_targets",
+    "heading_error_deg",
     "poses_array",
+    "poses_from_array",
+    "to_targets",
+    "wrap_angle",
+    "wrap_angles",
 ]

@@ -3,14 +3,17 @@
 A batch frame is a ZeroMQ multipart message of three parts:
 
 1. a JSON header (``BatchHeader``): protocol version, region, the sending
-   replica's identity and sequence number, image shape and dtype, and per
-   sample its scene id, pose and seed;
+   replica's identity and sequence number, the camera, image shape and dtype,
+   and per sample its scene id and seed;
 2. one contiguous uint8 buffer of shape (N, H, W, 3), sent without copying;
 3. the poses as a little-endian float64 array of shape (N, 4): x, y,
-   altitude, yaw (the conventions of ``protocols.pose``).
+   altitude, yaw (the conventions of ``protocols.pose``). The pose travels
+   here only: this array is the truth.
 
 A render request (``RenderRequest``) is a single JSON part; its reply is a batch
-frame, or an ``ErrorReply`` JSON part. Nothing here touches a socket, and
+frame, or an ``ErrorReply`` JSON part. An overview request (``OverviewRequest``)
+asks for a scene's thumbnail; its reply is an ``OverviewHeader`` JSON part and
+one uint8 (H, W, 3) buffer, whose corners are the scene's bounds. Nothing here touches a socket, and
 nothing that crosses a socket is pickled. Decoding never trusts the sender:
 every inconsistency raises ``FrameError`` with a reason a receiver can count.
 """
@@ -20,15 +23,23 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from protocols.pose import PROTOCOL_VERSION, Camera, Pose, Split
+from protocols.pose import (
+    POSE_FIELDS,
+    PROTOCOL_VERSION,
+    Bounds,
+    Camera,
+    Pose,
+    SceneDescriptor,
+    Split,
+)
 
-POSE_FIELDS = ("x", "y", "altitude", "yaw")
+Version = Literal[2]
 POSE_DTYPE = np.dtype("<f8")
 Buffer = bytes | bytearray | memoryview | Any  # anything with the buffer protocol (zmq.Frame too)
 
@@ -46,13 +57,14 @@ class _Model(BaseModel):
 
 
 class SampleInfo(_Model):
+    """Where a sample came from; its pose is the matching row of the pose array."""
+
     scene_id: str
-    pose: Pose
     seed: int = Field(ge=0, description="reproduces this sample: scene choice and pose")
 
 
 class BatchHeader(_Model):
-    version: Literal[1] = PROTOCOL_VERSION
+    version: Version = PROTOCOL_VERSION
     kind: Literal["batch"] = "batch"
     region: str
     replica: str = Field(description="the sending stream's identity: unique per replica start")
@@ -61,6 +73,7 @@ class BatchHeader(_Model):
     )
     sequence: int = Field(ge=0, description="batch number within this replica's stream")
     batch_size: int = Field(ge=1)
+    camera: Camera = Field(description="the camera that took every image: footprints follow")
     image_shape: tuple[int, int, int, int]
     image_dtype: Literal["uint8"] = "uint8"
     pose_fields: tuple[str, str, str, str] = POSE_FIELDS
@@ -77,6 +90,11 @@ class BatchHeader(_Model):
             )
         if c != 3 or h < 1 or w < 1:
             raise ValueError(f"image_shape must be (N, H, W, 3), got {self.image_shape}")
+        if (h, w) != (self.camera.height, self.camera.width):
+            raise ValueError(
+                f"image_shape {self.image_shape} is not the camera's "
+                f"{self.camera.height} x {self.camera.width}"
+            )
         if self.pose_fields != POSE_FIELDS:
             raise ValueError(f"pose_fields must be {POSE_FIELDS}, got {self.pose_fields}")
         return self
@@ -85,7 +103,7 @@ class BatchHeader(_Model):
 class RenderRequest(_Model):
     """Render explicit poses on one scene, or ``count`` poses drawn from ``seed`` on a split."""
 
-    version: Literal[1] = PROTOCOL_VERSION
+    version: Version = PROTOCOL_VERSION
     kind: Literal["render"] = "render"
     request_id: str = ""
     scene_id: str | None = None
@@ -108,16 +126,51 @@ class RenderRequest(_Model):
         return self
 
 
+class OverviewRequest(_Model):
+    """A scene's thumbnail (the largest side ``max_side`` pixels), to draw footprints on."""
+
+    version: Version = PROTOCOL_VERSION
+    kind: Literal["overview"] = "overview"
+    request_id: str = ""
+    scene_id: str = Field(min_length=1)
+    max_side: int = Field(512, ge=8, le=4096)
+
+
+class OverviewHeader(_Model):
+    """The reply to an ``OverviewRequest``: the image's corners are the scene's bounds."""
+
+    version: Version = PROTOCOL_VERSION
+    kind: Literal["overview-reply"] = "overview-reply"
+    request_id: str = ""
+    scene: SceneDescriptor
+    image_shape: tuple[int, int, int]
+
+    @model_validator(mode="after")
+    def _rgb(self) -> OverviewHeader:
+        h, w, c = self.image_shape
+        if c != 3 or h < 1 or w < 1:
+            raise ValueError(f"image_shape must be (H, W, 3), got {self.image_shape}")
+        return self
+
+    @property
+    def bounds(self) -> Bounds:
+        return self.scene.bounds
+
+
 class ErrorReply(_Model):
-    version: Literal[1] = PROTOCOL_VERSION
+    version: Version = PROTOCOL_VERSION
     kind: Literal["error"] = "error"
     request_id: str = ""
     reason: str
     message: str
 
 
+Request = RenderRequest | OverviewRequest
 _HEADER = TypeAdapter(BatchHeader)
-_REQUEST = TypeAdapter(RenderRequest)
+_REQUEST: TypeAdapter[Request] = TypeAdapter(
+    Annotated[RenderRequest | OverviewRequest, Field(discriminator="kind")]
+)
+_OVERVIEW = TypeAdapter(OverviewHeader)
 _ERROR = TypeAdapter(ErrorReply)
 
 
@@ -130,8 +183,12 @@ class Batch:
     poses: npt.NDArray[np.float64]  # (N, 4): x, y, altitude, yaw
 
 
-def poses_array(poses: Sequence[Pose]) -> npt.NDArray[np.float64]:
-    return np.array([[p.x, p.y, p.altitude, p.yaw] for p in poses], dtype=POSE_DTYPE).reshape(-1, 4)
+@dataclass(frozen=True)
+class Overview:
+    """A decoded overview: ``image`` (H, W, 3) spans ``header.scene.bounds``."""
+
+    header: OverviewHeader
+    image: npt.NDArray[np.uint8]
 
 
 def encode_batch(
@@ -204,17 +261,16 @@ def decode_batch(parts: Sequence[Buffer]) -> Batch:
     poses = np.frombuffer(pose_buf, dtype=POSE_DTYPE).reshape(n, 4)
     if not np.isfinite(poses).all():
         raise FrameError("bad-poses", "pose array holds NaN or infinity")
-    expected = poses_array([s.pose for s in header.samples])
-    if not np.allclose(poses, expected, rtol=0, atol=1e-6):
-        raise FrameError("bad-poses", "pose array disagrees with the header's poses")
+    if not (poses[:, 2] > 0).all():
+        raise FrameError("bad-poses", "pose array holds an altitude that is not above ground")
     return Batch(header, images, poses)
 
 
-def encode_request(request: RenderRequest) -> list[bytes]:
+def encode_request(request: Request) -> list[bytes]:
     return [request.model_dump_json().encode()]
 
 
-def decode_request(parts: Sequence[Buffer]) -> RenderRequest:
+def decode_request(parts: Sequence[Buffer]) -> Request:
     if len(parts) != 1:
         raise FrameError("bad-parts", f"a render request has 1 part, got {len(parts)}")
     raw = bytes(memoryview(parts[0]))
@@ -223,6 +279,37 @@ def decode_request(parts: Sequence[Buffer]) -> RenderRequest:
         return _REQUEST.validate_json(raw)
     except ValidationError as e:
         raise FrameError("bad-request", _short(e)) from e
+
+
+def encode_overview(
+    header: OverviewHeader, image: npt.NDArray[np.uint8]
+) -> list[bytes | memoryview]:
+    """The two parts of an overview reply; the image part is a view, not a copy."""
+    image = np.ascontiguousarray(image)
+    if image.dtype != np.uint8 or image.shape != header.image_shape:
+        raise ValueError(
+            f"image must be uint8 {header.image_shape}, got {image.dtype} {image.shape}"
+        )
+    return [header.model_dump_json().encode(), image.data.cast("B")]
+
+
+def decode_overview(parts: Sequence[Buffer]) -> Overview:
+    """An overview reply: the thumbnail, or ``RemoteError`` carrying the server's message."""
+    if len(parts) == 1:
+        _raise_remote(bytes(memoryview(parts[0])))
+    if len(parts) != 2:
+        raise FrameError("bad-parts", f"an overview reply has 2 parts, got {len(parts)}")
+    raw = bytes(memoryview(parts[0]))
+    _checked_kind(raw)
+    try:
+        header = _OVERVIEW.validate_json(raw)
+    except ValidationError as e:
+        raise FrameError("bad-header", _short(e)) from e
+    h, w, c = header.image_shape
+    buf = memoryview(parts[1])
+    if buf.nbytes != h * w * c:
+        raise FrameError("bad-size", f"image part has {buf.nbytes} bytes, header says {h}x{w}x{c}")
+    return Overview(header, np.frombuffer(buf, dtype=np.uint8).reshape(h, w, c))
 
 
 def encode_error(reason: str, message: str, request_id: str = "") -> list[bytes]:
@@ -239,15 +326,19 @@ class RemoteError(RuntimeError):
         super().__init__(f"{reply.reason}: {reply.message}")
 
 
+def _raise_remote(raw: bytes) -> None:
+    if _checked_kind(raw) == "error":
+        try:
+            reply = _ERROR.validate_json(raw)
+        except ValidationError as e:
+            raise FrameError("bad-header", _short(e)) from e
+        raise RemoteError(reply)
+
+
 def decode_reply(parts: Sequence[Buffer]) -> Batch:
     """A render reply: the batch, or ``RemoteError`` carrying the server's message."""
     if len(parts) == 1:
-        raw = bytes(memoryview(parts[0]))
-        if _checked_kind(raw) == "error":
-            try:
-                raise RemoteError(_ERROR.validate_json(raw))
-            except ValidationError as e:
-                raise FrameError("bad-header", _short(e)) from e
+        _raise_remote(bytes(memoryview(parts[0])))
     return decode_batch(parts)
 
 

@@ -18,13 +18,25 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from collections.abc import Sequence
 from enum import StrEnum
 from typing import Literal
 
+import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-PROTOCOL_VERSION: Literal[1] = 1
-"""Bumped whenever a model or frame layout changes incompatibly."""
+from protocols.defaults import HFOV_DEG
+
+PROTOCOL_VERSION: Literal[2] = 2
+"""Bumped whenever a model or frame layout changes incompatibly (2: the camera in the batch
+header, the pose once per sample, in the pose array only)."""
+
+POSE_FIELDS = ("x", "y", "altitude", "yaw")
+"""The columns of the pose array form, (N, 4) float64."""
+TARGET_FIELDS = ("x", "y", "altitude", "cos", "sin")
+"""The columns of the target form, (N, 5): what a network regresses (before whitening)."""
+F64 = npt.NDArray[np.float64]
 
 
 class _Model(BaseModel):
@@ -60,12 +72,51 @@ def wrap_angle(a: float) -> float:
     return w if w < math.pi else -math.pi
 
 
+def wrap_angles(a: npt.ArrayLike) -> F64:
+    """``wrap_angle`` on an array."""
+    w = (np.asarray(a, np.float64) + math.pi) % (2 * math.pi) - math.pi
+    return np.where(w < math.pi, w, -math.pi)
+
+
+# -- the pose's forms, each with one function to and from -----------------------------------
+
+
+def poses_array(poses: Sequence[Pose]) -> F64:
+    """Poses to the (N, 4) float64 array form (x, y, altitude, yaw): the wire's."""
+    return np.array([[p.x, p.y, p.altitude, p.yaw] for p in poses], dtype="<f8").reshape(-1, 4)
+
+
+def poses_from_array(a: npt.ArrayLike) -> list[Pose]:
+    """The (N, 4) array form back to validated poses."""
+    arr = np.asarray(a, np.float64).reshape(-1, 4)
+    return [Pose(x=r[0], y=r[1], altitude=r[2], yaw=r[3]) for r in arr.tolist()]
+
+
+def to_targets(poses: npt.ArrayLike) -> F64:
+    """(N, 4) poses to (N, 5) targets (x, y, altitude, cos yaw, sin yaw)."""
+    p = np.asarray(poses, np.float64).reshape(-1, 4)
+    return np.concatenate([p[:, :3], np.cos(p[:, 3:4]), np.sin(p[:, 3:4])], axis=1)
+
+
+def from_targets(targets: npt.ArrayLike) -> F64:
+    """(N, 5) targets back to (N, 4) poses; the heading is the angle of (cos, sin), whatever
+    its length (a network's output is not a unit vector), wrapped into [-pi, pi)."""
+    t = np.asarray(targets, np.float64).reshape(-1, 5)
+    yaw = wrap_angles(np.arctan2(t[:, 4], t[:, 3]))
+    return np.concatenate([t[:, :3], yaw[:, None]], axis=1)
+
+
+def heading_error_deg(yaw_a: npt.ArrayLike, yaw_b: npt.ArrayLike) -> F64:
+    """The unsigned difference of two headings in [0, 180] degrees."""
+    return np.degrees(np.abs(wrap_angles(np.asarray(yaw_a) - np.asarray(yaw_b))))
+
+
 class Camera(_Model):
     """An orthographic, downward-looking camera."""
 
     width: int = Field(224, ge=1, le=8192, description="output width, pixels")
     height: int = Field(224, ge=1, le=8192, description="output height, pixels")
-    hfov_deg: float = Field(100.0, description="horizontal field of view, degrees")
+    hfov_deg: float = Field(HFOV_DEG, description="horizontal field of view, degrees")
 
     @field_validator("hfov_deg")
     @classmethod
@@ -90,6 +141,18 @@ class Camera(_Model):
     def gsd(self, altitude: float) -> float:
         """Ground sample distance of the output image, metres per pixel."""
         return self.footprint(altitude)[0] / self.width
+
+
+def footprint_corners(pose: Pose, camera: Camera) -> F64:
+    """(4, 2) ground (E, N) of the footprint corners: top-left, top-right, bottom-right,
+    bottom-left (the first edge is the image's top, the heading edge)."""
+    w, h = camera.footprint(pose.altitude)
+    u = np.array([-w, w, w, -w]) / 2.0
+    v = np.array([-h, -h, h, h]) / 2.0
+    cos, sin = math.cos(pose.yaw), math.sin(pose.yaw)
+    e = pose.x + u * cos - v * sin
+    n = pose.y - u * sin - v * cos
+    return np.stack([e, n], axis=1)
 
 
 class Split(StrEnum):

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from generator.cache import PreparedScene, prepare_in_memory
-from generator.camera import PoseSampler, footprint_corners, warp_matrix
+from generator.camera import PoseSampler, warp_matrix
 from generator.errors import FootprintOutsideSceneError, FootprintTooLargeError
 from generator.regions import descriptor_for
 from generator.render import Renderer
 from generator.scenes import Grid
-from protocols import Camera, Pose
+from protocols import Camera, Pose, footprint_corners
 from tests.conftest import FAKE_ORIGIN
 
 LEFT, TOP = FAKE_ORIGIN

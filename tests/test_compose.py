@@ -29,6 +29,15 @@ def test_every_generator_setting_is_an_environment_variable_in_the_file() -> Non
             assert f"HINTED_{name.upper()}" in env, (service, name)
 
 
+def test_every_trainer_setting_is_an_environment_variable_and_no_flag_is_interpolated() -> None:
+    from trainer.settings import TrainerSettings
+
+    svc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]["trainer"]
+    for name in TrainerSettings.model_fields:
+        assert f"HINTED_TRAINER_{name.upper()}" in svc["environment"], name
+    assert svc["command"] == ["hinted-train"]
+
+
 def test_default_compose_runs_on_a_cpu_host_and_the_override_reserves_a_gpu() -> None:
     base = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     assert "resources" not in base["services"]["trainer"].get("deploy", {})

@@ -26,23 +26,23 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 # the images' console scripts, as modules of this checkout
-SCRIPTS = {"hinted-generator": "generator.cli", "hinted-train": "trainer.cli"}
+SCRIPTS = {"hinted-generator": "generator.cli", "hinted-train": "orchestration.train"}
 # what a user's .env would set to make the farm small enough for two CPU cores
 DOTENV = {
-    "HINTED_BACKBONE": "small",
+    "HINTED_TRAINER_BACKBONE": "small",
     "HINTED_WIDTH": "32",
     "HINTED_HEIGHT": "32",
     "HINTED_BATCH_SIZE": "8",
     "HINTED_SYNTHETIC_SIZE": "512",
     "HINTED_ALTITUDE": "300,400",
-    "HINTED_STEPS": "1000000",
-    "HINTED_EVAL_EVERY": "0",
-    "HINTED_EVAL_COUNT": "16",
-    "HINTED_CHECKPOINT_EVERY": "20",
-    "HINTED_LOG_EVERY": "10",
-    "HINTED_WHITENING_POSES": "200",
-    "HINTED_REPLICA_TIMEOUT": "10",
-    "HINTED_DATA_TIMEOUT": "300",
+    "HINTED_TRAINER_STEPS": "1000000",
+    "HINTED_TRAINER_EVAL_EVERY": "0",
+    "HINTED_TRAINER_EVAL_COUNT": "16",
+    "HINTED_TRAINER_CHECKPOINT_EVERY": "20",
+    "HINTED_TRAINER_LOG_EVERY": "10",
+    "HINTED_TRAINER_WHITENING_POSES": "200",
+    "HINTED_TRAINER_REPLICA_TIMEOUT": "10",
+    "HINTED_TRAINER_TIMEOUT": "300",
     "HINTED_LOG_INTERVAL_S": "2",
 }
 VAR = re.compile(r"\$\$|\$\{(\w+)(?::?-([^}]*))?\}")

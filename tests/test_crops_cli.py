@@ -38,3 +38,22 @@ def test_crops_command_explains_an_impossible_altitude(
     args = ["--out", str(tmp_path / "c"), "--synthetic-size", "256", "--altitude", "5000", "6000"]
     assert main([*args, "--cache", str(tmp_path / "cache")]) == 1
     assert "use altitudes below" in capsys.readouterr().err
+
+
+def test_crops_and_the_generator_open_the_same_region_at_one_size(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One --synthetic-size is one region: hinted-generator finds every scene hinted-crops built
+    in the cache (the same cache keys), and builds nothing new."""
+    from generator.cli import main as generator_main
+
+    cache = tmp_path / "cache"
+    args = ["--synthetic-size", "512", "--cache-dir", str(cache)]
+    assert (
+        main(["--out", str(tmp_path / "c"), "--count", "1", "--altitude", "300", "400", *args]) == 0
+    )
+    built = sorted(p.name for p in (cache / "scenes").iterdir())
+    assert len(built) == 8
+    assert generator_main(["scenes", *args]) == 0
+    assert sorted(p.name for p in (cache / "scenes").iterdir()) == built
+    assert "region synthetic: 512 x 512 px" in capsys.readouterr().out

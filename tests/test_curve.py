@@ -16,12 +16,12 @@ import zmq
 from generator.batches import BatchMaker
 from generator.regions import Region
 from generator.stream import RenderServer, SampleStream, SocketOptions
+from orchestration.farm import main as farm_main
 from protocols import Camera, Split
 from protocols.curve import CurveError, create_keys, load_keys, start_authenticator
 from tests.conftest import small_region
 from trainer.data import StreamSource, request_eval_set
 from trainer.errors import NoDataError
-from trainer.farm import main as farm_main
 
 CAMERA = Camera(width=32, height=32)
 
@@ -147,7 +147,7 @@ def test_curve_render_server_serves_the_trainer_key_only(
         assert ready.wait(10)
         b = request_eval_set(server.endpoint, 7, 6, timeout_s=20, curve=load_keys(sides["trainer"]))
         assert b.images.shape == (6, 32, 32, 3)
-        with pytest.raises(NoDataError, match="did not answer within 2 s"):
+        with pytest.raises(NoDataError, match="did not answer the evaluation set within 2 s"):
             request_eval_set(server.endpoint, 7, 6, timeout_s=2)  # no CURVE: no answer
     finally:
         stop.set()

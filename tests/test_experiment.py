@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from orchestration.experiment.cli import main, merge
+from orchestration.experiment.config import load_config, slug
 from trainer.errors import TrainerError
-from trainer.experiment import load_config, main, merge, slug
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from trainer.farm import main
+from orchestration.farm import main
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ import pytest
 
 from protocols import (
     BatchHeader,
+    Camera,
     FrameError,
     Pose,
     RemoteError,
@@ -19,6 +20,7 @@ from protocols import (
     encode_error,
     encode_request,
     poses_array,
+    poses_from_array,
 )
 
 
@@ -29,8 +31,9 @@ def _batch(n: int = 3) -> tuple[BatchHeader, np.ndarray, np.ndarray]:
         replica="host-1-abcd",
         sequence=7,
         batch_size=n,
+        camera=Camera(width=6, height=8),
         image_shape=(n, 8, 6, 3),
-        samples=tuple(SampleInfo(scene_id="s", pose=p, seed=i) for i, p in enumerate(poses)),
+        samples=tuple(SampleInfo(scene_id="s", seed=i) for i in range(n)),
     )
     images = np.random.default_rng(0).integers(0, 256, size=(n, 8, 6, 3), dtype=np.uint8)
     return header, images, poses_array(poses)
@@ -71,7 +74,9 @@ def _with_header(change: dict[str, object]) -> list[bytes]:
         (_with_header({"image_shape": [3, 8, 6, 4]}), "bad-header"),
         ([_parts()[0], _parts()[1][:-1], _parts()[2]], "bad-size"),
         ([_parts()[0], _parts()[1], _parts()[2][:-8]], "bad-size"),
-        ([_parts()[0], _parts()[1], np.zeros((3, 4)).tobytes()], "bad-poses"),
+        ([_parts()[0], _parts()[1], np.zeros((3, 4)).tobytes()], "bad-poses"),  # altitude 0
+        (_with_header({"image_shape": [3, 8, 7, 3]}), "bad-header"),  # not the camera's
+        (_with_header({"samples": [{"scene_id": "s", "seed": 0, "pose": {}}] * 3}), "bad-header"),
         ([_parts()[0], _parts()[1], np.full((3, 4), np.nan).tobytes()], "bad-poses"),
     ],
     ids=lambda v: v if isinstance(v, str) else "",
@@ -84,7 +89,7 @@ def test_malformed_frames_are_refused_with_a_reason(parts: list[bytes], reason: 
 
 def test_wrong_version_message_says_what_to_do() -> None:
     with pytest.raises(FrameError, match="run the same release of generator and trainer"):
-        decode_batch(_with_header({"version": 2}))
+        decode_batch(_with_header({"version": 1}))
 
 
 def test_requests_and_error_replies() -> None:
@@ -93,10 +98,57 @@ def test_requests_and_error_replies() -> None:
     with pytest.raises(ValueError, match="either scene_id and poses, or seed and count"):
         RenderRequest(seed=3, count=10, scene_id="s", poses=(Pose(x=0, y=0, altitude=1),))
     with pytest.raises(FrameError) as e:
-        decode_request([b'{"version": 1, "kind": "render", "count": -1}'])
+        decode_request([b'{"version": 2, "kind": "render", "count": -1}'])
     assert e.value.reason == "bad-request"
     with pytest.raises(RemoteError, match="unknown-scene: no scene 'x'") as r:
         decode_reply(encode_error("unknown-scene", "no scene 'x'", "q1"))
     assert r.value.reply.request_id == "q1"
     header, images, poses = _batch()
     assert decode_reply([bytes(p) for p in encode_batch(header, images, poses)]).header == header
+
+
+def test_the_pose_array_is_the_only_pose_and_the_camera_travels_in_the_header() -> None:
+    header, images, poses = _batch()
+    doc = json.loads(encode_batch(header, images, poses)[0])
+    assert all(set(s) == {"scene_id", "seed"} for s in doc["samples"])
+    assert doc["camera"] == {"width": 6, "height": 8, "hfov_deg": 100.0}
+    batch = decode_batch([bytes(p) for p in encode_batch(header, images, poses)])
+    assert poses_from_array(batch.poses) == [
+        Pose(x=1000.0 + i, y=2000.0, altitude=2500.0, yaw=0.1 * i) for i in range(3)
+    ]
+
+
+def test_overview_requests_and_replies_round_trip() -> None:
+    from protocols import (
+        Bounds,
+        OverviewHeader,
+        OverviewRequest,
+        SceneDescriptor,
+        decode_overview,
+        encode_overview,
+    )
+
+    req = OverviewRequest(scene_id="s1", max_side=64, request_id="o")
+    assert decode_request(encode_request(req)) == req
+    scene = SceneDescriptor(
+        id="s1", crs="EPSG:32632", bounds=Bounds(left=0, bottom=0, right=200, top=100),
+        pixel_size=10, width=20, height=10,
+    )  # fmt: skip
+    img = np.arange(32 * 64 * 3, dtype=np.uint8).reshape(32, 64, 3)
+    got = decode_overview(
+        [
+            bytes(p)
+            for p in encode_overview(OverviewHeader(scene=scene, image_shape=(32, 64, 3)), img)
+        ]
+    )
+    assert got.header.bounds == scene.bounds and np.array_equal(got.image, img)
+    with pytest.raises(RemoteError, match="unknown-scene"):
+        decode_overview(encode_error("unknown-scene", "no scene 'x'"))
+    with pytest.raises(FrameError) as e:
+        decode_overview(
+            [
+                encode_overview(OverviewHeader(scene=scene, image_shape=(32, 64, 3)), img)[0],
+                b"short",
+            ]
+        )
+    assert e.value.reason == "bad-size"

@@ -4,11 +4,11 @@ from pathlib import Path
 
 import pytest
 import zmq
-from pydantic import ValidationError
 
 from generator.cli import main
 from generator.settings import load_settings
 from protocols import decode_batch
+from protocols.settings import SettingsError
 
 
 def test_settings_precedence_file_env_flags(
@@ -26,12 +26,15 @@ def test_settings_precedence_file_env_flags(
     assert (s.batch_size, s.altitude) == (8, (1000.0, 5000.0))
 
 
-def test_bad_settings_are_named(tmp_path: Path) -> None:
-    with pytest.raises(ValidationError, match="altitude must be min and max metres"):
+def test_bad_settings_are_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(SettingsError, match=r"^--altitude: .*altitude must be min and max metres"):
         load_settings(altitude="5000,1000")
-    with pytest.raises(ValidationError, match="batch_size"):
+    with pytest.raises(SettingsError, match=r"^--batch-size: .*valid integer.*'lots'"):
         load_settings(batch_size="lots")
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    monkeypatch.setenv("HINTED_SEND_HWM", "0")
+    with pytest.raises(SettingsError, match=r"^--send-hwm \(env HINTED_SEND_HWM\): .*greater than"):
+        load_settings()
+    with pytest.raises(SettingsError, match="no such file"):
         load_settings(tmp_path / "missing.yaml")
 
 
@@ -71,8 +74,12 @@ def test_run_streams_batches_to_a_bound_trainer(tmp_path: Path) -> None:
 def test_commands_report_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["scenes", "--tiles", str(tmp_path), "--region", "nope"]) == 1
     assert "no region 'nope'" in capsys.readouterr().err
-    assert main(["scenes", "--batch-size", "0"]) == 2
-    assert "batch_size" in capsys.readouterr().err
+    assert main(["scenes", "--synthetic-size", "0"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("hinted-generator scenes: --synthetic-size: ") and len(err.splitlines()) == 1
+    )
+    assert "_Settings" not in err
     assert main(["run", "--curve-keys", str(tmp_path / "nokeys")]) == 1
     assert "nokeys does not exist; create keys with: hinted-farm keys" in capsys.readouterr().err
     small = [
@@ -136,3 +143,15 @@ def test_run_with_preview_reports_the_stream_in_health(tmp_path: Path) -> None:
         assert rc == [0]
     finally:
         pull.close(0)
+
+
+@pytest.mark.parametrize("command", ["run", "serve", "preview", "scenes", "regions"])
+def test_each_command_has_its_own_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: hinted-generator {command}")
+    assert "--tiles" in out and "env HINTED_TILES" in out
+    # each lists its own settings only: the stream's are run's (and serve's, which takes run's)
+    assert ("--batch-size" in out) == (command in ("run", "serve"))

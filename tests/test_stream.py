@@ -27,6 +27,7 @@ from protocols import (
     decode_batch,
     decode_reply,
     encode_request,
+    poses_from_array,
 )
 from tests.conftest import small_region
 
@@ -89,11 +90,11 @@ def test_stream_delivers_batches_from_training_scenes(region: Region, ctx) -> No
         assert (h.sequence, h.replica, h.stream_seed, h.region) == (i, "replica-a", 1, region.name)
         assert b.images.shape == (5, 48, 64, 3) and b.poses.shape == (5, 4)
         assert {s.scene_id for s in h.samples} <= train_ids
-        for k, s in enumerate(h.samples):
-            assert tuple(b.poses[k]) == (s.pose.x, s.pose.y, s.pose.altitude, s.pose.yaw)
-            assert ALT[0] <= s.pose.altitude <= ALT[1]
-            # the pixels are the renderer's for that scene and pose
-            expected = Renderer(region.scene(s.scene_id), CAM).render(s.pose)
+        assert h.camera == CAM  # the footprint's size travels with the frame
+        for k, (s, pose) in enumerate(zip(h.samples, poses_from_array(b.poses), strict=True)):
+            assert ALT[0] <= pose.altitude <= ALT[1]
+            # the pixels are the renderer's for that scene and the pose of the pose array
+            expected = Renderer(region.scene(s.scene_id), CAM).render(pose)
             assert np.array_equal(b.images[k], expected)
     assert stream.stats.batches == 4 and stream.stats.crops == 20
 

@@ -251,8 +251,8 @@ def test_hinted_eval_on_a_checkpoint(
     fake_source, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:  # type: ignore[no-untyped-def]
     from generator.stream import RenderServer, SocketOptions
+    from orchestration.train import eval_main
     from protocols import Camera, Split
-    from trainer.cli import eval_main
     from trainer.data import LocalSource
     from trainer.train import Trainer
 
@@ -293,8 +293,14 @@ def test_hinted_eval_on_a_checkpoint(
         text = capsys.readouterr().out
         assert "mean pose (trivial)" in text and "hinted_residual" in text
         assert (out / "results.json").exists() and (out / "median_vs_iteration.png").exists()
-        rows = (out / "predictions_1.csv").read_text().strip().splitlines()
-        assert rows[0].startswith("x,y,altitude,yaw,pred_x") and len(rows) == 1 + 24
+        # one schema with hinted-experiment's: the mean pose's rows, then the model's
+        from trainer.predictions import FIELDS, read_predictions
+
+        assert (out / "predictions.csv").read_text().splitlines()[0] == ",".join(FIELDS)
+        rows = read_predictions(out / "predictions.csv")
+        assert len(rows) == 2 * 24 and rows[0]["model"] == "mean pose (trivial)"
+        assert {r["scene"] for r in rows} <= {s.id for s in region.split(Split.test)}
+        assert "hinted_residual" in rows[-1]["model"] and rows[-1]["start"] == "normal"
     finally:
         stop.set()
         t.join(10)

@@ -57,7 +57,7 @@ def test_stream_source_receives_counts_rejects_and_times_out(tmp_path) -> None: 
 
 
 def test_offset_port_gives_each_rank_its_stream() -> None:
-    from trainer.cli import offset_port
+    from trainer.data import offset_port
     from trainer.errors import TrainerError
 
     assert offset_port("tcp://10.0.0.5:5555", 0) == "tcp://10.0.0.5:5555"
@@ -81,7 +81,7 @@ def test_torchrun_two_ranks_train_from_their_own_generators(tmp_path) -> None:  
     out = tmp_path / "ddp"
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(base + 7),
-        "-m", "trainer.cli", "--out", str(out), "--model", "hinted_residual", "--backbone", "small",
+        "-m", "orchestration.train", "--out", str(out), "--model", "hinted_residual", "--backbone", "small",
         "--steps", "6", "--log-every", "3", "--eval-every", "6", "--checkpoint-every", "6",
         "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{base + 5}",
         "--generators", "1", "--eval-count", "32", "--max-iter", "3", "--whitening-poses", "1000",
@@ -105,7 +105,7 @@ def test_hinted_train_without_a_generator_says_so_after_its_timeout(
     import logging
     import socket
 
-    from trainer.cli import train_main
+    from orchestration.train import train_main
 
     caplog.set_level(logging.WARNING)
     with socket.socket() as s:

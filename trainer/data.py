@@ -1,11 +1,14 @@
 """Where training batches come from: the generator's stream, or any local iterator.
 
-``StreamSource`` binds a PULL socket (replicas connect to it), decodes frames
-without copying on a background thread, counts and logs every rejected frame,
-pins memory when a GPU is present and keeps a few batches prefetched, so the
-accelerator does not wait while the farm keeps up. ``LocalSource`` serves
-batches from a function of the batch index (deterministic, so a resumed run
-sees the same next batch); tests wire the generator into it in-process.
+Every source is a ``BatchSource``: ``next()`` gives a ``TrainBatch``, and its
+position can be saved and restored with a checkpoint. ``StreamSource`` binds a
+PULL socket (replicas connect to it), decodes frames without copying on a
+background thread, counts and logs every rejected frame, pins memory when a GPU
+is present and keeps a few batches prefetched, so the accelerator does not wait
+while the farm keeps up. ``LocalSource`` serves batches from a function of the
+batch index (deterministic, so a resumed run sees the same next batch); tests
+wire the generator into it in-process. ``BatchDataset`` wraps any source as a
+``torch.utils.data.IterableDataset``, so the stream feeds a user's own loop.
 """
 
 from __future__ import annotations
@@ -17,27 +20,33 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 import zmq
 from torch import Tensor
+from torch.utils.data import IterableDataset
 from zmq.utils.monitor import recv_monitor_message
 
 from protocols import (
+    STREAM_ADDRESS,
     Batch,
     BatchHeader,
     FrameError,
+    Overview,
+    OverviewRequest,
     RemoteError,
     RenderRequest,
+    Request,
     Split,
     decode_batch,
+    decode_overview,
     decode_reply,
     encode_request,
 )
 from protocols.curve import CurveKeys, secure, start_authenticator
-from trainer.errors import NoDataError
+from trainer.errors import NoDataError, TrainerError
 
 log = logging.getLogger("hinted.data")
 
@@ -48,6 +57,59 @@ class TrainBatch:
     poses: Tensor  # (B, 4) float64: x, y, altitude, yaw
     scene_ids: list[str]
     wait_s: float = 0.0  # how long the consumer waited for it
+
+
+@runtime_checkable
+class BatchSource(Protocol):
+    """Where a trainer's batches come from."""
+
+    def next(self) -> TrainBatch:
+        """The next batch; raises ``NoDataError`` when none comes in time."""
+        ...
+
+    def __iter__(self) -> Iterator[TrainBatch]: ...
+
+    def state_dict(self) -> dict[str, int]:
+        """The source's position, saved with a checkpoint."""
+        ...
+
+    def load_state_dict(self, state: dict[str, int]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class BatchDataset(IterableDataset[tuple[Tensor, Tensor]]):
+    """A source as an ``IterableDataset`` of (images (B, H, W, 3) uint8, poses (B, 4)
+    float64) batches, for a training loop of one's own: use it with
+    ``DataLoader(dataset, batch_size=None)`` (the batches come batched) and no worker
+    processes (a stream's socket lives in this process). ``steps`` bounds it."""
+
+    def __init__(self, source: BatchSource, steps: int | None = None) -> None:
+        self.source = source
+        self.steps = steps
+
+    def __iter__(self) -> Iterator[tuple[Tensor, Tensor]]:
+        info = torch.utils.data.get_worker_info()
+        if info is not None:
+            raise TrainerError(
+                "BatchDataset cannot be split over DataLoader workers (each would need its own "
+                "stream); use num_workers=0: the source already prefetches on its own thread"
+            )
+        n = 0
+        while self.steps is None or n < self.steps:
+            b = self.source.next()
+            n += 1
+            yield b.images, b.poses
+
+
+def offset_port(address: str, rank: int) -> str:
+    """tcp://host:5555 for rank 0, tcp://host:5556 for rank 1, ...: one stream per rank."""
+    head, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise TrainerError(
+            f"with several ranks --stream-address needs an explicit port, got {address!r}"
+        )
+    return f"{head}:{int(port) + rank}"
 
 
 def to_train_batch(b: Batch, pin: bool = False) -> TrainBatch:
@@ -71,7 +133,7 @@ class StreamSource:
 
     def __init__(
         self,
-        address: str = "tcp://127.0.0.1:5555",
+        address: str = STREAM_ADDRESS,
         *,
         prefetch: int = 4,
         timeout_s: float = 120.0,
@@ -304,7 +366,7 @@ class LocalSource:
         pass
 
 
-def collect_poses(source: StreamSource | LocalSource, n: int) -> np.ndarray:
+def collect_poses(source: BatchSource, n: int) -> np.ndarray:
     """At least ``n`` training poses from the source, for fitting the whitening."""
     got: list[np.ndarray] = []
     count = 0
@@ -313,6 +375,38 @@ def collect_poses(source: StreamSource | LocalSource, n: int) -> np.ndarray:
         got.append(b.poses.numpy())
         count += len(b.poses)
     return np.concatenate(got)
+
+
+def _ask(
+    address: str,
+    request: Request,
+    timeout_s: float,
+    curve: CurveKeys | None,
+    what: str,
+) -> list[zmq.Frame]:
+    """One request to a render server and its reply frames, or ``NoDataError`` in time."""
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
+    sock = ctx.socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVTIMEO, int(timeout_s * 1000))
+    if curve is not None:
+        secure(sock, curve, server=False)
+    sock.connect(address)
+    try:
+        sock.send_multipart(encode_request(request))
+        return sock.recv_multipart(copy=False)
+    except zmq.Again:
+        raise NoDataError(
+            f"the render server at {address} did not answer {what} within {timeout_s:.0f} s; "
+            "start a generator with --reply-address there"
+            + (
+                " (and check that both sides use keys from one hinted-farm keys run)"
+                if curve
+                else ""
+            )
+        ) from None
+    finally:
+        sock.close(0)
 
 
 def request_eval_set(
@@ -325,44 +419,39 @@ def request_eval_set(
     split: Split = Split.test,
 ) -> Batch:
     """A fixed evaluation set of the test scenes (or ``split``) from a generator's render server."""
-    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
     parts: list[Batch] = []
     for start in range(0, count, chunk):
-        sock = ctx.socket(zmq.REQ)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.RCVTIMEO, int(timeout_s * 1000))
-        if curve is not None:
-            secure(sock, curve, server=False)
-        sock.connect(address)
+        n = min(chunk, count - start)
+        # chunks are sub-sets drawn from their own seeds: the same (seed, count) gives the same set
+        req = RenderRequest(seed=seed + start, count=n, split=split, request_id=f"eval-{start}")
+        frames = _ask(address, req, timeout_s, curve, "the evaluation set")
         try:
-            n = min(chunk, count - start)
-            # chunks are sub-sets drawn from their own seeds: the same (seed, count) gives the same set
-            sock.send_multipart(
-                encode_request(
-                    RenderRequest(
-                        seed=seed + start, count=n, split=split, request_id=f"eval-{start}"
-                    )
-                )
-            )
-            try:
-                parts.append(decode_reply(sock.recv_multipart(copy=False)))
-            except zmq.Again:
-                raise NoDataError(
-                    f"the render server at {address} did not answer within {timeout_s:.0f} s; "
-                    "start a generator with --reply-address there"
-                    + (
-                        " (and check that both sides use keys from one hinted-farm keys run)"
-                        if curve
-                        else ""
-                    )
-                ) from None
-            except RemoteError as e:
-                raise NoDataError(
-                    f"the render server at {address} refused the evaluation set: {e}"
-                ) from e
-        finally:
-            sock.close(0)
+            parts.append(decode_reply(frames))
+        except RemoteError as e:
+            raise NoDataError(
+                f"the render server at {address} refused the evaluation set: {e}"
+            ) from e
+        except FrameError as e:
+            raise NoDataError(f"the render server at {address} sent a bad reply: {e}") from e
     return concat_batches(parts)
+
+
+def request_overview(
+    address: str,
+    scene_id: str,
+    max_side: int = 512,
+    timeout_s: float = 60.0,
+    curve: CurveKeys | None = None,
+) -> Overview:
+    """A scene's thumbnail from a render server (its corners are the scene's bounds)."""
+    req = OverviewRequest(scene_id=scene_id, max_side=max_side, request_id=f"overview-{scene_id}")
+    frames = _ask(address, req, timeout_s, curve, f"the overview of {scene_id!r}")
+    try:
+        return decode_overview(frames)
+    except RemoteError as e:
+        raise NoDataError(f"the render server at {address} refused the overview: {e}") from e
+    except FrameError as e:
+        raise NoDataError(f"the render server at {address} sent a bad overview: {e}") from e
 
 
 def concat_batches(parts: list[Batch]) -> Batch:
@@ -376,6 +465,7 @@ def concat_batches(parts: list[Batch]) -> Batch:
         region=h0.region,
         replica=h0.replica,
         sequence=0,
+        camera=h0.camera,
         batch_size=len(samples),
         image_shape=(images.shape[0], images.shape[1], images.shape[2], images.shape[3]),
         samples=samples,

@@ -6,7 +6,6 @@ baseline always predicts the mean training pose.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from protocols import from_targets, heading_error_deg
 from trainer.hints import RefineConfig, first_hints, refine
 from trainer.models import PoseNet
 from trainer.whitening import Whitening
@@ -26,11 +26,14 @@ F64 = npt.NDArray[np.float64]
 
 def errors(pred_t: F64, poses: F64) -> dict[str, F64]:
     """Per-sample errors of (N, 5) metric targets against (N, 4) true poses."""
-    lateral = np.hypot(pred_t[:, 0] - poses[:, 0], pred_t[:, 1] - poses[:, 1])
-    altitude = np.abs(pred_t[:, 2] - poses[:, 2])
-    yaw = np.arctan2(pred_t[:, 4], pred_t[:, 3])
-    d = (yaw - poses[:, 3] + math.pi) % (2 * math.pi) - math.pi
-    return {"lateral_m": lateral, "altitude_m": altitude, "heading_deg": np.degrees(np.abs(d))}
+    pred = from_targets(pred_t)
+    lateral = np.hypot(pred[:, 0] - poses[:, 0], pred[:, 1] - poses[:, 1])
+    altitude = np.abs(pred[:, 2] - poses[:, 2])
+    return {
+        "lateral_m": lateral,
+        "altitude_m": altitude,
+        "heading_deg": heading_error_deg(pred[:, 3], poses[:, 3]),
+    }
 
 
 def medians(e: dict[str, F64]) -> dict[str, float]:

@@ -15,20 +15,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
+from protocols.defaults import HINT_SIGMA
 from trainer.models import PoseNet
+from trainer.settings import Start
 from trainer.whitening import POSE_DIM, Whitening, targets
-
-Start = Literal["normal", "mean", "uniform", "informed"]
 
 
 @dataclass(frozen=True)
 class HintNoise:
-    sigma: tuple[float, float, float, float, float] = (0.2, 0.2, 0.2, 0.5, 0.5)
+    sigma: tuple[float, float, float, float, float] = HINT_SIGMA
     mixture: tuple[float, ...] | None = None  # scales; each sample draws one uniformly
 
     def sample(self, target_w: Tensor, gen: torch.Generator) -> Tensor:

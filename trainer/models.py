@@ -12,17 +12,16 @@ import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import torch
 import torchvision
 from torch import Tensor, nn
 
+from protocols.defaults import HINTED_KINDS as HINTED
+from protocols.defaults import ModelKind
 from trainer.errors import WeightsError
+from trainer.settings import BACKBONES
 from trainer.whitening import POSE_DIM, Whitening
-
-ModelKind = Literal["posenet2", "hinted_embedding", "hinted_residual", "posenet2_deep"]
-HINTED: tuple[ModelKind, ...] = ("hinted_embedding", "hinted_residual")
 
 
 class SmallCNN(nn.Module):
@@ -97,9 +96,6 @@ def _fetch(name: str, build: Callable[[], nn.Module]) -> nn.Module:
             f"network (torchvision.models.{name}(weights='IMAGENET1K_V1')), save the state_dict and "
             "pass --weights FILE, or train without --pretrained"
         ) from e
-
-
-BACKBONES = ("small", "googlenet", "resnet18", "resnet34", "resnet50")
 
 
 def make_backbone(

@@ -13,6 +13,7 @@ import dataclasses
 import logging
 import math
 import os
+import pickle
 import random
 import sys
 import time
@@ -27,7 +28,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from trainer.data import LocalSource, StreamSource, TrainBatch, collect_poses
+from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError
 from trainer.evaluate import KEYS, EvalResult, evaluate
 from trainer.hints import HintNoise, RefineConfig
@@ -130,7 +131,7 @@ class Trainer:
     def __init__(
         self,
         cfg: TrainConfig,
-        source: StreamSource | LocalSource,
+        source: BatchSource,
         out_dir: Path,
         *,
         eval_set: tuple[torch.Tensor, np.ndarray] | None = None,
@@ -356,8 +357,9 @@ class Trainer:
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as e:
+        # tensors, numbers, strings and containers only: nothing in a checkpoint runs code
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise CheckpointError(
             f"{path}: not a readable checkpoint ({e}); train again or restore a backup"
         ) from e

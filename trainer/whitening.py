@@ -1,6 +1,8 @@
 """Pose targets and their PCA whitening.
 
-A pose (x, y, altitude, yaw) becomes the 5-vector target (x, y, z, cos yaw, sin yaw).
+A pose (x, y, altitude, yaw) becomes the 5-vector target (x, y, z, cos yaw, sin yaw)
+(``protocols.to_targets``; ``targets`` here is its torch twin, ``Whitening.to_poses`` the
+way back from a network's whitened output).
 Whitening is PCA fitted in float64 in three blocks, (x, y) jointly, z, and
 (cos, sin) jointly, so that each block has zero mean and identity covariance.
 The networks work in whitened coordinates; predictions are de-whitened before
@@ -14,6 +16,8 @@ import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
+from protocols import from_targets, to_targets
+
 BLOCKS = ((0, 1), (2,), (3, 4))
 POSE_DIM = 5
 MIN_POSES = 10_000
@@ -22,10 +26,6 @@ MIN_POSES = 10_000
 def targets(poses: Tensor) -> Tensor:
     """(N, 4) poses (x, y, altitude, yaw) to (N, 5) targets (x, y, z, cos, sin)."""
     return torch.cat([poses[:, :3], torch.cos(poses[:, 3:4]), torch.sin(poses[:, 3:4])], dim=1)
-
-
-def targets_np(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return np.concatenate([poses[:, :3], np.cos(poses[:, 3:4]), np.sin(poses[:, 3:4])], axis=1)
 
 
 class Whitening(nn.Module):
@@ -46,7 +46,7 @@ class Whitening(nn.Module):
         """Fit on (N, 4) training poses, N >= ``min_poses``, in float64."""
         if len(poses) < min_poses:
             raise ValueError(f"whitening needs at least {min_poses} poses, got {len(poses)}")
-        t = targets_np(np.asarray(poses, np.float64))
+        t = to_targets(poses)
         mean = t.mean(axis=0)
         w = np.zeros((POSE_DIM, POSE_DIM))
         w_inv = np.zeros((POSE_DIM, POSE_DIM))
@@ -74,6 +74,12 @@ class Whitening(nn.Module):
 
     def dewhiten64(self, w: Tensor) -> Tensor:
         return w.double() @ self.w_inv.T + self.mean
+
+    def to_poses(self, w: Tensor) -> npt.NDArray[np.float64]:
+        """(N, 5) whitened outputs to (N, 4) poses (x, y, altitude, yaw), the inverse of
+        ``whiten(targets(poses))``: the heading is the angle of (cos, sin), wrapped as
+        ``protocols.wrap_angle`` wraps it."""
+        return from_targets(self.dewhiten64(w.detach().cpu()).numpy())
 
     def position_scale(self) -> tuple[float, float]:
         """The error of always predicting the mean: (planar rms metres, altitude rms metres)."""

@@ -4,7 +4,7 @@ Trains a Hinted Residual network and a PoseNet2 baseline on the configured
 region (by default the built-in synthetic one), each for a wall-clock budget,
 fed by ``--generators`` local generator processes, then evaluates both on the
 test scenes and prints the table. The same settings as ``docker-compose.yml``
-(``HINTED_*`` variables reach the generators). Ctrl-C stops every process; a
+(``HINTED_*`` variables reach the generators, ``HINTED_TRAINER_*`` the trainer). Ctrl-C stops every process; a
 rerun resumes the checkpoints in ``--out``.
 
 ``hinted-farm keys DIR`` makes the CURVE key pairs for a farm on an untrusted
@@ -17,40 +17,61 @@ import argparse
 import sys
 from pathlib import Path
 
+from orchestration.train import eval_main, train_main
 from protocols.curve import CurveError, create_keys
-from trainer.cli import eval_main, train_main
+from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS
 
 MODELS = ("hinted_residual", "posenet2")
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hinted-farm",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("command", choices=["up", "keys"])
-    p.add_argument("folder", nargs="?", type=Path, help="for keys: where to write them")
-    p.add_argument(
-        "--generators", type=int, default=2, help="local generator processes per trainer"
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    up = sub.add_parser(
+        "up",
+        help="train Hinted Residual and PoseNet2 with local generators, then evaluate both",
+        description="Train Hinted Residual and PoseNet2 for a wall-clock budget each, fed by "
+        "local generator processes, then evaluate both on the test scenes. HINTED_* variables "
+        "reach the generators, HINTED_TRAINER_* the trainer.",
     )
-    p.add_argument("--minutes", type=float, default=3.0, help="training budget per model")
-    p.add_argument("--out", type=Path, default=Path("runs/farm"))
-    p.add_argument(
-        "--backbone", default="small", help="small for the CPU; googlenet as in the paper"
+    up.add_argument(
+        "--generators", type=int, default=2, help="local generator processes (default 2)"
     )
-    p.add_argument("--size", type=int, default=64, help="crop side, pixels (the paper: 224)")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--eval-count", type=int, default=500)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--stream-address", default="tcp://127.0.0.1:5555")
-    p.add_argument("--eval-address", default="tcp://127.0.0.1:5554")
-    p.add_argument(
+    up.add_argument(
+        "--minutes", type=float, default=3.0, help="training budget per model (default 3)"
+    )
+    up.add_argument("--out", type=Path, default=Path("runs/farm"), help="default runs/farm")
+    up.add_argument(
+        "--backbone", default="small", help="default small, for the CPU; googlenet as in the paper"
+    )
+    up.add_argument(
+        "--size", type=int, default=64, help="crop side, pixels (default 64; the paper: 224)"
+    )
+    up.add_argument("--batch-size", type=int, default=64, help="default 64")
+    up.add_argument("--eval-count", type=int, default=500, help="default 500")
+    up.add_argument("--lr", type=float, default=1e-4, help="default 1e-4")
+    up.add_argument("--stream-address", default=STREAM_ADDRESS, help=f"default {STREAM_ADDRESS}")
+    up.add_argument("--eval-address", default=REPLY_ADDRESS, help=f"default {REPLY_ADDRESS}")
+    up.add_argument(
         "--generator-arg", action="append", default=[], help="passed to hinted-generator run"
     )
-    args = p.parse_args(argv)
+    keys = sub.add_parser(
+        "keys",
+        help="make the CURVE key pairs for a farm on an untrusted network",
+        description="Write DIR/trainer and DIR/generator key pairs (secret files mode 600).",
+    )
+    keys.add_argument("folder", type=Path, help="where to write them")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     if args.command == "keys":
-        return _keys(p, args.folder)
+        return _keys(args.folder)
     gen_args = [
         f"--width={args.size}",
         f"--height={args.size}",
@@ -96,9 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _keys(p: argparse.ArgumentParser, folder: Path | None) -> int:
-    if folder is None:
-        p.error("keys needs a folder: hinted-farm keys DIR")
+def _keys(folder: Path) -> int:
     try:
         sides = create_keys(folder)
     except CurveError as e:

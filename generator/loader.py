@@ -1,0 +1,31 @@
+"""The configured region: a tiles-folder region, or the built-in synthetic one.
+
+Every command that renders (``hinted-generator``, ``hinted-crops``, the preview) opens its
+region here, from the generator's settings, so the same settings give the same region and
+the same cache entries whichever command asks.
+"""
+
+from __future__ import annotations
+
+from generator.cache import SceneCache
+from generator.regions import Region
+from generator.settings import GeneratorSettings
+from generator.synthetic import SyntheticConfig, synthetic_region
+from generator.tiles import region_from_tiles, synthetic_setup
+
+
+def synthetic_config(settings: GeneratorSettings) -> SyntheticConfig:
+    """The synthetic region the settings describe (before the setup picks its dates)."""
+    return SyntheticConfig.of_size(settings.synthetic_size)
+
+
+def open_region(settings: GeneratorSettings) -> Region:
+    """The region of ``settings``: ``tiles``/``region``, or the synthetic one when no tiles
+    folder is set (or the region is named ``synthetic``)."""
+    cache = SceneCache(settings.cache_dir)
+    if settings.tiles is None or settings.region == "synthetic":
+        cfg = synthetic_setup(synthetic_config(settings), settings.setup)
+        return synthetic_region(cfg, settings.conversion, cache)
+    return region_from_tiles(
+        settings.tiles, settings.region, settings.setup, conversion=settings.conversion, cache=cache
+    )

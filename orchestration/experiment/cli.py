@@ -1,0 +1,167 @@
+"""``hinted-experiment``: the paper's aerial experiment, in miniature or at full scale.
+
+  hinted-experiment run experiments/synthetic.yaml --out runs/exp-synthetic
+  hinted-experiment sweep experiments/synthetic.yaml --out runs/sweep-synthetic
+  hinted-experiment table runs/exp-synthetic            # recompute from the predictions
+  hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
+
+``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
+Residual, the capacity control and any tuned rows) for the same number of steps
+with the same seeds, each fed by the same local generators (restarted per seed,
+so each seed has its own training stream), and evaluates each on one fixed set
+of the region's test scenes: from an uninformed first hint (a unit normal draw,
+refined until it converges) and from an informed one (a position fix with
+``informed_sigma_m`` metres and ``informed_heading_deg`` degrees of error). It
+writes ``config.yaml``, ``runs.json`` (steps, times), ``predictions.csv`` (every
+sample's truth, prediction, errors and iterations), ``table.md``, the training
+logs (median error against training steps) and plots. ``table`` recomputes the
+tables from ``predictions.csv`` and ``runs.json`` alone. ``sweep`` trains one
+model kind at each training-hint noise scale (and a mixture), the paper's
+hint-scale figure. A rerun resumes from the checkpoints in ``--out``; a run
+with other ``--seeds`` (or ``--models``) into the same ``--out`` adds them to the
+results already there, and ``merge`` joins runs made in separate folders (or on
+separate machines) into one table, after checking that they share the config and
+the evaluation samples.
+
+A model whose mean median lateral error is not below ``BEATS`` times the mean
+pose's is marked "not trained" in the table rather than reported as a result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+from orchestration.errors import OrchestrationError
+from orchestration.experiment.config import (
+    compatible_configs,
+    load_config,
+    read_config,
+    write_config,
+)
+from orchestration.experiment.results import (
+    OVERVIEW,
+    merge_results,
+    read_runs,
+    with_curves,
+    write_results,
+)
+from orchestration.experiment.tables import recompute
+from trainer.errors import TrainerError
+from trainer.predictions import read_predictions
+
+
+def merge(out: Path, sources: list[Path]) -> str:
+    """Join several runs' results into ``out`` (its own results, if any, first)."""
+    if not sources:
+        raise TrainerError("merge: name the --out folders to join after the folder to write")
+    folders = ([out] if (out / "runs.json").is_file() else []) + sources
+    for f in folders:
+        if not (f / "config.yaml").is_file() or not (f / "runs.json").is_file():
+            raise TrainerError(f"{f}: no config.yaml and runs.json; not a hinted-experiment --out")
+    cfg = compatible_configs([(f, read_config(f / "config.yaml")) for f in folders])
+    parts = [
+        (f, read_predictions(f / "predictions.csv"), with_curves(f, read_runs(f))) for f in folders
+    ]
+    rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=False)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(out / "config.yaml", cfg)
+    if not (out / OVERVIEW).is_file():  # the footprint plot's scene, from the first that has it
+        for f in sources:
+            if (f / OVERVIEW).is_file():
+                shutil.copyfile(f / OVERVIEW, out / OVERVIEW)
+                break
+    return write_results(out, cfg, rows, runs)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hinted-experiment",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, helptext in (
+        ("run", "train and evaluate every model of a config, for each seed"),
+        ("sweep", "train one model kind at each training-hint noise scale (and a mixture)"),
+    ):
+        c = sub.add_parser(name, help=helptext, description=helptext)
+        c.add_argument("config", type=Path, help="an experiment config (experiments/*.yaml)")
+        c.add_argument("--out", type=Path, default=None, help="default: runs/<config name>[-sweep]")
+        c.add_argument(
+            "--seeds", type=int, nargs="+", default=None, help="default: the config's seeds"
+        )
+        c.add_argument(
+            "--steps", type=int, default=None, help="default: the config's steps per model"
+        )
+        if name == "run":
+            c.add_argument(
+                "--models", default=None, help="comma-separated labels to run (default: all)"
+            )
+    t = sub.add_parser(
+        "table", help="recompute the tables from the predictions", description="Recompute the "
+        "tables of an --out folder from predictions.csv and runs.json alone.",
+    )  # fmt: skip
+    t.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
+    t.add_argument("--check", action="store_true", help="fail unless table.md matches")
+    m = sub.add_parser(
+        "merge", help="join runs made in separate folders into one table",
+        description="Join runs made apart (same config but for seeds and models, same "
+        "evaluation samples) into one folder; results already there are kept.",
+    )  # fmt: skip
+    m.add_argument("folder", type=Path, help="the folder to write")
+    m.add_argument("sources", type=Path, nargs="+", help="the --out folders to join")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        if args.command == "table":
+            text = recompute(args.folder)
+            print(text)
+            if args.check and (args.folder / "table.md").read_text() != text:
+                print(
+                    "hinted-experiment: table.md differs from the recomputed table", file=sys.stderr
+                )
+                return 1
+            return 0
+        if args.command == "merge":
+            merge(args.folder, args.sources)
+            return 0
+        from orchestration.experiment.run import Runner  # torch, only for training
+
+        cfg = load_config(args.config)
+        seeds = args.seeds if args.seeds is not None else cfg.seeds
+        if args.steps is not None:  # config.yaml records the budget the models trained for
+            if args.steps < 1:
+                raise TrainerError(f"--steps {args.steps}: train for at least one step")
+            key = "sweep_steps" if args.command == "sweep" else "steps"
+            cfg = cfg.model_copy(update={key: args.steps})
+        if args.command == "sweep":
+            out = args.out or Path("runs") / f"{cfg.name}-sweep"
+            Runner(cfg, out).sweep(seeds, cfg.sweep_steps or cfg.steps)
+            return 0
+        specs = cfg.models
+        if args.models:
+            wanted = [m.strip() for m in args.models.split(",")]
+            unknown = [w for w in wanted if w not in {s.label for s in specs}]
+            if unknown:
+                raise TrainerError(
+                    f"--models: no model labelled {unknown} in {args.config}; labels: {[s.label for s in specs]}"
+                )
+            specs = [s for s in specs if s.label in wanted]
+        out = args.out or Path("runs") / cfg.name
+        Runner(cfg, out).run(specs, seeds, cfg.steps)
+        return 0
+    except (TrainerError, OrchestrationError) as e:
+        print(f"hinted-experiment: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

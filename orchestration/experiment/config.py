@@ -1,0 +1,142 @@
+"""The experiment's config (``experiments/*.yaml``) and which configs may share one table."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from protocols.defaults import HINT_SIGMA, HintedKind, ModelKind
+from trainer.errors import TrainerError
+
+TRIVIAL = "mean pose (trivial)"
+FIX = "the position fix itself (no network)"
+# (row set, first hint, scenes): the test scenes twice, and held-out poses of the training scenes,
+# which tells "learned nothing" from "learned the training dates only"
+STARTS = ("uninformed", "informed", "uninformed-train")
+
+
+class ModelSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    label: str = Field(description="the table row")
+    kind: ModelKind
+    hint_sigma: tuple[float, float, float, float, float] = HINT_SIGMA
+    hint_mixture: tuple[float, ...] | None = None
+    lr: float | None = None
+
+
+class ExperimentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    description: str = ""
+    generator: dict[str, Any] = Field(
+        default_factory=dict, description="hinted-generator settings (tiles, region, altitude...)"
+    )
+    generators: int = Field(2, ge=1)
+    backbone: str = "small"
+    pretrained: bool = False
+    steps: int = Field(2000, ge=1)
+    lr: float = 1e-4
+    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+    eval_count: int = Field(500, ge=1)
+    eval_seed: int = 12345
+    eval_every: int = Field(500, ge=0, description="training steps between convergence evals")
+    max_iter: int = Field(30, ge=1)
+    tol: float = 1e-3
+    informed_sigma_m: float = 300.0
+    informed_heading_deg: float = 30.0
+    device: str | None = None
+    timeout_s: float = 600.0
+    whitening_poses: int = Field(10_000, ge=1000)
+    models: list[ModelSpec] = Field(min_length=1)
+    sweep_kind: HintedKind = "hinted_residual"
+    sweep_scales: list[float] = Field(default_factory=lambda: [0.05, 0.1, 0.2, 0.5, 1.0])
+    sweep_mixture: tuple[float, ...] = (0.05, 0.2, 1.0)
+    sweep_steps: int | None = None
+
+
+def load_config(path: Path) -> ExperimentConfig:
+    if not path.is_file():
+        raise TrainerError(f"{path}: no such experiment config (see experiments/)")
+    try:
+        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()) or {})
+    except (yaml.YAMLError, ValidationError) as e:
+        raise TrainerError(f"{path}: not a valid experiment config:\n{e}") from None
+
+
+def slug(label: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
+
+
+def sweep_specs(c: ExperimentConfig) -> list[ModelSpec]:
+    """The sweep's rows: one per training-hint noise scale, then the mixture of scales."""
+    specs = [
+        ModelSpec(
+            label=f"{c.sweep_kind} sigma {s:g}", kind=c.sweep_kind, hint_sigma=(s, s, s, s, s)
+        )
+        for s in c.sweep_scales
+    ]
+    specs.append(
+        ModelSpec(
+            label=f"{c.sweep_kind} mixture {'/'.join(f'{s:g}' for s in c.sweep_mixture)}",
+            kind=c.sweep_kind,
+            hint_sigma=(1.0, 1.0, 1.0, 1.0, 1.0),
+            hint_mixture=c.sweep_mixture,
+        )
+    )
+    return specs
+
+
+# a config's fields that may differ between runs joined into one table
+MAY_DIFFER = {"seeds", "models", "description"}
+
+
+def write_config(path: Path, cfg: ExperimentConfig) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    tmp.replace(path)
+
+
+def read_config(path: Path) -> ExperimentConfig:
+    try:
+        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+    except (OSError, yaml.YAMLError, ValidationError) as e:
+        raise TrainerError(f"{path}: not a readable experiment config ({e})") from e
+
+
+def compatible_configs(configs: list[tuple[Path, ExperimentConfig]]) -> ExperimentConfig:
+    """One config for runs that may be joined: the same settings but for seeds and models.
+
+    Models with the same label must be the same model. The result is the last config with
+    every model of the others added (in the last config's order, then theirs) and the union
+    of the seeds.
+    """
+    (first_path, first), *_ = configs
+    base = first.model_dump(mode="json", exclude=MAY_DIFFER)
+    specs: dict[str, ModelSpec] = {}
+    for path, c in configs:
+        d = c.model_dump(mode="json", exclude=MAY_DIFFER)
+        diff = sorted(k for k in base.keys() | d.keys() if base.get(k) != d.get(k))
+        if diff:
+            raise TrainerError(
+                f"{path}: its config differs from {first_path}'s in {', '.join(diff)}: "
+                "runs of different settings cannot share one table; use another --out"
+            )
+        for m in c.models:
+            if m.label in specs and specs[m.label] != m:
+                raise TrainerError(
+                    f"{path}: model {m.label!r} is not the same model as in an earlier run "
+                    f"({specs[m.label].model_dump()} against {m.model_dump()}); rename one of them"
+                )
+            specs.setdefault(m.label, m)
+    last = configs[-1][1]
+    order = [m.label for m in last.models] + [
+        k for k in specs if k not in {m.label for m in last.models}
+    ]
+    seeds = sorted({s for _, c in configs for s in c.seeds})
+    return last.model_copy(update={"models": [specs[k] for k in order], "seeds": seeds})

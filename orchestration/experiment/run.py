@@ -1,0 +1,240 @@
+"""Running the experiment: local generators per seed, every model trained and evaluated on
+the same fixed samples, the results joined with what the --out already holds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from orchestration.experiment.config import (
+    FIX,
+    STARTS,
+    TRIVIAL,
+    ExperimentConfig,
+    ModelSpec,
+    compatible_configs,
+    read_config,
+    slug,
+    sweep_specs,
+    write_config,
+)
+from orchestration.experiment.results import (
+    OVERVIEW,
+    merge_results,
+    read_convergence,
+    read_runs,
+    with_curves,
+    write_overview,
+    write_results,
+)
+from orchestration.processes import free_port, generator_flags, spawn_generators, stop
+from protocols import Split
+from trainer.data import StreamSource, request_eval_set, request_overview
+from trainer.errors import TrainerError
+from trainer.evaluate import EvalResult, errors, evaluate, trivial_baseline
+from trainer.hints import HintNoise, RefineConfig
+from trainer.models import ModelConfig
+from trainer.predictions import prediction_rows, read_predictions
+from trainer.train import TrainConfig, Trainer
+
+log = logging.getLogger("hinted.experiment")
+
+
+class Runner:
+    def __init__(self, cfg: ExperimentConfig, out: Path) -> None:
+        self.cfg, self.out = cfg, out
+        self.device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        out.mkdir(parents=True, exist_ok=True)
+        port = free_port()
+        self.stream, self.reply = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{free_port()}"
+
+    def eval_set(self, split: Split = Split.test) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+        """One fixed set of samples for every model and seed (cached in --out).
+
+        On the training scenes the poses are drawn from another seed than any training
+        sample's, so they are held out (poses of the training dates, not their images).
+        """
+        path = self.out / ("eval_set.npz" if split == Split.test else f"eval_set_{split.value}.npz")
+        if path.exists():
+            z = np.load(path)
+            return torch.from_numpy(z["images"]), z["poses"], [str(s) for s in z["scenes"]]
+        b = request_eval_set(
+            self.reply,
+            self.cfg.eval_seed,
+            self.cfg.eval_count,
+            timeout_s=self.cfg.timeout_s,
+            split=split,
+        )
+        images, poses = np.array(b.images), np.array(b.poses)
+        scenes = [s.scene_id for s in b.header.samples]
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, images=images, poses=poses, scenes=np.array(scenes))
+        tmp.replace(path)
+        return torch.from_numpy(images), poses, scenes
+
+    def keep_overview(self, scenes: list[str]) -> None:
+        """The overview of the test scene with most samples, and the evaluation camera, into
+        --out (once), for the footprint plot; from the running generators' render server."""
+        if (self.out / OVERVIEW).is_file():
+            return
+        scene = max(set(scenes), key=lambda s: (scenes.count(s), s))
+        try:
+            camera = request_eval_set(self.reply, self.cfg.eval_seed, 1, timeout_s=60).header.camera
+            overview = request_overview(self.reply, scene, timeout_s=60)
+        except TrainerError as e:  # a plot must not stop the experiment
+            log.warning("no overview of %s for the footprint plot: %s", scene, e)
+            return
+        write_overview(self.out, overview, camera)
+
+    def train(
+        self, spec: ModelSpec, seed: int, steps: int, run_dir: Path, eval_set: Any, held_out: Any
+    ) -> dict[str, Any]:
+        cfg = TrainConfig(
+            model=ModelConfig(
+                kind=spec.kind, backbone=self.cfg.backbone, pretrained=self.cfg.pretrained
+            ),
+            steps=steps,
+            lr=spec.lr or self.cfg.lr,
+            seed=seed,
+            hint_noise=HintNoise(spec.hint_sigma, spec.hint_mixture),
+            eval_every=self.cfg.eval_every,
+            whitening_poses=self.cfg.whitening_poses,
+            checkpoint_every=max(1, min(1000, steps)),
+            log_every=max(1, min(100, steps, self.cfg.eval_every or steps)),
+            refine=RefineConfig(tol=self.cfg.tol, max_iter=self.cfg.max_iter),
+        )
+        source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s)
+        try:
+            trainer = Trainer(
+                cfg,
+                source,
+                run_dir,
+                eval_set=eval_set,
+                more_evals={"train": held_out},
+                device=self.device,
+            )
+            before, t = trainer.step, time.perf_counter()
+            trainer.train()
+            wall = time.perf_counter() - t
+        finally:
+            source.close()
+        stats_path = run_dir / "train_stats.json"
+        old = json.loads(stats_path.read_text()) if stats_path.exists() else {"train_wall_s": 0.0}
+        stats = {
+            "steps": trainer.step,
+            "train_wall_s": old["train_wall_s"] + (wall if trainer.step > before else 0.0),
+            "convergence": read_convergence(run_dir / "train_log.csv"),
+        }
+        stats_path.write_text(json.dumps(stats))
+        self.model = trainer.model
+        return stats
+
+    def refine_cfg(self, start: str) -> RefineConfig:
+        return RefineConfig(
+            tol=self.cfg.tol,
+            max_iter=self.cfg.max_iter,
+            start="informed" if start == "informed" else "normal",
+            informed_sigma_m=self.cfg.informed_sigma_m,
+            informed_heading_deg=self.cfg.informed_heading_deg,
+        )
+
+    def run(self, specs: list[ModelSpec], seeds: list[int], steps: int) -> dict[str, Any]:
+        path = self.out / "config.yaml"
+        cfg = self.cfg
+        if path.is_file():  # results (and checkpoints) of another config must not mix in
+            try:
+                cfg = compatible_configs([(path, read_config(path)), (Path("this run"), cfg)])
+            except TrainerError as e:
+                raise TrainerError(f"--out {self.out} holds results of other settings: {e}") from e
+        write_config(path, cfg)
+        # earlier seeds or models in this --out stay; read now, so that a broken folder fails
+        # before the training rather than after it
+        parts = []
+        if (self.out / "runs.json").is_file():
+            earlier = with_curves(self.out, read_runs(self.out))
+            parts.append((self.out, read_predictions(self.out / "predictions.csv"), earlier))
+        runs: dict[str, Any] = {"models": [s.label for s in specs], "seeds": {}}
+        rows: list[dict[str, Any]] = []
+        flags = generator_flags(self.cfg.generator)
+        for seed in seeds:
+            procs = spawn_generators(
+                self.cfg.generators, self.stream, self.reply, [*flags, f"--seed={seed}"]
+            )
+            try:
+                images, poses, scenes = self.eval_set()
+                held_out = self.eval_set(Split.train)
+                self.keep_overview(scenes)
+                per_seed: dict[str, Any] = {}
+                for spec in specs:
+                    run_dir = self.out / "runs" / f"seed-{seed}" / slug(spec.label)
+                    print(
+                        f"hinted-experiment: seed {seed}, {spec.label}: training {steps} steps",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    stats = self.train(spec, seed, steps, run_dir, (images, poses), held_out[:2])
+                    if spec is specs[0]:
+                        trivial = trivial_baseline(self.model.whitening.cpu(), poses)
+                        rows += self._rows(seed, TRIVIAL, "uninformed", trivial, scenes, None)
+                        rows += self._rows(seed, TRIVIAL, "informed", trivial, scenes, None)
+                        t_train = trivial_baseline(self.model.whitening.cpu(), held_out[1])
+                        rows += self._rows(
+                            seed, TRIVIAL, "uninformed-train", t_train, held_out[2], None
+                        )
+                    for start in STARTS:
+                        imgs, ps, scn = (
+                            held_out if start.endswith("-train") else (images, poses, scenes)
+                        )
+                        r = evaluate(
+                            self.model,
+                            imgs,
+                            ps,
+                            self.refine_cfg(start),
+                            name=spec.label,
+                            device=self.device,
+                            seed=seed,
+                        )
+                        rows += self._rows(seed, spec.label, start, r, scn, r.iterations)
+                        if start == "informed" and spec is specs[0]:  # what the hint alone gives
+                            fix = dataclasses.replace(
+                                r, predictions=r.first, errors=errors(r.first, r.truth)
+                            )
+                            rows += self._rows(seed, FIX, start, fix, scenes, None)
+                        stats[f"eval_wall_s_{start}"] = r.wall_s
+                        stats[f"per_iteration_{start}"] = r.per_iteration
+                    per_seed[spec.label] = stats
+                runs["seeds"][str(seed)] = per_seed
+            finally:
+                stop(procs)
+        parts.append((self.out, rows, runs))
+        rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=True)
+        write_results(self.out, cfg, rows, runs)
+        return runs
+
+    @staticmethod
+    def _rows(
+        seed: int,
+        model: str,
+        start: str,
+        r: EvalResult,
+        scenes: list[str],
+        iters: np.ndarray | None,
+    ) -> list[dict[str, Any]]:
+        """One evaluation's prediction rows; ``iters`` None: refined nothing (zeros)."""
+        zeros = np.zeros(len(r.truth), np.int64)
+        return prediction_rows(
+            r, seed=seed, start=start, scenes=scenes, model=model,
+            iterations=zeros if iters is None else iters,
+        )  # fmt: skip
+
+    def sweep(self, seeds: list[int], steps: int) -> str:
+        self.run(sweep_specs(self.cfg), seeds, steps)
+        return (self.out / "table.md").read_text()

@@ -1,0 +1,98 @@
+"""Local generator processes: started as ``hinted-generator`` commands, stopped on exit.
+
+The generator runs in its own process (its own interpreter, its own dependencies), so
+nothing here imports it: a trainer-only install can import this module, and only asking
+for local generators needs the generator's extra.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import socket
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from orchestration.errors import MissingExtraError
+
+# what `python -m generator.cli` needs beyond the core
+GENERATOR_MODULES = (
+    "generator",
+    "rasterio",
+    "cv2",
+    "zmq",
+    "fastapi",
+    "uvicorn",
+    "pydantic_settings",
+)
+
+
+def require_generator(why: str) -> None:
+    """Raise ``MissingExtraError`` unless the generator can run in this environment."""
+    missing = [m for m in GENERATOR_MODULES if importlib.util.find_spec(m) is None]
+    if missing:
+        raise MissingExtraError(
+            f"{why} needs the generator, which this installation lacks (no {', '.join(missing)}): "
+            "pip install 'hinted-networks[generator]', or start generators elsewhere and point "
+            "them at this trainer"
+        )
+
+
+def _generator(command: str, args: Sequence[str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-m", "generator.cli", command, *args])
+
+
+def spawn_generators(
+    n: int, stream: str, reply: str, extra: Sequence[str] = ()
+) -> list[subprocess.Popen[bytes]]:
+    """``n`` local ``hinted-generator run`` processes connecting to ``stream``; the first also
+    serves render requests on ``reply`` (when it is not empty)."""
+    if n <= 0:
+        return []
+    require_generator("--generators")
+    procs = []
+    for i in range(n):
+        args = ["--stream-address", stream, *extra, "--reply-address", reply if i == 0 else ""]
+        procs.append(_generator("run", args))
+    return procs
+
+
+def spawn_render_server(reply: str, extra: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+    """A local ``hinted-generator serve`` on ``reply`` (evaluation sets, overviews)."""
+    require_generator("a local render server")
+    return _generator("serve", ["--reply-address", reply, *extra])
+
+
+def stop(procs: Sequence[subprocess.Popen[bytes]], timeout_s: float = 20.0) -> None:
+    """SIGTERM every process, then SIGKILL any that has not exited after ``timeout_s``."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def generator_flags(settings: Mapping[str, Any]) -> list[str]:
+    """Generator settings (``{"synthetic_size": 512, "altitude": [300, 400]}``) as the flags
+    of ``hinted-generator run``."""
+    out: list[str] = []
+    for k, v in settings.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, list | tuple):
+            out += [flag, *map(str, v)]
+        elif isinstance(v, bool):
+            out.append(flag if v else "--no-" + k.replace("_", "-"))
+        else:
+            out.append(f"{flag}={v}")
+    return out

@@ -1,0 +1,271 @@
+"""``hinted-train`` and ``hinted-eval``.
+
+A single-machine run starts its own generator processes (``--generators N``):
+they connect to the trainer's stream and serve the evaluation set from the test
+scenes. On a farm, generators are started elsewhere and connect to
+``--stream-address``; the evaluation set comes from ``--eval-address``.
+
+Settings come from the defaults, then ``--config FILE`` (YAML or JSON), then
+``HINTED_TRAINER_*`` environment variables, then flags. Several GPUs (or CPU
+processes): ``torchrun --nproc_per_node N -m orchestration.train ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from orchestration.errors import OrchestrationError
+from orchestration.processes import spawn_generators, spawn_render_server, stop
+from protocols.settings import SettingsError, add_setting_flags, flags_of, load
+from trainer.settings import DATA_FIELDS, REFINE_FIELDS, RUN_FIELDS, TrainerSettings
+
+if TYPE_CHECKING:  # torch loads only once the command line is known to be good
+    import numpy as np
+    import torch
+
+    from trainer.hints import RefineConfig
+    from trainer.train import TrainConfig
+
+log = logging.getLogger("hinted.trainer")
+
+
+def _parser(prog: str, description: str, fields: tuple[str, ...]) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--config", type=Path, default=None, help="YAML or JSON trainer settings")
+    add_setting_flags(p, TrainerSettings, only=fields, append=("generator_arg",))
+    return p
+
+
+def settings_from(
+    p: argparse.ArgumentParser, argv: list[str] | None
+) -> tuple[TrainerSettings, argparse.Namespace]:
+    """Parse ``argv`` into settings; a bad value is one line and exit status 2."""
+    args = p.parse_args(argv)
+    try:
+        return load(TrainerSettings, args.config, **flags_of(args, TrainerSettings)), args
+    except SettingsError as e:
+        p.exit(2, f"{p.prog}: {e}\n")
+
+
+def refine_config(s: TrainerSettings) -> RefineConfig:
+    from trainer.hints import RefineConfig
+
+    return RefineConfig(
+        tol=s.tol,
+        max_iter=s.max_iter,
+        start=s.start,
+        n_hints=s.n_hints,
+        informed_sigma_m=s.informed_sigma,
+        informed_heading_deg=s.informed_heading,
+        bounds=s.uniform_bounds,
+        altitude=s.uniform_altitude,
+    )
+
+
+def train_config(s: TrainerSettings) -> TrainConfig:
+    from trainer.hints import HintNoise
+    from trainer.models import ModelConfig
+    from trainer.train import TrainConfig
+
+    return TrainConfig(
+        model=ModelConfig(kind=s.model, backbone=s.backbone, pretrained=s.pretrained),
+        steps=s.steps,
+        max_minutes=s.max_minutes,
+        lr=s.lr,
+        seed=s.seed,
+        loss_in_whitened=s.loss_whitened,
+        hint_noise=HintNoise(s.hint_sigma, s.hint_mixture),
+        augment=s.augment,
+        whitening_poses=s.whitening_poses,
+        eval_every=s.eval_every,
+        checkpoint_every=s.checkpoint_every,
+        log_every=s.log_every,
+        refine=refine_config(s),
+    )
+
+
+def _curve(s: TrainerSettings) -> Any:
+    from protocols.curve import CurveError, load_keys
+    from trainer.errors import TrainerError
+
+    if s.curve_keys is None:
+        return None
+    try:
+        return load_keys(s.curve_keys)
+    except CurveError as e:
+        raise TrainerError(str(e)) from None
+
+
+def eval_set(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+    """The seeded evaluation set from the render server: images, poses, scene ids."""
+    import numpy as np
+    import torch
+
+    from trainer.data import request_eval_set
+
+    b = request_eval_set(
+        s.eval_address, s.eval_seed, s.eval_count, timeout_s=s.timeout, curve=_curve(s)
+    )
+    scenes = [x.scene_id for x in b.header.samples]
+    return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    p = _parser("hinted-train", __doc__ or "", (*RUN_FIELDS, *DATA_FIELDS, *REFINE_FIELDS))
+    s, _ = settings_from(p, argv)
+    if s.out is None:
+        p.exit(2, "hinted-train: --out (env HINTED_TRAINER_OUT): give the run folder\n")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+    import torch
+    import torch.distributed as dist
+
+    from trainer.data import StreamSource, offset_port
+    from trainer.errors import TrainerError
+    from trainer.evaluate import fmt
+    from trainer.train import Trainer
+
+    source = None
+    procs: list[subprocess.Popen[bytes]] = []
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device, stream_address = s.device, s.stream_address
+    try:
+        cfg = train_config(s)
+        if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
+            local = int(os.environ.get("LOCAL_RANK", rank))
+            if torch.cuda.is_available():
+                torch.cuda.set_device(local)
+                device = device or f"cuda:{local}"
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+            stream_address = offset_port(stream_address, rank)
+        source = StreamSource(
+            stream_address,
+            timeout_s=s.timeout,
+            replica_timeout_s=s.replica_timeout,
+            curve=_curve(s),
+        )
+        reply = s.eval_address if rank == 0 else ""
+        procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)
+        evals = eval_set(s)[:2] if s.eval_count > 0 and rank == 0 else None
+        trainer = Trainer(cfg, source, s.out, eval_set=evals, device=device, weights_file=s.weights)
+        t = time.perf_counter()
+        trainer.train()
+        result = trainer.run_eval()
+        summary: dict[str, Any] = {
+            "steps": trainer.step,
+            "wall_s": time.perf_counter() - t,
+            "rejected_frames": dict(source.rejected),
+        }
+        if result is not None:
+            summary["median"] = result.median
+            print(
+                f"{cfg.model.kind}: {fmt(result.median)} after {result.mean_iterations:.1f} iterations"
+            )
+        (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+        return 0
+    except (TrainerError, OrchestrationError) as e:
+        print(f"hinted-train: {e}", file=sys.stderr)
+        return 1
+    finally:
+        stop(procs)
+        if source is not None:
+            source.close()
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+EVAL_DOC = """Evaluate checkpoints on the test scenes: the paper's table (median lateral,
+heading and altitude errors) beside the mean-pose baseline, and with --out the results,
+the per-sample predictions (predictions.csv, the schema hinted-experiment writes) and plots.
+"""
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    p = _parser("hinted-eval", EVAL_DOC, (*DATA_FIELDS, *REFINE_FIELDS))
+    p.add_argument("checkpoints", type=Path, nargs="+")
+    p.add_argument(
+        "--out", type=Path, default=None, help="write results.json, predictions and plots here"
+    )
+    s, args = settings_from(p, argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        for path in args.checkpoints:
+            if not path.is_file():
+                raise OrchestrationError(
+                    f"{path}: no such checkpoint; give the checkpoint.pt of a hinted-train run"
+                )
+        if s.eval_count < 1:
+            raise OrchestrationError("--eval-count must be at least 1")
+        # a local render server for the evaluation set (one is enough: the set is seeded)
+        if s.generators:
+            procs = [spawn_render_server(s.eval_address, s.generator_arg)]
+        return _evaluate(s, args.checkpoints, args.out)
+    except OrchestrationError as e:
+        print(f"hinted-eval: {e}", file=sys.stderr)
+        return 1
+    finally:
+        stop(procs)
+
+
+def _evaluate(s: TrainerSettings, checkpoints: list[Path], out: Path | None) -> int:
+    import torch
+
+    from trainer.errors import TrainerError
+    from trainer.evaluate import evaluate, plot, table, trivial_baseline
+    from trainer.predictions import prediction_rows, write_predictions
+    from trainer.train import model_from_checkpoint
+
+    try:
+        images, poses, scenes = eval_set(s)
+        device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        refine = refine_config(s)
+        results = []
+        whitening = None
+        for path in checkpoints:
+            model, cfg, step = model_from_checkpoint(path, device)
+            whitening = model.whitening
+            name = f"{cfg.model.kind} ({path.parent.name}, step {step})"
+            results.append(evaluate(model, images, poses, refine, name=name, device=device))
+        assert whitening is not None
+        results.insert(0, trivial_baseline(whitening.cpu(), poses))
+        print(table(results))
+        if out:
+            out.mkdir(parents=True, exist_ok=True)
+            doc = [
+                {
+                    "name": r.name,
+                    "median": r.median,
+                    "per_iteration": r.per_iteration,
+                    "mean_iterations": r.mean_iterations,
+                    "wall_s": r.wall_s,
+                }
+                for r in results
+            ]
+            (out / "results.json").write_text(json.dumps(doc, indent=1))
+            rows = [
+                row
+                for r in results
+                for row in prediction_rows(r, seed=s.eval_seed, start=s.start, scenes=scenes)
+            ]
+            write_predictions(out / "predictions.csv", rows)
+            plot(results, out)
+        return 0
+    except TrainerError as e:
+        print(f"hinted-eval: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # torchrun --nproc_per_node N -m orchestration.train ...
+    raise SystemExit(train_main())

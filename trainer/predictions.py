@@ -1,0 +1,84 @@
+"""Per-sample predictions: one schema for every tool that writes them.
+
+``hinted-eval --out`` and ``hinted-experiment`` both write ``predictions.csv`` (or
+``predictions.csv.gz``) with these columns, one row per (image, first hint): which run
+(seed, model, start), the sample (index, scene, true pose), the prediction in target form
+(``pred_cos``/``pred_sin`` as the network gave them, not normalized), its errors and the
+refinement iterations it took.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from trainer.errors import TrainerError
+from trainer.evaluate import EvalResult
+
+FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
+          "pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin",
+          "lateral_m", "heading_deg", "altitude_m", "iterations"]  # fmt: skip
+Row = dict[str, Any]
+
+
+def prediction_rows(
+    r: EvalResult,
+    *,
+    seed: int,
+    start: str,
+    scenes: list[str],
+    model: str | None = None,
+    iterations: npt.NDArray[np.int64] | None = None,
+) -> list[Row]:
+    """The rows of one evaluation; ``iterations`` defaults to the result's own (the mean pose
+    and a position fix, which refine nothing, pass zeros)."""
+    iters = r.iterations if iterations is None else iterations
+    out = []
+    for i in range(len(r.truth)):
+        t, p = r.truth[i], r.predictions[i]
+        out.append({
+            "seed": seed, "model": model or r.name, "start": start, "index": i,
+            "scene": scenes[i % len(scenes)] if scenes else "",
+            "x": t[0], "y": t[1], "altitude": t[2], "yaw": t[3],
+            "pred_x": p[0], "pred_y": p[1], "pred_altitude": p[2], "pred_cos": p[3], "pred_sin": p[4],
+            "lateral_m": r.errors["lateral_m"][i], "heading_deg": r.errors["heading_deg"][i],
+            "altitude_m": r.errors["altitude_m"][i],
+            "iterations": int(iters[i]) if len(iters) > i else 0,
+        })  # fmt: skip
+    return out
+
+
+def write_predictions(path: Path, rows: list[Row]) -> None:
+    """The rows, gzipped when ``path`` ends in ``.gz``; atomically (a temporary file renamed)."""
+    tmp = path.with_name(path.name + ".tmp")
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(tmp, "wt", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow(
+                {
+                    k: (repr(float(v)) if isinstance(v, float | np.floating) else v)
+                    for k, v in r.items()
+                }
+            )
+    tmp.replace(path)
+
+
+def read_predictions(path: Path) -> list[Row]:
+    """The rows of ``predictions.csv``, or of a gzipped ``predictions.csv.gz`` beside it."""
+    gz = path.with_name(path.name + ".gz")
+    if not path.is_file() and gz.is_file():
+        with gzip.open(gz, "rt", newline="") as fh:
+            return list(csv.DictReader(fh))
+    if not path.is_file():
+        raise TrainerError(
+            f"{path}: no predictions; run hinted-experiment run or hinted-eval first"
+        )
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))

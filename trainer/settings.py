@@ -1,0 +1,135 @@
+"""The trainer's settings: defaults < ``--config FILE`` < ``HINTED_TRAINER_*`` environment < flags.
+
+One class for ``hinted-train`` and ``hinted-eval`` (each command's ``--help`` lists the
+settings it reads), so ``docker-compose.yml`` lists variables rather than flags. No torch
+here: ``--help`` and a bad value answer before torch is imported.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from protocols.defaults import HINT_SIGMA, REPLY_ADDRESS, STREAM_ADDRESS, ModelKind
+
+ENV_PREFIX = "HINTED_TRAINER_"
+BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
+Backbone = Literal["googlenet", "resnet18", "resnet34", "resnet50", "small"]
+Start = Literal["normal", "mean", "uniform", "informed"]
+
+
+class TrainerSettings(BaseSettings):
+    # empty variables count as unset, so a compose file can list every one as ${X:-}
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, extra="forbid", validate_default=True, env_ignore_empty=True
+    )
+
+    # the run
+    out: Path | None = Field(None, description="run folder: checkpoint, log, results")
+    model: ModelKind = "hinted_residual"
+    backbone: Backbone = "googlenet"
+    pretrained: bool = Field(False, description="ImageNet weights through torchvision")
+    weights: Path | None = Field(None, description="backbone state_dict file")
+    steps: int = Field(1000, ge=1)
+    max_minutes: float | None = Field(None, gt=0, description="also stop after this wall time")
+    lr: float = Field(1e-4, gt=0)
+    seed: int = Field(0, ge=0)
+    loss_whitened: bool = Field(False, description="loss in whitened units, not metres")
+    hint_sigma: Annotated[tuple[float, float, float, float, float], NoDecode] = Field(
+        HINT_SIGMA, description="training hint noise, whitened x y z cos sin"
+    )
+    hint_mixture: Annotated[tuple[float, ...] | None, NoDecode] = Field(
+        None, description="noise scales to mix"
+    )
+    augment: bool = Field(False, description="photometric augmentation")
+    eval_every: int = Field(500, ge=0, description="steps between convergence evals; 0: none")
+    checkpoint_every: int = Field(500, ge=1)
+    log_every: int = Field(50, ge=1)
+    whitening_poses: int = Field(10_000, ge=1)
+    replica_timeout: float = Field(
+        60.0, gt=0, description="warn when a replica has sent nothing for this many seconds"
+    )
+    # where the data comes from
+    stream_address: str = Field(STREAM_ADDRESS, description="bound PULL address")
+    eval_address: str = Field(REPLY_ADDRESS, description="a generator's render server")
+    eval_count: int = Field(2000, ge=0)
+    eval_seed: int = Field(12345, ge=0)
+    generators: int = Field(0, ge=0, description="start this many local generator processes")
+    generator_arg: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="passed to each local hinted-generator run"
+    )
+    timeout: float = Field(300.0, gt=0, description="seconds without data before giving up")
+    curve_keys: Path | None = Field(
+        None,
+        description="CURVE key folder (hinted-farm keys DIR: DIR/trainer); only generators "
+        "whose public key is in its peers folder get in; unset: off. Local --generators need "
+        "--generator-arg=--curve-keys=DIR/generator",
+    )
+    # refinement at query time
+    start: Start = Field("normal", description="the first hint")
+    tol: float = Field(1e-3, gt=0, description="whitened units")
+    max_iter: int = Field(50, ge=1)
+    n_hints: int = Field(1, ge=1, description="independent first hints per image")
+    uniform_bounds: Annotated[tuple[float, float, float, float] | None, NoDecode] = Field(
+        None, description="for --start uniform: the region's left bottom right top, metres"
+    )
+    uniform_altitude: Annotated[tuple[float, float] | None, NoDecode] = Field(
+        None, description="for --start uniform: min and max metres"
+    )
+    informed_sigma: float = Field(
+        300.0, ge=0, description="for --start informed: position error, metres"
+    )
+    informed_heading: float = Field(
+        30.0, ge=0, description="for --start informed: heading error, degrees"
+    )
+    device: str | None = Field(None, description="unset: cuda where there is one, else cpu")
+
+    @field_validator(
+        "hint_sigma",
+        "hint_mixture",
+        "generator_arg",
+        "uniform_bounds",
+        "uniform_altitude",
+        mode="before",
+    )
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        """'[a, b]' (JSON) or 'a,b' from the environment, as well as real lists."""
+        if not isinstance(v, str):
+            return v
+        text = v.strip()
+        if text.startswith("["):
+            import json
+
+            return json.loads(text)
+        return [x.strip() for x in text.split(",") if x.strip()]
+
+    @field_validator("curve_keys", mode="before")
+    @classmethod
+    def _no_keys(cls, v: Any) -> Any:
+        return None if v in ("", ".") else v
+
+    @model_validator(mode="after")
+    def _uniform_needs_bounds(self) -> TrainerSettings:
+        if self.start == "uniform" and (self.uniform_bounds is None or not self.uniform_altitude):
+            raise ValueError("--start uniform needs --uniform-bounds and --uniform-altitude")
+        return self
+
+
+# what each command reads
+RUN_FIELDS = (
+    "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
+    "loss_whitened", "hint_sigma", "hint_mixture", "augment", "eval_every", "checkpoint_every",
+    "log_every", "whitening_poses", "replica_timeout",
+)  # fmt: skip
+DATA_FIELDS = (
+    "stream_address", "eval_address", "eval_count", "eval_seed", "generators", "generator_arg",
+    "timeout", "curve_keys",
+)  # fmt: skip
+REFINE_FIELDS = (
+    "start", "tol", "max_iter", "n_hints", "uniform_bounds", "uniform_altitude",
+    "informed_sigma", "informed_heading", "device",
+)  # fmt: skip
