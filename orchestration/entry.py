@@ -9,6 +9,7 @@ Every extra installs every script (a wheel's scripts cannot depend on its extras
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
 from collections.abc import Callable
 
@@ -21,21 +22,40 @@ EXTRAS: dict[str, tuple[str, ...]] = {
 PACKAGE = "hinted-networks"
 
 
+def _missing(extras: tuple[str, ...]) -> tuple[str, str] | None:
+    """(extra, module) of the first module an extra needs that is not installed."""
+    for extra in extras:
+        for module in EXTRAS[extra]:
+            try:
+                found = importlib.util.find_spec(module) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                return extra, module
+    return None
+
+
+def _say(script: str, extra: str, module: str) -> int:
+    print(
+        f"{script}: needs the [{extra}] extra (no module {module!r} here): "
+        f"pip install '{PACKAGE}[{extra}]'",
+        file=sys.stderr,
+    )
+    return 1
+
+
 def _run(script: str, target: str, extras: tuple[str, ...]) -> Callable[[], int]:
+    """A script that needs every extra of ``extras`` (checked before anything loads)."""
+
     def main() -> int:
+        if (gap := _missing(extras)) is not None:
+            return _say(script, *gap)
         module, _, func = target.partition(":")
         try:
             command = getattr(importlib.import_module(module), func)
-        except ModuleNotFoundError as e:
+        except ModuleNotFoundError as e:  # a dependency the table above does not list
             top = (e.name or "").split(".")[0]
-            need = [x for x in extras if top in EXTRAS[x]] or list(extras)
-            spec = ",".join(need)
-            print(
-                f"{script}: needs the [{spec}] extra (no module {top!r} here): "
-                f"pip install '{PACKAGE}[{spec}]'",
-                file=sys.stderr,
-            )
-            return 1
+            return _say(script, ",".join(extras), top)
         return int(command() or 0)
 
     main.__name__ = script.replace("-", "_")
@@ -48,6 +68,5 @@ sentinel_fetch = _run("sentinel-fetch", "generator.fetch.cli:main", ("fetch", "g
 hinted_train = _run("hinted-train", "orchestration.train:train_main", ("trainer",))
 hinted_eval = _run("hinted-eval", "orchestration.train:eval_main", ("trainer",))
 hinted_farm = _run("hinted-farm", "orchestration.farm:main", ("trainer", "generator"))
-hinted_experiment = _run(
-    "hinted-experiment", "orchestration.experiment.cli:main", ("trainer", "generator")
-)
+# run and sweep start local generators (and say so when they cannot); table and merge need none
+hinted_experiment = _run("hinted-experiment", "orchestration.experiment.cli:main", ("trainer",))

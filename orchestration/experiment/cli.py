@@ -36,26 +36,21 @@ import sys
 from pathlib import Path
 
 from orchestration.errors import OrchestrationError
-from orchestration.experiment.config import (
-    compatible_configs,
-    load_config,
-    read_config,
-    write_config,
-)
-from orchestration.experiment.results import (
-    OVERVIEW,
-    merge_results,
-    read_runs,
-    with_curves,
-    write_results,
-)
-from orchestration.experiment.tables import recompute
-from trainer.errors import TrainerError
-from trainer.predictions import read_predictions
 
 
 def merge(out: Path, sources: list[Path]) -> str:
     """Join several runs' results into ``out`` (its own results, if any, first)."""
+    from orchestration.experiment.config import compatible_configs, read_config, write_config
+    from orchestration.experiment.results import (
+        OVERVIEW,
+        merge_results,
+        read_runs,
+        with_curves,
+        write_results,
+    )
+    from trainer.errors import TrainerError
+    from trainer.predictions import read_predictions
+
     if not sources:
         raise TrainerError("merge: name the --out folders to join after the folder to write")
     folders = ([out] if (out / "runs.json").is_file() else []) + sources
@@ -120,6 +115,11 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    # torch loads only once the command line is known to be good
+    from orchestration.experiment.config import load_config
+    from orchestration.experiment.tables import recompute
+    from trainer.errors import TrainerError
+
     try:
         if args.command == "table":
             text = recompute(args.folder)
