@@ -7,7 +7,6 @@ so ``docker-compose.yml`` can list them all, and a ``--flag`` of the same name.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -18,7 +17,7 @@ from generator.convert import Conversion
 from generator.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
-from protocols.settings import load
+from protocols.settings import listish, load
 
 # The paper's altitude ranges, metres.
 ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
@@ -103,12 +102,12 @@ class GeneratorSettings(BaseSettings):
             return ALTITUDE_PRESETS[v.strip().lower()]
         if isinstance(v, list | tuple) and len(v) == 1 and str(v[0]).lower() in ALTITUDE_PRESETS:
             return ALTITUDE_PRESETS[str(v[0]).lower()]
-        return _listish(v)
+        return listish(v)
 
     @field_validator("percentiles", "train_seasons", "test_seasons", mode="before")
     @classmethod
     def _lists(cls, v: Any) -> Any:
-        return _listish(v)
+        return listish(v)
 
     @field_validator("altitude")
     @classmethod
@@ -149,19 +148,6 @@ STREAM_FIELDS = (
 )  # fmt: skip
 REPLY_FIELDS = ("reply_address", "max_eval_count")
 PREVIEW_FIELDS = ("serve_preview", "preview_host", "preview_port", "preview_max_size")
-
-
-def _listish(v: Any) -> Any:
-    """Accept '[a, b]' (JSON) or 'a,b' from the environment, as well as real lists."""
-    if not isinstance(v, str):
-        return v
-    text = v.strip()
-    if text.startswith("["):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError:
-            text = text.strip("[]")
-    return [x.strip() for x in text.split(",") if x.strip()]
 
 
 def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:

@@ -11,7 +11,7 @@ import importlib.util
 import socket
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from orchestration.errors import MissingExtraError
@@ -96,3 +96,15 @@ def generator_flags(settings: Mapping[str, Any]) -> list[str]:
         else:
             out.append(f"{flag}={v}")
     return out
+
+
+def exited(procs: Sequence[subprocess.Popen[bytes]], what: str) -> Callable[[], str | None]:
+    """A check that says when every one of ``procs`` has exited (None while one runs)."""
+
+    def check() -> str | None:
+        if procs and all(p.poll() is not None for p in procs):
+            codes = ", ".join(str(p.returncode) for p in procs)
+            return f"{what} exited (status {codes}); its error is above"
+        return None
+
+    return check

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from orchestration.errors import OrchestrationError
-from orchestration.processes import spawn_generators, spawn_render_server, stop
+from orchestration.processes import exited, spawn_generators, spawn_render_server, stop
 from protocols.settings import SettingsError, add_setting_flags, flags_of, load
 from trainer.settings import DATA_FIELDS, REFINE_FIELDS, RUN_FIELDS, TrainerSettings
 
@@ -106,15 +106,19 @@ def _curve(s: TrainerSettings) -> Any:
         raise TrainerError(str(e)) from None
 
 
-def eval_set(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]:
-    """The seeded evaluation set from the render server: images, poses, scene ids."""
+def eval_set(
+    s: TrainerSettings, procs: list[subprocess.Popen[bytes]] | None = None
+) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+    """The seeded evaluation set from the render server: images, poses, scene ids. With the
+    local generator ``procs`` that serve it, their exit ends the wait at once."""
     import numpy as np
     import torch
 
     from trainer.data import request_eval_set
 
+    gone = exited(procs[:1], "the local render server") if procs else None
     b = request_eval_set(
-        s.eval_address, s.eval_seed, s.eval_count, timeout_s=s.timeout, curve=_curve(s)
+        s.eval_address, s.eval_seed, s.eval_count, timeout_s=s.timeout, curve=_curve(s), gone=gone
     )
     scenes = [x.scene_id for x in b.header.samples]
     return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes
@@ -157,7 +161,7 @@ def train_main(argv: list[str] | None = None) -> int:
         )
         reply = s.eval_address if rank == 0 else ""
         procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)
-        evals = eval_set(s)[:2] if s.eval_count > 0 and rank == 0 else None
+        evals = eval_set(s, procs)[:2] if s.eval_count > 0 and rank == 0 else None
         trainer = Trainer(cfg, source, s.out, eval_set=evals, device=device, weights_file=s.weights)
         t = time.perf_counter()
         trainer.train()
@@ -211,7 +215,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         # a local render server for the evaluation set (one is enough: the set is seeded)
         if s.generators:
             procs = [spawn_render_server(s.eval_address, s.generator_arg)]
-        return _evaluate(s, args.checkpoints, args.out)
+        return _evaluate(s, args.checkpoints, args.out, procs)
     except OrchestrationError as e:
         print(f"hinted-eval: {e}", file=sys.stderr)
         return 1
@@ -219,7 +223,12 @@ def eval_main(argv: list[str] | None = None) -> int:
         stop(procs)
 
 
-def _evaluate(s: TrainerSettings, checkpoints: list[Path], out: Path | None) -> int:
+def _evaluate(
+    s: TrainerSettings,
+    checkpoints: list[Path],
+    out: Path | None,
+    procs: list[subprocess.Popen[bytes]],
+) -> int:
     import torch
 
     from trainer.errors import TrainerError
@@ -228,7 +237,7 @@ def _evaluate(s: TrainerSettings, checkpoints: list[Path], out: Path | None) -> 
     from trainer.train import model_from_checkpoint
 
     try:
-        images, poses, scenes = eval_set(s)
+        images, poses, scenes = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
         refine = refine_config(s)
         results = []

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import json
 import os
 import typing
 from collections.abc import Iterable
@@ -34,6 +35,19 @@ S = TypeVar("S", bound=BaseSettings)
 
 class SettingsError(ValueError):
     """A bad setting: the message is one line naming it, where it came from and the fix."""
+
+
+def listish(v: Any) -> Any:
+    """A list setting from the environment: '[a, b]' (JSON) or 'a,b'; real lists pass."""
+    if not isinstance(v, str):
+        return v
+    text = v.strip()
+    if text.startswith("["):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            text = text.strip("[]")
+    return [x.strip() for x in text.split(",") if x.strip()]
 
 
 def env_name(cls: type[BaseSettings], field: str) -> str:

@@ -155,8 +155,11 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
     assert (paper.backbone, paper.steps, paper.generator["width"]) == ("googlenet", 500_000, 224)
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nmodels: [{label: a, kind: nope}]\n")
-    with pytest.raises(TrainerError, match="not a valid experiment config"):
+    with pytest.raises(
+        TrainerError, match=r"not a valid experiment config: models\.0\.kind: Input should be"
+    ) as e:
         load_config(bad)
+    assert "\n" not in str(e.value)  # one line, not pydantic's dump
     assert main(["run", str(tmp_path / "missing.yaml")]) == 1
 
 

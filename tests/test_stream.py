@@ -30,6 +30,7 @@ from protocols import (
     poses_from_array,
 )
 from tests.conftest import small_region
+from trainer.errors import NoDataError
 
 CAM = Camera(width=64, height=48)
 ALT = (300.0, 400.0)
@@ -196,6 +197,20 @@ def test_render_server_draws_a_fixed_evaluation_set_from_test_scenes(
     assert len(test_ids) == 2 and max(counts) - min(counts) <= 1
     big = ask(req, RenderRequest(seed=5, count=3, camera=Camera(width=32, height=32)))
     assert big.images.shape == (3, 32, 32, 3)
+
+
+def test_render_server_sends_a_scene_overview_spanning_its_bounds(region: Region, server) -> None:  # type: ignore[no-untyped-def]
+    from generator.render import overview
+    from trainer.data import request_overview
+
+    _, srv = server
+    scene = region.scenes[1]
+    got = request_overview(srv.endpoint, scene.id, max_side=96, timeout_s=20)
+    assert got.header.scene == scene.descriptor  # the bounds: where the image's corners lie
+    assert max(got.image.shape[:2]) == 96 and got.image.shape[2] == 3
+    assert np.array_equal(got.image, overview(scene, 96))
+    with pytest.raises(NoDataError, match=r"unknown-scene.*no scene 'nope'"):
+        request_overview(srv.endpoint, "nope", timeout_s=20)
 
 
 def test_render_server_answers_bad_requests_with_reasons(region: Region, server) -> None:  # type: ignore[no-untyped-def]

@@ -49,6 +49,23 @@ def test_whitening_is_blockwise_pca() -> None:
         Whitening.fit(p[:500])
 
 
+def test_to_poses_inverts_the_whitened_targets() -> None:
+    rng = np.random.default_rng(3)
+    poses = np.column_stack(
+        [rng.uniform(5e5, 5.4e5, 20_000), rng.uniform(5e6, 5.04e6, 20_000),
+         rng.uniform(2000, 3000, 20_000), rng.uniform(-math.pi, math.pi, 20_000)]
+    )  # fmt: skip
+    w = Whitening.fit(poses)
+    back = w.to_poses(w.whiten(targets(torch.from_numpy(poses))))
+    assert np.allclose(back[:, :3], poses[:, :3], atol=1e-6)
+    assert np.allclose(back[:, 3], poses[:, 3], atol=1e-9)
+    assert (back[:, 3] >= -math.pi).all() and (back[:, 3] < math.pi).all()
+    # a network's (cos, sin) is no unit vector: the heading is its angle all the same
+    t = w.dewhiten64(torch.zeros(1, 5)).numpy()
+    t[0, 3:] = [0.0, 3.0]  # pointing east, three times too long
+    assert w.to_poses(w.whiten(torch.from_numpy(t)))[0, 3] == pytest.approx(math.pi / 2)
+
+
 def test_loss_matches_hand_computed_values() -> None:
     w = Whitening()  # identity: whitened = metric targets
     loss = PoseLoss(w, in_metres=True)
@@ -316,6 +333,52 @@ def test_hinted_eval_on_a_checkpoint(
         )
         == 1
     )
+
+
+def test_a_checkpoint_that_would_run_code_is_refused(tmp_path: Path) -> None:
+    from trainer.errors import CheckpointError
+    from trainer.train import load_checkpoint
+
+    class Payload:
+        def __reduce__(self) -> tuple[object, tuple[str]]:
+            return (print, ("pwned",))
+
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"format": 1, "step": 1, "x": Payload()}, path)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(path)
+
+
+def test_the_dataset_adapter_feeds_a_loop_of_ones_own(fake_source) -> None:  # type: ignore[no-untyped-def]
+    from torch.utils.data import DataLoader
+
+    from trainer.data import BatchDataset, BatchSource, LocalSource
+
+    _, make = fake_source
+    source = LocalSource(make)
+    assert isinstance(source, BatchSource)
+    got = list(DataLoader(BatchDataset(source, steps=3), batch_size=None))
+    assert len(got) == 3 and source.position == 3
+    images, poses = got[0]
+    assert images.dtype == torch.uint8 and images.ndim == 4 and poses.shape == (len(images), 4)
+    with pytest.raises(Exception, match="num_workers=0"):
+        list(DataLoader(BatchDataset(LocalSource(make), steps=1), batch_size=None, num_workers=1))
+
+
+def test_hinted_eval_stops_at_once_when_its_local_render_server_dies(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import time
+
+    from orchestration.train import eval_main
+
+    ckpt = tmp_path / "checkpoint.pt"
+    ckpt.write_bytes(b"not read: the evaluation set comes first")
+    t = time.monotonic()
+    rc = eval_main([str(ckpt), "--generators", "1", "--generator-arg=--no-such-setting=1",
+                    "--eval-address", "tcp://127.0.0.1:9", "--timeout", "120"])  # fmt: skip
+    assert rc == 1 and time.monotonic() - t < 60  # not the 120 s timeout
+    assert "the local render server exited" in capsys.readouterr().err
 
 
 def test_pretrained_weights_that_cannot_be_fetched_get_a_clear_message(

@@ -383,28 +383,34 @@ def _ask(
     timeout_s: float,
     curve: CurveKeys | None,
     what: str,
+    gone: Callable[[], str | None] | None = None,
 ) -> list[zmq.Frame]:
-    """One request to a render server and its reply frames, or ``NoDataError`` in time."""
+    """One request to a render server and its reply frames, or ``NoDataError`` in time.
+    ``gone`` (polled while waiting) names why no answer can come, a dead local server say."""
     ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
     sock = ctx.socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
-    sock.setsockopt(zmq.RCVTIMEO, int(timeout_s * 1000))
     if curve is not None:
         secure(sock, curve, server=False)
     sock.connect(address)
+    deadline = time.monotonic() + timeout_s
     try:
         sock.send_multipart(encode_request(request))
+        while not sock.poll(200, zmq.POLLIN):
+            why = gone() if gone is not None else None
+            if why is not None:
+                raise NoDataError(f"no answer for {what} from {address}: {why}")
+            if time.monotonic() > deadline:
+                raise NoDataError(
+                    f"the render server at {address} did not answer {what} within "
+                    f"{timeout_s:.0f} s; start a generator with --reply-address there"
+                    + (
+                        " (and check that both sides use keys from one hinted-farm keys run)"
+                        if curve
+                        else ""
+                    )
+                )
         return sock.recv_multipart(copy=False)
-    except zmq.Again:
-        raise NoDataError(
-            f"the render server at {address} did not answer {what} within {timeout_s:.0f} s; "
-            "start a generator with --reply-address there"
-            + (
-                " (and check that both sides use keys from one hinted-farm keys run)"
-                if curve
-                else ""
-            )
-        ) from None
     finally:
         sock.close(0)
 
@@ -417,14 +423,16 @@ def request_eval_set(
     chunk: int = 500,
     curve: CurveKeys | None = None,
     split: Split = Split.test,
+    gone: Callable[[], str | None] | None = None,
 ) -> Batch:
-    """A fixed evaluation set of the test scenes (or ``split``) from a generator's render server."""
+    """A fixed evaluation set of the test scenes (or ``split``) from a generator's render
+    server; ``gone`` as for ``_ask``."""
     parts: list[Batch] = []
     for start in range(0, count, chunk):
         n = min(chunk, count - start)
         # chunks are sub-sets drawn from their own seeds: the same (seed, count) gives the same set
         req = RenderRequest(seed=seed + start, count=n, split=split, request_id=f"eval-{start}")
-        frames = _ask(address, req, timeout_s, curve, "the evaluation set")
+        frames = _ask(address, req, timeout_s, curve, "the evaluation set", gone)
         try:
             parts.append(decode_reply(frames))
         except RemoteError as e:

@@ -14,6 +14,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from protocols.defaults import HINT_SIGMA, REPLY_ADDRESS, STREAM_ADDRESS, ModelKind
+from protocols.settings import listish
 
 ENV_PREFIX = "HINTED_TRAINER_"
 BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
@@ -97,15 +98,7 @@ class TrainerSettings(BaseSettings):
     )
     @classmethod
     def _lists(cls, v: Any) -> Any:
-        """'[a, b]' (JSON) or 'a,b' from the environment, as well as real lists."""
-        if not isinstance(v, str):
-            return v
-        text = v.strip()
-        if text.startswith("["):
-            import json
-
-            return json.loads(text)
-        return [x.strip() for x in text.split(",") if x.strip()]
+        return listish(v)
 
     @field_validator("curve_keys", mode="before")
     @classmethod

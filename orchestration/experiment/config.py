@@ -65,8 +65,16 @@ def load_config(path: Path) -> ExperimentConfig:
         raise TrainerError(f"{path}: no such experiment config (see experiments/)")
     try:
         return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()) or {})
-    except (yaml.YAMLError, ValidationError) as e:
-        raise TrainerError(f"{path}: not a valid experiment config:\n{e}") from None
+    except yaml.YAMLError as e:
+        first = str(e).splitlines()[0]
+        raise TrainerError(f"{path}: not a valid experiment config: not YAML ({first})") from None
+    except ValidationError as e:
+        err = e.errors()[0]
+        where = ".".join(str(p) for p in err.get("loc", ())) or "the file"
+        more = f" ({len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+        raise TrainerError(
+            f"{path}: not a valid experiment config: {where}: {err.get('msg')}{more}"
+        ) from None
 
 
 def slug(label: str) -> str:
