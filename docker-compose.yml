@@ -40,6 +40,7 @@ x-generator-env: &generator-env
   HINTED_MAX_BATCHES: ${HINTED_MAX_BATCHES:-}
   HINTED_LOG_INTERVAL_S: ${HINTED_LOG_INTERVAL_S:-}
   HINTED_MAX_EVAL_COUNT: ${HINTED_MAX_EVAL_COUNT:-}
+  HINTED_MAX_REPLY_MIB: ${HINTED_MAX_REPLY_MIB:-}
   # replicas connect to the trainer, which binds
   HINTED_STREAM_ADDRESS: ${HINTED_STREAM_ADDRESS:-tcp://trainer:5555}
   HINTED_STREAM_BIND: "false"
@@ -49,6 +50,7 @@ x-generator-env: &generator-env
   HINTED_PREVIEW_HOST: 127.0.0.1
   HINTED_PREVIEW_PORT: "8000"
   HINTED_PREVIEW_MAX_SIZE: ${HINTED_PREVIEW_MAX_SIZE:-}
+  HINTED_PREVIEW_MAX_CONNECTIONS: ${HINTED_PREVIEW_MAX_CONNECTIONS:-}
   # CURVE encryption and authentication: set by docker-compose.curve.yml (off by default)
   HINTED_CURVE_KEYS: ${HINTED_CURVE_KEYS:-}
 
@@ -101,6 +103,9 @@ services:
       HINTED_TRAINER_CHECKPOINT_EVERY: ${HINTED_TRAINER_CHECKPOINT_EVERY:-1000}
       HINTED_TRAINER_LOG_EVERY: ${HINTED_TRAINER_LOG_EVERY:-}
       HINTED_TRAINER_WHITENING_POSES: ${HINTED_TRAINER_WHITENING_POSES:-}
+      # settings a restarted trainer may change from its checkpoint's (comma-separated)
+      HINTED_TRAINER_CHANGE: ${HINTED_TRAINER_CHANGE:-}
+      HINTED_TRAINER_MAX_BAD_STEPS: ${HINTED_TRAINER_MAX_BAD_STEPS:-}
       # one replica silent for this long: a warning, training goes on with the others
       HINTED_TRAINER_REPLICA_TIMEOUT: ${HINTED_TRAINER_REPLICA_TIMEOUT:-}
       HINTED_TRAINER_STREAM_ADDRESS: tcp://0.0.0.0:5555

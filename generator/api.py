@@ -106,14 +106,21 @@ def create_app(
             },
         }
 
-    @app.get("/health")
-    def get_health() -> dict[str, object]:
-        return {
-            "status": "ok",
+    @app.get(
+        "/health",
+        responses={503: {"description": "a serving thread (stream, render server) has stopped"}},
+    )
+    def get_health() -> JSONResponse:
+        live = health() if health else {}
+        stopped = live.get("stopped") or {}
+        body = {
+            "status": "stopped" if stopped else "ok",
             "region": region.name,
             "scenes": len(scenes),
-            **(health() if health else {}),
+            **live,
         }
+        # the compose healthcheck sees a dead thread, not a process that merely still runs
+        return JSONResponse(body, status_code=503 if stopped else 200)
 
     @app.get("/scenes")
     def get_scenes() -> list[dict[str, object]]:

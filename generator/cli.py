@@ -115,6 +115,7 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
             SocketOptions(settings.reply_address, bind=True, curve=curve),
             max_invalid=settings.max_invalid,
             max_count=settings.max_eval_count,
+            max_reply_bytes=settings.max_reply_mib * 2**20,
             stats=stats,
             context=ctx,
         )
@@ -183,7 +184,14 @@ def _preview_server(
         health=health,
     )
     config = uvicorn.Config(
-        app, host=settings.preview_host, port=settings.preview_port, workers=1, log_level="info"
+        app,
+        host=settings.preview_host,
+        port=settings.preview_port,
+        workers=1,
+        log_level="info",
+        # half-sent requests from slow clients hold a connection each: bound them
+        limit_concurrency=settings.preview_max_connections,
+        timeout_keep_alive=5,
     )
     return uvicorn.Server(config)
 

@@ -86,7 +86,10 @@ class GeneratorSettings(BaseSettings):
         REPLY_ADDRESS,
         description="bound; unset: off (below the stream port: ranks add 1 each)",
     )
-    max_eval_count: int = Field(4096, ge=1)
+    max_eval_count: int = Field(4096, ge=1, description="crops per render request, at most")
+    max_reply_mib: int = Field(
+        512, ge=1, description="largest render reply, MiB; a larger request gets an error reply"
+    )
     # the REST preview
     serve_preview: bool = Field(
         False, description="with `run`: also serve the preview, /health shows the stream"
@@ -94,6 +97,9 @@ class GeneratorSettings(BaseSettings):
     preview_host: str = "127.0.0.1"
     preview_port: int = Field(PREVIEW_PORT, ge=0, le=65535)
     preview_max_size: int = Field(1024, ge=8, le=4096, description="largest preview side, pixels")
+    preview_max_connections: int = Field(
+        64, ge=1, description="open preview connections, at most; more get 503 (slow clients)"
+    )
 
     @field_validator("altitude", mode="before")
     @classmethod
@@ -146,8 +152,10 @@ STREAM_FIELDS = (
     "seed", "replica_id", "batch_size", "stream_address", "stream_bind", "send_hwm", "sndbuf",
     "max_batches", "log_interval_s", "curve_keys",
 )  # fmt: skip
-REPLY_FIELDS = ("reply_address", "max_eval_count")
-PREVIEW_FIELDS = ("serve_preview", "preview_host", "preview_port", "preview_max_size")
+REPLY_FIELDS = ("reply_address", "max_eval_count", "max_reply_mib")
+PREVIEW_FIELDS = (
+    "serve_preview", "preview_host", "preview_port", "preview_max_size", "preview_max_connections",
+)  # fmt: skip
 
 
 def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:

@@ -20,8 +20,8 @@ import logging
 import math
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass, field
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -47,8 +47,15 @@ from protocols import (
     poses_array,
 )
 from protocols.curve import CurveKeys, secure
+from protocols.frames import MAX_HEADER_BYTES
+from protocols.throttle import Throttle
 
 log = logging.getLogger("hinted.stream")
+MAX_CAMERAS = 8
+"""Batch makers the render server keeps (one per distinct split and camera; LRU)."""
+MAX_REPLY_BYTES = 512 * 2**20
+"""The largest reply the render server renders by default (a 4,096-crop evaluation set at
+224 x 224 is 588 MiB: ask for it in chunks, as ``request_eval_set`` does)."""
 
 
 @dataclass
@@ -62,7 +69,13 @@ class StreamStats:
     render_s: float = 0.0
     requests: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
+    stopped: dict[str, str] = field(default_factory=dict)  # serving thread -> why it stopped
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def failed(self, name: str, why: str) -> None:
+        """A serving thread stopped on an error: /health says so (503) from now on."""
+        with self._lock:
+            self.stopped[name] = why
 
     def add_batch(self, crops: int, render_s: float, blocked_s: float) -> None:
         with self._lock:
@@ -87,6 +100,7 @@ class StreamStats:
                 "blocked_s": round(self.blocked_s, 2),
                 "requests_served": self.requests,
                 "rejected": dict(self.rejected),
+                "stopped": dict(self.stopped),
             }
 
 
@@ -99,6 +113,8 @@ class SocketOptions:
     linger_ms: int = 0
     # CURVE keys; a bound socket is the server and needs the context's authenticator
     curve: CurveKeys | None = None
+    # inbound messages larger than this drop their connection before they are allocated
+    max_message_bytes: int = -1
 
 
 HANDSHAKE_FAILURES: dict[int, str] = {
@@ -111,6 +127,8 @@ HANDSHAKE_FAILURES: dict[int, str] = {
 def _open(ctx: zmq.Context[zmq.Socket[bytes]], kind: int, opts: SocketOptions) -> zmq.Socket[bytes]:
     sock = ctx.socket(kind)
     sock.setsockopt(zmq.LINGER, opts.linger_ms)
+    if opts.max_message_bytes > 0:
+        sock.setsockopt(zmq.MAXMSGSIZE, opts.max_message_bytes)
     if kind == zmq.PUSH:
         sock.setsockopt(zmq.SNDHWM, opts.hwm)
         if opts.sndbuf:
@@ -285,9 +303,12 @@ class RenderServer:
         *,
         max_invalid: float = 0.0,
         max_count: int = 4096,
+        max_reply_bytes: int = MAX_REPLY_BYTES,
         stats: StreamStats | None = None,
         context: zmq.Context[zmq.Socket[bytes]] | None = None,
     ) -> None:
+        self.max_reply_bytes = max_reply_bytes
+        self.throttle = Throttle(log)
         self.region = region
         self.camera = camera
         self.altitude_range = altitude_range
@@ -296,33 +317,75 @@ class RenderServer:
         self.max_count = max_count
         self.stats = stats or StreamStats()
         self.ctx = context or zmq.Context.instance()
-        self._makers: dict[tuple[Split, Camera], BatchMaker] = {}
+        self._makers: OrderedDict[tuple[Split, Camera], BatchMaker] = OrderedDict()
         self.endpoint = socket_opts.address
 
     def _maker(self, split: Split, camera: Camera) -> BatchMaker:
+        """The batch maker of a (split, camera), from a small LRU cache: every distinct camera
+        a client asks for costs a sampler, and clients may ask for many."""
         key = (split, camera)
-        if key not in self._makers:
-            self._makers[key] = BatchMaker(
+        maker = self._makers.pop(key, None)
+        if maker is None:
+            maker = BatchMaker(
                 self.region, camera, self.altitude_range, split=split, max_invalid=self.max_invalid
             )
-        return self._makers[key]
+        self._makers[key] = maker  # most recent last
+        while len(self._makers) > MAX_CAMERAS:
+            self._makers.pop(next(iter(self._makers)))
+        return maker
+
+    def _refuse(self, reason: str, message: str, request_id: str = "") -> list[bytes | memoryview]:
+        self.stats.reject(reason)
+        self.throttle.warn(reason, "refused a render request (%s): %s", reason, message)
+        return list(encode_error(reason, message, request_id))
 
     def handle(self, parts: list[zmq.Frame]) -> list[bytes | memoryview]:
-        """One request's reply frames: a batch, or an error naming what was wrong."""
+        """One request's reply frames: a batch, or an error naming what was wrong. Never
+        raises: whatever one request causes is counted and answered, and the next is served."""
         try:
             req = decode_request(parts)
         except FrameError as e:
-            self.stats.reject(e.reason)
-            log.warning("rejected a render request: %s", e)
-            return list(encode_error(e.reason, str(e)))
+            return self._refuse(e.reason, str(e))
+        except Exception as e:  # a decode failure FrameError does not cover: still one request
+            log.exception("decoding a render request failed")
+            return self._refuse("internal", f"{type(e).__name__}: {str(e)[:200]}")
         try:
+            self._check_size(req)
             if isinstance(req, OverviewRequest):
                 return self._overview(req)
             return self._render(req)
         except UnknownSceneError as e:
-            return list(encode_error("unknown-scene", str(e), req.request_id))
+            return self._refuse("unknown-scene", str(e), req.request_id)
+        except MemoryError:
+            return self._refuse(
+                "too-large", "not enough memory for this reply; ask for fewer or smaller crops",
+                req.request_id,
+            )  # fmt: skip
         except (GeneratorError, ValueError) as e:
-            return list(encode_error("bad-request", str(e), req.request_id))
+            return self._refuse("bad-request", str(e), req.request_id)
+        except Exception as e:
+            log.exception("render request %r failed", req.request_id)
+            return self._refuse("internal", f"{type(e).__name__}: {str(e)[:200]}", req.request_id)
+
+    def _check_size(self, req: RenderRequest | OverviewRequest) -> None:
+        """Refuse a reply larger than ``max_reply_bytes`` before rendering any of it."""
+        if isinstance(req, OverviewRequest):
+            n, (w, h) = 1, (req.max_side, req.max_side)
+        else:
+            camera = req.camera or self.camera
+            n = len(req.poses) if req.poses is not None else (req.count or 0)
+            w, h = camera.width, camera.height
+            if n > self.max_count:
+                raise ValueError(
+                    f"{n} crops is above this server's limit of {self.max_count} per request"
+                )
+        size = n * w * h * 3
+        if size > self.max_reply_bytes:
+            raise ValueError(
+                f"the reply would be {size / 2**20:.0f} MiB ({n} x {w} x {h} x 3), above this "
+                f"server's limit of {self.max_reply_bytes / 2**20:.0f} MiB; ask for fewer or "
+                "smaller crops in each request"
+            )
 
     def _overview(self, req: OverviewRequest) -> list[bytes | memoryview]:
         scene = self.region.scene(req.scene_id)
@@ -344,8 +407,6 @@ class RenderServer:
             )
             return encode_batch(header, images, poses_array(req.poses))
         assert req.seed is not None and req.count is not None
-        if req.count > self.max_count:
-            raise ValueError(f"count {req.count} is above this server's limit of {self.max_count}")
         maker = self._maker(req.split, camera)
         out = np.empty((req.count, camera.height, camera.width, 3), np.uint8)
         header, poses = maker.batch(
@@ -363,7 +424,10 @@ class RenderServer:
         self, stop: threading.Event | None = None, ready: threading.Event | None = None
     ) -> None:
         stop = stop or threading.Event()
-        sock = _open(self.ctx, zmq.REP, self.opts)
+        opts = self.opts
+        if opts.max_message_bytes <= 0:  # a request is one JSON part
+            opts = replace(opts, max_message_bytes=MAX_HEADER_BYTES + 65536)
+        sock = _open(self.ctx, zmq.REP, opts)
         # the bound address, with the port filled in when the address asked for "*"
         self.endpoint = (
             sock.getsockopt_string(zmq.LAST_ENDPOINT) if self.opts.bind else self.opts.address
@@ -380,5 +444,9 @@ class RenderServer:
                 sock.send_multipart(reply, copy=False)
                 with self.stats._lock:
                     self.stats.requests += 1
+        except Exception as e:  # the socket itself failed: /health must say so
+            log.exception("the render server stopped")
+            self.stats.failed("render-server", f"{type(e).__name__}: {e}")
+            raise
         finally:
             sock.close(self.opts.linger_ms)

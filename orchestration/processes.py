@@ -7,15 +7,21 @@ for local generators needs the generator's extra.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
 import importlib.util
+import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Callable, Mapping, Sequence
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from orchestration.errors import MissingExtraError
 
+PR_SET_PDEATHSIG = 1
 # what `python -m generator.cli` needs beyond the core
 GENERATOR_MODULES = (
     "generator",
@@ -39,8 +45,21 @@ def require_generator(why: str) -> None:
         )
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the parent dies, however it dies (Linux's
+    parent-death signal; a SIGKILLed trainer leaves no orphan generator holding its ports)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the children still get SIGTERM from stop()
+        pass
+
+
 def _generator(command: str, args: Sequence[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "generator.cli", command, *args])
+    return subprocess.Popen(
+        [sys.executable, "-m", "generator.cli", command, *args],
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
 
 
 def spawn_generators(
@@ -108,3 +127,21 @@ def exited(procs: Sequence[subprocess.Popen[bytes]], what: str) -> Callable[[], 
         return None
 
     return check
+
+
+@contextlib.contextmanager
+def stop_signals(handler: Callable[[int], None]) -> Iterator[None]:
+    """SIGTERM and SIGINT call ``handler(signum)`` inside the block (the previous handlers come
+    back after it). Outside the main thread, where Python allows no handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGTERM, signal.SIGINT)
+    old = {s: signal.getsignal(s) for s in sigs}
+    for s in sigs:
+        signal.signal(s, lambda signum, _frame: handler(signum))
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -23,7 +23,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from orchestration.errors import OrchestrationError
-from orchestration.processes import exited, spawn_generators, spawn_render_server, stop
+from orchestration.processes import (
+    exited,
+    spawn_generators,
+    spawn_render_server,
+    stop,
+    stop_signals,
+)
 from protocols.settings import SettingsError, add_setting_flags, flags_of, load
 from trainer.settings import DATA_FIELDS, REFINE_FIELDS, RUN_FIELDS, TrainerSettings
 
@@ -42,7 +48,7 @@ def _parser(prog: str, description: str, fields: tuple[str, ...]) -> argparse.Ar
         prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--config", type=Path, default=None, help="YAML or JSON trainer settings")
-    add_setting_flags(p, TrainerSettings, only=fields, append=("generator_arg",))
+    add_setting_flags(p, TrainerSettings, only=fields, append=("generator_arg", "change"))
     return p
 
 
@@ -91,6 +97,7 @@ def train_config(s: TrainerSettings) -> TrainConfig:
         checkpoint_every=s.checkpoint_every,
         log_every=s.log_every,
         refine=refine_config(s),
+        max_bad_steps=s.max_bad_steps,
     )
 
 
@@ -135,49 +142,82 @@ def train_main(argv: list[str] | None = None) -> int:
     import torch.distributed as dist
 
     from trainer.data import StreamSource, offset_port
-    from trainer.errors import TrainerError
+    from trainer.errors import Interrupted, TrainerError
     from trainer.evaluate import fmt
     from trainer.train import Trainer
 
     source = None
     procs: list[subprocess.Popen[bytes]] = []
+    trainer: Trainer | None = None
+    got: list[int] = []
+
+    def on_signal(signum: int) -> None:  # a checkpoint at the current step, then stop
+        got.append(signum)
+        if trainer is None:
+            raise Interrupted(f"signal {signum} before training started")
+        log.warning("signal %d: saving a checkpoint at step %d and stopping", signum, trainer.step)
+        trainer.request_stop()
+        if source is not None:
+            source.interrupt()
+
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     device, stream_address = s.device, s.stream_address
     try:
-        cfg = train_config(s)
-        if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
-            local = int(os.environ.get("LOCAL_RANK", rank))
-            if torch.cuda.is_available():
-                torch.cuda.set_device(local)
-                device = device or f"cuda:{local}"
-            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-            stream_address = offset_port(stream_address, rank)
-        source = StreamSource(
-            stream_address,
-            timeout_s=s.timeout,
-            replica_timeout_s=s.replica_timeout,
-            curve=_curve(s),
-        )
-        reply = s.eval_address if rank == 0 else ""
-        procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)
-        evals = eval_set(s, procs)[:2] if s.eval_count > 0 and rank == 0 else None
-        trainer = Trainer(cfg, source, s.out, eval_set=evals, device=device, weights_file=s.weights)
-        t = time.perf_counter()
-        trainer.train()
-        result = trainer.run_eval()
-        summary: dict[str, Any] = {
-            "steps": trainer.step,
-            "wall_s": time.perf_counter() - t,
-            "rejected_frames": dict(source.rejected),
-        }
-        if result is not None:
-            summary["median"] = result.median
-            print(
-                f"{cfg.model.kind}: {fmt(result.median)} after {result.mean_iterations:.1f} iterations"
+        with stop_signals(on_signal):
+            cfg = train_config(s)
+            if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
+                local = int(os.environ.get("LOCAL_RANK", rank))
+                if torch.cuda.is_available():
+                    torch.cuda.set_device(local)
+                    device = device or f"cuda:{local}"
+                dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+                stream_address = offset_port(stream_address, rank)
+            source = StreamSource(
+                stream_address,
+                timeout_s=s.timeout,
+                replica_timeout_s=s.replica_timeout,
+                curve=_curve(s),
             )
-        (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
-        return 0
+            reply = s.eval_address if rank == 0 else ""
+            procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)
+            evals = eval_set(s, procs)[:2] if s.eval_count > 0 and rank == 0 else None
+            trainer = Trainer(
+                cfg,
+                source,
+                s.out,
+                eval_set=evals,
+                device=device,
+                weights_file=s.weights,
+                allow_changes=s.change,
+            )
+            t = time.perf_counter()
+            trainer.train()
+            summary: dict[str, Any] = {
+                "steps": trainer.step,
+                "wall_s": time.perf_counter() - t,
+                "rejected_frames": dict(source.rejected),
+                "skipped_batches": dict(trainer.skipped),
+            }
+            if got:  # stopped by a signal: the checkpoint is written, the children stopped
+                print(
+                    f"hinted-train: stopped by signal {got[0]} at step {trainer.step}; the "
+                    f"checkpoint is saved, rerun the same command to resume",
+                    file=sys.stderr,
+                )
+                (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+                return 128 + got[0]
+            result = trainer.run_eval()
+            if result is not None:
+                summary["median"] = result.median
+                print(
+                    f"{cfg.model.kind}: {fmt(result.median)} after {result.mean_iterations:.1f} iterations"
+                )
+            (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+            return 0
+    except Interrupted as e:
+        print(f"hinted-train: {e}; stopped", file=sys.stderr)
+        return 128 + (got[0] if got else 2)
     except (TrainerError, OrchestrationError) as e:
         print(f"hinted-train: {e}", file=sys.stderr)
         return 1

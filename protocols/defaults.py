@@ -24,3 +24,5 @@ HINT_SIGMA: tuple[float, float, float, float, float] = (0.2, 0.2, 0.2, 0.5, 0.5)
 ALTITUDE_RANGE: tuple[float, float] = (2000.0, 3000.0)
 """The paper's default training altitudes, metres."""
 HFOV_DEG = 100.0
+HFOV_RANGE: tuple[float, float] = (1.0, 170.0)
+"""The fields of view a camera may have, degrees (outside it footprints vanish or explode)."""

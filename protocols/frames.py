@@ -213,11 +213,21 @@ def encode_batch(
     ]
 
 
+MAX_HEADER_BYTES = 4 * 1024 * 1024
+"""A header larger than this is refused before it is parsed (4,096 samples need ~200 KiB)."""
+
+
 def _version_of(raw: bytes) -> tuple[object, object]:
+    if len(raw) > MAX_HEADER_BYTES:
+        raise FrameError("bad-header", f"header of {len(raw)} bytes, above {MAX_HEADER_BYTES}")
     try:
         doc = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise FrameError("bad-json", f"header is not JSON ({e})") from e
+    except (ValueError, RecursionError) as e:
+        # ValueError: not UTF-8, not JSON, or an integer of more digits than Python converts;
+        # RecursionError: nesting deeper than the parser's stack
+        raise FrameError(
+            "bad-json", f"header is not JSON ({type(e).__name__}: {str(e)[:200]})"
+        ) from None
     if not isinstance(doc, dict):
         raise FrameError("bad-header", "header is not a JSON object")
     return doc.get("version"), doc.get("kind")
@@ -245,8 +255,8 @@ def decode_batch(parts: Sequence[Buffer]) -> Batch:
         raise FrameError("not-a-batch", "got an error reply where a batch was expected")
     try:
         header = _HEADER.validate_json(raw)
-    except ValidationError as e:
-        raise FrameError("bad-header", _short(e)) from e
+    except (ValidationError, ValueError, RecursionError) as e:
+        raise FrameError("bad-header", _short(e)) from None
     n, h, w, c = header.image_shape
     img_buf, pose_buf = memoryview(parts[1]), memoryview(parts[2])
     if img_buf.nbytes != n * h * w * c:
@@ -277,8 +287,8 @@ def decode_request(parts: Sequence[Buffer]) -> Request:
     _checked_kind(raw)
     try:
         return _REQUEST.validate_json(raw)
-    except ValidationError as e:
-        raise FrameError("bad-request", _short(e)) from e
+    except (ValidationError, ValueError, RecursionError) as e:
+        raise FrameError("bad-request", _short(e)) from None
 
 
 def encode_overview(
@@ -303,8 +313,8 @@ def decode_overview(parts: Sequence[Buffer]) -> Overview:
     _checked_kind(raw)
     try:
         header = _OVERVIEW.validate_json(raw)
-    except ValidationError as e:
-        raise FrameError("bad-header", _short(e)) from e
+    except (ValidationError, ValueError, RecursionError) as e:
+        raise FrameError("bad-header", _short(e)) from None
     h, w, c = header.image_shape
     buf = memoryview(parts[1])
     if buf.nbytes != h * w * c:
@@ -330,8 +340,8 @@ def _raise_remote(raw: bytes) -> None:
     if _checked_kind(raw) == "error":
         try:
             reply = _ERROR.validate_json(raw)
-        except ValidationError as e:
-            raise FrameError("bad-header", _short(e)) from e
+        except (ValidationError, ValueError, RecursionError) as e:
+            raise FrameError("bad-header", _short(e)) from None
         raise RemoteError(reply)
 
 
@@ -342,7 +352,9 @@ def decode_reply(parts: Sequence[Buffer]) -> Batch:
     return decode_batch(parts)
 
 
-def _short(e: ValidationError) -> str:
+def _short(e: Exception) -> str:
+    if not isinstance(e, ValidationError):
+        return f"{type(e).__name__}: {str(e)[:200]}"
     errs = e.errors()
     first = errs[0]
     where = ".".join(str(p) for p in first.get("loc", ())) or "frame"

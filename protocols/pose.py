@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from protocols.defaults import HFOV_DEG
+from protocols.defaults import HFOV_DEG, HFOV_RANGE
 
 PROTOCOL_VERSION: Literal[2] = 2
 """Bumped whenever a model or frame layout changes incompatibly (2: the camera in the batch
@@ -121,9 +121,11 @@ class Camera(_Model):
     @field_validator("hfov_deg")
     @classmethod
     def _possible_fov(cls, v: float) -> float:
-        if not 0 < v < 180:
+        # a field of view near 0 makes tan() underflow and footprints vanish; near 180 they
+        # grow without bound: the camera is a sane one or none
+        if not HFOV_RANGE[0] <= v <= HFOV_RANGE[1]:
             raise ValueError(
-                f"hfov_deg must lie strictly between 0 and 180 degrees "
+                f"hfov_deg must lie between {HFOV_RANGE[0]:g} and {HFOV_RANGE[1]:g} degrees "
                 f"(the paper uses 100), got {v!r}"
             )
         return v

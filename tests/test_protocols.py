@@ -23,8 +23,8 @@ def test_yaw_is_wrapped_into_minus_pi_pi() -> None:
 
 
 def test_camera_rejects_impossible_fov() -> None:
-    for fov in (0.0, 180.0, -10.0, 200.0):
-        with pytest.raises(ValidationError, match="between 0 and 180"):
+    for fov in (0.0, 180.0, -10.0, 200.0, 5e-324, 0.5, 179.0):
+        with pytest.raises(ValidationError, match="between 1 and 170"):
             Camera(hfov_deg=fov)
     with pytest.raises(ValidationError):
         Camera(width=0)

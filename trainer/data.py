@@ -33,6 +33,7 @@ from protocols import (
     STREAM_ADDRESS,
     Batch,
     BatchHeader,
+    Camera,
     FrameError,
     Overview,
     OverviewRequest,
@@ -46,9 +47,15 @@ from protocols import (
     encode_request,
 )
 from protocols.curve import CurveKeys, secure, start_authenticator
-from trainer.errors import NoDataError, TrainerError
+from protocols.throttle import Throttle
+from trainer.errors import Interrupted, NoDataError, TrainerError
 
 log = logging.getLogger("hinted.data")
+MAX_MESSAGE_MIB = 256.0
+"""The largest frame part the stream accepts by default (a paper-scale batch, 64 x 224 x
+224 x 3, is 9.2 MiB; 64 crops of 1024 x 1024 are 192 MiB)."""
+MIN_SIDE = 8
+"""The smallest image side a batch may have (the generator renders at least 8 pixels)."""
 
 
 @dataclass
@@ -129,6 +136,13 @@ class StreamSource:
     comes back (a restarted one has a new identity) is logged as joining. With
     ``curve`` keys only generators whose public key is in the keys' ``peers``
     folder get in; a refused handshake is a warning.
+
+    Nothing a peer sends stops it. A message larger than ``max_message_mib`` drops its
+    connection before it is allocated. Every frame that does not decode, whose images
+    are not the camera and shape of the first accepted batch (``camera``, ``shape``) or
+    smaller than ``MIN_SIDE`` pixels (``shape``), or that fails in any other way
+    (``internal``), is counted in ``rejected`` by reason and logged at a bounded rate;
+    the next one is received as usual.
     """
 
     def __init__(
@@ -142,8 +156,11 @@ class StreamSource:
         pin_memory: bool | None = None,
         curve: CurveKeys | None = None,
         context: zmq.Context[zmq.Socket[bytes]] | None = None,
+        max_message_mib: float = MAX_MESSAGE_MIB,
     ) -> None:
         self.address = address
+        self.throttle = Throttle(log)
+        self.camera: Camera | None = None  # the first accepted batch's; every later one's too
         self.timeout_s = timeout_s
         self.replica_timeout_s = replica_timeout_s
         self.pin = torch.cuda.is_available() if pin_memory is None else pin_memory
@@ -157,11 +174,13 @@ class StreamSource:
         self._failed_handshakes = 0
         self._queue: queue.Queue[TrainBatch] = queue.Queue(maxsize=prefetch)
         self._stop = threading.Event()
+        self._interrupted = threading.Event()
         self._ctx = context or zmq.Context.instance()
         self._auth = start_authenticator(self._ctx, curve) if curve is not None else None
         self._sock = self._ctx.socket(zmq.PULL)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.RCVHWM, rcvhwm)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, int(max_message_mib * 2**20))
         if curve is not None:
             secure(self._sock, curve, server=True)
         self._monitor = self._sock.get_monitor_socket(
@@ -211,12 +230,14 @@ class StreamSource:
             frames = self._sock.recv_multipart(copy=False)
             try:
                 decoded = decode_batch(frames)
+                self._check_camera(decoded.header)
                 batch = to_train_batch(decoded, self.pin)
             except FrameError as e:
-                self.rejected[e.reason] += 1
-                log.warning(
-                    "rejected a frame (%s; %d rejected so far)", e, sum(self.rejected.values())
-                )
+                self._reject(e.reason, str(e))
+                continue
+            except Exception as e:  # whatever one frame causes, the next is received
+                log.debug("frame failed", exc_info=True)
+                self._reject("internal", f"{type(e).__name__}: {str(e)[:200]}")
                 continue
             self._seen(decoded.header.replica)
             self.received += 1
@@ -226,6 +247,38 @@ class StreamSource:
                     break
                 except queue.Full:
                     self._check_silence()
+
+    def _reject(self, reason: str, message: str) -> None:
+        self.rejected[reason] += 1
+        self.throttle.warn(
+            reason,
+            "rejected a frame (%s; %d rejected so far)",
+            message,
+            sum(self.rejected.values()),
+        )
+
+    def _check_camera(self, h: BatchHeader) -> None:
+        """Every batch of one run comes from one camera: the first accepted batch's."""
+        _, height, width, _ = h.image_shape
+        if min(height, width) < MIN_SIDE:
+            raise FrameError(
+                "shape", f"images of {height} x {width} pixels; training needs {MIN_SIDE} or more"
+            )
+        if self.camera is None:
+            self.camera = h.camera
+            return
+        if (h.camera.height, h.camera.width) != (self.camera.height, self.camera.width):
+            raise FrameError(
+                "shape",
+                f"images of {height} x {width} pixels from {h.replica}; this run trains on "
+                f"{self.camera.height} x {self.camera.width} (its first batch's)",
+            )
+        if h.camera != self.camera:
+            raise FrameError(
+                "camera",
+                f"a {h.camera.hfov_deg:g} degree camera from {h.replica}; this run trains on "
+                f"{self.camera.hfov_deg:g} degrees (its first batch's)",
+            )
 
     def _seen(self, replica: str) -> None:
         with self._replica_lock:
@@ -277,7 +330,7 @@ class StreamSource:
                 if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH
                 else "the handshake failed (a wrong server key, or CURVE on one side only)"
             )
-            log.warning("refused a generator on %s: %s", self.endpoint, why)
+            self.throttle.warn("refused", "refused a generator on %s: %s", self.endpoint, why)
         elif kind == zmq.EVENT_DISCONNECTED:
             if self._failed_handshakes:  # the refused peer's connection closing
                 self._failed_handshakes -= 1
@@ -289,11 +342,17 @@ class StreamSource:
                     self.connections,
                 )
 
+    def interrupt(self) -> None:
+        """Make a waiting (or the next) ``next()`` raise ``Interrupted`` (a stop signal)."""
+        self._interrupted.set()
+
     def next(self) -> TrainBatch:
         t = time.perf_counter()
         deadline = t + self.timeout_s
         warn_at = t + min(30.0, self.timeout_s / 2)
         while True:
+            if self._interrupted.is_set():
+                raise Interrupted("stopped while waiting for a batch")
             try:
                 b = self._queue.get(timeout=0.5)
                 b.wait_s = time.perf_counter() - t

@@ -15,3 +15,11 @@ class WeightsError(TrainerError):
 
 class CheckpointError(TrainerError):
     """A checkpoint is missing, corrupt or of another model."""
+
+
+class Interrupted(TrainerError):
+    """A stop was asked for (SIGTERM, SIGINT) while waiting; the run saves and stops."""
+
+
+class DivergedError(TrainerError):
+    """Too many steps in a row had a non-finite loss; the last good checkpoint is kept."""

@@ -50,6 +50,14 @@ class TrainerSettings(BaseSettings):
     checkpoint_every: int = Field(500, ge=1)
     log_every: int = Field(50, ge=1)
     whitening_poses: int = Field(10_000, ge=1)
+    change: Annotated[tuple[str, ...], NoDecode] = Field(
+        (),
+        description="settings a resumed run may change from its checkpoint's (lr, hint_sigma, "
+        "...), applied and logged; others differing are refused",
+    )
+    max_bad_steps: int = Field(
+        10, ge=1, description="non-finite losses in a row before training stops"
+    )
     replica_timeout: float = Field(
         60.0, gt=0, description="warn when a replica has sent nothing for this many seconds"
     )
@@ -92,6 +100,7 @@ class TrainerSettings(BaseSettings):
         "hint_sigma",
         "hint_mixture",
         "generator_arg",
+        "change",
         "uniform_bounds",
         "uniform_altitude",
         mode="before",
@@ -116,7 +125,7 @@ class TrainerSettings(BaseSettings):
 RUN_FIELDS = (
     "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "augment", "eval_every", "checkpoint_every",
-    "log_every", "whitening_poses", "replica_timeout",
+    "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
 DATA_FIELDS = (
     "stream_address", "eval_address", "eval_count", "eval_seed", "generators", "generator_arg",

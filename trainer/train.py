@@ -16,7 +16,9 @@ import os
 import pickle
 import random
 import sys
+import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +31,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from trainer.data import BatchSource, TrainBatch, collect_poses
-from trainer.errors import CheckpointError
+from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
 from trainer.hints import HintNoise, RefineConfig
 from trainer.loss import PoseLoss
@@ -55,6 +57,17 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     refine: RefineConfig = field(default_factory=RefineConfig)
+    max_bad_steps: int = 10  # non-finite losses in a row before training stops
+
+
+# What a resumed run may change without saying so: budgets and bookkeeping. Anything else
+# (the learning rate, the hint noise, the seed, ...) must be named in ``allow_changes``.
+RESUMABLE = {"steps", "max_minutes", "eval_every", "checkpoint_every", "log_every", "refine",
+             "whitening_poses", "max_bad_steps"}  # fmt: skip
+IMPLAUSIBLE = 100.0
+"""Training poses whose whitened target lies farther than this from the mean (in standard
+deviations of the whitening's training poses) are refused as implausible: no pose of the
+region is within a factor ten of it, and one such value poisons the loss."""
 
 
 def to_dict(cfg: Any) -> Any:
@@ -123,6 +136,27 @@ def _agree(flag: bool) -> bool:
     return bool(t.item())
 
 
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+def _changes(
+    old: dict[str, Any], new: dict[str, Any], allowed: tuple[str, ...], path: Path
+) -> dict[str, tuple[Any, Any]]:
+    """The settings a resumed run changes; refused unless each is resumable or allowed."""
+    diff = {
+        k: (old.get(k), new.get(k)) for k in new.keys() | old.keys() if old.get(k) != new.get(k)
+    }
+    refused = sorted(k for k in diff if k not in RESUMABLE and k not in allowed)
+    if refused:
+        shown = ", ".join(f"{k} (checkpoint {diff[k][0]!r}, now {diff[k][1]!r})" for k in refused)
+        raise CheckpointError(
+            f"{path} was trained with other settings: {shown}; rerun with the checkpoint's "
+            f"settings, or name each change to apply (--change {' --change '.join(refused)})"
+        )
+    return {k: v for k, v in diff.items() if k not in RESUMABLE}
+
+
 def rank() -> int:
     return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
@@ -138,10 +172,13 @@ class Trainer:
         more_evals: dict[str, tuple[torch.Tensor, np.ndarray]] | None = None,
         device: str | None = None,
         weights_file: Path | None = None,
+        allow_changes: tuple[str, ...] = (),
     ) -> None:
         """``eval_set`` is evaluated every ``cfg.eval_every`` steps into the log's ``eval_*``
         columns; each of ``more_evals`` (for example held-out poses of the training scenes)
-        beside it, into ``eval_NAME_*`` columns."""
+        beside it, into ``eval_NAME_*`` columns. A checkpoint in ``out_dir`` is resumed only
+        with the config it was written with, but for ``RESUMABLE`` settings and those named
+        in ``allow_changes``, which are applied (the optimizer's learning rate included)."""
         self.cfg = cfg
         self.source = source
         self.out = out_dir
@@ -155,6 +192,11 @@ class Trainer:
         self.hint_gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.aug_gen = torch.Generator().manual_seed(cfg.seed + 2)
         self.step = 0
+        self.skipped: Counter[str] = Counter()  # batches or steps not trained on, by reason
+        self._bad_in_a_row = 0
+        self._saved_step = -1
+        self._stop = threading.Event()
+        self._changed: dict[str, tuple[Any, Any]] = {}
         if self.ckpt_path.exists():
             state = load_checkpoint(self.ckpt_path)
             if state["config"]["model"] != to_dict(cfg)["model"]:
@@ -162,13 +204,18 @@ class Trainer:
                     f"{self.ckpt_path} holds a {state['config']['model']} model, not {to_dict(cfg)['model']}; "
                     "use another --out folder or the same model settings"
                 )
+            self._changed = _changes(state["config"], to_dict(cfg), allow_changes, self.ckpt_path)
             whitening = Whitening()
+            self._saved_step = int(state["step"])
         else:
             state = None
             log.info("fitting the whitening on %d training poses", cfg.whitening_poses)
-            whitening = Whitening.fit(
-                collect_poses(source, cfg.whitening_poses), cfg.whitening_poses
-            )
+            try:
+                whitening = Whitening.fit(
+                    collect_poses(source, cfg.whitening_poses), cfg.whitening_poses
+                )
+            except ValueError as e:
+                raise TrainerError(f"cannot fit the whitening: {e}") from None
         self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
@@ -206,12 +253,23 @@ class Trainer:
             "source": self.source.state_dict(),
         }
 
+    def finite(self) -> bool:
+        """Whether every weight, buffer and s-value is finite (what may be saved)."""
+        tensors = [*self.model.state_dict().values(), *self.loss.state_dict().values()]
+        return all(bool(torch.isfinite(t).all()) for t in tensors if t.is_floating_point())
+
     def save(self) -> Path:
         if rank() != 0:
             return self.ckpt_path  # one writer; every rank holds the same weights
+        if not self.finite():
+            raise CheckpointError(
+                f"the weights at step {self.step} are not finite; {self.ckpt_path} keeps the "
+                f"last good checkpoint (step {self._saved_step})"
+            )
         tmp = self.ckpt_path.with_suffix(f".tmp-{os.getpid()}")
         torch.save(self.state(), tmp)
         os.replace(tmp, self.ckpt_path)  # a kill mid-write never leaves a half checkpoint
+        self._saved_step = self.step
         return self.ckpt_path
 
     def _restore(self, state: dict[str, Any]) -> None:
@@ -226,14 +284,40 @@ class Trainer:
         self.aug_gen.set_state(rng["augment"])
         self.source.load_state_dict(state["source"])
         log.info("resumed from %s at step %d", self.ckpt_path, self.step)
+        if "lr" in self._changed:
+            for group in self.opt.param_groups:
+                group["lr"] = self.cfg.lr
+        for name, (old, new) in self._changed.items():
+            log.info("resumed with %s changed from %s to %s", name, old, new)
+
+    def request_stop(self) -> None:
+        """Stop after the current step, with a checkpoint (a signal handler's call)."""
+        self._stop.set()
+        interrupt = getattr(self.source, "interrupt", None)
+        if interrupt is not None:
+            interrupt()
 
     # -- one step ----------------------------------------------------------------------------
 
-    def train_step(self, b: TrainBatch) -> dict[str, float]:
+    def plausible(self, poses: torch.Tensor) -> bool:
+        """Whether every pose of a batch lies within ``IMPLAUSIBLE`` whitened units."""
+        z = self.model.whitening.whiten(targets(poses.double()))
+        return bool(torch.isfinite(z).all()) and float(z.abs().max()) <= IMPLAUSIBLE
+
+    def train_step(self, b: TrainBatch) -> dict[str, float] | None:
+        """One optimizer step on a batch; None when the batch or its loss is refused (counted
+        in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken."""
         model, w = self.model, self.model.whitening
         model.train()
         images = b.images.to(self.device, non_blocking=True)
         poses = b.poses.to(self.device, non_blocking=True)
+        if not self.plausible(poses):
+            self.skipped["implausible"] += 1
+            log.warning(
+                "skipped a batch with poses over %g standard deviations from the training "
+                "poses' mean (%d so far)", IMPLAUSIBLE, self.skipped["implausible"],
+            )  # fmt: skip
+            return None
         hint = None
         if model.cfg.hinted:
             target_w = w.whiten(targets(poses.double())).float()  # (B, 5)
@@ -248,6 +332,18 @@ class Trainer:
                 x = x.contiguous(memory_format=torch.channels_last)
             loss, parts = self.net(x, hint, poses)
         self.opt.zero_grad(set_to_none=True)
+        if not bool(torch.isfinite(loss)):  # no step: the weights stay as they were
+            self.skipped["non-finite-loss"] += 1
+            self._bad_in_a_row += 1
+            log.warning("skipped a step with a non-finite loss (%d in a row)", self._bad_in_a_row)
+            if self._bad_in_a_row >= self.cfg.max_bad_steps:
+                raise DivergedError(
+                    f"{self._bad_in_a_row} steps in a row had a non-finite loss at step "
+                    f"{self.step}; stopped, keeping the last good checkpoint in {self.ckpt_path} "
+                    f"(step {self._saved_step}); try a lower --lr"
+                )
+            return None
+        self._bad_in_a_row = 0
         loss.backward()
         self.opt.step()
         return {
@@ -295,14 +391,25 @@ class Trainer:
         )
         try:
             while self.step < self.cfg.steps:
-                b = self.source.next()
+                try:
+                    b = self.source.next()
+                except Interrupted:
+                    break
                 wait += b.wait_s
                 seen += len(b.poses)
-                m = self.train_step(b)
+                got = self.train_step(b)
+                if got is None:
+                    continue
+                m = got
                 self.step += 1
                 bar.update(1)
-                # every rank must stop at the same step: rank 0's clock decides
-                out_of_time = bool(self.cfg.max_minutes) and _agree(time.monotonic() > deadline)
+                # every rank must stop at the same step: rank 0's clock (and signals) decide
+                stopping = self._stop.is_set() or (
+                    bool(self.cfg.max_minutes) and time.monotonic() > deadline
+                )
+                out_of_time = (
+                    _agree(stopping) if (self.cfg.max_minutes or _distributed()) else stopping
+                )
                 last = self.step == self.cfg.steps or out_of_time
                 if self.step % self.cfg.log_every == 0 or last:
                     dt = time.perf_counter() - t_last
@@ -352,6 +459,12 @@ class Trainer:
         finally:
             bar.close()
             fh.close()
+            # every way out after a trained step keeps it: a data timeout, a signal, an error
+            if self.step > self._saved_step and self.step > 0:
+                try:
+                    self.save()
+                except CheckpointError as e:
+                    log.error("%s", e)
         return rows
 
 

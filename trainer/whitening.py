@@ -28,6 +28,23 @@ def targets(poses: Tensor) -> Tensor:
     return torch.cat([poses[:, :3], torch.cos(poses[:, 3:4]), torch.sin(poses[:, 3:4])], dim=1)
 
 
+OUTLIER_MADS = 1000.0
+"""A fitting pose farther than this many median absolute deviations from the median, in any
+target, is left out of the fit (one 1e300 from a hostile peer would set the scale)."""
+
+
+def plausible_rows(t: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+    """Rows of (N, 5) targets that are finite and within ``OUTLIER_MADS`` of the median."""
+    finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(t).all(axis=1))
+    if not finite.any():
+        return finite
+    med = np.median(t[finite], axis=0)
+    mad = np.median(np.abs(t[finite] - med), axis=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        near = (np.abs(t - med) <= OUTLIER_MADS * mad).all(axis=1)
+    return np.asarray(finite & near)
+
+
 class Whitening(nn.Module):
     """t -> (t - mean) W^T, block-diagonal W; buffers, so they travel in the state dict."""
 
@@ -47,6 +64,13 @@ class Whitening(nn.Module):
         if len(poses) < min_poses:
             raise ValueError(f"whitening needs at least {min_poses} poses, got {len(poses)}")
         t = to_targets(poses)
+        keep = plausible_rows(t)
+        if keep.sum() < 0.9 * len(t):
+            raise ValueError(
+                f"{len(t) - int(keep.sum())} of {len(t)} training poses are non-finite or "
+                "implausibly far from the others; check the generators feeding this trainer"
+            )
+        t = t[keep]
         mean = t.mean(axis=0)
         w = np.zeros((POSE_DIM, POSE_DIM))
         w_inv = np.zeros((POSE_DIM, POSE_DIM))
