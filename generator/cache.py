@@ -14,9 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import re
 import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +31,8 @@ import numpy.typing as npt
 from generator.pyramid import Validity, image_pyramid, validity_pyramid
 from generator.scenes import Grid
 from protocols import SceneDescriptor
+
+log = logging.getLogger("hinted.cache")
 
 CACHE_FORMAT = 2
 ENV_CACHE_DIR = "HINTED_CACHE_DIR"
@@ -122,6 +128,23 @@ class SceneCache:
 
     def __init__(self, root: Path | str | None = None) -> None:
         self.root = Path(root) if root is not None else default_cache_dir()
+        self.sweep()
+
+    def sweep(self) -> list[Path]:
+        """Remove the temporary folders of builds that died mid-write: those of a process of
+        this host that no longer runs, and any older than ``STALE_S`` (another host's)."""
+        removed = []
+        for kind in ("scenes", "regions"):
+            folder = self.root / kind
+            if not folder.is_dir():
+                continue
+            for tmp in folder.glob(".*"):
+                if tmp.is_dir() and _abandoned(tmp):
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    removed.append(tmp)
+        if removed:
+            log.info("removed %d unfinished cache entries of dead builds", len(removed))
+        return removed
 
     def entry(self, key: str) -> Path:
         return self.root / "scenes" / key
@@ -169,13 +192,13 @@ class SceneCache:
                 arrays[f"frac_{k}"] = v.frac[k]
             meta = {"levels": v.levels, "all_valid": v.all_valid}
             self._publish(folder, arrays, meta, "validity.json")
-        meta = json.loads(meta_file.read_text())
-        n = int(meta["levels"])
-        return Validity(
-            [np.load(folder / f"any_{k}.npy", mmap_mode="r") for k in range(n)],
-            [np.load(folder / f"frac_{k}.npy", mmap_mode="r") for k in range(n)],
-            all_valid=bool(meta["all_valid"]),
-        )
+        try:
+            return _load_validity(folder, meta_file)
+        except (OSError, ValueError, KeyError, EOFError) as e:
+            # damaged after it was written (a truncated file): rebuild it, as scenes are
+            log.warning("%s: damaged (%s); rebuilding it", folder, e)
+            shutil.rmtree(folder, ignore_errors=True)
+            return self.validity(key, build)
 
     @staticmethod
     def _publish(
@@ -186,7 +209,8 @@ class SceneCache:
     ) -> None:
         """Write an entry into a temporary folder, then rename it into place in one step."""
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+        owner = f"{socket.gethostname()}-{os.getpid()}"  # whose it is, for sweep()
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{owner}.", dir=final.parent))
         try:
             _save_arrays(tmp, arrays)
             (tmp / meta_name).write_text(
@@ -200,3 +224,37 @@ class SceneCache:
                     raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+STALE_S = 24 * 3600.0
+"""An unfinished cache entry older than this is abandoned whoever wrote it."""
+
+
+def _abandoned(tmp: Path) -> bool:
+    """Whether a temporary entry folder belongs to no running build."""
+    try:
+        age = time.time() - tmp.stat().st_mtime
+    except OSError:
+        return False
+    if age > STALE_S:
+        return True
+    # .{key}.{host}-{pid}.{random}: a build of this host whose process is gone
+    m = re.fullmatch(r"\.[^.]+\.(?P<host>.+)-(?P<pid>\d+)\.[^.]+", tmp.name)
+    if m is None or m["host"] != socket.gethostname():
+        return False
+    pid = m["pid"]
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def _load_validity(folder: Path, meta_file: Path) -> Validity:
+    meta = json.loads(meta_file.read_text())
+    n = int(meta["levels"])
+    any_ = [np.load(folder / f"any_{k}.npy", mmap_mode="r") for k in range(n)]
+    frac = [np.load(folder / f"frac_{k}.npy", mmap_mode="r") for k in range(n)]
+    return Validity(any_, frac, all_valid=bool(meta["all_valid"]))

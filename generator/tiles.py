@@ -149,9 +149,20 @@ def load_manifest(tiles: Path, name: str) -> tuple[RegionManifest, Path]:
                     if path.suffix != ".json"
                     else json.loads(path.read_text())
                 )
+                if doc is not None and not isinstance(doc, dict):
+                    raise ConfigError(f"{path}: not a valid region manifest (not a mapping)")
                 manifest = RegionManifest.model_validate({"name": name, **(doc or {})})
-            except (yaml.YAMLError, json.JSONDecodeError, ValidationError, TypeError) as e:
-                raise ConfigError(f"{path}: not a valid region manifest ({e})") from e
+            except ValidationError as e:
+                err = e.errors()[0]
+                key = ".".join(str(p) for p in err.get("loc", ())) or "the file"
+                more = f" ({len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+                raise ConfigError(
+                    f"{path}: not a valid region manifest: {key}: {err.get('msg')}{more}"
+                ) from None
+            except (yaml.YAMLError, ValueError, TypeError, RecursionError) as e:
+                # ValueError: a JSON error, or an integer of more digits than Python converts
+                first = str(e).splitlines()[0][:300]
+                raise ConfigError(f"{path}: not a valid region manifest ({first})") from None
             return manifest, folder
     return RegionManifest(name=name, scenes=_discover(folder)), folder
 

@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     # torch loads only once the command line is known to be good
     from orchestration.experiment.config import load_config
     from orchestration.experiment.tables import recompute
-    from trainer.errors import TrainerError
+    from orchestration.processes import stop_signals
+    from trainer.errors import Interrupted, TrainerError
 
     try:
         if args.command == "table":
@@ -143,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
             key = "sweep_steps" if args.command == "sweep" else "steps"
             cfg = cfg.model_copy(update={key: args.steps})
         if args.command == "sweep":
-            out = args.out or Path("runs") / f"{cfg.name}-sweep"
-            Runner(cfg, out).sweep(seeds, cfg.sweep_steps or cfg.steps)
+            runner = Runner(cfg, args.out or Path("runs") / f"{cfg.name}-sweep")
+            with stop_signals(lambda _sig: runner.request_stop()):
+                runner.sweep(seeds, cfg.sweep_steps or cfg.steps)
             return 0
         specs = cfg.models
         if args.models:
@@ -155,9 +157,14 @@ def main(argv: list[str] | None = None) -> int:
                     f"--models: no model labelled {unknown} in {args.config}; labels: {[s.label for s in specs]}"
                 )
             specs = [s for s in specs if s.label in wanted]
-        out = args.out or Path("runs") / cfg.name
-        Runner(cfg, out).run(specs, seeds, cfg.steps)
+        runner = Runner(cfg, args.out or Path("runs") / cfg.name)
+        # SIGTERM, SIGINT: the model in training saves a checkpoint, the generators stop
+        with stop_signals(lambda _sig: runner.request_stop()):
+            runner.run(specs, seeds, cfg.steps)
         return 0
+    except Interrupted as e:
+        print(f"hinted-experiment: {e}; rerun the same command to resume", file=sys.stderr)
+        return 130
     except (TrainerError, OrchestrationError) as e:
         print(f"hinted-experiment: {e}", file=sys.stderr)
         return 1

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ from orchestration.experiment.results import (
 from orchestration.processes import free_port, generator_flags, spawn_generators, stop
 from protocols import Split
 from trainer.data import StreamSource, request_eval_set, request_overview
-from trainer.errors import TrainerError
+from trainer.errors import Interrupted, TrainerError
 from trainer.evaluate import EvalResult, errors, evaluate, trivial_baseline
 from trainer.hints import HintNoise, RefineConfig
 from trainer.models import ModelConfig
@@ -55,6 +56,8 @@ class Runner:
         out.mkdir(parents=True, exist_ok=True)
         port = free_port()
         self.stream, self.reply = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{free_port()}"
+        self.stopping = threading.Event()
+        self.trainer: Trainer | None = None
 
     def eval_set(self, split: Split = Split.test) -> tuple[torch.Tensor, np.ndarray, list[str]]:
         """One fixed set of samples for every model and seed (cached in --out).
@@ -79,6 +82,12 @@ class Runner:
         np.savez(tmp, images=images, poses=poses, scenes=np.array(scenes))
         tmp.replace(path)
         return torch.from_numpy(images), poses, scenes
+
+    def request_stop(self) -> None:
+        """Stop the model in training after its current step, with a checkpoint (a signal)."""
+        self.stopping.set()
+        if self.trainer is not None:
+            self.trainer.request_stop()
 
     def keep_overview(self, scenes: list[str]) -> None:
         """The overview of the test scene with most samples, and the evaluation camera, into
@@ -113,6 +122,8 @@ class Runner:
         )
         source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s)
         try:
+            if self.stopping.is_set():
+                raise Interrupted("stopped before training")
             trainer = Trainer(
                 cfg,
                 source,
@@ -121,10 +132,14 @@ class Runner:
                 more_evals={"train": held_out},
                 device=self.device,
             )
+            self.trainer = trainer
             before, t = trainer.step, time.perf_counter()
             trainer.train()
             wall = time.perf_counter() - t
+            if self.stopping.is_set():  # the checkpoint is written; a rerun resumes from it
+                raise Interrupted(f"stopped at step {trainer.step} of {run_dir}")
         finally:
+            self.trainer = None
             source.close()
         stats_path = run_dir / "train_stats.json"
         old = json.loads(stats_path.read_text()) if stats_path.exists() else {"train_wall_s": 0.0}

@@ -1,0 +1,381 @@
+"""Hostile frames, requests and signals: each is sent, then valid traffic must still be served,
+the reason counted, memory bounded and no process left behind its parent."""
+
+from __future__ import annotations
+
+import csv
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+import pytest
+import torch
+import zmq
+
+from generator.regions import Region
+from generator.stream import RenderServer, SocketOptions, StreamStats
+from protocols import (
+    Batch,
+    BatchHeader,
+    Camera,
+    Pose,
+    RemoteError,
+    RenderRequest,
+    SampleInfo,
+    decode_reply,
+    encode_batch,
+    encode_request,
+)
+from tests.conftest import small_region
+from trainer.data import LocalSource, StreamSource
+from trainer.errors import CheckpointError, DivergedError, NoDataError
+from trainer.hints import RefineConfig
+from trainer.models import ModelConfig
+from trainer.train import CHECKPOINT, TrainConfig, Trainer, load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+CAM = Camera(width=32, height=32)
+
+
+def batch(i: int, n: int = 8, camera: Camera = CAM, x: float | None = None) -> Batch:
+    rng = np.random.default_rng(i)
+    poses = np.column_stack(
+        [rng.uniform(0, 4000, (n, 2)), rng.uniform(300, 400, n), rng.uniform(-3, 3, n)]
+    )
+    if x is not None:
+        poses[0, 0] = x
+    header = BatchHeader(
+        region="r", replica="t", sequence=i, batch_size=n, camera=camera,
+        image_shape=(n, camera.height, camera.width, 3),
+        samples=tuple(SampleInfo(scene_id="s", seed=k) for k in range(n)),
+    )  # fmt: skip
+    images = rng.integers(0, 256, (n, camera.height, camera.width, 3), dtype=np.uint8)
+    return Batch(header, images, poses)
+
+
+@pytest.fixture(scope="module")
+def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
+    return small_region(tmp_path_factory, n_dates=3)
+
+
+def parts(b: Batch) -> list[bytes]:
+    return [bytes(p) for p in encode_batch(b.header, np.ascontiguousarray(b.images), b.poses)]
+
+
+def with_header(b: Batch, raw: bytes) -> list[bytes]:
+    p = parts(b)
+    return [raw, p[1], p[2]]
+
+
+def rss() -> int:
+    return int(psutil.Process().memory_info().rss)
+
+
+def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data() -> None:
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=20, context=ctx, max_message_mib=1)
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 2000)
+    push.connect(src.endpoint)
+    try:
+        push.send_multipart(parts(batch(0)))  # the first valid batch sets the run's camera
+        first = src.next()
+        before = rss()
+        good = parts(batch(1))
+
+        hostile = [
+            with_header(batch(1), b"[" * 100_000),  # nesting deeper than any parser's stack
+            with_header(batch(1), b'{"version": ' + b"9" * 5000 + b"}"),  # a 5,000-digit int
+            with_header(batch(1), good[0].replace(b'"sequence":1', b'"sequence":' + b"9" * 5000)),
+            parts(batch(1, camera=Camera(width=1, height=1))),  # 1 x 1 images: BatchNorm
+            parts(batch(1, camera=Camera(width=48, height=32))),  # not the run's shape
+            parts(batch(1, camera=Camera(width=32, height=32, hfov_deg=60))),  # not its camera
+            [b"\xff" * 10, b"", b""],
+            [good[0], good[1]],
+        ]
+        for _ in range(50):
+            for frame in hostile:
+                push.send_multipart(frame)
+        for i in range(10):
+            push.send_multipart(parts(batch(100 + i)))
+        got = [src.next() for _ in range(10)]  # every valid batch after the flood arrives
+        assert [int(b.poses[0, 2]) for b in got] == [
+            int(batch(100 + i).poses[0, 2]) for i in range(10)
+        ]
+        assert first.images.shape == (8, 32, 32, 3)
+        assert src.rejected["bad-json"] == 200  # deep nesting, huge integers, not UTF-8
+        assert src.rejected["shape"] == 100 and src.rejected["camera"] == 50
+        assert src.rejected["bad-parts"] == 50
+        # 400 rejected frames keep no memory (a 16 MiB bound on the receiving process)
+        assert rss() - before < 16 * 2**20
+        # a part above the limit drops the connection before it is allocated; a new one works
+        push.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])
+        push.close()
+        again = ctx.socket(zmq.PUSH)
+        again.setsockopt(zmq.LINGER, 2000)
+        again.connect(src.endpoint)
+        again.send_multipart(parts(batch(7)))
+        assert src.next().poses.shape == (8, 4)
+        again.close()
+    finally:
+        src.close()
+        ctx.destroy(linger=0)
+
+
+@pytest.fixture
+def render_server(region: Region) -> Any:
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    srv = RenderServer(
+        region, CAM, (300.0, 400.0), SocketOptions("tcp://127.0.0.1:*", bind=True),
+        stats=StreamStats(), context=ctx, max_count=64, max_reply_bytes=2 * 2**20,
+    )  # fmt: skip
+    stop, ready = threading.Event(), threading.Event()
+    t = threading.Thread(target=srv.run, args=(stop, ready), daemon=True)
+    t.start()
+    assert ready.wait(10)
+    req = ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.setsockopt(zmq.RCVTIMEO, 30_000)
+    req.connect(srv.endpoint)
+
+    def ask(frames: list[bytes]) -> Batch:
+        req.send_multipart(frames)
+        return decode_reply(req.recv_multipart())
+
+    yield srv, ask
+    stop.set()
+    t.join(10)
+    ctx.destroy(linger=0)
+
+
+def test_the_render_server_answers_hostile_requests_and_serves_on(
+    region: Region, render_server: Any
+) -> None:
+    srv, ask = render_server
+    valid = encode_request(RenderRequest(seed=1, count=2))
+    scene = region.scenes[0].descriptor
+    pose = Pose(x=scene.bounds.left + 2500, y=scene.bounds.top - 2500, altitude=350)
+    cases: list[tuple[list[bytes], str]] = [
+        ([b"[" * 100_000], "bad-json"),
+        ([b'{"version": 2, "kind": "render", "seed": ' + b"9" * 5000 + b', "count": 1}'], "bad-json"),
+        (encode_request(RenderRequest(scene_id=scene.id, poses=(pose,) * 65)), "bad-request"),
+        (encode_request(RenderRequest(seed=1, count=64, camera=Camera(width=512, height=512))), "bad-request"),
+        ([b'{"version": 2, "kind": "render", "seed": 1, "count": 1, "camera": {"hfov_deg": 5e-324}}'], "bad-request"),
+    ]  # fmt: skip
+    for frames, reason in cases:
+        with pytest.raises(RemoteError, match=reason):
+            ask(frames)
+        assert ask(valid).images.shape == (2, 32, 32, 3)  # and the next request is served
+    assert srv.stats.rejected["bad-json"] == 2 and srv.stats.rejected["bad-request"] == 3
+    with pytest.raises(RemoteError, match="above this server's limit of 2 MiB"):
+        ask(encode_request(RenderRequest(seed=1, count=64, camera=Camera(width=128, height=128))))
+    # many distinct cameras: the makers stay bounded (LRU) and so does memory
+    before = rss()
+    for k in range(40):
+        ask(
+            encode_request(
+                RenderRequest(seed=1, count=1, camera=Camera(width=32, height=32, hfov_deg=60 + k))
+            )
+        )
+    assert len(srv._makers) <= 8
+    assert rss() - before < 64 * 2**20
+    assert srv.stats.stopped == {}
+
+
+def test_health_says_503_once_a_serving_thread_stopped(region: Region) -> None:
+    from fastapi.testclient import TestClient
+
+    from generator.api import create_app
+
+    stats = StreamStats()
+    client = TestClient(create_app(region, CAM, (300.0, 400.0), health=stats.snapshot))
+    assert client.get("/health").status_code == 200
+    stats.failed("render-server", "ZMQError: boom")
+    r = client.get("/health")
+    assert r.status_code == 503 and r.json()["stopped"] == {"render-server": "ZMQError: boom"}
+
+
+def _cfg(steps: int, **kw: Any) -> TrainConfig:
+    base: dict[str, Any] = dict(
+        model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
+        steps=steps, lr=1e-3, whitening_poses=1000, eval_every=0, checkpoint_every=1000,
+        log_every=1000, refine=RefineConfig(max_iter=2),
+    )  # fmt: skip
+    return TrainConfig(**{**base, **kw})
+
+
+def finite_checkpoint(path: Path) -> bool:
+    state = load_checkpoint(path)
+    return all(
+        bool(torch.isfinite(t).all()) for t in state["model"].values() if t.is_floating_point()
+    )
+
+
+def test_poisoned_batches_are_skipped_and_counted_and_never_reach_the_weights(
+    tmp_path: Path,
+) -> None:
+    def make(i: int) -> Batch:  # one poison pose among the whitening's, then every third batch
+        return batch(i, x=1e300 if i == 10 or (i > 130 and i % 3 == 0) else None)
+
+    t = Trainer(_cfg(12), LocalSource(make), tmp_path / "run")
+    assert 1000 < float(t.model.whitening.mean[0]) < 3000  # the fit left the 1e300 out
+    t.train()
+    assert t.step == 12 and t.skipped["implausible"] == 3
+    assert finite_checkpoint(tmp_path / "run" / CHECKPOINT)
+
+
+def test_non_finite_losses_skip_the_step_and_stop_after_n_in_a_row(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    t = Trainer(_cfg(50, max_bad_steps=3), LocalSource(batch), tmp_path / "run")
+    real = t.net.forward
+    calls = {"n": 0}
+
+    def poisoned(*a: object) -> Any:
+        calls["n"] += 1
+        loss, parts = real(*a)
+        return (loss * float("nan") if calls["n"] > 5 else loss), parts
+
+    monkeypatch.setattr(t.net, "forward", poisoned)
+    with pytest.raises(DivergedError, match="3 steps in a row had a non-finite loss"):
+        t.train()
+    assert t.step == 5 and t.skipped["non-finite-loss"] == 3
+    # the last good weights are kept: step 5, all finite
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT)["step"] == 5
+    assert finite_checkpoint(tmp_path / "run" / CHECKPOINT)
+    # and weights that are not finite are never written
+    with torch.no_grad():
+        next(t.model.parameters()).fill_(float("nan"))
+    with pytest.raises(CheckpointError, match="not finite"):
+        t.save()
+    assert finite_checkpoint(tmp_path / "run" / CHECKPOINT)
+
+
+def test_a_data_timeout_after_training_steps_keeps_them(tmp_path: Path) -> None:
+    def make(i: int) -> Batch:
+        if i >= 125 + 7:  # the whitening's batches, then 7 training batches
+            raise NoDataError("no generator sent a batch")
+        return batch(i)
+
+    with pytest.raises(NoDataError):
+        Trainer(_cfg(100), LocalSource(make), tmp_path / "run").train()
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT)["step"] == 7
+
+
+def test_a_resume_with_other_settings_is_refused_unless_the_change_is_named(tmp_path: Path) -> None:
+    Trainer(_cfg(3), LocalSource(batch), tmp_path / "run").train()
+    with pytest.raises(CheckpointError, match=r"lr \(checkpoint 0.001, now 0.01\).*--change lr"):
+        Trainer(_cfg(6, lr=1e-2), LocalSource(batch), tmp_path / "run")
+    t = Trainer(_cfg(6, lr=1e-2), LocalSource(batch), tmp_path / "run", allow_changes=("lr",))
+    assert t.step == 3 and all(g["lr"] == 1e-2 for g in t.opt.param_groups)
+    t.train()
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT)["config"]["lr"] == 1e-2
+    # a longer budget is no change of settings
+    Trainer(_cfg(9, lr=1e-2), LocalSource(batch), tmp_path / "run").train()
+
+
+def _wait(cond: Callable[[], bool], what: str, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def _steps(log: Path) -> int:
+    if not log.is_file():
+        return 0
+    with log.open() as fh:
+        return max((int(r["step"]) for r in csv.DictReader(fh)), default=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_a_signalled_trainer_leaves_no_generator_behind(tmp_path: Path, sig: int) -> None:
+    """SIGTERM: a checkpoint at the current step, the children stopped, exit 128 + 15.
+    SIGKILL: nothing can be saved, but the children die with their parent all the same."""
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "orchestration.train", "--out", str(out), "--backbone", "small",
+        "--steps", "100000", "--log-every", "2", "--checkpoint-every", "100000",
+        "--whitening-poses", "1000", "--eval-count", "0", "--generators", "1",
+        "--stream-address", "tcp://127.0.0.1:*", "--eval-address", "",
+        *[f"--generator-arg={a}" for a in ("--width=32", "--height=32", "--batch-size=8",
+          "--synthetic-size=256", f"--cache-dir={tmp_path / 'cache'}", "--altitude", "300", "400")],
+    ]  # fmt: skip
+    log = tmp_path / "log.txt"
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
+    try:
+        _wait(lambda: _steps(out / "train_log.csv") >= 4 or proc.poll() is not None, "4 steps")
+        assert proc.poll() is None, log.read_text()
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert children, "no local generator was started"
+        proc.send_signal(sig)
+        rc = proc.wait(60)
+        _, alive = psutil.wait_procs(children, timeout=30)
+        assert not alive, f"generators outlived the trainer: {[p.pid for p in alive]}"
+        if sig == signal.SIGTERM:
+            assert rc == 128 + signal.SIGTERM, log.read_text()
+            state = load_checkpoint(out / CHECKPOINT)  # saved at the signal, not at 100,000
+            assert state["step"] >= 4
+            assert "stopped by signal 15" in log.read_text()
+        else:
+            assert rc == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_the_scene_cache_sweeps_dead_builds_and_rebuilds_a_truncated_validity(
+    tmp_path: Path,
+) -> None:
+    import os
+    import socket
+
+    from generator.cache import SceneCache
+    from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+
+    cache = tmp_path / "cache"
+    (cache / "scenes").mkdir(parents=True)
+    dead = cache / "scenes" / f".abc123.{socket.gethostname()}-999999999.x1y2"  # no such pid
+    live = cache / "scenes" / f".abc123.{socket.gethostname()}-{os.getpid()}.x1y2"
+    other = cache / "scenes" / ".abc123.another-host-12.x1y2"  # another host's: too young
+    for d in (dead, live, other):
+        d.mkdir()
+        (d / "rgb_0.npy").write_bytes(b"\0" * 1000)
+    assert SceneCache(cache).sweep() == [] and not dead.exists()
+    assert live.exists() and other.exists()
+
+    cfg = SyntheticConfig(size=256, lookalike_px=64, n_towns=1, dates=DEFAULT_DATES[2:4])
+    synthetic_region(cfg, cache=SceneCache(cache))
+    (validity,) = (cache / "regions").glob("*/any_0.npy")
+    validity.write_bytes(validity.read_bytes()[:40])  # truncated mid-header
+    region = synthetic_region(cfg, cache=SceneCache(cache))  # rebuilt, not an EOF error
+    assert region.validity.any[0].shape[0] > 0
+
+
+def test_a_manifest_error_names_the_file_and_the_key(tmp_path: Path) -> None:
+    from generator.errors import ConfigError
+    from generator.tiles import load_manifest
+
+    region = tmp_path / "tiles" / "r"
+    region.mkdir(parents=True)
+    (region / "a.tif").write_bytes(b"")
+    manifest = region / "region.yaml"
+    manifest.write_text("scenes:\n  - path: a.tif\n    offset: " + "9" * 5000 + "\n")
+    with pytest.raises(ConfigError, match=r"region\.yaml: not a valid region manifest") as e:
+        load_manifest(tmp_path / "tiles", "r")
+    assert str(manifest) in str(e.value) and len(str(e.value)) < 600
+    manifest.write_text("scenes:\n  - path: a.tif\n    date: soon\n")
+    with pytest.raises(
+        ConfigError, match=r"region\.yaml: not a valid region manifest: scenes\.0\.date"
+    ):
+        load_manifest(tmp_path / "tiles", "r")
