@@ -1,18 +1,22 @@
 """The REST preview (FastAPI): scenes, crops for any pose, and footprints on an overview.
 
-Only this module knows HTTP: library errors map to status codes in one table.
+Only this module knows HTTP: library errors map to status codes in one table, and the
+OpenAPI document tells the truth (response models built on ``protocols.SceneDescriptor``,
+every error status and body, the ``X-Pose-*`` headers; the tests run schemathesis on it).
 Scene ids are looked up among the loaded scenes; none reaches the file system.
 """
 
+import logging
 import math
 from collections.abc import Callable
-from typing import Annotated
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
 
 from generator.camera import PoseSampler, half_extent, max_altitude
 from generator.errors import (
@@ -26,7 +30,9 @@ from generator.errors import (
 from generator.regions import Region
 from generator.render import Renderer
 from generator.render import overview as overview_image
-from protocols import Camera, Pose, footprint_corners
+from protocols import Camera, Pose, SceneDescriptor, footprint_corners
+
+log = logging.getLogger("hinted.api")
 
 DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     UnknownSceneError: 404,
@@ -38,6 +44,75 @@ DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     GeneratorError: 500,
 }
 PNG = "image/png"
+
+
+class ErrorBody(BaseModel):
+    """A refused request (404) or a server error (500)."""
+
+    detail: str
+    error: str = Field(description="the error's kind, e.g. UnknownSceneError")
+
+
+class ValidationItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationBody(BaseModel):
+    """Why a request's values cannot be served (422): FastAPI's own shape, for every 422."""
+
+    detail: list[ValidationItem]
+
+
+class ValidPoses(BaseModel):
+    altitude: tuple[float, float] = Field(description="metres above ground, min and max")
+    max_altitude: float = Field(description="the highest altitude whose footprint fits")
+    x_any_yaw: tuple[float, float] = Field(description="easting range valid at any yaw")
+    y_any_yaw: tuple[float, float] = Field(description="northing range valid at any yaw")
+    yaw: tuple[float, float]
+    note: str
+
+
+class SceneInfo(SceneDescriptor):
+    """A scene's descriptor and the poses it can be viewed from."""
+
+    valid_poses: ValidPoses
+
+
+class Health(BaseModel):
+    model_config = ConfigDict(extra="allow")  # the stream's live figures, where it runs
+
+    status: str = Field(description="ok, or stopped (with 503) once a serving thread stopped")
+    region: str
+    scenes: int
+
+
+POSE_HEADERS: dict[str, Any] = {
+    "X-Scene": {"description": "the scene id", "schema": {"type": "string"}},
+    **{
+        f"X-Pose-{k}": {"description": d, "schema": {"type": "string"}}
+        for k, d in (
+            ("X", "easting of the nadir point, metres, scene CRS"),
+            ("Y", "northing of the nadir point, metres, scene CRS"),
+            ("Altitude", "metres above ground"),
+            ("Yaw", "heading, radians, clockwise from grid north"),
+            ("Yaw-Deg", "heading, degrees"),
+        )
+    },
+}
+ERRORS: dict[int | str, dict[str, object]] = {
+    404: {"model": ErrorBody, "description": "no such scene"},
+    422: {"model": ValidationBody, "description": "values that cannot be served"},
+    500: {"model": ErrorBody, "description": "a server error (logged with its traceback)"},
+}
+
+
+def _png_response(headers: dict[str, Any] | None = None) -> dict[int | str, dict[str, object]]:
+    ok: dict[str, object] = {"content": {PNG: {}}, "description": "a PNG"}
+    if headers:
+        ok["headers"] = headers
+    return {200: ok, **ERRORS}
 
 
 def _png(rgb: npt.NDArray[np.uint8]) -> bytes:
@@ -74,41 +149,66 @@ def create_app(
         title="Hinted Networks generator preview",
         description="Rendered camera frames of the loaded region for any pose. Output sides are "
         f"limited to {max_size} pixels.",
-        version="1",
+        version="2",
     )
     scenes = {s.id: s for s in region.scenes}
 
     for exc, code in DEFAULT_STATUS_CODES.items():
 
         def handler(request: Request, e: Exception, code: int = code) -> JSONResponse:
+            if code == 422:  # one shape for every 422, FastAPI's
+                item = {"loc": ["query"], "msg": str(e), "type": type(e).__name__}
+                return JSONResponse(status_code=code, content={"detail": [item]})
+            if code >= 500:
+                log.error("%s %s failed", request.method, request.url.path, exc_info=e)
             return JSONResponse(
                 status_code=code, content={"detail": str(e), "error": type(e).__name__}
             )
 
         app.add_exception_handler(exc, handler)
 
-    def scene_info(scene_id: str) -> dict[str, object]:
+    @app.exception_handler(Exception)
+    def server_error(request: Request, e: Exception) -> JSONResponse:
+        log.error("%s %s failed", request.method, request.url.path, exc_info=e)
+        return JSONResponse(
+            status_code=500, content={"detail": "internal server error", "error": type(e).__name__}
+        )
+
+    @app.middleware("http")
+    async def seeded_preview(request: Request, call_next: Callable[[Request], Any]) -> Any:
+        """``/preview?seed=N``, the older spelling of ``/preview/random?seed=N``."""
+        q = request.query_params
+        if request.url.path == "/preview" and "seed" in q:
+            if any(k in q for k in ("x", "y", "altitude")):
+                item = {"loc": ["query", "seed"], "msg": "give either x, y and altitude (and "
+                        "yaw), or a seed (GET /preview/random)", "type": "value_error"}  # fmt: skip
+                return JSONResponse(status_code=422, content={"detail": [item]})
+            request.scope["path"] = "/preview/random"
+        return await call_next(request)
+
+    def scene_info(scene_id: str) -> SceneInfo:
         scene = scenes.get(scene_id)
         if scene is None:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
         d = scene.descriptor
         top = min(altitude_range[1], max_altitude(camera, scene.grid))
         ex, ey = half_extent(camera, top, math.pi / 4)  # the widest rotated footprint
-        return {
-            **d.model_dump(mode="json"),
-            "valid_poses": {
-                "altitude": [altitude_range[0], top],
-                "max_altitude": max_altitude(camera, scene.grid),
-                "x_any_yaw": [d.bounds.left + ex, d.bounds.right - ex],
-                "y_any_yaw": [d.bounds.bottom + ey, d.bounds.top - ey],
-                "yaw": [-math.pi, math.pi],
-                "note": "x and y ranges hold for any yaw at the top altitude; no-data pixels may narrow them",
-            },
-        }
+        return SceneInfo(
+            **d.model_dump(),
+            valid_poses=ValidPoses(
+                altitude=(altitude_range[0], top),
+                max_altitude=max_altitude(camera, scene.grid),
+                x_any_yaw=(d.bounds.left + ex, d.bounds.right - ex),
+                y_any_yaw=(d.bounds.bottom + ey, d.bounds.top - ey),
+                yaw=(-math.pi, math.pi),
+                note="x and y ranges hold for any yaw at the top altitude; no-data pixels may narrow them",
+            ),
+        )
 
     @app.get(
         "/health",
-        responses={503: {"description": "a serving thread (stream, render server) has stopped"}},
+        response_model=Health,
+        responses={503: {"model": Health, "description": "a serving thread has stopped"}},
     )
     def get_health() -> JSONResponse:
         live = health() if health else {}
@@ -122,66 +222,75 @@ def create_app(
         # the compose healthcheck sees a dead thread, not a process that merely still runs
         return JSONResponse(body, status_code=503 if stopped else 200)
 
-    @app.get("/scenes")
-    def get_scenes() -> list[dict[str, object]]:
+    @app.get("/scenes", response_model=list[SceneInfo])
+    def get_scenes() -> list[SceneInfo]:
         return [scene_info(s) for s in scenes]
 
-    @app.get("/scenes/{scene_id}")
-    def get_scene(scene_id: str) -> dict[str, object]:
+    @app.get("/scenes/{scene_id}", response_model=SceneInfo, responses={404: ERRORS[404]})
+    def get_scene(scene_id: str) -> SceneInfo:
         return scene_info(scene_id)
 
     Size = Annotated[int, Query(ge=8, le=max_size, description=f"pixels, at most {max_size}")]
+    Fov = Annotated[float, Query(ge=1, le=170, description="degrees")]
 
-    @app.get("/preview", responses={200: {"content": {PNG: {}}}}, response_class=Response)
+    def crop(scene_id: str, pose: Pose, cam: Camera) -> Response:
+        if scene_id not in scenes:
+            raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
+        img = Renderer(scenes[scene_id], cam).render(pose, max_invalid=max_invalid)
+        return Response(_png(img), media_type=PNG, headers=_pose_headers(scene_id, pose))
+
+    @app.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview(
+        scene: Annotated[str, Query(description="scene id (GET /scenes)")],
+        x: Annotated[float, Query(description="easting, metres, scene CRS")],
+        y: Annotated[float, Query(description="northing, metres, scene CRS")],
+        altitude: Annotated[float, Query(gt=0, description="metres above ground")],
+        yaw: Annotated[float, Query(description="radians, clockwise from grid north")] = 0.0,
+        width: Size = camera.width,
+        height: Size = camera.height,
+        hfov_deg: Fov = camera.hfov_deg,
+    ) -> Response:
+        """The crop a camera at this pose sees."""
+        cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
+        return crop(scene, Pose(x=x, y=y, altitude=altitude, yaw=yaw), cam)
+
+    @app.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
+    def preview_random(
+        seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="draws a valid pose")],
         scene: Annotated[
             str | None, Query(description="scene id (default: drawn from the seed)")
         ] = None,
-        x: float | None = None,
-        y: float | None = None,
-        altitude: Annotated[float | None, Query(gt=0, description="metres above ground")] = None,
-        yaw: Annotated[float, Query(description="radians, clockwise from grid north")] = 0.0,
-        seed: Annotated[int | None, Query(ge=0, description="draw a random valid pose")] = None,
         width: Size = camera.width,
         height: Size = camera.height,
-        hfov_deg: Annotated[float, Query(gt=0, lt=180)] = camera.hfov_deg,
+        hfov_deg: Fov = camera.hfov_deg,
     ) -> Response:
+        """The crop at a valid pose drawn from ``seed`` (the same seed, the same crop)."""
         cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
-        explicit = x is not None or y is not None or altitude is not None
-        if explicit == (seed is not None):
-            raise ValueError("give either x, y and altitude (and yaw), or a seed")
-        if seed is not None:
-            rng = np.random.default_rng(seed)
-            ids = list(scenes)
-            scene_id = scene or ids[int(rng.integers(len(ids)))]
-            sampler = PoseSampler(
-                cam, region.grid, region.validity, altitude_range, max_invalid, name=region.name
-            )
-            pose = sampler.sample(rng)
-        else:
-            if x is None or y is None or altitude is None:
-                raise ValueError("an explicit pose needs x, y and altitude")
-            if scene is None:
-                raise ValueError("an explicit pose needs a scene id")
-            scene_id, pose = scene, Pose(x=x, y=y, altitude=altitude, yaw=yaw)
-        if scene_id not in scenes:
-            raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
-        crop = Renderer(scenes[scene_id], cam).render(pose, max_invalid=max_invalid)
-        return Response(_png(crop), media_type=PNG, headers=_pose_headers(scene_id, pose))
+        rng = np.random.default_rng(seed)
+        ids = list(scenes)
+        scene_id = scene or ids[int(rng.integers(len(ids)))]
+        sampler = PoseSampler(
+            cam, region.grid, region.validity, altitude_range, max_invalid, name=region.name
+        )
+        return crop(scene_id, sampler.sample(rng), cam)
 
     @app.get(
         "/scenes/{scene_id}/overview",
-        responses={200: {"content": {PNG: {}}}},
+        responses=_png_response(POSE_HEADERS),
         response_class=Response,
     )
     def overview(
         scene_id: str,
-        x: float | None = None,
-        y: float | None = None,
-        altitude: Annotated[float | None, Query(gt=0)] = None,
+        x: Annotated[
+            float | None, Query(description="footprint: easting (with y, altitude)")
+        ] = None,
+        y: Annotated[float | None, Query(description="footprint: northing")] = None,
+        altitude: Annotated[float | None, Query(gt=0, description="footprint: metres")] = None,
         yaw: float = 0.0,
         size: Annotated[int, Query(ge=64, le=max_size)] = 512,
     ) -> Response:
+        """The scene, with the footprint of a pose drawn (its heading edge yellow) when x, y and
+        altitude are given (the X-Pose-* headers then say the pose)."""
         scene = scenes.get(scene_id)
         if scene is None:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
@@ -193,7 +302,8 @@ def create_app(
             corners = footprint_corners(pose, camera)
             px = (corners[:, 0] - d.bounds.left) / d.pixel_size * img.shape[1] / d.width
             py = (d.bounds.top - corners[:, 1]) / d.pixel_size * img.shape[0] / d.height
-            pts = np.round(np.stack([px, py], axis=1) * 16).astype(np.int32)  # 4 fractional bits
+            # far-off poses draw off the image; clip before OpenCV's fixed-point conversion
+            pts = np.round(np.clip(np.stack([px, py], axis=1), -1e5, 1e5) * 16).astype(np.int32)
             img = np.ascontiguousarray(img)
             cv2.polylines(img, [pts], True, (255, 40, 40), 2, cv2.LINE_AA, shift=4)
             # the top edge (the heading side) in yellow

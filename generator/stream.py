@@ -51,6 +51,8 @@ from protocols.frames import MAX_HEADER_BYTES
 from protocols.throttle import Throttle
 
 log = logging.getLogger("hinted.stream")
+UNDELIVERED_S = 30.0
+"""A replica that has delivered no batch this long after starting says so (then every 300 s)."""
 MAX_CAMERAS = 8
 """Batch makers the render server keeps (one per distinct split and camera; LRU)."""
 MAX_REPLY_BYTES = 512 * 2**20
@@ -185,6 +187,7 @@ class SampleStream:
         self._trackers: list[zmq.MessageTracker | None] = [None] * len(self._pool)
         self.refused = 0  # handshakes the trainer refused, as logged (at most one a minute)
         self._refused_logged = -math.inf
+        self._started, self._delivered, self._undelivered_warned = time.monotonic(), False, 0.0
 
     def _buffer(self, i: int, stop: threading.Event) -> npt.NDArray[np.uint8] | None:
         k = i % len(self._pool)
@@ -192,6 +195,7 @@ class SampleStream:
         while tracker is not None and not tracker.done:
             if stop.is_set():
                 return None
+            self._check_delivery()
             with contextlib.suppress(zmq.NotDone):
                 tracker.wait(0.1)
         return self._pool[k]
@@ -211,6 +215,7 @@ class SampleStream:
             else None
         )
         sent, last_log = 0, time.monotonic()
+        self._started, self._delivered, self._undelivered_warned = time.monotonic(), False, 0.0
         log.info(
             "stream %s: replica %s, seed %d, %s %s, batches of %d",
             self.maker.region.name,
@@ -237,6 +242,7 @@ class SampleStream:
                 tracker = None
                 while tracker is None and not stop.is_set():
                     self._events(monitor)
+                    self._check_delivery()
                     if not sock.poll(100, zmq.POLLOUT):
                         continue
                     frame = zmq.Frame(parts[1], copy=False, track=True)
@@ -271,6 +277,25 @@ class SampleStream:
                 monitor.close(0)
             sock.close(self.flush_ms if not stop.is_set() else self.opts.linger_ms)
         return sent
+
+    def _check_delivery(self) -> None:
+        """Say so when no batch has left this process since it started: a trainer that is
+        not there, or one that refuses the handshake (CURVE on its side only) without a word,
+        since the peer that refuses is the only one told."""
+        if self._delivered:
+            return
+        self._delivered = any(t is not None and t.done for t in self._trackers)
+        now = time.monotonic()
+        if self._delivered or now - self._started < UNDELIVERED_S:
+            return
+        if now - self._undelivered_warned >= 10 * UNDELIVERED_S:
+            self._undelivered_warned = now
+            log.warning(
+                "no batch has reached a trainer at %s in %.0f s: is one running there? If it "
+                "uses CURVE (hinted-farm keys), this replica needs HINTED_CURVE_KEYS too",
+                self.opts.address,
+                now - self._started,
+            )
 
     def _events(self, monitor: zmq.Socket[bytes] | None) -> None:
         """Log the connection's life: the trainer reached, lost, or refusing this replica."""

@@ -102,7 +102,7 @@ def test_preview_from_a_seed_is_reproducible(setup) -> None:  # type: ignore[no-
             422,
             "less than or equal to 256",
         ),
-        ({"scene": "fake", "x": 600500}, 422, "needs x, y and altitude"),
+        ({"scene": "fake", "x": 600500}, 422, "Field required"),
         ({"x": 600500, "y": 4999500, "altitude": 150, "seed": 3}, 422, "either x, y and altitude"),
     ],
 )

@@ -379,3 +379,89 @@ def test_a_manifest_error_names_the_file_and_the_key(tmp_path: Path) -> None:
         ConfigError, match=r"region\.yaml: not a valid region manifest: scenes\.0\.date"
     ):
         load_manifest(tmp_path / "tiles", "r")
+
+
+def test_a_generator_refused_without_a_word_says_so(
+    region: Region,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A CURVE trainer drops a plain generator's handshake and tells only itself: the
+    generator must notice that nothing it sends arrives."""
+    import logging
+
+    import generator.stream as gs
+    from generator.batches import BatchMaker
+    from generator.stream import SampleStream
+    from protocols.curve import create_keys, load_keys
+
+    monkeypatch.setattr(gs, "UNDELIVERED_S", 1.0)
+    keys = create_keys(tmp_path / "keys")
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource(
+        "tcp://127.0.0.1:*", timeout_s=5, context=ctx, curve=load_keys(keys["trainer"])
+    )
+    stop = threading.Event()
+    maker = BatchMaker(region, CAM, (300.0, 400.0))
+    stream = SampleStream(
+        maker, SocketOptions(src.endpoint), batch_size=2, replica="plain", context=ctx
+    )
+    t = threading.Thread(target=stream.run, args=(stop,), daemon=True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="hinted.stream"):
+            t.start()
+            _wait(lambda: "no batch has reached a trainer" in caplog.text, "the warning", 30)
+        assert "needs HINTED_CURVE_KEYS too" in caplog.text
+        assert src.received == 0
+    finally:
+        stop.set()
+        t.join(10)
+        src.close()
+        ctx.destroy(linger=0)
+
+
+@pytest.mark.slow
+def test_slow_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) -> None:
+    import socket
+
+    import httpx
+
+    from generator.cli import _preview_server
+    from generator.settings import load_settings
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = load_settings(preview_port=port, preview_max_connections=16)
+    server = _preview_server(settings, region)
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    url = f"http://127.0.0.1:{port}/health"
+    _wait(lambda: _answers(url), "the preview", 30)
+    before = rss()
+    held = []
+    try:
+        for _ in range(300):  # half-sent requests, never finished
+            c = socket.create_connection(("127.0.0.1", port), timeout=5)
+            c.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n")
+            held.append(c)
+        time.sleep(1.0)
+        # past the limit the preview answers 503 at once rather than queueing without bound
+        assert httpx.get(url, timeout=10).status_code == 503
+        assert rss() - before < 64 * 2**20
+    finally:
+        for c in held:
+            c.close()
+    _wait(lambda: httpx.get(url, timeout=10).status_code == 200, "the preview to serve again", 30)
+    server.should_exit = True
+    t.join(10)
+
+
+def _answers(url: str) -> bool:
+    import httpx
+
+    try:
+        return httpx.get(url, timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False

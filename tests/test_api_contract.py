@@ -1,0 +1,70 @@
+"""The preview's OpenAPI document as a contract: schemathesis generates requests from it (a
+bounded number per operation) and every answer must be one the document promises: no server
+error, a documented status, the documented body and headers.
+
+Driven through schemathesis' Python API and Hypothesis directly (not its pytest plugin), so the
+app is built from a fixture and the run's size is fixed here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+from generator.api import create_app
+from generator.cache import SceneCache
+from generator.regions import build_region
+from generator.scenes import SceneSource
+from protocols import Camera
+
+EXAMPLES = 30  # per operation
+CHECKS = [
+    not_a_server_error,
+    status_code_conformance,
+    content_type_conformance,
+    response_headers_conformance,
+    response_schema_conformance,
+]
+
+
+def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_path: Path) -> None:
+    region = build_region(
+        "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
+    )
+    app = create_app(region, Camera(width=32, height=32), (120.0, 200.0), max_size=128)
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    calls: dict[str, int] = {}
+
+    def exercise(operation: Any) -> None:
+
+        @settings(
+            max_examples=EXAMPLES,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+        )
+        @given(data=st.data())
+        def run(data: st.DataObject) -> None:
+            case = data.draw(operation.as_strategy())
+            case.call_and_validate(checks=CHECKS)
+            calls[case.operation.label] = calls.get(case.operation.label, 0) + 1
+
+        run()
+
+    for result in schema.get_all_operations():
+        exercise(result.ok())
+    # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the overview
+    assert len(calls) == 6, calls
+    assert sum(calls.values()) >= 6 * 10
+    print(f"schemathesis: {sum(calls.values())} requests over {len(calls)} operations: {calls}")
