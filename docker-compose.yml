@@ -117,6 +117,7 @@ services:
       HINTED_TRAINER_GENERATOR_ARG: ""
       # no batch at all for this long: the trainer stops and says so
       HINTED_TRAINER_TIMEOUT: ${HINTED_TRAINER_TIMEOUT:-600}
+      HINTED_TRAINER_MAX_FRAME_MIB: ${HINTED_TRAINER_MAX_FRAME_MIB:-}
       # the trainer's CURVE key folder: set by docker-compose.curve.yml (off by default)
       HINTED_TRAINER_CURVE_KEYS: ${HINTED_TRAINER_CURVE_KEYS:-}
       HINTED_TRAINER_START: ${HINTED_TRAINER_START:-}

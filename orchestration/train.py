@@ -178,6 +178,7 @@ def train_main(argv: list[str] | None = None) -> int:
                 timeout_s=s.timeout,
                 replica_timeout_s=s.replica_timeout,
                 curve=_curve(s),
+                max_message_mib=s.max_frame_mib,
             )
             reply = s.eval_address if rank == 0 else ""
             procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)

@@ -78,7 +78,12 @@ def rss() -> int:
     return int(psutil.Process().memory_info().rss)
 
 
-def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data() -> None:
+def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="hinted.data")
     ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
     src = StreamSource("tcp://127.0.0.1:*", timeout_s=20, context=ctx, max_message_mib=1)
     push = ctx.socket(zmq.PUSH)
@@ -113,6 +118,8 @@ def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
         assert src.rejected["bad-json"] == 200  # deep nesting, huge integers, not UTF-8
         assert src.rejected["shape"] == 100 and src.rejected["camera"] == 50
         assert src.rejected["bad-parts"] == 50
+        # 400 rejections, a handful of log lines: the first few of each reason, then summaries
+        assert len(caplog.records) <= 5 * 6 + 6
         # 400 rejected frames keep no memory (a 16 MiB bound on the receiving process)
         assert rss() - before < 16 * 2**20
         # a part above the limit drops the connection before it is allocated; a new one works
@@ -296,20 +303,48 @@ def _steps(log: Path) -> int:
         return max((int(r["step"]) for r in csv.DictReader(fh)), default=0)
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+SMALL_GENERATOR = ("--width=32", "--height=32", "--batch-size=8", "--synthetic-size=256")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
-def test_a_signalled_trainer_leaves_no_generator_behind(tmp_path: Path, sig: int) -> None:
+@pytest.mark.parametrize(
+    ("command", "sig"),
+    [("train", signal.SIGTERM), ("train", signal.SIGKILL), ("farm", signal.SIGTERM)],
+)
+def test_a_signalled_trainer_leaves_no_generator_behind(
+    tmp_path: Path, command: str, sig: int
+) -> None:
     """SIGTERM: a checkpoint at the current step, the children stopped, exit 128 + 15.
-    SIGKILL: nothing can be saved, but the children die with their parent all the same."""
-    out = tmp_path / "run"
-    cmd = [
-        sys.executable, "-m", "orchestration.train", "--out", str(out), "--backbone", "small",
-        "--steps", "100000", "--log-every", "2", "--checkpoint-every", "100000",
-        "--whitening-poses", "1000", "--eval-count", "0", "--generators", "1",
-        "--stream-address", "tcp://127.0.0.1:*", "--eval-address", "",
-        *[f"--generator-arg={a}" for a in ("--width=32", "--height=32", "--batch-size=8",
-          "--synthetic-size=256", f"--cache-dir={tmp_path / 'cache'}", "--altitude", "300", "400")],
-    ]  # fmt: skip
+    SIGKILL: nothing can be saved, but the children die with their parent all the same.
+    hinted-farm up, which trains in-process, behaves as hinted-train does."""
+    gen = [*SMALL_GENERATOR, f"--cache-dir={tmp_path / 'cache'}", "--altitude", "300", "400"]
+    if command == "train":
+        out = tmp_path / "run"
+        cmd = [
+            sys.executable, "-m", "orchestration.train", "--out", str(out), "--backbone", "small",
+            "--steps", "100000", "--log-every", "2", "--checkpoint-every", "100000",
+            "--whitening-poses", "1000", "--eval-count", "0", "--generators", "1",
+            "--stream-address", "tcp://127.0.0.1:*", "--eval-address", "",
+            *[f"--generator-arg={a}" for a in gen],
+        ]  # fmt: skip
+    else:
+        out = tmp_path / "farm" / "hinted_residual"
+        cmd = [
+            sys.executable, "-m", "orchestration.farm", "up", "--generators", "1",
+            "--minutes", "30", "--out", str(tmp_path / "farm"), "--size", "32",
+            "--batch-size", "8", "--eval-count", "8",
+            "--stream-address", f"tcp://127.0.0.1:{_free_port()}",
+            "--eval-address", f"tcp://127.0.0.1:{_free_port()}",
+            *[f"--generator-arg={a}" for a in gen[3:]],
+        ]  # fmt: skip
     log = tmp_path / "log.txt"
     with log.open("wb") as fh:
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
@@ -324,7 +359,7 @@ def test_a_signalled_trainer_leaves_no_generator_behind(tmp_path: Path, sig: int
         assert not alive, f"generators outlived the trainer: {[p.pid for p in alive]}"
         if sig == signal.SIGTERM:
             assert rc == 128 + signal.SIGTERM, log.read_text()
-            state = load_checkpoint(out / CHECKPOINT)  # saved at the signal, not at 100,000
+            state = load_checkpoint(out / CHECKPOINT)  # saved at the signal, not at the budget
             assert state["step"] >= 4
             assert "stopped by signal 15" in log.read_text()
         else:

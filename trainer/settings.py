@@ -71,6 +71,9 @@ class TrainerSettings(BaseSettings):
         (), description="passed to each local hinted-generator run"
     )
     timeout: float = Field(300.0, gt=0, description="seconds without data before giving up")
+    max_frame_mib: float = Field(
+        256.0, gt=0, description="largest frame part accepted, MiB; a larger one drops its sender"
+    )
     curve_keys: Path | None = Field(
         None,
         description="CURVE key folder (hinted-farm keys DIR: DIR/trainer); only generators "
@@ -129,7 +132,7 @@ RUN_FIELDS = (
 )  # fmt: skip
 DATA_FIELDS = (
     "stream_address", "eval_address", "eval_count", "eval_seed", "generators", "generator_arg",
-    "timeout", "curve_keys",
+    "timeout", "max_frame_mib", "curve_keys",
 )  # fmt: skip
 REFINE_FIELDS = (
     "start", "tol", "max_iter", "n_hints", "uniform_bounds", "uniform_altitude",
