@@ -112,6 +112,10 @@ def make_product(
 # -- the HTTP plumbing --------------------------------------------------------------------
 
 
+def _aware(d: dt.datetime) -> dt.datetime:
+    return d if d.tzinfo is not None else d.replace(tzinfo=dt.UTC)
+
+
 class Faults:
     def __init__(self) -> None:
         self.drop_after: dict[
@@ -281,6 +285,7 @@ class FakeCdse:
         self.grants: Counter[str] = Counter()
         self.page_size = 1  # small pages, so that paging by @odata.nextLink is exercised
         self.nodes_enabled = True
+        self.listing_401 = 0  # listings still to refuse with 401, whatever the token
         outer = self
 
         class Catalogue(FakeServer):
@@ -523,6 +528,13 @@ class FakeCdse:
         if not self.nodes_enabled:
             s.json(h, 404, {"detail": "Not Found"})
             return
+        if path.endswith("/Nodes") and s.faults.take(s.faults.errors, "/Nodes"):
+            s.json(h, 503, {"detail": "Service Unavailable"})  # the download host alone
+            return
+        if path.endswith("/Nodes") and self.listing_401 > 0:
+            self.listing_401 -= 1  # a token that died before its announced expiry
+            s.json(h, 401, {"detail": "Expired signature!"})
+            return
         nodes = re.findall(r"/Nodes\(([^)]*)\)", rest)
         tail = re.sub(r"(/Nodes\([^)]*\))*", "", rest)
         root = p.name + ".SAFE"
@@ -697,6 +709,22 @@ class FakeDhus(FakeServer):
             tm = re.search(r"producttype:(\S+)", text)
             if tm:
                 found = [p for p in found if "S2MSI" + p.level[1:] == tm[1].strip('"')]
+            # OpenSearch date ranges are inclusive at both ends, as the hub's are
+            dm = re.search(r"beginposition:\[(\S+) TO (\S+)\]", text, re.IGNORECASE)
+            if dm:
+
+                def when(v: str, default: dt.datetime) -> dt.datetime:
+                    v = v.strip('"')
+                    if v in ("*", "NOW"):
+                        return default
+                    return dt.datetime.fromisoformat(v.replace("Z", "+00:00"))
+
+                lo = when(dm[1], dt.datetime.min.replace(tzinfo=dt.UTC))
+                hi = when(dm[2], dt.datetime.max.replace(tzinfo=dt.UTC))
+                found = [p for p in found if lo <= _aware(p.date) <= hi]
+            om = q.get("orderby", ["beginposition asc"])[0].split()
+            if om and om[0] == "beginposition":
+                found.sort(key=lambda p: p.date, reverse=om[-1] == "desc")
             start, rows = int(q.get("start", ["0"])[0]), int(q.get("rows", ["100"])[0])
             page = [self.entry(p) for p in found[start : start + rows]]
             feed: dict[str, Any] = {

@@ -6,6 +6,7 @@ import json
 import logging
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import unquote_plus
 
 import numpy as np
 import pytest
@@ -122,13 +123,13 @@ def test_no_results_and_bad_queries_are_clear(
     assert main(["search", "--tile", "18TXR", "--level", "L1C", *FAST]) == 0
     assert "no products match" in capsys.readouterr().err
     assert main(["search", "--region", "montreal", "--max-cloud", "0", *FAST]) == 0
-    assert main(["search", "--tile", "XYZ", *FAST]) == 1
+    assert main(["search", "--tile", "XYZ", *FAST]) == 2
     assert "'XYZ' is not an MGRS tile id" in capsys.readouterr().err
-    assert main(["search", *FAST]) == 1
+    assert main(["search", *FAST]) == 2
     assert "say what to find" in capsys.readouterr().err
-    assert main(["search", "--tile", "32TPP", "--start", "2023-07-01", "--end", "2023-06-01"]) == 1
+    assert main(["search", "--tile", "32TPP", "--start", "2023-07-01", "--end", "2023-06-01"]) == 2
     assert "ends (2023-06-01) before it starts" in capsys.readouterr().err
-    assert main(["search", "--bbox", "12", "45", "11", "46"]) == 1
+    assert main(["search", "--bbox", "12", "45", "11", "46"]) == 2
     assert "WEST SOUTH EAST NORTH" in capsys.readouterr().err
 
 
@@ -311,7 +312,7 @@ def test_offline_products_are_reported_as_such(
                 *FAST,
             ]
         )
-        == 1
+        == 3
     )
     err = capsys.readouterr().err
     assert f"offline: {products[0].name} is archived (Online: false)" in err
@@ -330,8 +331,11 @@ def test_concurrency_is_bounded_by_the_archive_limit(
     hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     args = ["download", "--id", products[0].id, "--out", str(tmp_path), "--concurrency", "8", *FAST]
-    assert main(args) == 1
+    searches = len(hub.catalogue.requests) if hasattr(hub.catalogue, "requests") else None
+    assert main(args) == 2  # a usage error, refused before the search runs
     assert "allows 4 connections per user" in capsys.readouterr().err
+    if searches is not None:
+        assert len(hub.catalogue.requests) == searches
 
 
 def test_the_token_follows_redirects_only_to_trusted_origins() -> None:
@@ -442,7 +446,7 @@ def test_dhus_errors_wrong_password_offline_and_the_official_archive(
         "dhus",
         *FAST,
     ]
-    assert main(args) == 1
+    assert main(args) == 3  # only offline: ask again later
     assert "is archived (offline); the hub has started restoring it" in capsys.readouterr().err
     monkeypatch.setenv("DHUS_PASSWORD", "wrong")
     assert main(["search", "--tile", "32TPP", "--backend", "dhus", *FAST]) == 1
@@ -522,4 +526,126 @@ def test_area_search_by_geojson_reaches_both_catalogues(
     )
     assert 'footprint:"Intersects(POLYGON((11.1000 45.1000' in unquote_plus(dhus.requests[0][1])
     (tmp_path / "bad.geojson").write_text("{}")
-    assert main(["search", "--geojson", str(tmp_path / "bad.geojson"), *FAST]) == 1
+    assert main(["search", "--geojson", str(tmp_path / "bad.geojson"), *FAST]) == 2
+
+
+# -- issue 16: the failures found against independent fakes, and the exit codes --------------
+
+
+def test_order_takes_a_leading_minus_as_a_separate_word(
+    hub: FakeCdse, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    common = ["search", "--tile", "32TPP", "--level", "L1C", *FAST]
+    assert main([*common, "--order", "-date"]) == 0
+    out = capsys.readouterr().out
+    assert out.index(products[1].name) < out.index(products[0].name)  # newest first
+    assert main([*common, "--order", "cloud"]) == 0
+    out = capsys.readouterr().out
+    assert out.index(products[1].name) < out.index(products[0].name)  # 3 % before 12.5 %
+    assert main([*common, "--order", "-colour"]) == 2
+    assert "give date, cloud or size" in capsys.readouterr().err
+
+
+def test_max_cloud_is_exact_on_the_wire_and_checked_again(
+    hub: FakeCdse, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from generator.fetch.products import Query, within
+
+    common = ["search", "--tile", "32TPP", "--level", "L1C", *FAST]
+    assert main([*common, "--max-cloud", "12.49"]) == 0
+    out = capsys.readouterr().out
+    assert products[0].name not in out and products[1].name in out  # 12.5 > 12.49, not rounded
+    sent = [path for _, path, _ in hub.catalogue.requests if "cloudCover" in unquote_plus(path)]
+    assert "Value le 12.49)" in unquote_plus(sent[-1])
+    # and a hub that rounds anyway is checked on this side
+    from generator.fetch.cdse import parse_product
+
+    p = parse_product(hub.entity(products[0]))
+    assert within([p], Query(tiles=("32TPP",), max_cloud=12.49)) == []
+
+
+def test_the_file_listing_is_retried_and_a_dying_token_refreshed(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    hub.download.faults.errors["/Nodes"] = 2  # two 503s from the download host only
+    args = [
+        "download",
+        "--id",
+        products[0].id,
+        "--id",
+        products[1].id,
+        "--out",
+        str(tmp_path),
+        *FAST,
+    ]
+    assert main(args) == 0
+    assert (tmp_path / f"{products[0].name}.SAFE").is_dir() and (
+        tmp_path / f"{products[1].name}.SAFE"
+    ).is_dir()
+    hub.listing_401 = 1  # a token refused before its announced expiry: refreshed, retried
+    out2 = tmp_path / "again"
+    assert main([*args[: -len(FAST) - 2], "--out", str(out2), *FAST]) == 0
+    hub.listing_401 = 10**6  # refused every time: that product fails, with a summary
+    out3 = tmp_path / "third"
+    assert main(["download", "--id", products[0].id, "--out", str(out3), *FAST]) == 1
+
+
+def test_an_unreachable_download_host_is_one_clear_line(
+    hub: FakeCdse,
+    products: list[FakeProduct],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("CDSE_DOWNLOAD_URL", "http://127.0.0.1:9/odata/v1")
+    assert main(["download", "--id", products[0].id, "--out", str(tmp_path), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert "cannot reach 127.0.0.1:9" in err and "--download-url" in err
+    assert err.count(products[0].name) == 1  # the product's name once
+
+
+def test_dhus_orders_before_it_limits_and_ends_at_the_end_of_the_day(
+    dhus: FakeDhus, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    common = ["search", "--tile", "32TPP", "--level", "L1C", "--backend", "dhus", *FAST]
+    assert main([*common, "--order=cloud", "--limit", "1"]) == 0
+    out = capsys.readouterr().out
+    assert products[1].name in out and products[0].name not in out  # the least cloudy overall
+    # a product taken at midnight belongs to the day it starts, not to the --end before it
+    m = _at_midnight(products[0])
+    dhus.products[m.id] = m
+    assert main([*common, "--end", "2023-06-15"]) == 0
+    out = capsys.readouterr().out
+    assert products[0].name in out and m.name not in out
+    assert main([*common, "--end", "2023-06-16"]) == 0
+    assert m.name in capsys.readouterr().out
+
+
+def test_cdse_ends_at_the_end_of_the_day_too(
+    hub: FakeCdse, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    common = ["search", "--tile", "32TPP", "--level", "L1C", *FAST]
+    m = _at_midnight(products[0])
+    hub.products[m.id] = m
+    assert main([*common, "--end", "2023-06-15"]) == 0
+    out = capsys.readouterr().out
+    assert products[0].name in out and m.name not in out
+    assert main([*common, "--end", "2023-06-16"]) == 0
+    assert m.name in capsys.readouterr().out
+
+
+def _at_midnight(p: FakeProduct) -> FakeProduct:
+    """A copy of ``p`` taken at 2023-06-16T00:00:00.000, the first instant after the 15th."""
+    import dataclasses
+    import datetime as dt
+    import uuid
+
+    name = p.name.replace("20230615T101559", "20230616T000000")
+    when = dt.datetime(2023, 6, 16, tzinfo=dt.UTC)
+    return dataclasses.replace(p, name=name, date=when, id=str(uuid.uuid4()))
+
+
+def test_log_level_after_the_subcommand(hub: FakeCdse, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["search", "--tile", "32TPP", "--log-level", "DEBUG", *FAST]) == 0
+    assert main(["regions", "--log-level", "INFO"]) == 0

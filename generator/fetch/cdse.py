@@ -22,13 +22,20 @@ import threading
 import time
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
+from urllib.parse import quote, urlsplit
 
 import httpx
 
 from generator.fetch.credentials import Credentials
 from generator.fetch.errors import AuthError, FetchError, NoNodesError, OfflineError
-from generator.fetch.products import PRODUCT_TYPES, Product, Query, order_products, product_name
+from generator.fetch.products import (
+    PRODUCT_TYPES,
+    Product,
+    Query,
+    order_products,
+    product_name,
+    within,
+)
 from generator.fetch.safe import MANIFEST, needed_objects, parse_manifest
 from generator.fetch.transfer import Retry, Trust, download, open_stream
 
@@ -163,7 +170,7 @@ def _filter(q: Query) -> str:
     if q.max_cloud is not None:
         f.append(
             "Attributes/OData.CSC.DoubleAttribute/any(att:att/Name eq 'cloudCover' and "
-            f"att/OData.CSC.DoubleAttribute/Value le {q.max_cloud:.2f})"
+            f"att/OData.CSC.DoubleAttribute/Value le {q.max_cloud!r})"  # exact, not rounded
         )
     if q.area_wkt:
         f.append(f"OData.CSC.Intersects(area=geography'SRID=4326;{q.area_wkt}')")
@@ -240,7 +247,7 @@ class CdseHub:
                 )
             )
         if query.ids and not (query.tiles or query.names or query.area_wkt):
-            return order_products(found, query.order)[: query.limit]
+            return order_products(within(found, query), query.order)[: query.limit]
         key = query.order.lstrip("-")
         server_order = "desc" if query.order.startswith("-") else "asc"
         params: dict[str, str] | None = {
@@ -268,7 +275,7 @@ class CdseHub:
                 break
             url, params = page.get("@odata.nextLink"), None  # the link carries the query
         unique = list({p.id: p for p in found}.values())  # an --id may match the filter too
-        return order_products(unique, query.order)[: query.limit]
+        return order_products(within(unique, query), query.order)[: query.limit]
 
     # -- downloads ---------------------------------------------------------------------------
 
@@ -278,24 +285,48 @@ class CdseHub:
         )
 
     def _list(self, product: Product, parts: list[str]) -> list[dict[str, Any]]:
+        """A Nodes listing, with the retry policy of every other request: network errors, 5xx
+        and 429 are retried with backoff, and a 401 refreshes the token once (it may have
+        expired before its announced time); a second 401 fails this product only."""
         url = self._nodes_url(product, parts) + "/Nodes"
-        r = open_stream(self.client, url, headers={}, auth=self.tokens.header, trust=self.trust)
-        try:
-            r.read()
-        finally:
-            r.close()
+        refreshed = False
+        for attempt in range(self.retry.attempts):
+            try:
+                r = open_stream(
+                    self.client, url, headers={}, auth=self.tokens.header, trust=self.trust
+                )
+                try:
+                    r.read()
+                finally:
+                    r.close()
+            except httpx.TransportError as e:
+                why = f"cannot reach {urlsplit(url).netloc} ({type(e).__name__}: {e})"
+            else:
+                if r.status_code == 401 and not refreshed:
+                    refreshed = True
+                    self.tokens.expire()
+                    continue
+                if r.status_code < 500 and r.status_code != 429:
+                    break
+                why = f"listing its files failed (HTTP {r.status_code})"
+            if attempt + 1 == self.retry.attempts:
+                raise FetchError(
+                    f"{why}; check the download address (--download-url, CDSE_DOWNLOAD_URL) "
+                    "and the network"
+                )
+            self.retry.wait(attempt, why, f"{product.name}: listing")
+        else:
+            raise FetchError("listing its files failed: no attempt left")
         if r.status_code == 401:
-            raise AuthError(f"{product.name}: the hub refused the access token")
+            raise FetchError("the hub refused a fresh access token for the file listing")
         if r.status_code in (400, 403, 404, 405, 501):
-            raise NoNodesError(f"{product.name}: no Nodes listing (HTTP {r.status_code})")
+            raise NoNodesError(f"no Nodes listing (HTTP {r.status_code})")
         if r.status_code >= 400:
-            raise FetchError(f"{product.name}: listing its files failed (HTTP {r.status_code})")
+            raise FetchError(f"listing its files failed (HTTP {r.status_code})")
         try:
             result = r.json()["result"]
         except (ValueError, KeyError, TypeError):
-            raise NoNodesError(
-                f"{product.name}: the Nodes listing is not a 'result' list"
-            ) from None
+            raise NoNodesError("the Nodes listing is not a 'result' list") from None
         return list(result)
 
     def _file(

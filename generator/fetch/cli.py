@@ -13,6 +13,10 @@ Credentials come from ``CDSE_USERNAME``/``CDSE_PASSWORD`` (``DHUS_USER``/
 prompt on a terminal; never from a flag, which would leave them in the shell
 history. Downloads fetch only the 10 m visible bands and the metadata where the
 hub serves single files (``--whole`` for the full zip).
+
+Exit status: 0 when everything asked for is done; 1 when some product failed (or on a
+bad answer from a hub); 2 for a usage error (a bad flag, date, tile or query); 3 when the
+only products not downloaded are offline (archived: ask again later); 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ import logging
 import os
 import sys
 from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
 
 from generator.fetch import cdse
 from generator.fetch.credentials import Credentials, find_credentials
-from generator.fetch.errors import AuthError, FetchError, OfflineError
+from generator.fetch.errors import AuthError, FetchError, OfflineError, UsageError
 from generator.fetch.products import (
     REGIONS,
     Hub,
@@ -44,6 +51,26 @@ from generator.fetch.transfer import Retry
 
 log = logging.getLogger("hinted.fetch")
 CDSE_MAX_CONNECTIONS = 4  # the official archive's limit per user
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OFFLINE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _join_values(argv: list[str]) -> list[str]:
+    """``--order -date`` as ``--order=-date``: argparse takes a value starting with '-' for an
+    option, though that is how the help (and the error for a bad --order) spell it."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if argv[i] == "--order" and nxt.startswith("-") and not nxt.startswith("--"):
+            out.append(f"--order={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
+ORDERS = ("date", "cloud", "size")
 
 
 def _query_flags(p: argparse.ArgumentParser) -> None:
@@ -97,17 +124,22 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="WARNING")
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("regions", help="the paper's seven regions and their tiles")
-    s = sub.add_parser("search", help="print the matching products")
+    # --log-level before or after the subcommand; the subcommand's wins where both are given
+    after = argparse.ArgumentParser(add_help=False)
+    after.add_argument("--log-level", default=argparse.SUPPRESS, help="default WARNING")
+    sub.add_parser("regions", help="the paper's seven regions and their tiles", parents=[after])
+    s = sub.add_parser("search", help="print the matching products", parents=[after])
     _query_flags(s)
     _hub_flags(s)
-    d = sub.add_parser("download", help="download the matching products")
+    d = sub.add_parser("download", help="download the matching products", parents=[after])
     _query_flags(d)
     _hub_flags(d)
     d.add_argument("--out", type=Path, default=Path("downloads"), help="where products go")
     d.add_argument("--whole", action="store_true", help="the full zip, not only what is needed")
     d.add_argument("--concurrency", type=int, default=CDSE_MAX_CONNECTIONS)
-    r = sub.add_parser("prepare", help="turn downloaded products into a tiles folder")
+    r = sub.add_parser(
+        "prepare", help="turn downloaded products into a tiles folder", parents=[after]
+    )
     r.add_argument("products", type=Path, nargs="+", help="SAFE zips or folders, or their folder")
     r.add_argument("--tiles", type=Path, required=True, help="the tiles folder")
     r.add_argument("--region", required=True, help="the region (a sub-folder of the tiles folder)")
@@ -119,10 +151,10 @@ def _query(args: argparse.Namespace) -> Query:
     if args.region:
         tiles += [t for t in REGIONS[args.region].tiles if t not in tiles]
     if args.geojson and args.bbox:
-        raise FetchError("give --geojson or --bbox, not both")
+        raise UsageError("give --geojson or --bbox, not both")
     area = geojson_wkt(args.geojson) if args.geojson else bbox_wkt(args.bbox) if args.bbox else None
     if not (tiles or area or args.name or args.id):
-        raise FetchError(
+        raise UsageError(
             "say what to find: --tile, --region, --geojson, --bbox, --name or --id "
             "(sentinel-fetch regions lists the paper's regions)"
         )
@@ -183,12 +215,18 @@ def _search(hub: Hub, query: Query, args: argparse.Namespace) -> list[Product]:
     return products
 
 
-def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> int:
+def _check_download_flags(args: argparse.Namespace) -> None:
+    """What can be refused before anything is searched or asked for."""
+    if args.concurrency < 1:
+        raise UsageError(f"--concurrency {args.concurrency}: give at least 1")
     if args.backend == "cdse" and args.concurrency > CDSE_MAX_CONNECTIONS:
-        raise FetchError(
+        raise UsageError(
             f"--concurrency {args.concurrency}: the Copernicus Data Space allows "
             f"{CDSE_MAX_CONNECTIONS} connections per user"
         )
+
+
+def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> int:
     workers = max(1, min(args.concurrency, len(products)))
     done, offline, failed = [], [], []
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
@@ -206,8 +244,8 @@ def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> in
                 for other in futures:
                     other.cancel()
                 raise
-            except FetchError as e:
-                failed.append(f"{p.name}: {e}")
+            except FetchError as e:  # the product's name once, whether the message has it or not
+                failed.append(str(e) if p.name in str(e) else f"{p.name}: {e}")
     for msg in offline:
         print(f"offline: {msg}", file=sys.stderr)
     for msg in failed:
@@ -220,11 +258,13 @@ def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> in
         print(
             f"next: sentinel-fetch prepare {args.out} --tiles tiles --region NAME", file=sys.stderr
         )
-    return 0 if not (offline or failed) else 1
+    if failed:
+        return EXIT_FAILED
+    return EXIT_OFFLINE if offline else EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = _parser().parse_args(_join_values(list(sys.argv[1:] if argv is None else argv)))
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
@@ -247,6 +287,13 @@ def main(argv: list[str] | None = None) -> int:
             from generator.fetch.dhus import check_hub_url
 
             check_hub_url(args.hub_url)
+        if args.order.lstrip("-") not in ORDERS:
+            raise UsageError(
+                f"--order {args.order}: give date, cloud or size, with a leading '-' for "
+                "descending (--order -date)"
+            )
+        if args.command == "download":
+            _check_download_flags(args)
         query = _query(args)  # a bad query fails before credentials are asked for
         creds = _credentials(args, required=args.command == "download")
         hub = make_hub(args, creds)
@@ -254,18 +301,37 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "search" or not products:
             return 0
         return _download(hub, products, args)
+    except UsageError as e:
+        print(f"sentinel-fetch: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except FetchError as e:
         print(f"sentinel-fetch: {e}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
+    except httpx.HTTPError as e:  # a transport failure no layer below turned into a message
+        host = urlsplit(str(e.request.url)).netloc if _has_request(e) else "the hub"
+        print(
+            f"sentinel-fetch: cannot reach {host} ({type(e).__name__}: {e}); check the address "
+            "(--catalogue-url, --download-url, --token-url, --hub-url) and the network",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print(
             "sentinel-fetch: interrupted; partial downloads (*.part, .partial/) resume on the next run",
             file=sys.stderr,
         )
-        return 130
+        return EXIT_INTERRUPTED
     finally:
         if hub is not None:
             hub.close()
+
+
+def _has_request(e: httpx.HTTPError) -> bool:
+    try:
+        e.request  # noqa: B018  (raises when the error carries no request)
+    except RuntimeError:
+        return False
+    return True
 
 
 if __name__ == "__main__":

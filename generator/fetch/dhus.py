@@ -25,7 +25,14 @@ from urllib.parse import urlsplit
 
 from generator.fetch.credentials import Credentials
 from generator.fetch.errors import AuthError, ChecksumError, FetchError, OfflineError
-from generator.fetch.products import PRODUCT_TYPES, Product, Query, order_products, product_name
+from generator.fetch.products import (
+    PRODUCT_TYPES,
+    Product,
+    Query,
+    order_products,
+    product_name,
+    within,
+)
 from generator.fetch.safe import needed
 from generator.fetch.transfer import Retry
 
@@ -164,13 +171,17 @@ class DhusHub:
         if query.max_cloud is not None:
             keywords["cloudcoverpercentage"] = (0, query.max_cloud)
         if query.start or query.end:
-            keywords["date"] = (
-                query.start or "*",
-                (query.end + dt.timedelta(days=1)) if query.end else "NOW",
+            # the hub's range is inclusive at both ends: --end is the last millisecond of that
+            # day, not the next midnight
+            last = (
+                dt.datetime.combine(query.end, dt.time(23, 59, 59, 999000)) if query.end else "NOW"
             )
+            keywords["date"] = (query.start or "*", last)
         patterns: list[str | None] = [f"*_T{t}_*" for t in query.tiles]
         patterns += [product_name(n) + "*" for n in query.names]
         order = ("-" if query.order.startswith("-") else "+") + "beginposition"
+        # the hub orders by date; for another order every match is fetched, then sorted and cut
+        limit = query.limit if query.order.lstrip("-") == "date" else None
         if patterns or query.area_wkt or not query.ids:
             for pattern in patterns or [None]:
                 kw = dict(keywords)
@@ -178,13 +189,11 @@ class DhusHub:
                     kw["filename"] = pattern
 
                 def run(kw: dict[str, Any] = kw) -> Any:
-                    return self.api.query(
-                        area=query.area_wkt, order_by=order, limit=query.limit, **kw
-                    )
+                    return self.api.query(area=query.area_wkt, order_by=order, limit=limit, **kw)
 
                 found.update(self._call("search", run))
         products = [self._product(uuid, p) for uuid, p in found.items()]
-        return order_products(products, query.order)[: query.limit]
+        return order_products(within(products, query), query.order)[: query.limit]
 
     def download(self, product: Product, dest: Path, *, partial: bool) -> Path:
         from sentinelsat import InvalidChecksumError, LTAError, LTATriggered

@@ -21,3 +21,7 @@ class ChecksumError(FetchError):
 
 class NoNodesError(FetchError):
     """The hub does not serve single files of this product: download the whole zip."""
+
+
+class UsageError(FetchError):
+    """A bad command line (a flag, date, tile or query): exit status 2."""

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from generator.fetch.errors import FetchError
+from generator.fetch.errors import UsageError
 
 Level = Literal["L1C", "L2A"]
 PRODUCT_TYPES: dict[str, str] = {"L1C": "S2MSI1C", "L2A": "S2MSI2A"}
@@ -49,7 +49,7 @@ REGIONS: dict[str, Region] = {
 def check_tile(tile: str) -> str:
     t = tile.strip().upper().removeprefix("T")
     if not _TILE.match(t):
-        raise FetchError(
+        raise UsageError(
             f"{tile!r} is not an MGRS tile id (two digits, a latitude band and two letters, "
             "e.g. 18TXR)"
         )
@@ -106,13 +106,21 @@ class Query:
     def __post_init__(self) -> None:
         key = self.order.lstrip("-")
         if key not in ("date", "cloud", "size"):
-            raise FetchError(
+            raise UsageError(
                 f"--order {self.order!r}: order by date, cloud or size ('-' first for descending)"
             )
         if self.start and self.end and self.end < self.start:
-            raise FetchError(f"the date range ends ({self.end}) before it starts ({self.start})")
+            raise UsageError(f"the date range ends ({self.end}) before it starts ({self.start})")
         if self.limit is not None and self.limit < 1:
-            raise FetchError(f"--limit must be at least 1, got {self.limit}")
+            raise UsageError(f"--limit must be at least 1, got {self.limit}")
+
+
+def within(products: Sequence[Product], query: Query) -> list[Product]:
+    """The products that meet the query's cloud limit exactly (a hub may round it)."""
+    if query.max_cloud is None:
+        return list(products)
+    limit = query.max_cloud
+    return [p for p in products if p.cloud_cover is None or p.cloud_cover <= limit]
 
 
 def order_products(products: Sequence[Product], order: str) -> list[Product]:
@@ -191,7 +199,7 @@ def footprints_geojson(products: Sequence[Product]) -> str:
 def bbox_wkt(bbox: Sequence[float]) -> str:
     west, south, east, north = bbox
     if not (-180 <= west < east <= 180 and -90 <= south < north <= 90):
-        raise FetchError(
+        raise UsageError(
             f"--bbox {list(bbox)} is not WEST SOUTH EAST NORTH in degrees (west < east, south < north)"
         )
     ring = [(west, south), (east, south), (east, north), (west, north), (west, south)]
@@ -205,9 +213,9 @@ def geojson_wkt(path: Path) -> str:
     try:
         return str(geojson_to_wkt(read_geojson(str(path))))
     except FileNotFoundError:
-        raise FetchError(f"--geojson {path}: no such file") from None
+        raise UsageError(f"--geojson {path}: no such file") from None
     except (ValueError, KeyError, TypeError, IndexError) as e:
-        raise FetchError(
+        raise UsageError(
             f"--geojson {path}: not a GeoJSON polygon in WGS84 degrees ({type(e).__name__}: {e})"
         ) from None
 
@@ -216,4 +224,4 @@ def parse_date(text: str, what: str) -> dt.date:
     try:
         return dt.date.fromisoformat(text)
     except ValueError:
-        raise FetchError(f"{what} {text!r} is not a date like 2023-06-15") from None
+        raise UsageError(f"{what} {text!r} is not a date like 2023-06-15") from None

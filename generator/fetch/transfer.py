@@ -116,10 +116,10 @@ class Retry:
     def wait(self, attempt: int, why: str, what: str) -> None:
         delay = min(self.max_backoff_s, self.backoff_s * 2**attempt)
         log.warning(
-            "%s: %s; retrying in %.0f s (attempt %d of %d)",
+            "%s: %s; retrying in %s s (attempt %d of %d)",
             what,
             why,
-            delay,
+            f"{delay:.0f}" if delay >= 1 else f"{delay:.1g}",
             attempt + 2,
             self.attempts,
         )
