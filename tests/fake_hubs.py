@@ -123,6 +123,7 @@ class Faults:
         ] = {}  # path suffix -> bytes sent before the connection drops (once)
         self.errors: Counter[str] = Counter()  # path suffix -> 503 answers still to give
         self.corrupt: Counter[str] = Counter()  # path suffix -> corrupted answers still to give
+        self.slow: dict[str, float] = {}  # path suffix -> bytes per second, for every answer
 
     def take(self, table: Counter[str] | dict[str, int], path: str) -> Any:
         for suffix in list(table):
@@ -253,6 +254,18 @@ class FakeServer:
             h.wfile.flush()
             h.close_connection = True
             h.connection.shutdown(2)  # the server drops the connection mid-file
+            return
+        rate = next((r for suffix, r in self.faults.slow.items() if path.endswith(suffix)), None)
+        if rate:  # a slow stream: 1 KiB at a time at the given rate
+            import time
+
+            try:
+                for i in range(0, len(data), 1024):
+                    h.wfile.write(data[i : i + 1024])
+                    h.wfile.flush()
+                    time.sleep(1024 / rate)
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # the client stopped reading: what a cancelled transfer does
             return
         h.wfile.write(data)
 

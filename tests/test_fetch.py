@@ -216,11 +216,20 @@ def test_an_interrupted_download_resumes_on_the_next_run(
     hub: FakeCdse, products: list[FakeProduct], tmp_path: Path
 ) -> None:
     p = products[0]
-    part = tmp_path / f"{p.name}.zip.part"
+    part = tmp_path / ".partial" / f"{p.name}.zip.part"
+    part.parent.mkdir()
     part.write_bytes(p.zip_bytes[:1000])  # what a killed run leaves: never the final name
     assert main(["download", "--id", p.id, "--whole", "--out", str(tmp_path), *FAST]) == 0
     assert value_requests(hub.download, "/$value")[0]["Range"] == "bytes=1000-"
     assert (tmp_path / f"{p.name}.zip").read_bytes() == p.zip_bytes and not part.exists()
+    assert not leftovers(tmp_path)  # .partial/ goes once empty
+    # a .part where earlier releases kept it (beside the zip) resumes too
+    older = tmp_path / "older" / f"{p.name}.zip.part"
+    older.parent.mkdir()
+    older.write_bytes(p.zip_bytes[:2000])
+    assert main(["download", "--id", p.id, "--whole", "--out", str(older.parent), *FAST]) == 0
+    assert value_requests(hub.download, "/$value")[-1]["Range"] == "bytes=2000-"
+    assert not leftovers(older.parent)
 
 
 def test_expired_tokens_are_refreshed(
@@ -448,6 +457,7 @@ def test_dhus_errors_wrong_password_offline_and_the_official_archive(
     ]
     assert main(args) == 3  # only offline: ask again later
     assert "is archived (offline); the hub has started restoring it" in capsys.readouterr().err
+    assert not (tmp_path / ".partial").exists()  # an offline product leaves no empty .partial/
     monkeypatch.setenv("DHUS_PASSWORD", "wrong")
     assert main(["search", "--tile", "32TPP", "--backend", "dhus", *FAST]) == 1
     err = capsys.readouterr().err
@@ -477,6 +487,12 @@ def test_prepare_makes_a_region_the_generator_loads_and_renders(
     )
     (downloads / "S2X_broken.zip").write_bytes(b"not a zip")  # skipped, with a message
     tiles = tmp_path / "tiles"
+    only_broken = tmp_path / "only-broken"
+    only_broken.mkdir()
+    (only_broken / "S2X_broken.zip").write_bytes(b"not a zip")
+    assert main(["prepare", str(only_broken), "--tiles", str(tiles), "--region", "empty"]) == 1
+    assert not (tiles / "empty").exists()  # a prepare that made nothing leaves no region folder
+    capsys.readouterr()
     assert main(["prepare", str(downloads), "--tiles", str(tiles), "--region", "trento"]) == 1
     err = capsys.readouterr().err
     assert "1 product(s) could not be prepared" in err and "S2X_broken.zip" in err
@@ -649,3 +665,102 @@ def _at_midnight(p: FakeProduct) -> FakeProduct:
 def test_log_level_after_the_subcommand(hub: FakeCdse, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["search", "--tile", "32TPP", "--log-level", "DEBUG", *FAST]) == 0
     assert main(["regions", "--log-level", "INFO"]) == 0
+
+
+def test_a_corrupted_manifest_is_fetched_again_and_never_kept(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = products[0]
+    hub.download.faults.corrupt["manifest.safe)/$value"] = 1  # one bad answer: fetched again
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "a"), *FAST]) == 0
+    assert (tmp_path / "a" / f"{p.name}.SAFE" / "manifest.safe").read_bytes() == p.files[
+        "manifest.safe"
+    ]
+    hub.download.faults.corrupt["manifest.safe)/$value"] = 100  # corruption that never stops
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "b"), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "none parsed (nothing was kept: a rerun starts afresh)" in err
+    assert not list((tmp_path / "b").rglob("manifest.safe"))
+    hub.download.faults.corrupt.clear()  # the hub heals: the rerun works without any clean-up
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "b"), *FAST]) == 0
+
+
+def test_a_wrong_password_is_tried_once_for_the_whole_run(
+    hub: FakeCdse,
+    products: list[FakeProduct],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv("CDSE_PASSWORD", "wrong")
+    args = ["download", "--id", products[0].id, "--id", products[1].id, "--out", str(tmp_path)]
+    assert main([*args, *FAST]) == 1
+    assert hub.grants["password"] == 1  # one failed login, not one per product
+    assert "wrong" not in capsys.readouterr().err
+
+
+def test_a_name_whose_level_contradicts_level_is_explained(
+    hub: FakeCdse, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["search", "--name", products[0].name, *FAST]) == 0  # an L1C name, --level L2A
+    assert "is an L1C product, but --level is L2A" in capsys.readouterr().err
+
+
+def test_progress_off_a_terminal_and_short_labels(
+    hub: FakeCdse,
+    products: list[FakeProduct],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import generator.fetch.cli as cli
+
+    monkeypatch.setattr(cli, "PROGRESS_EVERY_S", 0.05)
+    hub.download.faults.slow["/$value"] = 200_000.0
+    args = [
+        "download",
+        "--id",
+        products[0].id,
+        "--out",
+        str(tmp_path),
+        "--attempts",
+        "3",
+        "--backoff",
+        "0",
+    ]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "sentinel-fetch: [0/1] 0 done, 0 offline, 0 failed;" in err  # every few seconds
+    from generator.fetch.cdse import parse_product
+
+    assert parse_product(hub.entity(products[0])).short == "T32TPP 2023-06-15"
+
+
+def test_sigint_stops_the_transfers_at_once_and_keeps_them_resumable(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    hub.download.faults.slow["/$value"] = 20_000.0  # a product takes seconds at this rate
+    env = {k: v for k, v in os.environ.items() if k.startswith(("CDSE_", "NETRC", "PATH", "HOME"))}
+    cmd = [sys.executable, "-m", "generator.fetch.cli", "download", "--id", products[0].id,
+           "--id", products[1].id, "--out", str(tmp_path), "--concurrency", "1", *FAST]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, env=env, stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1]
+    )
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.rglob("*.part")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.rglob("*.part")), "no transfer started"
+    proc.send_signal(signal.SIGINT)
+    t = time.monotonic()
+    _, err = proc.communicate(timeout=30)
+    assert time.monotonic() - t < 3.0  # within about a second, not after every queued product
+    assert proc.returncode == 130, err
+    assert "0 downloaded, 0 offline, 0 failed, 2 not started or stopped" in err
+    assert "resume on the next run" in err
+    assert list((tmp_path / ".partial").rglob("*.part"))  # kept, resumable

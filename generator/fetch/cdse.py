@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -204,6 +205,10 @@ class CdseHub:
     def close(self) -> None:
         self.client.close()
 
+    def check_credentials(self) -> None:
+        """One login now, before any product starts: a wrong password fails once."""
+        self.tokens.header()
+
     @property
     def tokens(self) -> Tokens:
         if self._tokens is None:
@@ -330,7 +335,13 @@ class CdseHub:
         return list(result)
 
     def _file(
-        self, url: str, dest: Path, size: int | None, sums: dict[str, str], label: str
+        self,
+        url: str,
+        dest: Path,
+        size: int | None,
+        sums: dict[str, str],
+        label: str,
+        source: str = "the catalogue's",
     ) -> None:
         download(
             self.client,
@@ -338,6 +349,7 @@ class CdseHub:
             dest,
             size=size,
             checksums=sums,
+            checksum_source=source,
             auth=self.tokens.header,
             refresh_auth=self.tokens.expire,
             trust=self.trust,
@@ -360,14 +372,56 @@ class CdseHub:
             except NoNodesError as e:
                 log.warning("%s; downloading the whole zip instead", e)
         target = dest / f"{product.name}.zip"
-        self._file(
-            f"{self.download_base}/Products({product.id})/$value",
-            target,
-            product.size,
-            product.checksums,
-            target.name,
-        )
+        if target.exists():
+            return target
+        # under .partial/ like every partial download, renamed into place once verified
+        staging = dest / ".partial" / target.name
+        older = dest / f"{target.name}.part"  # where releases before this one kept it
+        if older.exists() and not staging.with_name(staging.name + ".part").exists():
+            staging.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(older, staging.with_name(staging.name + ".part"))
+        try:
+            self._file(
+                f"{self.download_base}/Products({product.id})/$value",
+                staging,
+                product.size,
+                product.checksums,
+                f"{product.short} zip",
+            )
+            os.replace(staging, target)
+        finally:
+            with contextlib.suppress(OSError):  # only when nothing is left there to resume
+                (dest / ".partial").rmdir()
         return target
+
+    def _manifest(self, product: Product, root: str, staging: Path) -> Any:
+        """The product's ``manifest.safe``, parsed: verified by the size the Nodes listing
+        gives, and fetched again (a bounded number of times) when a kept or a fresh copy
+        does not parse, so that one corrupted answer never sticks."""
+        path = staging / MANIFEST
+        listed = {n.get("Name"): n for n in self._list(product, [root])}
+        size = listed.get(MANIFEST, {}).get("ContentLength")
+        size = int(size) if isinstance(size, int | str) and str(size).isdigit() else None
+        why = ""
+        for attempt in range(self.retry.attempts):
+            self._file(
+                self._nodes_url(product, [root, MANIFEST]) + "/$value",
+                path,
+                size,
+                {},
+                f"{product.short} {MANIFEST}",
+            )
+            try:
+                return parse_manifest(path.read_bytes(), product.name)
+            except FetchError as e:
+                why = str(e)
+                path.unlink(missing_ok=True)  # never kept: the next run fetches it afresh
+                if attempt + 1 < self.retry.attempts:
+                    self.retry.wait(attempt, f"{MANIFEST} does not parse", product.name)
+        raise FetchError(
+            f"{why}; fetched {self.retry.attempts} times, none parsed (nothing was kept: a "
+            "rerun starts afresh); the hub may be serving a damaged manifest, try again later"
+        )
 
     def _download_partial(self, product: Product, dest: Path) -> Path:
         final = dest / product.safe_name
@@ -383,24 +437,15 @@ class CdseHub:
             raise NoNodesError(f"{product.name}: the Nodes listing has no {product.safe_name}")
         # everything goes under .partial/ and the folder appears whole, once every file is verified
         staging = dest / ".partial" / product.safe_name
-        manifest_path = staging / MANIFEST
-        self._file(
-            self._nodes_url(product, [root, MANIFEST]) + "/$value",
-            manifest_path,
-            None,
-            {},
-            f"{product.name}/{MANIFEST}",
-        )
-        objects = needed_objects(
-            parse_manifest(manifest_path.read_bytes(), product.name), product.name
-        )
+        objects = needed_objects(self._manifest(product, root, staging), product.name)
         for obj in objects:
             self._file(
                 self._nodes_url(product, [root, *obj.path.split("/")]) + "/$value",
                 staging / obj.path,
                 obj.size,
                 obj.checksums,
-                f"{product.name}/{obj.path.rsplit('/', 1)[-1]}",
+                f"{product.short} {obj.path.rsplit('/', 1)[-1]}",
+                source=f"{MANIFEST}'s",
             )
         staging.rename(final)
         with contextlib.suppress(OSError):  # only when no other product is half-way there

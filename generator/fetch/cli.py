@@ -25,7 +25,9 @@ import argparse
 import concurrent.futures
 import logging
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -47,11 +49,12 @@ from generator.fetch.products import (
     parse_date,
     table,
 )
-from generator.fetch.transfer import Retry
+from generator.fetch.transfer import BYTES, CANCEL, Cancelled, Retry
 
 log = logging.getLogger("hinted.fetch")
 CDSE_MAX_CONNECTIONS = 4  # the official archive's limit per user
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OFFLINE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+PROGRESS_EVERY_S = 5.0  # off a terminal: the overall line this often
 
 
 def _join_values(argv: list[str]) -> list[str]:
@@ -158,6 +161,14 @@ def _query(args: argparse.Namespace) -> Query:
             "say what to find: --tile, --region, --geojson, --bbox, --name or --id "
             "(sentinel-fetch regions lists the paper's regions)"
         )
+    for name in args.name:  # a name's level that contradicts --level finds nothing: say why
+        level = "L1C" if "MSIL1C" in name else "L2A" if "MSIL2A" in name else None
+        if level and level != args.level:
+            print(
+                f"sentinel-fetch: --name {name} is an {level} product, but --level is "
+                f"{args.level} (the default is L2A): add --level {level} to find it",
+                file=sys.stderr,
+            )
     return Query(
         tiles=tuple(tiles),
         area_wkt=area,
@@ -226,34 +237,108 @@ def _check_download_flags(args: argparse.Namespace) -> None:
         )
 
 
+class _Progress:
+    """The overall line: products done, offline and failed, and the bytes written. On a
+    terminal it is printed as each product ends; off one (CI, a log) every few seconds."""
+
+    def __init__(self, total: int, quiet: bool) -> None:
+        self.total, self.quiet, self.every_s = total, quiet, PROGRESS_EVERY_S
+        self.done = self.offline = self.failed = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if not quiet and not sys.stderr.isatty():
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+
+    def line(self) -> str:
+        return (
+            f"[{self.done + self.offline + self.failed}/{self.total}] {self.done} done, "
+            f"{self.offline} offline, {self.failed} failed; {human_size(BYTES[0])} written"
+        )
+
+    def ended(self) -> None:
+        if not self.quiet and sys.stderr.isatty():
+            print(self.line(), file=sys.stderr, flush=True)
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.every_s):
+            print(f"sentinel-fetch: {self.line()}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        self._stop.set()
+
+
 def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> int:
+    # a wrong password fails once, here, not once per product (which may trip a lockout)
+    check = getattr(hub, "check_credentials", None)
+    if check is not None:
+        check()
     workers = max(1, min(args.concurrency, len(products)))
-    done, offline, failed = [], [], []
-    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        futures = {
-            pool.submit(hub.download, p, args.out, partial=not args.whole): p for p in products
-        }
+    done: list[Path] = []
+    offline: list[str] = []
+    failed: list[str] = []
+    progress = _Progress(len(products), args.quiet)
+    interrupted: list[int] = []
+    pool = concurrent.futures.ThreadPoolExecutor(workers)
+    futures = {pool.submit(hub.download, p, args.out, partial=not args.whole): p for p in products}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        # queued products are cancelled; running transfers stop at their next chunk
+        interrupted.append(signum)
+        CANCEL.set()
+        for f in futures:
+            f.cancel()
+
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, on_signal)
+    try:
         for f in concurrent.futures.as_completed(futures):
             p = futures[f]
+            if f.cancelled():
+                continue
             try:
                 done.append(f.result())
+                progress.done += 1
                 print(f"downloaded {done[-1]}")
             except OfflineError as e:
                 offline.append(str(e))
+                progress.offline += 1
+            except Cancelled:
+                pass
             except AuthError:
                 for other in futures:
                     other.cancel()
                 raise
             except FetchError as e:  # the product's name once, whether the message has it or not
                 failed.append(str(e) if p.name in str(e) else f"{p.name}: {e}")
+                progress.failed += 1
+            progress.ended()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        progress.close()
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+        CANCEL.clear()
     for msg in offline:
         print(f"offline: {msg}", file=sys.stderr)
     for msg in failed:
         print(f"failed: {msg}", file=sys.stderr)
+    left = len(products) - len(done) - len(offline) - len(failed)
     print(
-        f"{len(done)} downloaded, {len(offline)} offline, {len(failed)} failed into {args.out}",
+        f"{len(done)} downloaded, {len(offline)} offline, {len(failed)} failed"
+        + (f", {left} not started or stopped" if left else "")
+        + f" into {args.out}",
         file=sys.stderr,
     )
+    if interrupted:
+        print(
+            "sentinel-fetch: interrupted; partial downloads (*.part under .partial/) resume on "
+            "the next run",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     if done:
         print(
             f"next: sentinel-fetch prepare {args.out} --tiles tiles --region NAME", file=sys.stderr

@@ -68,6 +68,10 @@ def _bytes(size: Any) -> int | None:
     return int(float(m[1]) * 1024**power)
 
 
+class _Transient(FetchError):
+    """A network or server failure that outlasted its attempts (a caller may retry more)."""
+
+
 class DhusHub:
     name = "dhus"
     # sentinelsat writes whole chunks: a dropped connection loses at most one, so resumes
@@ -98,7 +102,8 @@ class DhusHub:
     def close(self) -> None:
         self.api.session.close()
 
-    def _call(self, what: str, fn: Callable[[], Any]) -> Any:
+    def _call(self, what: str, fn: Callable[[], Any], attempts: int | None = None) -> Any:
+        """``fn()`` with the retry policy (``attempts`` tries; default the policy's)."""
         from requests import RequestException
         from sentinelsat import (
             LTAError,
@@ -108,7 +113,8 @@ class DhusHub:
             UnauthorizedError,
         )
 
-        for attempt in range(self.retry.attempts):
+        tries = attempts or self.retry.attempts
+        for attempt in range(tries):
             try:
                 return fn()
             except (LTATriggered, LTAError):
@@ -122,8 +128,8 @@ class DhusHub:
                 why = f"{type(e).__name__}: {getattr(e, 'msg', None) or e}"
             except SentinelAPIError as e:
                 raise FetchError(f"{what}: the hub at {self.url} answered: {e.msg}") from None
-            if attempt + 1 == self.retry.attempts:
-                raise FetchError(f"{what}: the hub at {self.url} failed: {why}")
+            if attempt + 1 == tries:
+                raise _Transient(f"{what}: the hub at {self.url} failed: {why}")
             self.retry.wait(attempt, why, what)
         raise AssertionError("unreachable")
 
@@ -196,7 +202,6 @@ class DhusHub:
         return order_products(within(products, query), query.order)[: query.limit]
 
     def download(self, product: Product, dest: Path, *, partial: bool) -> Path:
-        from sentinelsat import InvalidChecksumError, LTAError, LTATriggered
         from sentinelsat.download import Downloader
 
         final = dest / (product.safe_name if partial else f"{product.name}.zip")
@@ -211,15 +216,38 @@ class DhusHub:
             max_attempts=1,
         )
         downloader.chunk_size = self.chunk_size
-        bad_sums = 0
 
         def once() -> dict[str, Any]:
             return downloader.download(product.id, staging)
 
+        try:
+            info = self._download_once(product, once)
+        finally:
+            with contextlib.suppress(OSError):  # an offline or failed product leaves no .partial
+                staging.rmdir()
+        if partial:
+            got = staging / str(info.get("product_root_dir", product.safe_name))
+        else:
+            got = Path(info["path"])
+            final = dest / got.name
+        os.replace(got, final)
+        with contextlib.suppress(OSError):  # only when no other product is half-way there
+            staging.rmdir()
+        return final
+
+    def _download_once(self, product: Product, once: Callable[[], Any]) -> Any:
+        """One retry layer for a download: transport and server errors and checksum
+        mismatches share the policy's attempts (sentinelsat's own retries are off)."""
+        from sentinelsat import InvalidChecksumError, LTAError, LTATriggered
+
+        bad_sums = 0
         for attempt in range(self.retry.attempts):
             try:
-                info = self._call(product.name, once)
-                break
+                return self._call(product.name, once, attempts=1)
+            except _Transient as e:
+                if attempt + 1 == self.retry.attempts:
+                    raise FetchError(f"{e}; gave up after {self.retry.attempts} attempts") from None
+                self.retry.wait(attempt, str(e), product.name)
             except LTATriggered:
                 raise OfflineError(
                     f"{product.name} is archived (offline); the hub has started restoring it from "
@@ -238,14 +266,4 @@ class DhusHub:
                         "attempt(s); nothing was kept. Try again later or another hub"
                     ) from None
                 self.retry.wait(attempt, "checksum mismatch", product.name)
-        else:
-            raise FetchError(f"{product.name}: gave up after {self.retry.attempts} attempts")
-        if partial:
-            got = staging / str(info.get("product_root_dir", product.safe_name))
-        else:
-            got = Path(info["path"])
-            final = dest / got.name
-        os.replace(got, final)
-        with contextlib.suppress(OSError):  # only when no other product is half-way there
-            staging.rmdir()
-        return final
+        raise FetchError(f"{product.name}: gave up after {self.retry.attempts} attempts")

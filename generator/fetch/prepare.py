@@ -12,6 +12,7 @@ offset.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -114,7 +115,17 @@ def _entry(r: ResolvedSource, path: str) -> SceneEntry:
 def prepare(products: list[Path], tiles: Path, region: str) -> list[Prepared]:
     """Extract ``products`` into ``tiles/region`` and merge them into its ``region.yaml``."""
     folder = tiles / region
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
+    try:
+        return _prepare(products, folder, region)
+    finally:
+        if created:  # a prepare that made nothing leaves no empty region behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+
+
+def _prepare(products: list[Path], folder: Path, region: str) -> list[Prepared]:
     done: list[Prepared] = []
     failed: list[str] = []
     for product in products_in(products):

@@ -69,6 +69,12 @@ class Product:
     attributes: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def short(self) -> str:
+        """The tile and date, for progress lines: 'T32TPP 2023-06-15'."""
+        m = re.search(r"_T(\d{2}[A-Z]{3})_", self.name)
+        return f"T{m[1] if m else '?'} {self.date:%Y-%m-%d}"
+
+    @property
     def level(self) -> str:
         m = _NAME.match(self.name)
         return m["level"] if m else "?"

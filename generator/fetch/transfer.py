@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -126,6 +127,10 @@ class Retry:
         self.sleep(delay)
 
 
+class Cancelled(FetchError):
+    """The run was interrupted (SIGINT, SIGTERM); what was written stays resumable."""
+
+
 class _Transient(Exception):
     """A failure worth retrying (network, 5xx); the message says which."""
 
@@ -154,6 +159,12 @@ def open_stream(
     raise FetchError(f"more than {max_redirects} redirects from {url}; the hub is misbehaving")
 
 
+CANCEL = threading.Event()
+"""Set on SIGINT or SIGTERM: every transfer stops at its next chunk, its ``.part`` kept."""
+BYTES = [0]  # bytes written by every transfer of this process (the overall progress line)
+_BYTES_LOCK = threading.Lock()
+
+
 def download(
     client: httpx.Client,
     url: str,
@@ -161,6 +172,7 @@ def download(
     *,
     size: int | None = None,
     checksums: Mapping[str, str] | None = None,
+    checksum_source: str = "the catalogue's",
     auth: Callable[[], dict[str, str]] | None = None,
     refresh_auth: Callable[[], None] | None = None,
     trust: Trust | None = None,
@@ -177,6 +189,8 @@ def download(
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists():
         return dest  # only ever renamed into place once verified
+    if CANCEL.is_set():
+        raise Cancelled(f"{label}: interrupted before it started")
     bad_sums = 0
     refreshed = False
     for attempt in range(retry.attempts):
@@ -184,9 +198,11 @@ def download(
             _fetch(client, url, part, size, auth, trust, progress, label)
         except _Transient as e:
             if attempt + 1 == retry.attempts:
+                kept = (
+                    f" (the partial file {part} is kept: rerun to resume)" if part.exists() else ""
+                )
                 raise FetchError(
-                    f"{label}: {e}; gave up after {retry.attempts} attempts (the partial file "
-                    f"{part} is kept: rerun to resume)"
+                    f"{label}: {e}; gave up after {retry.attempts} attempts{kept}"
                 ) from None
             retry.wait(attempt, str(e), label)
             continue
@@ -211,14 +227,16 @@ def download(
                 bad_sums += 1
                 if attempt + 1 == retry.attempts:
                     raise ChecksumError(
-                        f"{label}: the {algorithm} checksum did not match the catalogue's in "
+                        f"{label}: the {algorithm} checksum did not match {checksum_source} in "
                         f"{bad_sums} attempt(s) (expected {expected}, got {actual}); nothing was kept. "
                         "The hub may be serving a damaged file: try again later or another hub"
                     )
                 retry.wait(attempt, f"{algorithm} checksum mismatch", label)
                 continue
+        elif size is not None:
+            log.info("%s: no checksum is published for it; checked the size only", label)
         else:
-            log.info("%s: the catalogue publishes no checksum; checked the size only", label)
+            log.info("%s: no checksum or size is published for it; nothing to check", label)
         os.replace(part, dest)
         return dest
     raise FetchError(f"{label}: gave up after {retry.attempts} attempts")
@@ -273,7 +291,7 @@ def _fetch(
             unit="B",
             unit_scale=True,
             unit_divisor=1024,
-            desc=label[:40],
+            desc=label[:48],
             disable=not progress,
             leave=False,
         )
@@ -282,6 +300,10 @@ def _fetch(
                 for chunk in r.iter_bytes():  # as it arrives: a drop keeps every byte so far
                     fh.write(chunk)
                     bar.update(len(chunk))
+                    with _BYTES_LOCK:
+                        BYTES[0] += len(chunk)
+                    if CANCEL.is_set():  # a signal: stop here, the .part resumes next time
+                        raise Cancelled(f"{label}: interrupted after {fh.tell()} bytes")
         except httpx.TransportError as e:  # a dropped connection mid-body: resume from here
             raise _Transient(f"{type(e).__name__} after {part.stat().st_size} bytes") from None
         finally:
