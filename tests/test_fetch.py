@@ -764,3 +764,22 @@ def test_sigint_stops_the_transfers_at_once_and_keeps_them_resumable(
     assert "0 downloaded, 0 offline, 0 failed, 2 not started or stopped" in err
     assert "resume on the next run" in err
     assert list((tmp_path / ".partial").rglob("*.part"))  # kept, resumable
+
+
+def test_sub_second_backoffs_are_shown_as_such(caplog: pytest.LogCaptureFixture) -> None:
+    from generator.fetch.transfer import Retry
+
+    with caplog.at_level(logging.WARNING, logger="hinted.fetch"):
+        Retry(attempts=3, backoff_s=0.25, sleep=lambda _s: None).wait(0, "HTTP 503", "x")
+    assert "retrying in 0.25 s (attempt 2 of 3)" in caplog.text
+
+
+def test_dhus_downloads_retry_in_one_layer(
+    dhus: FakeDhus, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    dhus.faults.errors["/$value"] = 1000  # the download host fails every time
+    args = ["download", "--id", products[0].id, "--whole", "--out", str(tmp_path),
+            "--backend", "dhus", *FAST]  # fmt: skip
+    assert main(args) == 1
+    tries = [r for r in dhus.requests if r[0] == "GET" and r[1].endswith("/$value")]
+    assert 1 <= len(tries) <= 3  # --attempts 3, not 3 x 3

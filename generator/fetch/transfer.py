@@ -120,7 +120,7 @@ class Retry:
             "%s: %s; retrying in %s s (attempt %d of %d)",
             what,
             why,
-            f"{delay:.0f}" if delay >= 1 else f"{delay:.1g}",
+            f"{delay:.0f}" if delay >= 1 else f"{delay:.2g}",
             attempt + 2,
             self.attempts,
         )
