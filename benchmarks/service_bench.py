@@ -112,8 +112,12 @@ def stream_rate(batches: int) -> dict[str, Any]:
         text=True,
     )
     for _ in range(ROUNDS * batches):  # every frame is received and decoded
-        if not pull.poll(300_000):
-            raise RuntimeError("the replica sent nothing for 5 minutes")
+        deadline = time.monotonic() + 300
+        while not pull.poll(1000):
+            if proc.poll() is not None:  # a dead replica: say so now, not after 5 minutes
+                raise RuntimeError(f"the replica exited with status {proc.returncode}")
+            if time.monotonic() > deadline:
+                raise RuntimeError("the replica sent nothing for 5 minutes")
         decode_batch(pull.recv_multipart(copy=False))
     out = json.loads(proc.communicate(timeout=120)[0].strip().splitlines()[-1])
     pull.close(0)
