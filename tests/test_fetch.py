@@ -783,3 +783,18 @@ def test_dhus_downloads_retry_in_one_layer(
     assert main(args) == 1
     tries = [r for r in dhus.requests if r[0] == "GET" and r[1].endswith("/$value")]
     assert 1 <= len(tries) <= 3  # --attempts 3, not 3 x 3
+
+
+def test_failure_messages_say_whose_checksum_and_what_was_kept(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = products[0]
+    hub.download.faults.corrupt["B04.jp2)/$value"] = 100  # a band whose bytes are always wrong
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "a"), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "checksum did not match manifest.safe's" in err and "the catalogue's" not in err
+    hub.download.faults.corrupt.clear()
+    hub.download.faults.errors["/$value"] = 1000  # nothing ever arrives: no .part to keep
+    assert main(["download", "--id", p.id, "--whole", "--out", str(tmp_path / "b"), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "gave up after 3 attempts" in err and "is kept" not in err
