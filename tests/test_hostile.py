@@ -4,6 +4,7 @@ the reason counted, memory bounded and no process left behind its parent."""
 from __future__ import annotations
 
 import csv
+import os
 import signal
 import subprocess
 import sys
@@ -500,3 +501,34 @@ def _answers(url: str) -> bool:
         return httpx.get(url, timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+@pytest.mark.slow
+def test_a_signalled_experiment_saves_its_model_and_leaves_no_generator(tmp_path: Path) -> None:
+    import yaml
+
+    from tests.test_experiment import TINY
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({**TINY, "steps": 100_000, "seeds": [0]}))
+    out = tmp_path / "out"
+    env = {**os.environ, "HINTED_CACHE_DIR": str(tmp_path / "cache")}
+    log = tmp_path / "log.txt"
+    cmd = [sys.executable, "-m", "orchestration.experiment.cli", "run", str(cfg), "--out", str(out)]
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    run = out / "runs" / "seed-0" / "posenet2"
+    try:
+        _wait(lambda: _steps(run / "train_log.csv") >= 24 or proc.poll() is not None, "24 steps")
+        assert proc.poll() is None, log.read_text()
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert children
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 130, log.read_text()
+        _, alive = psutil.wait_procs(children, timeout=30)
+        assert not alive, f"generators outlived the experiment: {[p.pid for p in alive]}"
+        assert load_checkpoint(run / CHECKPOINT)["step"] >= 24  # saved at the signal
+        assert "rerun the same command to resume" in log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
