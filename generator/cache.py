@@ -12,6 +12,8 @@ Several processes that open one entry share its pages.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
@@ -21,7 +23,7 @@ import shutil
 import socket
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,6 +170,17 @@ class SceneCache:
         hit = self.get(key)
         if hit is not None:
             return hit
+        with self._lock(key):  # one process builds; the others wait, then open its entry
+            hit = self.get(key)
+            if hit is not None:
+                return hit
+            return self._build(key, build)
+
+    def _build(
+        self,
+        key: str,
+        build: Callable[[], tuple[SceneDescriptor, npt.NDArray[np.uint8], npt.NDArray[np.bool_]]],
+    ) -> PreparedScene:
         descriptor, rgb, valid = build()
         n, all_valid, arrays = _entry_arrays(rgb, valid)
         meta = {
@@ -185,13 +198,9 @@ class SceneCache:
         folder = self.root / "regions" / key
         meta_file = folder / "validity.json"
         if not meta_file.is_file():
-            v = validity_pyramid(build())
-            arrays: dict[str, npt.NDArray[np.generic]] = {}
-            for k in range(v.levels):
-                arrays[f"any_{k}"] = v.any[k]
-                arrays[f"frac_{k}"] = v.frac[k]
-            meta = {"levels": v.levels, "all_valid": v.all_valid}
-            self._publish(folder, arrays, meta, "validity.json")
+            with self._lock(f"region-{key}"):
+                if not meta_file.is_file():
+                    self._build_validity(folder, build)
         try:
             return _load_validity(folder, meta_file)
         except (OSError, ValueError, KeyError, EOFError) as e:
@@ -199,6 +208,31 @@ class SceneCache:
             log.warning("%s: damaged (%s); rebuilding it", folder, e)
             shutil.rmtree(folder, ignore_errors=True)
             return self.validity(key, build)
+
+    @contextlib.contextmanager
+    def _lock(self, key: str) -> Iterator[None]:
+        """An exclusive lock on building ``key``, across processes that share the cache
+        (replicas of a farm, the preview): the first builds, the others block here."""
+        locks = self.root / "locks"
+        locks.mkdir(parents=True, exist_ok=True)
+        with (locks / f"{key}.lock").open("a") as fh:
+            t = time.monotonic()
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            if time.monotonic() - t > 1.0:
+                log.info("waited %.0f s for another process to build %s", time.monotonic() - t, key)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def _build_validity(self, folder: Path, build: Callable[[], npt.NDArray[np.bool_]]) -> None:
+        v = validity_pyramid(build())
+        arrays: dict[str, npt.NDArray[np.generic]] = {}
+        for k in range(v.levels):
+            arrays[f"any_{k}"] = v.any[k]
+            arrays[f"frac_{k}"] = v.frac[k]
+        meta = {"levels": v.levels, "all_valid": v.all_valid}
+        self._publish(folder, arrays, meta, "validity.json")
 
     @staticmethod
     def _publish(

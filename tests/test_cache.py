@@ -88,3 +88,31 @@ def test_region_validity_is_cached_and_shared(
     assert np.array_equal(np.asarray(first.validity.frac[0]), np.asarray(again.validity.frac[0]))
     assert again.validity.frac[0][15, 15] == 255 and again.validity.frac[0][50, 50] == 0
     assert len(list((cache.root / "regions").iterdir())) == 1
+
+
+def test_processes_sharing_a_cache_build_each_entry_once(tmp_path: Path) -> None:
+    """Replicas of a farm start together on one cache volume: one builds, the others wait and
+    open its entry (the first start no longer builds the same region three times)."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys, time, numpy as np
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from generator.cache import SceneCache
+from protocols import Bounds, SceneDescriptor
+
+def build():
+    with open({str(tmp_path / "builds.txt")!r}, "a") as fh:
+        fh.write("built\\n")
+    time.sleep(1.0)
+    d = SceneDescriptor(id="s", crs="EPSG:32632", bounds=Bounds(left=0, bottom=0, right=640, top=640),
+                        pixel_size=10, width=64, height=64)
+    return d, np.full((64, 64, 3), 7, np.uint8), np.ones((64, 64), bool)
+
+scene = SceneCache({str(tmp_path / "cache")!r}).get_or_build("k", build)
+assert np.asarray(scene.levels[0])[0, 0, 0] == 7
+"""
+    procs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(3)]
+    assert [p.wait(120) for p in procs] == [0, 0, 0]
+    assert (tmp_path / "builds.txt").read_text().count("built") == 1

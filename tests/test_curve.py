@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 import threading
@@ -189,4 +190,33 @@ def test_source_follows_replicas_leaving_and_joining(
             if s is not None:
                 s[1].set()
                 s[2].join(10)
+        src.close()
+
+
+def test_replica_silence_counts_only_while_the_trainer_takes_data(
+    region: Region, ctx: zmq.Context[zmq.Socket[bytes]], caplog: pytest.LogCaptureFixture
+) -> None:
+    """A trainer busy setting up (not taking batches) holds every replica by back-pressure:
+    no replica is called silent for it; once it waits for data, a dead one is."""
+    caplog.set_level(logging.WARNING)
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=30, replica_timeout_s=4.0, context=ctx)
+    a = None
+    try:
+        a = start_stream(region, ctx, SocketOptions(src.endpoint), "replica-a")
+        src.next()  # joined
+        time.sleep(10.0)  # the trainer is busy: the replica waits on back-pressure
+        assert "has sent nothing" not in caplog.text and not src.silent
+        a[1].set()
+        a[2].join(10)
+        deadline = time.monotonic() + 30
+        while not src.silent and time.monotonic() < deadline:
+            with contextlib.suppress(NoDataError):
+                src.timeout_s = 2
+                src.next()
+        assert src.silent == {"replica-a"}
+        assert "while the trainer waited for data" in caplog.text
+    finally:
+        if a is not None:
+            a[1].set()
+            a[2].join(10)
         src.close()

@@ -14,6 +14,7 @@ wire the generator into it in-process. ``BatchDataset`` wraps any source as a
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -54,6 +55,8 @@ log = logging.getLogger("hinted.data")
 MAX_MESSAGE_MIB = 256.0
 """The largest frame part the stream accepts by default (a paper-scale batch, 64 x 224 x
 224 x 3, is 9.2 MiB; 64 crops of 1024 x 1024 are 192 MiB)."""
+ACTIVE_S = 3.0
+"""Data flows while some replica's batch was read this recently: replicas' silence counts."""
 MIN_SIDE = 8
 """The smallest image side a batch may have (the generator renders at least 8 pixels)."""
 
@@ -170,6 +173,10 @@ class StreamSource:
         self.connections = 0
         self.last_seen: dict[str, float] = {}  # replica -> monotonic time of its last batch
         self.silent: set[str] = set()
+        self._quiet: dict[str, float] = {}  # replica -> seconds the trainer waited since its last
+        self._last_check = time.monotonic()
+        self._waiting = threading.Event()  # set while next() waits for a batch
+        self._last_frame = -math.inf  # when a batch was last read, from any replica
         self._replica_lock = threading.Lock()
         self._failed_handshakes = 0
         self._queue: queue.Queue[TrainBatch] = queue.Queue(maxsize=prefetch)
@@ -287,7 +294,8 @@ class StreamSource:
             elif replica in self.silent:
                 log.info("replica %s is sending again", replica)
             self.silent.discard(replica)
-            self.last_seen[replica] = time.monotonic()
+            self.last_seen[replica] = self._last_frame = time.monotonic()
+            self._quiet[replica] = 0.0
 
     def live(self) -> list[str]:
         """Replicas that sent a batch within ``replica_timeout_s``."""
@@ -302,14 +310,24 @@ class StreamSource:
             self._check_silence_locked()
 
     def _check_silence_locked(self) -> None:
+        """A replica's silence counts only while data flows (the trainer waits for a batch, or
+        some replica's batch was read within ``ACTIVE_S``): while the trainer sets up,
+        evaluates or saves, back-pressure holds every replica, and their quiet is its doing."""
         now = time.monotonic()
-        for replica, t in self.last_seen.items():
-            if replica not in self.silent and now - t > self.replica_timeout_s:
+        dt, self._last_check = now - self._last_check, now
+        flowing = self._waiting.is_set() or now - self._last_frame < ACTIVE_S
+        if not flowing:  # nothing read for a while: the trainer holds every replica back
+            return
+        for replica in self.last_seen:
+            if replica in self.silent:
+                continue
+            self._quiet[replica] = self._quiet.get(replica, 0.0) + dt
+            if self._quiet[replica] > self.replica_timeout_s:
                 log.warning(
-                    "replica %s has sent nothing for %.0f s; training goes on with %d other "
-                    "replica(s)",
+                    "replica %s has sent nothing for %.0f s while the trainer waited for data; "
+                    "training goes on with %d other replica(s)",
                     replica,
-                    now - t,
+                    self._quiet[replica],
                     len(self._live()) - 1,
                 )
                 self.silent.add(replica)
@@ -353,6 +371,7 @@ class StreamSource:
         while True:
             if self._interrupted.is_set():
                 raise Interrupted("stopped while waiting for a batch")
+            self._waiting.set()
             try:
                 b = self._queue.get(timeout=0.5)
                 b.wait_s = time.perf_counter() - t
@@ -373,6 +392,8 @@ class StreamSource:
                         self.timeout_s,
                     )
                     warn_at = now + 30.0
+            finally:
+                self._waiting.clear()
 
     def __iter__(self) -> Iterator[TrainBatch]:
         while True:
