@@ -532,3 +532,24 @@ def test_a_signalled_experiment_saves_its_model_and_leaves_no_generator(tmp_path
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_the_camera_is_saved_and_a_resumed_stream_accepts_only_it(tmp_path: Path) -> None:
+    Trainer(_cfg(3), LocalSource(batch), tmp_path / "run").train()
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT)["camera"] == CAM.model_dump()
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=20, context=ctx)
+    try:
+        t = Trainer(_cfg(6), src, tmp_path / "run")  # resumes: no batch read yet
+        assert src.camera == CAM and t.camera == CAM
+        push = ctx.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 2000)
+        push.connect(src.endpoint)
+        push.send_multipart(parts(batch(1, camera=Camera(width=48, height=48))))  # first, hostile
+        push.send_multipart(parts(batch(2)))
+        assert src.next().images.shape == (8, 32, 32, 3)  # the other camera never locked it
+        assert src.rejected["shape"] == 1
+        push.close()
+    finally:
+        src.close()
+        ctx.destroy(linger=0)

@@ -67,6 +67,7 @@ class TrainBatch:
     poses: Tensor  # (B, 4) float64: x, y, altitude, yaw
     scene_ids: list[str]
     wait_s: float = 0.0  # how long the consumer waited for it
+    camera: Camera | None = None  # the camera that took the images (from the frame header)
 
 
 @runtime_checkable
@@ -127,7 +128,7 @@ def to_train_batch(b: Batch, pin: bool = False) -> TrainBatch:
     poses = torch.from_numpy(np.array(b.poses))
     if pin:
         images, poses = images.pin_memory(), poses.pin_memory()
-    return TrainBatch(images, poses, [s.scene_id for s in b.header.samples])
+    return TrainBatch(images, poses, [s.scene_id for s in b.header.samples], camera=b.header.camera)
 
 
 class StreamSource:

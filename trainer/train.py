@@ -30,6 +30,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from protocols import Camera
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
@@ -193,6 +194,7 @@ class Trainer:
         self.aug_gen = torch.Generator().manual_seed(cfg.seed + 2)
         self.step = 0
         self.skipped: Counter[str] = Counter()  # batches or steps not trained on, by reason
+        self.camera: Camera | None = None  # the first trained batch's; saved with checkpoints
         self._bad_in_a_row = 0
         self._saved_step = -1
         self._stop = threading.Event()
@@ -251,6 +253,9 @@ class Trainer:
                 "augment": self.aug_gen.get_state(),
             },
             "source": self.source.state_dict(),
+            # the camera of the training images: evaluation, footprints and a resumed stream
+            # (which accepts this camera only) need it
+            "camera": self.camera.model_dump() if self.camera is not None else None,
         }
 
     def finite(self) -> bool:
@@ -283,6 +288,10 @@ class Trainer:
         self.hint_gen.set_state(rng["hint"])
         self.aug_gen.set_state(rng["augment"])
         self.source.load_state_dict(state["source"])
+        if state.get("camera"):
+            self.camera = Camera.model_validate(state["camera"])
+            if getattr(self.source, "camera", "absent") is None:  # a fresh stream: lock it now
+                self.source.camera = self.camera  # type: ignore[attr-defined]
         log.info("resumed from %s at step %d", self.ckpt_path, self.step)
         if "lr" in self._changed:
             for group in self.opt.param_groups:
@@ -309,6 +318,12 @@ class Trainer:
         in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken."""
         model, w = self.model, self.model.whitening
         model.train()
+        if b.camera is not None:
+            if self.camera is None:
+                self.camera = b.camera
+            elif b.camera != self.camera:  # a source that does not check (LocalSource)
+                self.skipped["camera"] += 1
+                return None
         images = b.images.to(self.device, non_blocking=True)
         poses = b.poses.to(self.device, non_blocking=True)
         if not self.plausible(poses):
