@@ -8,9 +8,11 @@ here), so both run once per session and share nothing with the development venv.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,15 +53,18 @@ def _torch_requirement() -> list[str]:
 
 
 @pytest.fixture(scope="session")
-def generator_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _venv(tmp_path_factory.mktemp("venv-generator") / "v", f"{ROOT}[generator]")
+def generator_venv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    where = tmp_path_factory.mktemp("venv-generator") / "v"
+    yield _venv(where, f"{ROOT}[generator]")
+    shutil.rmtree(where, ignore_errors=True)  # about 0.5 GB
 
 
 @pytest.fixture(scope="session")
-def trainer_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def trainer_venv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     where = tmp_path_factory.mktemp("venv-trainer") / "v"
     _venv(where, *_torch_requirement())
-    return _venv(where, f"{ROOT}[trainer]")
+    yield _venv(where, f"{ROOT}[trainer]")
+    shutil.rmtree(where, ignore_errors=True)  # PyTorch's CUDA build: several GB
 
 
 def test_the_generator_extra_alone_renders_and_names_the_missing_extras(
