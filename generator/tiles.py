@@ -37,7 +37,7 @@ from generator.errors import ConfigError
 from generator.regions import Region, build_region
 from generator.scenes import SceneSource, SourceKind, resolve
 from generator.synthetic import SyntheticConfig
-from protocols import Split
+from protocols import Split, first_error
 
 log = logging.getLogger("hinted.tiles")
 MANIFEST_NAMES = ("region.yaml", "region.yml", "region.json")
@@ -153,11 +153,8 @@ def load_manifest(tiles: Path, name: str) -> tuple[RegionManifest, Path]:
                     raise ConfigError(f"{path}: not a valid region manifest (not a mapping)")
                 manifest = RegionManifest.model_validate({"name": name, **(doc or {})})
             except ValidationError as e:
-                err = e.errors()[0]
-                key = ".".join(str(p) for p in err.get("loc", ())) or "the file"
-                more = f" ({len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
                 raise ConfigError(
-                    f"{path}: not a valid region manifest: {key}: {err.get('msg')}{more}"
+                    f"{path}: not a valid region manifest: {first_error(e, 'the file')}"
                 ) from None
             except (yaml.YAMLError, ValueError, TypeError, RecursionError) as e:
                 # ValueError: a JSON error, or an integer of more digits than Python converts

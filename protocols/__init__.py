@@ -33,6 +33,7 @@ from protocols.frames import (
     encode_error,
     encode_overview,
     encode_request,
+    first_error,
 )
 from protocols.pose import (
     POSE_FIELDS,
@@ -89,6 +90,7 @@ __all__ = [
     "encode_error",
     "encode_overview",
     "encode_request",
+    "first_error",
     "footprint_corners",
     "from_targets",
     "heading_error_deg",

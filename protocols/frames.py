@@ -352,11 +352,17 @@ def decode_reply(parts: Sequence[Buffer]) -> Batch:
     return decode_batch(parts)
 
 
+def first_error(e: ValidationError, whole: str = "frame") -> str:
+    """A validation error in one line: where the first problem is, what it is, how many more
+    (``whole`` names the place when the problem is the document itself)."""
+    errs = e.errors()
+    first = errs[0]
+    where = ".".join(str(p) for p in first.get("loc", ())) or whole
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{where}: {first.get('msg')}{more}"
+
+
 def _short(e: Exception) -> str:
     if not isinstance(e, ValidationError):
         return f"{type(e).__name__}: {str(e)[:200]}"
-    errs = e.errors()
-    first = errs[0]
-    where = ".".join(str(p) for p in first.get("loc", ())) or "frame"
-    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-    return f"{where}: {first.get('msg')}{more}"
+    return first_error(e)

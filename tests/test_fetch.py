@@ -340,11 +340,10 @@ def test_concurrency_is_bounded_by_the_archive_limit(
     hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     args = ["download", "--id", products[0].id, "--out", str(tmp_path), "--concurrency", "8", *FAST]
-    searches = len(hub.catalogue.requests) if hasattr(hub.catalogue, "requests") else None
+    searches = len(hub.catalogue.requests)
     assert main(args) == 2  # a usage error, refused before the search runs
     assert "allows 4 connections per user" in capsys.readouterr().err
-    if searches is not None:
-        assert len(hub.catalogue.requests) == searches
+    assert len(hub.catalogue.requests) == searches
 
 
 def test_the_token_follows_redirects_only_to_trusted_origins() -> None:

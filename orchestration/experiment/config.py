@@ -9,6 +9,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from protocols import first_error
 from protocols.defaults import HINT_SIGMA, HintedKind, ModelKind
 from trainer.errors import TrainerError
 
@@ -69,11 +70,8 @@ def load_config(path: Path) -> ExperimentConfig:
         first = str(e).splitlines()[0]
         raise TrainerError(f"{path}: not a valid experiment config: not YAML ({first})") from None
     except ValidationError as e:
-        err = e.errors()[0]
-        where = ".".join(str(p) for p in err.get("loc", ())) or "the file"
-        more = f" ({len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
         raise TrainerError(
-            f"{path}: not a valid experiment config: {where}: {err.get('msg')}{more}"
+            f"{path}: not a valid experiment config: {first_error(e, 'the file')}"
         ) from None
 
 
