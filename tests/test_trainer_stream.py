@@ -75,22 +75,39 @@ def test_torchrun_two_ranks_train_from_their_own_generators(tmp_path) -> None:  
 
     import torch
 
-    with socket.socket() as s:  # a free pair of ports for the two ranks' streams
-        s.bind(("127.0.0.1", 0))
-        base = s.getsockname()[1]
+    def free_ports(n: int, consecutive: bool) -> list[int]:
+        """Ports that are free now, checked by binding each (a pair for the ranks' streams)."""
+        for _ in range(100):
+            socks = [socket.socket() for _ in range(n)]
+            try:
+                socks[0].bind(("127.0.0.1", 0))
+                first = socks[0].getsockname()[1]
+                for k, sk in enumerate(socks[1:], start=1):
+                    sk.bind(("127.0.0.1", first + k if consecutive else 0))
+                return [sk.getsockname()[1] for sk in socks]
+            except OSError:
+                continue
+            finally:
+                for sk in socks:
+                    sk.close()
+        raise AssertionError("no free ports")
+
+    base, _ = free_ports(2, consecutive=True)
+    reply, master = free_ports(2, consecutive=False)
     out = tmp_path / "ddp"
     cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(base + 7),
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(master),
         "-m", "orchestration.train", "--out", str(out), "--model", "hinted_residual", "--backbone", "small",
         "--steps", "6", "--log-every", "3", "--eval-every", "6", "--checkpoint-every", "6",
-        "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{base + 5}",
+        "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{reply}",
         "--generators", "1", "--eval-count", "32", "--max-iter", "3", "--whitening-poses", "1000",
         "--generator-arg=--width=32", "--generator-arg=--height=32", "--generator-arg=--batch-size=16",
         "--generator-arg=--synthetic-size=512", "--timeout", "240",
     ]  # fmt: skip
     env = {**os.environ, "HINTED_CACHE_DIR": str(tmp_path / "cache"), "HINTED_ALTITUDE": "300,400"}
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+    said = [line for line in r.stderr.splitlines() if line.startswith("hinted-train:")]
+    assert r.returncode == 0, "\n".join(said) + "\n" + r.stderr[-3000:]
     state = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert state["step"] == 6
     rows = (out / "train_log.csv").read_text().strip().splitlines()
