@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from generator.cache import PreparedScene, SceneCache  # noqa: E402
-from generator.camera import PoseSampler, half_extent  # noqa: E402
+from generator.camera import PoseSampler, half_extent, warp_matrix  # noqa: E402
 from generator.regions import load_scene  # noqa: E402
 from generator.render import Renderer  # noqa: E402
 from generator.scenes import SceneSource  # noqa: E402
@@ -120,18 +120,19 @@ def child_speed(args: argparse.Namespace) -> None:
     t = time.perf_counter()
     poses = sampler.sample_many(0, args.crops)
     sample_rate = args.crops / (time.perf_counter() - t)
-    renderer = Renderer(scene, CAMERA)
+    renderer = Renderer(scene, CAMERA, "fast")
+    exact_renderer = Renderer(scene, CAMERA, "exact")
     conv = scene.descriptor.conversion
     assert conv is not None
     naive_poses = poses[: args.naive_crops]
-    fast, checked, naive = [], [], []
+    fast, checked, exact, naive = [], [], [], []
     batch = np.empty((64, CAMERA.height, CAMERA.width, 3), np.uint8)  # one frame's buffer, reused
 
-    def timed(max_invalid: float | None) -> float:
+    def timed(max_invalid: float | None, r: Renderer = renderer, n: int = len(poses)) -> float:
         t = time.perf_counter()
-        for i in range(0, len(poses) - 63, 64):
-            renderer.render_batch(poses[i : i + 64], max_invalid=max_invalid, out=batch)
-        return (len(poses) // 64 * 64) / (time.perf_counter() - t)
+        for i in range(0, n - 63, 64):
+            r.render_batch(poses[i : i + 64], max_invalid=max_invalid, out=batch)
+        return (n // 64 * 64) / (time.perf_counter() - t)
 
     with rasterio.open(args.source) as ds:
         renderer.render_batch(
@@ -153,11 +154,14 @@ def child_speed(args: argparse.Namespace) -> None:
             naive.append(len(naive_poses) / (time.perf_counter() - t))
             fast.append(timed(None))
             checked.append(timed(0.0))
+            # the exact filter is the slower one: a quarter of the crops keeps rounds short
+            exact.append(timed(None, exact_renderer, max(64, len(poses) // 4)))
     print(
         json.dumps(
             {
                 "fast": fast,
                 "checked": checked,
+                "exact": exact,
                 "naive": naive,
                 "sample_rate": sample_rate,
                 "mean_abs_diff_vs_naive": statistics.mean(diffs),
@@ -170,7 +174,7 @@ def child_speed(args: argparse.Namespace) -> None:
 def child_pss(args: argparse.Namespace) -> None:
     cv2.setNumThreads(1)
     scene = load_scene(SceneSource(Path(args.source)), cache=SceneCache(args.cache))
-    renderer = Renderer(scene, CAMERA)
+    renderer = Renderer(scene, CAMERA, "exact")
     # render at every altitude band so every pyramid level is touched, all over the scene
     for lo, hi in ((300.0, 600.0), (600.0, 1200.0), ALTITUDES, (3000.0, 6000.0)):
         poses = PoseSampler(CAMERA, scene.grid, scene.validity, (lo, hi)).sample_many(
@@ -179,6 +183,35 @@ def child_pss(args: argparse.Namespace) -> None:
         renderer.render_batch(poses, max_invalid=0.0)
     print("READY", flush=True)
     sys.stdin.readline()
+
+
+def aliasing() -> None:
+    """The grey standard deviation of patterns above the output's Nyquist frequency at 3 km,
+    where a correct render is nearly uniform grey: each filter against the tests' 4x
+    supersampled reference, with nearest-neighbour for scale."""
+    sys.path.insert(0, str(ROOT))
+    from tests.test_antialias import centre_pose, patterns_above_nyquist, reference
+
+    scenes = patterns_above_nyquist()
+    print("\ngrey sd at 3 km, yaw 0 / 37 degrees (a correct render is nearly uniform):")
+    print(f"{'pattern':<12}{'exact':>14}{'fast':>14}{'reference':>14}{'nearest':>14}")
+    for name, scene in scenes.items():
+        cols: dict[str, list[float]] = {"exact": [], "fast": [], "reference": [], "nearest": []}
+        for yaw in (0.0, 37.0):
+            pose = centre_pose(3000.0, yaw)
+            for f in ("exact", "fast"):
+                cols[f].append(float(Renderer(scene, CAMERA, f).render(pose).std()))  # type: ignore[arg-type]
+            cols["reference"].append(float(reference(scene, pose, CAMERA).std()))
+            m = warp_matrix(pose, CAMERA, scene.grid, 0)
+            near = cv2.warpAffine(
+                np.asarray(scene.levels[0]),
+                m,
+                (CAMERA.width, CAMERA.height),
+                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            )
+            cols["nearest"].append(float(near.std()))
+        cells = "".join(f"{f'{v[0]:.1f} / {v[1]:.1f}':>14}" for v in cols.values())
+        print(f"{name:<12}{cells}")
 
 
 def smaps(pid: int) -> dict[str, int]:
@@ -235,29 +268,35 @@ def main() -> None:
         .stdout.strip()
         .splitlines()[-1]
     )
-    fast_best, naive_best = max(r["fast"]), max(r["naive"])
+    fast_best, naive_best, exact_best = max(r["fast"]), max(r["naive"]), max(r["exact"])
     ratios = [f / n for f, n in zip(r["fast"], r["naive"], strict=True)]
+    exact_ratios = [f / n for f, n in zip(r["exact"], r["naive"], strict=True)]
     print(
         f"\none core (cpu {r['affinity']}), cv2 threads 1, 224 x 224 crops at 2-3 km from a {args.size}^2 scene"
     )
     print(f"{'pipeline':<34}{'best crops/s':>14}{'median':>10}")
     print(
-        f"{'renderer (poses pre-checked)':<34}{fast_best:>14.0f}{statistics.median(r['fast']):>10.0f}"
+        f"{'exact filter (pre-checked)':<34}{exact_best:>14.0f}{statistics.median(r['exact']):>10.0f}"
     )
     print(
-        f"{'renderer (checks no-data)':<34}{max(r['checked']):>14.0f}{statistics.median(r['checked']):>10.0f}"
+        f"{'fast filter (pre-checked)':<34}{fast_best:>14.0f}{statistics.median(r['fast']):>10.0f}"
+    )
+    print(
+        f"{'fast filter (checks no-data)':<34}{max(r['checked']):>14.0f}{statistics.median(r['checked']):>10.0f}"
     )
     print(
         f"{'naive (read, convert, rotate)':<34}{naive_best:>14.1f}{statistics.median(r['naive']):>10.1f}"
     )
-    print(
-        f"speed-up (renderer / naive): best against best {fast_best / naive_best:.0f}x; per round, "
-        f"side by side: median {statistics.median(ratios):.0f}x (min {min(ratios):.0f}x, max {max(ratios):.0f}x)"
-    )
+    for name, best, rs in (("exact", exact_best, exact_ratios), ("fast", fast_best, ratios)):
+        print(
+            f"speed-up ({name} / naive): best against best {best / naive_best:.0f}x; per round, side "
+            f"by side: median {statistics.median(rs):.0f}x (min {min(rs):.0f}x, max {max(rs):.0f}x)"
+        )
     print(f"pose sampling (valid footprints): {r['sample_rate']:.0f} poses/s")
     print(
-        f"mean |renderer - naive| over 20 crops: {r['mean_abs_diff_vs_naive']:.1f} grey levels (same poses, same pixels)"
+        f"mean |fast - naive| over 20 crops: {r['mean_abs_diff_vs_naive']:.1f} grey levels (same poses, same pixels)"
     )
+    aliasing()
 
     procs = [
         subprocess.Popen(

@@ -28,7 +28,7 @@ from generator.errors import (
     UnknownSceneError,
 )
 from generator.regions import Region
-from generator.render import Renderer
+from generator.render import Filter, Renderer
 from generator.render import overview as overview_image
 from protocols import Camera, Pose, SceneDescriptor, footprint_corners
 
@@ -142,6 +142,7 @@ def create_app(
     *,
     max_size: int = 1024,
     max_invalid: float = 0.0,
+    filter: Filter = "exact",
     health: Callable[[], dict[str, object]] | None = None,
 ) -> FastAPI:
     """The preview app over one region; ``health`` adds live figures (the stream's) to /health."""
@@ -236,7 +237,7 @@ def create_app(
     def crop(scene_id: str, pose: Pose, cam: Camera) -> Response:
         if scene_id not in scenes:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
-        img = Renderer(scenes[scene_id], cam).render(pose, max_invalid=max_invalid)
+        img = Renderer(scenes[scene_id], cam, filter).render(pose, max_invalid=max_invalid)
         return Response(_png(img), media_type=PNG, headers=_pose_headers(scene_id, pose))
 
     @app.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)

@@ -23,7 +23,7 @@ from generator.cache import PreparedScene
 from generator.camera import PoseSampler
 from generator.errors import RegionError
 from generator.regions import Region
-from generator.render import Renderer
+from generator.render import Filter, Renderer
 from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, poses_array
 
 
@@ -75,6 +75,7 @@ class BatchMaker:
         *,
         split: Split | None = Split.train,
         max_invalid: float = 0.0,
+        filter: Filter = "exact",
     ) -> None:
         scenes: Sequence[PreparedScene] = (
             region.split(split) if split is not None else region.scenes
@@ -90,7 +91,7 @@ class BatchMaker:
         self.sampler = PoseSampler(
             camera, region.grid, region.validity, altitude_range, max_invalid, name=region.name
         )
-        self.renderers = {s.id: Renderer(s, camera) for s in region.scenes}
+        self.renderers = {s.id: Renderer(s, camera, filter) for s in region.scenes}
 
     def sample(self, seed: int, scene_index: int | None = None) -> Sample:
         """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""

@@ -114,6 +114,7 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
             settings.altitude,
             SocketOptions(settings.reply_address, bind=True, curve=curve),
             max_invalid=settings.max_invalid,
+            filter=settings.filter,
             max_count=settings.max_eval_count,
             max_reply_bytes=settings.max_reply_mib * 2**20,
             stats=stats,
@@ -129,7 +130,12 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
         web_thread = threading.Thread(target=web.run, name="preview", daemon=True)
         web_thread.start()
     maker = BatchMaker(
-        region, camera, settings.altitude, split=Split.train, max_invalid=settings.max_invalid
+        region,
+        camera,
+        settings.altitude,
+        split=Split.train,
+        max_invalid=settings.max_invalid,
+        filter=settings.filter,
     )
     stream = SampleStream(
         maker,
@@ -181,6 +187,7 @@ def _preview_server(
         settings.altitude,
         max_size=settings.preview_max_size,
         max_invalid=settings.max_invalid,
+        filter=settings.filter,
         health=health,
     )
     config = uvicorn.Config(

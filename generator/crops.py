@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         rows = []
         for scene in region.scenes:
-            batch = Renderer(scene, camera).render_batch(poses, max_invalid=None)
+            batch = Renderer(scene, camera, settings.filter).render_batch(poses, max_invalid=None)
             for i, crop in enumerate(batch):
                 cv2.imwrite(
                     str(args.out / f"{scene.id}_{i:03d}.png"), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)

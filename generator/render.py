@@ -1,16 +1,35 @@
 """Pixels: RGB crops of a prepared scene for any pose, rotated by yaw and anti-aliased.
 
-The pyramid level is chosen from the ratio of ground sample distances (output
-metres per pixel over scene metres per pixel): at level floor(log2(ratio)) the
-bilinear warp shrinks by less than 2, so a footprint many times wider than the
-output does not alias, and a footprint narrower than the output is upsampled
-bilinearly from level 0.
+Two filters, chosen by measurement (benchmarks/render_bench.py, tests/test_antialias.py):
+
+``exact`` (the default) averages a k x k grid of bilinear taps per output pixel (k = 4
+once an output pixel spans 1.5 scene pixels, see ``exact_plan``), at the level where
+the ratio of ground sample distances (output metres per pixel over that level's) lies
+in [2, 4): a box prefilter over the rotated footprint of each output pixel at every
+altitude and yaw. Below 4x (up to 3.76 km at 224 px and 100 degrees) that level is
+level 0 itself. Candidates measured against a 4x supersampled
+level-0 reference on the real OSCD areas (2 to 3 km, 80 crops): this filter correlates
+0.9998 at worst; supersampling from the pyramid's own level (ratio 1 to 2) 0.9906 and
+the plain bilinear warp 0.9915, because the pyramid's 2 x 2 box plus a bilinear tap at
+the level's pitch blurs differently from a footprint box; a Gaussian prefilter on the
+level (sigma 0.45 ratio) passed the aliasing patterns but correlated 0.978. Its cost is
+k^2 taps per pixel: about k^2 times the fast filter's, which is what limits it.
+
+``fast`` is one bilinear warp at level floor(log2(ratio)), where it shrinks by less
+than 2: no aliasing across octaves, but content just above the output's Nyquist
+frequency inside an octave shows as moire (a 20 m checker at 3 km keeps a grey standard
+deviation of 40 where a correct render is nearly uniform). It is several times faster;
+use it where throughput matters more than those frequencies.
+
+Both read only pixels within one source pixel of the footprint, so the no-data check of
+the footprint (``check_valid``) stays exact for either.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -21,6 +40,31 @@ from generator.camera import check_inside, check_valid, level_for, warp_matrix
 from protocols import Camera, Pose
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+
+Filter = Literal["exact", "fast"]
+FILTERS: tuple[str, ...] = get_args(Filter)
+# The exact filter's taps per side of an output pixel, at most: at the level it samples,
+# an output pixel spans 2 to 4 of that level's pixels (below 2x: level 0), so 4 x 4 taps
+# sample each level pixel at least once and the pyramid's own 2 x 2 box stays within half
+# an output pixel. Measured on 20 m checkers (tests/test_antialias.py), ceil(ratio) taps
+# leave up to 1.8x the reference's moire at 2.5 to 3 km; 4 taps leave none.
+MAX_TAPS = 4
+
+
+def exact_plan(
+    camera: Camera, altitude: float, pixel_size: float, n_levels: int
+) -> tuple[int, int]:
+    """(level, k): the exact filter's pyramid level and taps per side of an output pixel.
+
+    k is 1 where the output is no coarser than level 0 (bilinear upsampling cannot alias),
+    else ceil(2 x ratio) up to MAX_TAPS: taps no further apart than half a level pixel.
+    """
+    ratio = camera.gsd(altitude) / pixel_size
+    if ratio <= 1.0:
+        return 0, 1
+    level = min(max(0, math.floor(math.log2(ratio) + 1e-9) - 1), n_levels - 1)
+    k = min(MAX_TAPS, math.ceil(2.0 * ratio / (1 << level) - 1e-9))
+    return level, k
 
 
 def _corners(cam: Camera) -> npt.NDArray[np.float64]:
@@ -35,15 +79,24 @@ class Renderer:
     Holds a scratch buffer: use one Renderer per thread.
     """
 
-    def __init__(self, scene: PreparedScene, camera: Camera | None = None) -> None:
+    def __init__(
+        self, scene: PreparedScene, camera: Camera | None = None, filter: Filter = "exact"
+    ) -> None:
+        if filter not in FILTERS:
+            raise ValueError(
+                f"unknown render filter {filter!r}; choose one of {', '.join(FILTERS)}"
+            )
         self.scene = scene
         self.camera = camera or Camera()
+        self.filter = filter
         self.grid = scene.grid
         # plain ndarray views of the memory maps: no subclass overhead per call
         self._levels = [np.asarray(lv) for lv in scene.levels]
         self._corners = _corners(self.camera)
         # Reused for every crop: a fresh 0.5 MB array each time costs an mmap and page faults.
         self._tile = np.empty(0, np.uint8)
+        self._fine = np.empty(0, np.uint8)  # the exact filter's supersampled crop
+        self._fine_cams: dict[int, Camera] = {}
 
     def render(
         self, pose: Pose, out: npt.NDArray[np.uint8] | None = None, max_invalid: float | None = 0.0
@@ -54,13 +107,37 @@ class Renderer:
             check_inside(pose, cam, self.grid, scene.id)
         else:
             check_valid(pose, cam, self.grid, scene.validity, max_invalid, scene.id)
-        level = level_for(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
+        if self.filter == "exact":
+            level, k = exact_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
+        else:
+            level, k = level_for(cam, pose.altitude, self.grid.pixel_size, len(self._levels)), 1
+        if out is None:
+            out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
+        if k == 1:
+            self._warp(pose, cam, level, out)
+            return out
+        fine_cam = self._fine_cams.get(k)
+        if fine_cam is None:
+            fine_cam = Camera(width=cam.width * k, height=cam.height * k, hfov_deg=cam.hfov_deg)
+            self._fine_cams[k] = fine_cam
+        n = fine_cam.width * fine_cam.height * 3
+        if self._fine.size < n:
+            self._fine = np.empty(n, np.uint8)
+        fine = self._fine[:n].reshape(fine_cam.height, fine_cam.width, 3)
+        self._warp(pose, fine_cam, level, fine)
+        # an integer factor: INTER_AREA is the exact k x k box average
+        cv2.resize(fine, (cam.width, cam.height), dst=out, interpolation=cv2.INTER_AREA)
+        return out
+
+    def _warp(self, pose: Pose, cam: Camera, level: int, out: npt.NDArray[np.uint8]) -> None:
+        """One bilinear warp of ``level`` into ``out`` (the camera ``cam``'s pixels)."""
         m = warp_matrix(pose, cam, self.grid, level)
         src = self._levels[level]
         # Copy the footprint's bounding box out of the big level first: the rotated walk
         # through a few hundred KB stays in cache, where walking the whole level's rows
         # misses on nearly every pixel (about 2x faster on a 10980^2 scene).
-        c = self._corners @ m.T
+        corners = self._corners if cam is self.camera else _corners(cam)
+        c = corners @ m.T
         x0 = max(math.floor(c[:, 0].min()) - 1, 0)
         y0 = max(math.floor(c[:, 1].min()) - 1, 0)
         x1 = min(math.ceil(c[:, 0].max()) + 2, src.shape[1])
@@ -72,8 +149,6 @@ class Renderer:
             self._tile = np.empty(h * w * 3, np.uint8)
         tile = self._tile[: h * w * 3].reshape(h, w, 3)
         np.copyto(tile, src[y0:y1, x0:x1])
-        if out is None:
-            out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         cv2.warpAffine(
             tile,
             m,
@@ -83,7 +158,6 @@ class Renderer:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(0, 0, 0),
         )
-        return out
 
     def render_batch(
         self,

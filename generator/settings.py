@@ -14,6 +14,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from generator.convert import Conversion
+from generator.render import Filter
 from generator.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
@@ -59,6 +60,11 @@ class GeneratorSettings(BaseSettings):
     )
     max_invalid: float = Field(
         0.0, ge=0, le=1, description="allowed fraction of no-data pixels per crop"
+    )
+    filter: Filter = Field(
+        "exact",
+        description="render prefilter: exact (a box over each pixel's footprint, no moire) or "
+        "fast (one bilinear warp per octave, several times faster, aliases within an octave)",
     )
     # which scenes train and test (the paper's setups)
     train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
@@ -147,7 +153,7 @@ SOURCE_FIELDS = (
     "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
     "max_cloud_cover", "split_seed",
 )  # fmt: skip
-CAMERA_FIELDS = ("width", "height", "hfov_deg", "altitude", "max_invalid")
+CAMERA_FIELDS = ("width", "height", "hfov_deg", "altitude", "max_invalid", "filter")
 STREAM_FIELDS = (
     "seed", "replica_id", "batch_size", "stream_address", "stream_bind", "send_hwm", "sndbuf",
     "max_batches", "log_interval_s", "curve_keys",

@@ -31,7 +31,7 @@ from zmq.utils.monitor import recv_monitor_message
 from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
 from generator.errors import GeneratorError, UnknownSceneError
 from generator.regions import Region
-from generator.render import Renderer, overview
+from generator.render import Filter, Renderer, overview
 from protocols import (
     Camera,
     FrameError,
@@ -133,6 +133,10 @@ def _open(ctx: zmq.Context[zmq.Socket[bytes]], kind: int, opts: SocketOptions) -
         sock.setsockopt(zmq.MAXMSGSIZE, opts.max_message_bytes)
     if kind == zmq.PUSH:
         sock.setsockopt(zmq.SNDHWM, opts.hwm)
+        # Queue batches only on connections whose handshake has completed. Without this, a
+        # batch queued to a peer that then refuses the handshake is dropped and its buffer
+        # freed, which a zero-copy tracker cannot tell from a delivery.
+        sock.setsockopt(zmq.IMMEDIATE, 1)
         if opts.sndbuf:
             sock.setsockopt(zmq.SNDBUF, opts.sndbuf)
     if opts.curve is not None:
@@ -327,6 +331,7 @@ class RenderServer:
         socket_opts: SocketOptions,
         *,
         max_invalid: float = 0.0,
+        filter: Filter = "exact",
         max_count: int = 4096,
         max_reply_bytes: int = MAX_REPLY_BYTES,
         stats: StreamStats | None = None,
@@ -339,6 +344,7 @@ class RenderServer:
         self.altitude_range = altitude_range
         self.opts = socket_opts
         self.max_invalid = max_invalid
+        self.filter: Filter = filter
         self.max_count = max_count
         self.stats = stats or StreamStats()
         self.ctx = context or zmq.Context.instance()
@@ -352,7 +358,12 @@ class RenderServer:
         maker = self._makers.pop(key, None)
         if maker is None:
             maker = BatchMaker(
-                self.region, camera, self.altitude_range, split=split, max_invalid=self.max_invalid
+                self.region,
+                camera,
+                self.altitude_range,
+                split=split,
+                max_invalid=self.max_invalid,
+                filter=self.filter,
             )
         self._makers[key] = maker  # most recent last
         while len(self._makers) > MAX_CAMERAS:
@@ -423,7 +434,7 @@ class RenderServer:
     def _render(self, req: RenderRequest) -> list[bytes | memoryview]:
         camera = req.camera or self.camera
         if req.poses is not None and req.scene_id is not None:
-            images = Renderer(self.region.scene(req.scene_id), camera).render_batch(
+            images = Renderer(self.region.scene(req.scene_id), camera, self.filter).render_batch(
                 req.poses, max_invalid=self.max_invalid
             )
             samples = [SampleInfo(scene_id=req.scene_id, seed=0) for _ in req.poses]

@@ -228,7 +228,7 @@ def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None
     _, make = fake_source
     # the fake tile's colours are gradients, so position can be read off a crop: PoseNet2 learns fast
     cfg = replace(
-        _cfg(80, checkpoint_every=1000),
+        _cfg(150, checkpoint_every=1000),
         model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
     )
     rows = Trainer(cfg, LocalSource(make), tmp_path / "run").train()
