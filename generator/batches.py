@@ -139,6 +139,7 @@ class BatchMaker:
             sequence,
             stream_seed,
             request_id,
+            self.region.grid.crs,
         )
 
 
@@ -150,6 +151,7 @@ def make_header(
     sequence: int,
     stream_seed: int = 0,
     request_id: str | None = None,
+    crs: str | None = None,
 ) -> BatchHeader:
     return BatchHeader(
         region=region,
@@ -158,6 +160,7 @@ def make_header(
         sequence=sequence,
         batch_size=len(samples),
         camera=camera,
+        crs=crs,
         image_shape=(len(samples), camera.height, camera.width, 3),
         samples=tuple(samples),
         request_id=request_id,

@@ -439,7 +439,13 @@ class RenderServer:
             )
             samples = [SampleInfo(scene_id=req.scene_id, seed=0) for _ in req.poses]
             header = make_header(
-                self.region.name, samples, camera, "render-server", 0, request_id=req.request_id
+                self.region.name,
+                samples,
+                camera,
+                "render-server",
+                0,
+                request_id=req.request_id,
+                crs=self.region.grid.crs,
             )
             return encode_batch(header, images, poses_array(req.poses))
         assert req.seed is not None and req.count is not None

@@ -16,7 +16,7 @@ from collections.abc import Callable
 # the module each extra's scripts cannot run without (top-level names)
 EXTRAS: dict[str, tuple[str, ...]] = {
     "generator": ("rasterio", "cv2", "zmq", "fastapi", "uvicorn", "pydantic_settings", "yaml"),
-    "trainer": ("torch", "torchvision", "zmq", "pydantic_settings", "yaml"),
+    "trainer": ("torch", "torchvision", "zmq", "pydantic_settings", "yaml", "PIL"),
     "fetch": ("httpx", "sentinelsat", "blake3", "yaml", "tqdm"),
 }
 PACKAGE = "hinted-networks"
@@ -70,3 +70,5 @@ hinted_eval = _run("hinted-eval", "orchestration.train:eval_main", ("trainer",))
 hinted_farm = _run("hinted-farm", "orchestration.farm:main", ("trainer", "generator"))
 # run and sweep start local generators (and say so when they cannot); table and merge need none
 hinted_experiment = _run("hinted-experiment", "orchestration.experiment.cli:main", ("trainer",))
+# `hinted-locate serve` also needs FastAPI and uvicorn (it says so); lat/lon needs rasterio
+hinted_locate = _run("hinted-locate", "orchestration.locate:main", ("trainer",))

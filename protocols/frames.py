@@ -39,7 +39,7 @@ from protocols.pose import (
     Split,
 )
 
-Version = Literal[2]
+Version = Literal[3]
 POSE_DTYPE = np.dtype("<f8")
 Buffer = bytes | bytearray | memoryview | Any  # anything with the buffer protocol (zmq.Frame too)
 
@@ -74,6 +74,9 @@ class BatchHeader(_Model):
     sequence: int = Field(ge=0, description="batch number within this replica's stream")
     batch_size: int = Field(ge=1)
     camera: Camera = Field(description="the camera that took every image: footprints follow")
+    crs: str | None = Field(
+        None, max_length=2000, description="the CRS of the poses' x and y (the region's)"
+    )
     image_shape: tuple[int, int, int, int]
     image_dtype: Literal["uint8"] = "uint8"
     pose_fields: tuple[str, str, str, str] = POSE_FIELDS

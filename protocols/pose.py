@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from protocols.defaults import HFOV_DEG, HFOV_RANGE
 
-PROTOCOL_VERSION: Literal[2] = 2
+PROTOCOL_VERSION: Literal[3] = 3  # 3: batch headers carry the CRS
 """Bumped whenever a model or frame layout changes incompatibly (2: the camera in the batch
 header, the pose once per sample, in the pose array only)."""
 

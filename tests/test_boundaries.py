@@ -83,13 +83,18 @@ def test_the_generator_imports_and_runs_without_torch(tmp_path: Path) -> None:
     assert "region synthetic: 256 x 256 px" in r.stdout
 
 
+# HTTP faces of the trainer side: imported only to serve, where FastAPI must be installed
+# (``hinted-locate serve`` says so in one line without it, tests/test_extras.py)
+SERVED = {"orchestration.locate_api"}
+
+
 @pytest.mark.slow
 def test_the_trainer_imports_and_runs_without_the_generator() -> None:
     r = run_blocked(
         {"generator", "rasterio", "cv2", "fastapi", "uvicorn", "starlette"},
         f"""
         import importlib
-        for m in {modules("trainer") + modules("orchestration") + modules("protocols")!r}:
+        for m in {[m for m in modules("trainer") + modules("orchestration") + modules("protocols") if m not in SERVED]!r}:
             importlib.import_module(m)
         import torch
         from trainer.data import BatchDataset, BatchSource, LocalSource

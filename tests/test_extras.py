@@ -84,6 +84,7 @@ def test_the_generator_extra_alone_renders_and_names_the_missing_extras(
         ("hinted-train", "trainer", "torch"),
         ("hinted-eval", "trainer", "torch"),
         ("hinted-experiment", "trainer", "torch"),
+        ("hinted-locate", "trainer", "torch"),
         ("sentinel-fetch", "fetch", "httpx"),
     ]:
         r = _run(generator_venv, script, "--help", cwd=tmp_path)
@@ -159,3 +160,12 @@ def test_the_trainer_extra_alone_trains_evaluates_and_names_the_missing_extras(
     )
     r = _run(trainer_venv, "python", "-c", code, cwd=tmp_path)
     assert r.returncode == 0 and "trained" in r.stdout, r.stdout + r.stderr
+    # localizing a frame needs no generator; serving it needs FastAPI, and says so
+    frame = "from PIL import Image; Image.new('RGB', (48, 40), (90, 120, 60)).save('f.png')"
+    assert _run(trainer_venv, "python", "-c", frame, cwd=tmp_path).returncode == 0
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    r = _run(trainer_venv, "hinted-locate", "f.png", "--checkpoint", ckpt, cwd=tmp_path)
+    assert r.returncode == 0 and "f.png: x " in r.stdout, r.stdout + r.stderr
+    assert "give --crs" in r.stderr  # the frames said no CRS: no latitude, and how to get it
+    r = _run(trainer_venv, "hinted-locate", "serve", "--checkpoint", ckpt, cwd=tmp_path)
+    assert r.returncode == 1 and "serving needs FastAPI and uvicorn" in r.stderr, r.stderr

@@ -98,7 +98,7 @@ def test_requests_and_error_replies() -> None:
     with pytest.raises(ValueError, match="either scene_id and poses, or seed and count"):
         RenderRequest(seed=3, count=10, scene_id="s", poses=(Pose(x=0, y=0, altitude=1),))
     with pytest.raises(FrameError) as e:
-        decode_request([b'{"version": 2, "kind": "render", "count": -1}'])
+        decode_request([b'{"version": 3, "kind": "render", "count": -1}'])
     assert e.value.reason == "bad-request"
     with pytest.raises(RemoteError, match="unknown-scene: no scene 'x'") as r:
         decode_reply(encode_error("unknown-scene", "no scene 'x'", "q1"))

@@ -172,10 +172,10 @@ def test_the_render_server_answers_hostile_requests_and_serves_on(
     pose = Pose(x=scene.bounds.left + 2500, y=scene.bounds.top - 2500, altitude=350)
     cases: list[tuple[list[bytes], str]] = [
         ([b"[" * 100_000], "bad-json"),
-        ([b'{"version": 2, "kind": "render", "seed": ' + b"9" * 5000 + b', "count": 1}'], "bad-json"),
+        ([b'{"version": 3, "kind": "render", "seed": ' + b"9" * 5000 + b', "count": 1}'], "bad-json"),
         (encode_request(RenderRequest(scene_id=scene.id, poses=(pose,) * 65)), "bad-request"),
         (encode_request(RenderRequest(seed=1, count=64, camera=Camera(width=512, height=512))), "bad-request"),
-        ([b'{"version": 2, "kind": "render", "seed": 1, "count": 1, "camera": {"hfov_deg": 5e-324}}'], "bad-request"),
+        ([b'{"version": 3, "kind": "render", "seed": 1, "count": 1, "camera": {"hfov_deg": 5e-324}}'], "bad-request"),
     ]  # fmt: skip
     for frames, reason in cases:
         with pytest.raises(RemoteError, match=reason):

@@ -68,6 +68,7 @@ class TrainBatch:
     scene_ids: list[str]
     wait_s: float = 0.0  # how long the consumer waited for it
     camera: Camera | None = None  # the camera that took the images (from the frame header)
+    crs: str | None = None  # the CRS of the poses' x and y (from the frame header)
 
 
 @runtime_checkable
@@ -128,7 +129,13 @@ def to_train_batch(b: Batch, pin: bool = False) -> TrainBatch:
     poses = torch.from_numpy(np.array(b.poses))
     if pin:
         images, poses = images.pin_memory(), poses.pin_memory()
-    return TrainBatch(images, poses, [s.scene_id for s in b.header.samples], camera=b.header.camera)
+    return TrainBatch(
+        images,
+        poses,
+        [s.scene_id for s in b.header.samples],
+        camera=b.header.camera,
+        crs=b.header.crs,
+    )
 
 
 class StreamSource:

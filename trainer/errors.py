@@ -23,3 +23,15 @@ class Interrupted(TrainerError):
 
 class DivergedError(TrainerError):
     """Too many steps in a row had a non-finite loss; the last good checkpoint is kept."""
+
+
+class ImageError(TrainerError):
+    """A frame to localize cannot be used: truncated, corrupt, or not 8-bit RGB."""
+
+
+class NotAnImageError(ImageError):
+    """The bytes given as a frame are no image format the reader knows."""
+
+
+class ImageTooLargeError(ImageError):
+    """A frame above the size limits (bytes, or pixels read from its header)."""

@@ -195,6 +195,7 @@ class Trainer:
         self.step = 0
         self.skipped: Counter[str] = Counter()  # batches or steps not trained on, by reason
         self.camera: Camera | None = None  # the first trained batch's; saved with checkpoints
+        self.crs: str | None = None  # the CRS of the poses, where the frames say (localization)
         self._bad_in_a_row = 0
         self._saved_step = -1
         self._stop = threading.Event()
@@ -256,6 +257,7 @@ class Trainer:
             # the camera of the training images: evaluation, footprints and a resumed stream
             # (which accepts this camera only) need it
             "camera": self.camera.model_dump() if self.camera is not None else None,
+            "crs": self.crs,
         }
 
     def finite(self) -> bool:
@@ -288,6 +290,7 @@ class Trainer:
         self.hint_gen.set_state(rng["hint"])
         self.aug_gen.set_state(rng["augment"])
         self.source.load_state_dict(state["source"])
+        self.crs = state.get("crs") or None
         if state.get("camera"):
             self.camera = Camera.model_validate(state["camera"])
             if getattr(self.source, "camera", "absent") is None:  # a fresh stream: lock it now
@@ -333,6 +336,8 @@ class Trainer:
                 "poses' mean (%d so far)", IMPLAUSIBLE, self.skipped["implausible"],
             )  # fmt: skip
             return None
+        if self.crs is None and b.crs:
+            self.crs = b.crs
         hint = None
         if model.cfg.hinted:
             target_w = w.whiten(targets(poses.double())).float()  # (B, 5)

@@ -1,0 +1,227 @@
+"""``hinted-locate``: where was this frame taken? From the command line, or over HTTP.
+
+    hinted-locate frame.png --checkpoint runs/hr/checkpoint.pt [--geojson out.geojson]
+    hinted-locate serve --checkpoint runs/hr/checkpoint.pt      # POST /localize
+
+The pose is printed as x, y (metres in the region's CRS), altitude and compass heading,
+with latitude and longitude where the CRS is known (recorded in the checkpoint, or
+``--crs``) and rasterio can transform it; hinted models add their other hypotheses. The
+footprint is written as GeoJSON (RFC 7946 longitude/latitude where the CRS is known,
+otherwise the CRS's own metres under a named ``crs`` member). The input's assumptions
+are in ``trainer/locate.py``.
+
+This lives in the orchestration layer: the generator and its image stay free of torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from orchestration.errors import OrchestrationError
+
+if TYPE_CHECKING:
+    from trainer.locate import Location
+
+log = logging.getLogger("hinted.locate")
+
+
+def lonlat(crs: str | None, xy: list[tuple[float, float]]) -> list[tuple[float, float]] | None:
+    """(lon, lat) of projected points, or None where the CRS is unknown or cannot be
+    transformed here (rasterio is the generator's dependency, not the trainer's)."""
+    if not crs:
+        return None
+    try:
+        from rasterio.crs import CRS
+        from rasterio.errors import CRSError
+        from rasterio.warp import transform
+    except ImportError:
+        return None
+    try:
+        lon, lat = transform(CRS.from_user_input(crs), CRS.from_epsg(4326), *zip(*xy, strict=True))
+    except (CRSError, ValueError) as e:
+        log.warning("cannot transform from %s to longitude/latitude: %s", crs, e)
+        return None
+    return list(zip(lon, lat, strict=True))
+
+
+def answer(loc: Location, crs: str | None) -> dict[str, Any]:
+    """The JSON of one location: pose, hypotheses and footprint (a GeoJSON Feature)."""
+    p = loc.pose
+    ring = [(float(e), float(n)) for e, n in loc.corners] + [
+        (float(loc.corners[0, 0]), float(loc.corners[0, 1]))
+    ]
+    geo = lonlat(crs, [(p.x, p.y), *ring])
+    pose: dict[str, Any] = {
+        "x": round(p.x, 2),
+        "y": round(p.y, 2),
+        "altitude": round(p.altitude, 2),
+        "heading_deg": round(loc.heading_deg, 2),
+        "crs": crs,
+    }
+    if geo is not None:
+        pose["lon"], pose["lat"] = (round(v, 7) for v in geo[0])
+    coords = [list(c) for c in (geo[1:] if geo is not None else ring)]
+    feature: dict[str, Any] = {
+        "type": "Feature",
+        "geometry": {"type": "Polygon", "coordinates": [coords]},
+        "properties": {"image": loc.name, **pose, "heading_edge": "the first edge"},
+    }
+    return {
+        "image": loc.name,
+        "input_shape": list(loc.input_shape),
+        "pose": pose,
+        "hypotheses": [
+            {
+                "x": round(h.pose.x, 2),
+                "y": round(h.pose.y, 2),
+                "altitude": round(h.pose.altitude, 2),
+                "heading_deg": round(math.degrees(h.pose.yaw) % 360.0, 2),
+                "support": round(h.support, 4),
+                "iterations": round(h.iterations, 2),
+            }
+            for h in loc.hypotheses
+        ],
+        "footprint": feature,
+        "lonlat": geo is not None,
+    }
+
+
+def feature_collection(answers: list[dict[str, Any]], crs: str | None) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "type": "FeatureCollection",
+        "features": [a["footprint"] for a in answers],
+    }
+    if answers and not all(a["lonlat"] for a in answers) and crs:
+        # not RFC 7946: say which CRS the metres are in (the 2008 GeoJSON member)
+        doc["crs"] = {"type": "name", "properties": {"name": crs}}
+    return doc
+
+
+def _line(a: dict[str, Any]) -> str:
+    p = a["pose"]
+    where = f" (lat {p['lat']:.6f}, lon {p['lon']:.6f})" if "lat" in p else ""
+    text = (
+        f"{a['image']}: x {p['x']:.1f} m, y {p['y']:.1f} m{where}, altitude {p['altitude']:.0f} m, "
+        f"heading {p['heading_deg']:.1f} deg"
+    )
+    hyps = a["hypotheses"]
+    if len(hyps) > 1 or hyps[0]["support"] < 1.0:
+        text += "".join(
+            f"\n  hypothesis {i + 1}: x {h['x']:.1f}, y {h['y']:.1f}, altitude {h['altitude']:.0f} m, "
+            f"heading {h['heading_deg']:.1f} deg, support {100 * h['support']:.0f} %"
+            for i, h in enumerate(hyps)
+        )
+    return text
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hinted-locate",
+        description="Localize camera frames with a trained checkpoint: the pose (and lat/lon "
+        "where the CRS is known), a hinted model's hypotheses, and the footprint as GeoJSON. "
+        "`hinted-locate serve` answers POST /localize instead.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Frames are taken to be nadir 8-bit RGB, of the region the checkpoint learned, "
+        "through the training camera's field of view unless --hfov-deg says otherwise; each "
+        "is centre-cropped to the camera's aspect and resized to its pixels.",
+    )
+    p.add_argument("images", nargs="*", type=Path, help="image files (PNG, JPEG, TIFF, ...)")
+    p.add_argument("--checkpoint", type=Path, required=True, help="a hinted-train checkpoint.pt")
+    p.add_argument("--crs", default=None, help="the region's CRS, where the checkpoint lacks it")
+    p.add_argument("--hfov-deg", type=float, default=None, help="the frames' field of view")
+    p.add_argument("--hints", type=int, default=16, help="first hints per frame (hinted models)")
+    p.add_argument("--seed", type=int, default=0, help="the first hints' seed")
+    p.add_argument("--geojson", type=Path, default=None, help="write the footprints here")
+    p.add_argument("--json", action="store_true", help="print JSON, one object per frame")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda where present)")
+    p.add_argument("--host", default="127.0.0.1", help="serve: the address to bind")
+    p.add_argument("--port", type=int, default=8001, help="serve: the port")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    serve = bool(argv) and argv[0] == "serve"
+    p = _parser()
+    args = p.parse_args(argv[1:] if serve else argv)
+    if not serve and not args.images:
+        p.error("give at least one image (or `hinted-locate serve --checkpoint FILE`)")
+    if not 1 <= args.hints <= 1024:
+        p.error(f"--hints {args.hints}: give 1 to 1024")
+    if args.hfov_deg is not None and not 1.0 <= args.hfov_deg <= 170.0:
+        p.error(f"--hfov-deg {args.hfov_deg}: give 1 to 170 degrees")
+    logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
+    try:
+        return _run(args, serve)
+    except OrchestrationError as e:
+        print(f"hinted-locate: {e}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace, serve: bool) -> int:
+    import torch
+
+    from trainer.errors import TrainerError
+    from trainer.locate import Locator, decode_image
+
+    if not args.checkpoint.is_file():
+        raise OrchestrationError(
+            f"{args.checkpoint}: no such checkpoint; give the checkpoint.pt of a hinted-train run"
+        )
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        locator = Locator(args.checkpoint, device, n_hints=args.hints, seed=args.seed)
+    except TrainerError as e:
+        raise OrchestrationError(str(e)) from e
+    crs = args.crs or locator.crs
+    if serve:
+        try:
+            import fastapi  # noqa: F401
+            import uvicorn
+        except ImportError as e:
+            raise OrchestrationError(
+                f"serving needs FastAPI and uvicorn (no module {e.name!r}): "
+                "pip install 'hinted-networks[trainer,generator]'"
+            ) from e
+
+        from orchestration.locate_api import create_app
+
+        print(f"hinted-locate: POST frames to http://{args.host}:{args.port}/localize", flush=True)
+        uvicorn.run(create_app(locator, crs), host=args.host, port=args.port, log_level="warning")
+        return 0
+    answers, failed = [], 0
+    for path in args.images:
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            print(f"hinted-locate: {path}: cannot read ({e.strerror})", file=sys.stderr)
+            failed += 1
+            continue
+        try:
+            loc = locator.locate(decode_image(data, str(path)), str(path), args.hfov_deg)
+        except TrainerError as e:
+            print(f"hinted-locate: {e}", file=sys.stderr)
+            failed += 1
+            continue
+        a = answer(loc, crs)
+        answers.append(a)
+        print(json.dumps(a) if args.json else _line(a), flush=True)
+    if args.geojson is not None and answers:
+        tmp = args.geojson.with_name(args.geojson.name + ".tmp")
+        tmp.write_text(json.dumps(feature_collection(answers, crs), indent=1))
+        tmp.replace(args.geojson)
+        if not args.json:
+            print(f"footprints: {args.geojson}")
+    if answers and not crs and not args.json:
+        print("(no CRS known: give --crs EPSG:... for latitude and longitude)", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

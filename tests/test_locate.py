@@ -1,0 +1,243 @@
+"""hinted-locate: a user's frame in, a pose out (the command line and POST /localize).
+
+A PoseNet2 trained here on the fake tile (a few hundred steps of the small CNN) localizes
+crops rendered at known poses better than the mean pose; bad frames get clear errors.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from generator.batches import BatchMaker, batch_seeds
+from generator.cache import SceneCache
+from generator.regions import Region, build_region
+from generator.render import Renderer
+from generator.scenes import SceneSource
+from orchestration.locate import main
+from orchestration.locate_api import create_app
+from protocols import Batch, Camera, decode_batch, encode_batch
+from tests.conftest import write_tif
+from trainer.data import LocalSource
+from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
+from trainer.hints import RefineConfig
+from trainer.locate import Locator, decode_image
+from trainer.models import ModelConfig
+from trainer.train import TrainConfig, Trainer
+
+CAM = Camera(width=32, height=32)
+ALT = (120.0, 200.0)
+
+
+def _fake_tile(path: Path) -> Path:
+    rng = np.random.default_rng(7)
+    rows, cols = np.mgrid[0:100, 0:100]
+    base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
+    dn = (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
+    return write_tif(path, dn, descriptions=("B04", "B03", "B02"))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    tmp = tmp_path_factory.mktemp("locate")
+    region = build_region(
+        "fake",
+        [SceneSource(_fake_tile(tmp / "fake.tif"), scene_id="fake")],
+        cache=SceneCache(tmp / "c"),
+    )
+    maker = BatchMaker(region, CAM, ALT, split=None)
+
+    def make(i: int) -> Batch:
+        buf = np.empty((16, CAM.height, CAM.width, 3), np.uint8)
+        header, poses = maker.batch(
+            batch_seeds(0, "local", i, 16), buf, replica="local", sequence=i
+        )
+        return decode_batch([bytes(p) for p in encode_batch(header, buf, poses)])
+
+    runs = {}
+    for kind, steps in (("posenet2", 300), ("hinted_residual", 20)):
+        cfg = TrainConfig(
+            model=ModelConfig(kind=kind, backbone="small", hidden=(64,)),  # type: ignore[arg-type]
+            steps=steps,
+            lr=1e-3,
+            whitening_poses=2000,
+            eval_every=0,
+            log_every=50,
+            checkpoint_every=10_000,
+            refine=RefineConfig(max_iter=10),
+        )
+        Trainer(cfg, LocalSource(make), tmp / kind).train()
+        runs[kind] = tmp / kind / "checkpoint.pt"
+    return {"region": region, "maker": maker, "runs": runs, "tmp": tmp}
+
+
+def png(img: np.ndarray) -> bytes:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def _crops(region: Region, maker: BatchMaker, n: int) -> tuple[list[np.ndarray], np.ndarray]:
+    samples = [maker.sample(10_000 + i) for i in range(n)]
+    r = Renderer(region.scenes[0], CAM)
+    return [r.render(s.pose, max_invalid=None) for s in samples], np.array(
+        [[s.pose.x, s.pose.y] for s in samples]
+    )
+
+
+def test_a_rendered_crop_is_localized_better_than_the_mean_pose(trained: dict[str, Any]) -> None:
+    loc = Locator(trained["runs"]["posenet2"])
+    assert loc.camera == CAM and loc.crs == "EPSG:32632"  # both recorded from the frames
+    images, truth = _crops(trained["region"], trained["maker"], 40)
+    got = np.array(
+        [
+            (a.pose.x, a.pose.y)
+            for a in (loc.locate(decode_image(png(im), f"crop {i}")) for i, im in enumerate(images))
+        ]
+    )
+    err = np.linalg.norm(got - truth, axis=1)
+    mean_pose = truth.mean(axis=0)  # the best constant answer on these very crops
+    err_mean = np.linalg.norm(truth - mean_pose, axis=1)
+    assert np.median(err) < 0.6 * np.median(err_mean), (np.median(err), np.median(err_mean))
+
+
+def test_a_hinted_model_answers_with_hypotheses(trained: dict[str, Any]) -> None:
+    loc = Locator(trained["runs"]["hinted_residual"], n_hints=12)
+    images, _ = _crops(trained["region"], trained["maker"], 1)
+    a = loc.locate(images[0], "crop")
+    assert sum(h.support for h in a.hypotheses) == pytest.approx(1.0)
+    assert a.pose == a.hypotheses[0].pose
+    assert a.hypotheses[0].support == max(h.support for h in a.hypotheses)
+    assert 0.0 <= a.heading_deg < 360.0 and a.corners.shape == (4, 2)
+    # a wider lens at the same footprint is a lower camera
+    wide = loc.locate(images[0], "crop", hfov_deg=120.0)
+    assert wide.pose.altitude < a.pose.altitude
+    assert (wide.pose.x, wide.pose.y) == pytest.approx((a.pose.x, a.pose.y))
+
+
+def test_frames_of_another_size_and_aspect_are_fitted_to_the_camera(
+    trained: dict[str, Any],
+) -> None:
+    loc = Locator(trained["runs"]["posenet2"])
+    images, _ = _crops(trained["region"], trained["maker"], 1)
+    big = cv2.resize(images[0], (96, 96), interpolation=cv2.INTER_LINEAR)
+    wide = np.concatenate([big[:, :20], big, big[:, -20:]], axis=1)  # 136 x 96, extra margins
+    a, b = loc.locate(images[0]), loc.locate(wide)
+    assert b.input_shape == (96, 136)
+    assert np.hypot(a.pose.x - b.pose.x, a.pose.y - b.pose.y) < 60.0  # the same place
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height (a decompression bomb's shape)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+
+
+def bad_frames() -> list[tuple[str, bytes, type[Exception], str]]:
+    rgb = np.full((40, 40, 3), 120, np.uint8)
+    good = png(rgb)
+    return [
+        ("text", b"this is not an image", NotAnImageError, "not an image"),
+        ("empty", b"", NotAnImageError, "empty"),
+        ("truncated", good[: len(good) // 2], ImageError, "truncated or corrupt"),
+        ("grey", png(rgb[..., 0]), ImageError, "1 channel"),
+        ("rgba", png(np.dstack([rgb, rgb[..., :1]])), ImageError, "4 channels"),
+        ("huge", _png_header_only(100_000, 100_000), ImageTooLargeError, "above the limit"),
+        ("big", _png_header_only(9_000, 9_000), ImageTooLargeError, "9000 x 9000 pixels"),
+    ]
+
+
+@pytest.mark.parametrize(("name", "data", "error", "says"), bad_frames())
+def test_bad_frames_get_clear_errors(name: str, data: bytes, error: type, says: str) -> None:
+    with pytest.raises(error, match=says) as e:
+        decode_image(data, name)
+    assert str(e.value).startswith(name)
+
+
+def test_the_command_prints_the_pose_and_writes_geojson(
+    trained: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    images, _ = _crops(trained["region"], trained["maker"], 2)
+    paths = []
+    for i, im in enumerate(images):
+        paths.append(tmp_path / f"frame{i}.png")
+        paths[-1].write_bytes(png(im))
+    out = tmp_path / "where.geojson"
+    ckpt = str(trained["runs"]["hinted_residual"])
+    assert (
+        main([*map(str, paths), "--checkpoint", ckpt, "--hints", "4", "--geojson", str(out)]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "frame0.png: x " in text and "lat " in text and "heading " in text
+    assert "hypothesis 1:" in text or "support" not in text
+    doc = json.loads(out.read_text())
+    assert doc["type"] == "FeatureCollection" and len(doc["features"]) == 2
+    ring = doc["features"][0]["geometry"]["coordinates"][0]
+    assert len(ring) == 5 and ring[0] == ring[-1]
+    lon, lat = ring[0]
+    assert 10.2 < lon < 10.4 and 45.0 < lat < 45.2  # EPSG:32632 at (600 km, 5000 km): Lombardy
+    assert "crs" not in doc  # RFC 7946: longitude and latitude
+
+    # a bad frame among good ones: the good are answered, the bad named, the status says so
+    bad = tmp_path / "notes.txt"
+    bad.write_text("hello")
+    assert main([str(paths[0]), str(bad), "--checkpoint", ckpt, "--json"]) == 1
+    captured = capsys.readouterr()
+    assert json.loads(captured.out.splitlines()[0])["image"] == str(paths[0])
+    assert f"hinted-locate: {bad}: not an image" in captured.err
+    assert main([str(paths[0]), "--checkpoint", str(tmp_path / "none.pt")]) == 1
+    assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_post_localize_answers_and_refuses_bad_uploads(
+    trained: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import trainer.locate
+
+    loc = Locator(trained["runs"]["posenet2"])
+    client = TestClient(create_app(loc, loc.crs))
+    images, _ = _crops(trained["region"], trained["maker"], 1)
+    r = client.post("/localize?name=mine.png", content=png(images[0]))
+    assert r.status_code == 200, r.text
+    a = r.json()
+    assert a["image"] == "mine.png" and {"x", "y", "altitude", "heading_deg", "lat", "lon"} <= set(
+        a["pose"]
+    )
+    assert a["footprint"]["type"] == "Feature"
+    codes = {
+        "text": 415,
+        "empty": 415,
+        "truncated": 400,
+        "grey": 400,
+        "rgba": 400,
+        "huge": 413,
+        "big": 413,
+    }
+    for name, data, _, says in bad_frames():
+        r = client.post(f"/localize?name={name}", content=data)
+        assert r.status_code == codes[name], (name, r.text)
+        assert says in r.json()["detail"]
+    assert client.post("/localize?hfov_deg=500", content=png(images[0])).status_code == 422
+    assert client.get("/health").json()["model"] == "posenet2"
+    # still answering after all that
+    assert client.post("/localize", content=png(images[0])).status_code == 200
+    monkeypatch.setattr(trainer.locate, "MAX_IMAGE_BYTES", 1000)
+    small = TestClient(create_app(loc, loc.crs))
+    r = small.post("/localize", content=b"\0" * 5000)
+    assert r.status_code == 413 and "limit" in r.json()["detail"]

@@ -1,0 +1,238 @@
+"""Localize a user's own frame: decode it, shape it like the training images, refine a pose.
+
+What the input is taken to be (the README's "Localize your own frame" says the same):
+- a nadir (straight-down) RGB frame, 8 bits per channel, of the region the checkpoint was
+  trained on, north-up or any heading;
+- taken with the training camera's horizontal field of view, unless the caller gives its
+  own (``hfov_deg``): the network reads a ground footprint, so a wider lens at the same
+  place means a lower altitude, and the altitude is rescaled to the caller's lens;
+- centre-cropped to the training camera's aspect ratio, then resized to its pixels with an
+  area filter (a box over each output pixel, like the generator's exact filter) when it
+  shrinks, bilinear when it grows.
+
+A hinted model answers from several first hints (``n_hints``, drawn as at evaluation):
+the refined answers are grouped into hypotheses (answers closer than a quarter of the
+footprint's width), each with its support (the fraction of first hints that ended there);
+the best-supported is the answer. PoseNet2 has one answer.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+
+from protocols import Camera, Pose, footprint_corners, wrap_angle
+from trainer.errors import CheckpointError, ImageError, ImageTooLargeError, NotAnImageError
+from trainer.hints import RefineConfig, first_hints, refine
+from trainer.models import PoseNet
+from trainer.train import load_checkpoint, model_from_checkpoint
+
+MAX_IMAGE_BYTES = 64 * 2**20
+MAX_IMAGE_PIXELS = 64_000_000  # 8,000 x 8,000: decoding one holds 192 MB
+CLUSTER_FRACTION = 0.25  # answers closer than this fraction of the footprint width agree
+
+
+def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB from an encoded image (PNG, JPEG, TIFF, WebP, ...), or an error
+    naming ``name`` and what to give instead. The size is checked from the header, before
+    any pixel is decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    if len(data) > MAX_IMAGE_BYTES:
+        raise ImageTooLargeError(
+            f"{name}: {len(data) / 2**20:.0f} MiB is above the limit of "
+            f"{MAX_IMAGE_BYTES / 2**20:.0f} MiB; give a smaller frame (it is resized anyway)"
+        )
+    if not data:
+        raise NotAnImageError(f"{name}: empty; give a PNG or JPEG camera frame")
+    img: Image.Image
+    try:
+        img = Image.open(io.BytesIO(data))
+    except Image.DecompressionBombError as e:  # the header claims far more pixels than ours
+        raise ImageTooLargeError(
+            f"{name}: its header claims far more pixels than allowed, above the limit of "
+            f"{MAX_IMAGE_PIXELS:,} ({e}); downscale the frame first (it is resized anyway)"
+        ) from e
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise NotAnImageError(
+            f"{name}: not an image this reader knows ({type(e).__name__}); give a PNG or JPEG "
+            "RGB camera frame"
+        ) from e
+    w, h = img.size
+    if w < 1 or h < 1 or w * h > MAX_IMAGE_PIXELS:
+        raise ImageTooLargeError(
+            f"{name}: {w} x {h} pixels is above the limit of {MAX_IMAGE_PIXELS:,}; downscale "
+            "the frame first (it is resized to the model's input anyway)"
+        )
+    if img.mode == "P":  # a palette of colours: still an RGB picture
+        img = img.convert("RGB")
+    if img.mode != "RGB":
+        bands = len(img.getbands())
+        raise ImageError(
+            f"{name}: {bands} channel{'s' * (bands != 1)} ({img.mode}); the models take 8-bit "
+            "RGB frames: convert it to RGB (drop the alpha channel, or stack a grey band "
+            "three times only if the camera really was grey)"
+        )
+    try:
+        img.load()
+        arr = np.asarray(img, dtype=np.uint8)
+    except (OSError, ValueError, SyntaxError) as e:  # PIL's truncated or corrupt data
+        raise ImageError(
+            f"{name}: truncated or corrupt image data ({e}); send the whole file"
+        ) from e
+    if arr.shape != (h, w, 3):
+        raise ImageError(f"{name}: decoded to shape {arr.shape}, not {h} x {w} x 3")
+    return np.ascontiguousarray(arr)
+
+
+def fit_to_camera(image: npt.NDArray[np.uint8], camera: Camera) -> npt.NDArray[np.uint8]:
+    """Centre-crop to the camera's aspect ratio, then resize to its pixels."""
+    h, w = image.shape[:2]
+    aspect = camera.width / camera.height
+    if w / h > aspect:  # too wide: keep the middle columns
+        cw = max(1, round(h * aspect))
+        image = image[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+    elif w / h < aspect:
+        ch = max(1, round(w / aspect))
+        image = image[(h - ch) // 2 : (h - ch) // 2 + ch]
+    # a writable copy where needed: decoded images may be read-only views
+    x = torch.from_numpy(np.require(image, requirements=["C", "W"])).permute(2, 0, 1)[None].float()
+    size = (camera.height, camera.width)
+    if x.shape[2] >= size[0] and x.shape[3] >= size[1]:
+        x = F.interpolate(x, size=size, mode="area")
+    else:
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+    out = x[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+    return np.ascontiguousarray(out)
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    pose: Pose
+    support: float  # the fraction of first hints whose refinement ended here
+    iterations: float  # mean refinement iterations of those hints
+
+
+@dataclass(frozen=True)
+class Location:
+    name: str
+    pose: Pose  # the best-supported hypothesis; altitude for the caller's lens
+    hypotheses: tuple[Hypothesis, ...]  # best first
+    camera: Camera  # the training camera (its footprint is the ground the frame shows)
+    corners: npt.NDArray[np.float64]  # (4, 2) ground corners, the heading edge first
+    input_shape: tuple[int, int]  # (height, width) of the frame as given
+
+    @property
+    def heading_deg(self) -> float:
+        """Compass heading in [0, 360): 0 is grid north, 90 east."""
+        return math.degrees(self.pose.yaw) % 360.0
+
+
+def _group(poses: npt.NDArray[np.float64], radius: float) -> list[npt.NDArray[np.intp]]:
+    """Indices of answers grouped greedily around the densest ones (lateral distance)."""
+    xy = poses[:, :2]
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    left = np.ones(len(poses), bool)
+    groups = []
+    while left.any():
+        counts = ((d <= radius) & left[None] & left[:, None]).sum(axis=1)
+        counts[~left] = -1
+        centre = int(counts.argmax())
+        members = np.flatnonzero((d[centre] <= radius) & left)
+        groups.append(members)
+        left[members] = False
+    return groups
+
+
+def _mean_pose(poses: npt.NDArray[np.float64]) -> Pose:
+    yaw = math.atan2(float(np.sin(poses[:, 3]).mean()), float(np.cos(poses[:, 3]).mean()))
+    x, y, alt = (float(v) for v in poses[:, :3].mean(axis=0))
+    return Pose(x=x, y=y, altitude=max(alt, 1e-3), yaw=wrap_angle(yaw))
+
+
+class Locator:
+    """A checkpoint ready to localize frames; thread-safe (one frame at a time)."""
+
+    def __init__(
+        self, checkpoint: Path, device: str = "cpu", n_hints: int = 16, seed: int = 0
+    ) -> None:
+        if n_hints < 1:
+            raise ValueError(f"n_hints must be at least 1, got {n_hints}")
+        state = load_checkpoint(checkpoint)
+        if not state.get("camera"):
+            raise CheckpointError(
+                f"{checkpoint}: this checkpoint does not record its training camera (it was "
+                "written before checkpoints did); train again, or resume it for a step"
+            )
+        self.camera = Camera.model_validate(state["camera"])
+        self.crs: str | None = state.get("crs")
+        self.model: PoseNet
+        self.model, cfg, self.step = model_from_checkpoint(checkpoint, device)
+        self.kind = cfg.model.kind
+        self.refine_cfg = RefineConfig(
+            tol=cfg.refine.tol, max_iter=cfg.refine.max_iter, start="normal"
+        )
+        self.n_hints = n_hints if self.model.cfg.hinted else 1
+        self.device = device
+        self.seed = seed
+        self._lock = threading.Lock()
+
+    @torch.no_grad()
+    def locate(
+        self, image: npt.NDArray[np.uint8], name: str = "frame", hfov_deg: float | None = None
+    ) -> Location:
+        """The pose of one (H, W, 3) uint8 RGB frame; ``hfov_deg`` is its lens's field of view
+        when it differs from the training camera's."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ImageError(
+                f"{name}: expected an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}"
+            )
+        if hfov_deg is not None and not 1.0 <= hfov_deg <= 170.0:
+            raise ValueError(f"{name}: a field of view of {hfov_deg} degrees; give 1 to 170")
+        x = torch.from_numpy(fit_to_camera(image, self.camera))[None].to(self.device)
+        with self._lock:
+            emb = self.model.embed(x)
+            n = self.n_hints
+            gen = torch.Generator().manual_seed(self.seed)
+            h0 = first_hints(self.refine_cfg, self.model.whitening.cpu(), n, gen)
+            r = refine(
+                self.model,
+                emb.expand(n, -1),
+                h0.to(self.device),
+                self.refine_cfg.tol,
+                self.refine_cfg.max_iter,
+            )
+            poses = self.model.whitening.cpu().to_poses(r.final.cpu())
+        iters = r.iterations.cpu().numpy().astype(float)
+        width = self.camera.footprint(float(np.median(poses[:, 2])))[0]
+        groups = _group(poses, CLUSTER_FRACTION * width)
+        scale = 1.0
+        if hfov_deg is not None:  # the same ground footprint under the caller's lens
+            scale = math.tan(math.radians(self.camera.hfov_deg) / 2) / math.tan(
+                math.radians(hfov_deg) / 2
+            )
+        hyps = []
+        for g in sorted(groups, key=lambda g: (-len(g), float(iters[g].mean()))):
+            p = _mean_pose(poses[g])
+            hyps.append(Hypothesis(p, len(g) / n, float(iters[g].mean())))
+        best = hyps[0].pose
+        corners = footprint_corners(best, self.camera)  # ground: the training camera's view
+        scaled = tuple(
+            Hypothesis(
+                Pose(x=h.pose.x, y=h.pose.y, altitude=h.pose.altitude * scale, yaw=h.pose.yaw),
+                h.support,
+                h.iterations,
+            )
+            for h in hyps
+        )
+        return Location(
+            name, scaled[0].pose, scaled, self.camera, corners, (image.shape[0], image.shape[1])
+        )
