@@ -5,7 +5,7 @@ PYTHON ?= python3
 # The machine's local PyTorch build (a CUDA build that runs on the CPU too); set TORCH= to skip.
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 
-.PHONY: setup farm demo test lint bench clean
+.PHONY: setup farm view demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ setup: $(VENV)/.installed
 # minutes each on the CPU, fed by two local generators, and print the evaluation table.
 farm: setup
 	$(VENV)/bin/hinted-farm up --generators 2 --minutes 3
+
+# The browser viewer over the built-in synthetic region, with the runs under ./runs.
+view: setup
+	$(VENV)/bin/hinted-generator preview --runs runs
 
 # Sample crops of the built-in synthetic region into ./crops.
 demo: setup

@@ -9,6 +9,7 @@ Scene ids are looked up among the loaded scenes; none reaches the file system.
 import logging
 import math
 from collections.abc import Callable
+from pathlib import Path
 from typing import Annotated, Any
 
 import cv2
@@ -30,6 +31,7 @@ from generator.errors import (
 from generator.regions import Region
 from generator.render import Filter, Renderer
 from generator.render import overview as overview_image
+from generator.viewer import add_viewer
 from protocols import Camera, Pose, SceneDescriptor, footprint_corners
 
 log = logging.getLogger("hinted.api")
@@ -143,6 +145,8 @@ def create_app(
     max_size: int = 1024,
     max_invalid: float = 0.0,
     filter: Filter = "exact",
+    runs: Path | None = None,
+    localize_url: str | None = None,
     health: Callable[[], dict[str, object]] | None = None,
 ) -> FastAPI:
     """The preview app over one region; ``health`` adds live figures (the stream's) to /health."""
@@ -314,4 +318,13 @@ def create_app(
             raise ValueError("a footprint needs x, y and altitude (and yaw)")
         return Response(_png(img), media_type=PNG, headers=headers)
 
+    add_viewer(
+        app,
+        region,
+        camera,
+        altitude_range,
+        max_invalid=max_invalid,
+        runs=runs,
+        localize_url=localize_url,
+    )
     return app

@@ -188,6 +188,8 @@ def _preview_server(
         max_size=settings.preview_max_size,
         max_invalid=settings.max_invalid,
         filter=settings.filter,
+        runs=settings.runs,
+        localize_url=settings.localize_url,
         health=health,
     )
     config = uvicorn.Config(
@@ -204,7 +206,13 @@ def _preview_server(
 
 
 def _preview(settings: GeneratorSettings, region: Region) -> int:
-    _preview_server(settings, region).run()
+    server = _preview_server(settings, region)
+    print(
+        f"viewer: http://{settings.preview_host}:{settings.preview_port}/viewer"
+        + (f" (runs from {settings.runs})" if settings.runs else ""),
+        flush=True,
+    )
+    server.run()
     return 0
 
 

@@ -103,6 +103,14 @@ class GeneratorSettings(BaseSettings):
     preview_host: str = "127.0.0.1"
     preview_port: int = Field(PREVIEW_PORT, ge=0, le=65535)
     preview_max_size: int = Field(1024, ge=8, le=4096, description="largest preview side, pixels")
+    runs: Path | None = Field(
+        None, description="viewer: a folder of runs whose predictions /viewer can draw"
+    )
+    localize_url: str | None = Field(
+        None,
+        max_length=2000,
+        description="viewer: where hinted-locate serve answers (e.g. http://127.0.0.1:8001)",
+    )
     preview_max_connections: int = Field(
         64, ge=1, description="open preview connections, at most; more get 503 (slow clients)"
     )
@@ -161,6 +169,7 @@ STREAM_FIELDS = (
 REPLY_FIELDS = ("reply_address", "max_eval_count", "max_reply_mib")
 PREVIEW_FIELDS = (
     "serve_preview", "preview_host", "preview_port", "preview_max_size", "preview_max_connections",
+    "runs", "localize_url",
 )  # fmt: skip
 
 

@@ -14,6 +14,7 @@ network: DIR/trainer for the trainer, DIR/generator for every replica.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
@@ -68,10 +69,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _quiet_terminal() -> None:
+    """Warnings and errors only on the terminal; every record goes to each run folder's
+    train.log (and the generators' to logs/generator-I.log) as hinted-train writes them."""
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(name)s %(levelname)s %(message)s"))
+        handler.setLevel(logging.WARNING)
+        root.addHandler(handler)
+    root.setLevel(logging.INFO)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "keys":
         return _keys(args.folder)
+    _quiet_terminal()
     gen_args = [
         f"--width={args.size}",
         f"--height={args.size}",

@@ -8,6 +8,7 @@ from typing import Any
 
 from fastapi import FastAPI, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.middleware.cors import CORSMiddleware
 
 from orchestration.locate import answer
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
@@ -22,6 +23,11 @@ def create_app(locator: Locator, crs: str | None = None, max_connections: int = 
     app = FastAPI(
         title="Hinted Networks localization",
         description="Where was this frame taken? POST the image file as the request body.",
+    )
+    # the viewer (the generator's preview, another origin) posts frames here from the browser;
+    # the answer is only a pose, so any origin may ask
+    app.add_middleware(
+        CORSMiddleware, allow_origins=["*"], allow_methods=["GET", "POST"], allow_headers=["*"]
     )
     status = {NotAnImageError: 415, ImageTooLargeError: 413, ImageError: 400}
 

@@ -17,7 +17,8 @@ import subprocess
 import sys
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from pathlib import Path
+from typing import IO, Any
 
 from orchestration.errors import MissingExtraError
 
@@ -55,32 +56,62 @@ def _die_with_parent() -> None:
         pass
 
 
-def _generator(command: str, args: Sequence[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "generator.cli", command, *args],
-        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-    )
+QUIET_LEVELS = (b" INFO ", b" DEBUG ")
+
+
+def _tee(pipe: IO[bytes], log: IO[bytes], prefix: bytes) -> None:
+    """Every line of a child's output into its log file; to the terminal, all but its INFO
+    and DEBUG log lines (warnings, errors and anything unformatted, such as a traceback)."""
+    with pipe, log:
+        for line in pipe:
+            log.write(line)
+            if not any(q in line[:80] for q in QUIET_LEVELS):
+                sys.stderr.buffer.write(prefix + line)
+                sys.stderr.flush()
+
+
+def _generator(
+    command: str, args: Sequence[str], log: Path | None = None
+) -> subprocess.Popen[bytes]:
+    """A ``hinted-generator`` child; with ``log``, its output goes to that file (appended)
+    and only its warnings and errors reach the terminal."""
+    cmd = [sys.executable, "-m", "generator.cli", command, *args]
+    preexec = _die_with_parent if sys.platform.startswith("linux") else None
+    if log is None:
+        return subprocess.Popen(cmd, preexec_fn=preexec)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    fh = log.open("ab", buffering=0)
+    p = subprocess.Popen(cmd, preexec_fn=preexec, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    assert p.stdout is not None
+    prefix = f"[{log.stem}] ".encode()
+    threading.Thread(target=_tee, args=(p.stdout, fh, prefix), daemon=True).start()
+    return p
 
 
 def spawn_generators(
-    n: int, stream: str, reply: str, extra: Sequence[str] = ()
+    n: int, stream: str, reply: str, extra: Sequence[str] = (), log_dir: Path | None = None
 ) -> list[subprocess.Popen[bytes]]:
     """``n`` local ``hinted-generator run`` processes connecting to ``stream``; the first also
-    serves render requests on ``reply`` (when it is not empty)."""
+    serves render requests on ``reply`` (when it is not empty). With ``log_dir``, each logs
+    to ``log_dir/generator-I.log`` and only warnings and errors reach the terminal."""
     if n <= 0:
         return []
     require_generator("--generators")
     procs = []
     for i in range(n):
         args = ["--stream-address", stream, *extra, "--reply-address", reply if i == 0 else ""]
-        procs.append(_generator("run", args))
+        log = log_dir / f"generator-{i}.log" if log_dir is not None else None
+        procs.append(_generator("run", args, log))
     return procs
 
 
-def spawn_render_server(reply: str, extra: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+def spawn_render_server(
+    reply: str, extra: Sequence[str] = (), log_dir: Path | None = None
+) -> subprocess.Popen[bytes]:
     """A local ``hinted-generator serve`` on ``reply`` (evaluation sets, overviews)."""
     require_generator("a local render server")
-    return _generator("serve", ["--reply-address", reply, *extra])
+    log = log_dir / "render-server.log" if log_dir is not None else None
+    return _generator("serve", ["--reply-address", reply, *extra], log)
 
 
 def stop(procs: Sequence[subprocess.Popen[bytes]], timeout_s: float = 20.0) -> None:

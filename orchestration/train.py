@@ -13,12 +13,14 @@ processes): ``torchrun --nproc_per_node N -m orchestration.train ...``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +43,26 @@ if TYPE_CHECKING:  # torch loads only once the command line is known to be good
     from trainer.train import TrainConfig
 
 log = logging.getLogger("hinted.trainer")
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
+@contextlib.contextmanager
+def log_file(path: Path) -> Iterator[None]:
+    """Every log record at INFO and above also goes into ``path`` (appended) while inside."""
+    root = logging.getLogger()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    handler.setLevel(logging.INFO)
+    level = root.level
+    root.addHandler(handler)
+    root.setLevel(min(level, logging.INFO) if level != logging.NOTSET else logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        handler.close()
 
 
 def _parser(prog: str, description: str, fields: tuple[str, ...]) -> argparse.ArgumentParser:
@@ -136,8 +158,13 @@ def train_main(argv: list[str] | None = None) -> int:
     s, _ = settings_from(p, argv)
     if s.out is None:
         p.exit(2, "hinted-train: --out (env HINTED_TRAINER_OUT): give the run folder\n")
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+    with log_file(s.out / "train.log"):
+        return _train(s)
 
+
+def _train(s: TrainerSettings) -> int:
+    assert s.out is not None
     import torch
     import torch.distributed as dist
 
@@ -181,7 +208,9 @@ def train_main(argv: list[str] | None = None) -> int:
                 max_message_mib=s.max_frame_mib,
             )
             reply = s.eval_address if rank == 0 else ""
-            procs = spawn_generators(s.generators, source.endpoint, reply, s.generator_arg)
+            procs = spawn_generators(
+                s.generators, source.endpoint, reply, s.generator_arg, log_dir=s.out / "logs"
+            )
             evals = eval_set(s, procs)[:2] if s.eval_count > 0 and rank == 0 else None
             trainer = Trainer(
                 cfg,
@@ -255,7 +284,8 @@ def eval_main(argv: list[str] | None = None) -> int:
             raise OrchestrationError("--eval-count must be at least 1")
         # a local render server for the evaluation set (one is enough: the set is seeded)
         if s.generators:
-            procs = [spawn_render_server(s.eval_address, s.generator_arg)]
+            logs = args.out / "logs" if args.out else None
+            procs = [spawn_render_server(s.eval_address, s.generator_arg, log_dir=logs)]
         return _evaluate(s, args.checkpoints, args.out, procs)
     except OrchestrationError as e:
         print(f"hinted-eval: {e}", file=sys.stderr)

@@ -419,3 +419,22 @@ def test_googlenet_backbone_gives_the_1024_d_embedding_with_transform_input_off(
     net.eval()
     with torch.no_grad():
         assert net(torch.zeros(2, 3, 96, 96)).shape == (2, 1024)
+
+
+def test_the_table_stays_aligned_whatever_the_names() -> None:
+    from trainer.evaluate import EvalResult, table
+
+    med = {"lateral_m": 11314.2, "heading_deg": 84.61, "altitude_m": 312.0}
+    results = [
+        EvalResult(name, med, [], it, wall, np.zeros((0, 5)), np.zeros((0, 4)))
+        for name, it, wall in [
+            ("mean pose", 0.0, 0.0),
+            ("hinted_residual (hinted_residual, step 1931)", 12.5, 3.25),
+            ("posenet2 (pn, step 2554)", 1.0, 0.5),
+        ]
+    ]
+    rows = table(results).splitlines()
+    assert len({len(r) for r in rows}) == 1, rows  # every row as wide as the header
+    for col in ("lateral", "heading", "altitude", "iters", "wall s"):
+        end = rows[0].index(col) + len(col)
+        assert all(r[end - 1] != " " and (end == len(r) or r[end] == " ") for r in rows), col

@@ -124,14 +124,17 @@ def fmt(m: dict[str, float]) -> str:
 
 
 def table(results: list[EvalResult]) -> str:
+    """The paper's columns, aligned whatever the names' lengths."""
+    name_w = max([len("model"), *(len(r.name) for r in results)])
     rows = [
-        f"{'model':<34} {'lateral':>10} {'heading':>9} {'altitude':>10} {'iters':>6} {'wall s':>7}"
+        f"{'model':<{name_w}}  {'lateral':>10} {'heading':>9} {'altitude':>10} {'iters':>6} "
+        f"{'wall s':>7}"
     ]
     for r in results:
         m = r.median
         rows.append(
-            f"{r.name:<34} {m['lateral_m']:>8.0f} m {m['heading_deg']:>7.2f}° {m['altitude_m']:>8.0f} m "
-            f"{r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
+            f"{r.name:<{name_w}}  {m['lateral_m']:>8.0f} m {m['heading_deg']:>8.2f}° "
+            f"{m['altitude_m']:>8.0f} m {r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
         )
     return "\n".join(rows)
 

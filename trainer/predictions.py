@@ -17,12 +17,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocols.predictions import FIELDS, read_rows
 from trainer.errors import TrainerError
 from trainer.evaluate import EvalResult
 
-FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
-          "pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin",
-          "lateral_m", "heading_deg", "altitude_m", "iterations"]  # fmt: skip
 Row = dict[str, Any]
 
 
@@ -74,11 +72,14 @@ def read_predictions(path: Path) -> list[Row]:
     """The rows of ``predictions.csv``, or of a gzipped ``predictions.csv.gz`` beside it."""
     gz = path.with_name(path.name + ".gz")
     if not path.is_file() and gz.is_file():
-        with gzip.open(gz, "rt", newline="") as fh:
-            return list(csv.DictReader(fh))
+        path = gz
     if not path.is_file():
         raise TrainerError(
             f"{path}: no predictions; run hinted-experiment run or hinted-eval first"
         )
-    with path.open(newline="") as fh:
-        return list(csv.DictReader(fh))
+    try:
+        return list(read_rows(path))
+    except ValueError as e:
+        raise TrainerError(
+            f"{e}; write it again with hinted-eval --out or hinted-experiment"
+        ) from e

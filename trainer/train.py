@@ -316,6 +316,13 @@ class Trainer:
         z = self.model.whitening.whiten(targets(poses.double()))
         return bool(torch.isfinite(z).all()) and float(z.abs().max()) <= IMPLAUSIBLE
 
+    def _progress(self, deadline: float) -> str:
+        """'step 350/2000', or for a run limited by minutes 'step 350, 1.2 of 3 min'."""
+        if not self.cfg.max_minutes:
+            return f"step {self.step}/{self.cfg.steps}"
+        spent = self.cfg.max_minutes - max(0.0, deadline - time.monotonic()) / 60
+        return f"step {self.step}, {spent:.1f} of {self.cfg.max_minutes:g} min"
+
     def train_step(self, b: TrainBatch) -> dict[str, float] | None:
         """One optimizer step on a batch; None when the batch or its loss is refused (counted
         in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken."""
@@ -398,8 +405,9 @@ class Trainer:
         if main and fh.tell() == 0:
             writer.writeheader()
         # a bar on a terminal; on a log file, one line per log interval
+        # a run limited by minutes counts its steps against no total (its cap is a formality)
         bar = tqdm(
-            total=self.cfg.steps,
+            total=None if self.cfg.max_minutes else self.cfg.steps,
             initial=self.step,
             disable=not (main and sys.stderr.isatty()),
             desc=self.cfg.model.kind,
@@ -466,11 +474,9 @@ class Trainer:
                             for k, v in row.items()
                             if k != "step" and not math.isnan(v)
                         )
-                        print(
-                            f"[{self.cfg.model.kind}] step {self.step}/{self.cfg.steps} {msg}",
-                            file=sys.stderr,
-                            flush=True,
-                        )
+                        # a log record, not a print: the run's log file keeps it, and a
+                        # terminal set to warnings only (hinted-farm) stays short
+                        log.info("[%s] %s %s", self.cfg.model.kind, self._progress(deadline), msg)
                     t_last, wait, seen = time.perf_counter(), 0.0, 0
                 if self.step % self.cfg.checkpoint_every == 0 or last:
                     self.save()

@@ -1,0 +1,152 @@
+"""The browser viewer (``GET /viewer``): a scene's overview with a footprint to drag and
+rotate beside its live crop, a seeded batch's footprints, a run's predictions, and a drop
+zone for ``hinted-locate serve``.
+
+The page is one static HTML file (``static/viewer.html``: plain HTML and JavaScript, no
+build step, nothing fetched from elsewhere). What it needs beyond the preview's own
+endpoints is here: the camera and altitude range (``/viewer/config``), poses drawn as the
+generator draws them (``/poses/random``), and the run folders under ``--runs`` with their
+per-sample predictions (``/runs``, ``/runs/{name}/predictions``), read with the standard
+library: the generator imports nothing of the trainer.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import FastAPI, HTTPException, Query
+from fastapi.responses import HTMLResponse
+
+from generator.batches import eval_seeds
+from generator.camera import PoseSampler
+from generator.regions import Region
+from protocols import Camera
+from protocols.predictions import predictions_file, read_rows
+
+MAX_POSES = 512  # footprints per /poses/random request
+MAX_ROWS = 2000  # predictions per /runs/{name}/predictions request
+RUN_DEPTH = 3  # how deep under --runs a run folder may sit
+
+
+def run_folders(root: Path | None) -> dict[str, Path]:
+    """Run name (its path under ``root``, with /) to folder, for every folder holding
+    predictions, at most ``RUN_DEPTH`` levels down. Names come only from this listing, so a
+    request can name no folder outside ``root``."""
+    if root is None or not root.is_dir():
+        return {}
+    found: dict[str, Path] = {}
+    frontier = [root]
+    for _ in range(RUN_DEPTH + 1):
+        nxt = []
+        for folder in frontier:
+            if predictions_file(folder) is not None:
+                found[folder.relative_to(root).as_posix() or "."] = folder
+            try:
+                nxt += sorted(p for p in folder.iterdir() if p.is_dir() and not p.is_symlink())
+            except OSError:
+                continue
+        frontier = nxt
+    return found
+
+
+def _number(row: dict[str, str], key: str) -> float:
+    v = float(row[key])
+    if not math.isfinite(v):
+        raise ValueError(f"{key} is {v}")
+    return v
+
+
+def add_viewer(
+    app: FastAPI,
+    region: Region,
+    camera: Camera,
+    altitude_range: tuple[float, float],
+    *,
+    max_invalid: float = 0.0,
+    runs: Path | None = None,
+    localize_url: str | None = None,
+) -> None:
+    page = resources.files("generator").joinpath("static/viewer.html").read_text("utf-8")
+
+    @app.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
+    def viewer() -> HTMLResponse:
+        return HTMLResponse(page)
+
+    @app.get("/viewer/config")
+    def viewer_config() -> dict[str, Any]:
+        """What the viewer draws with: the camera, the altitude range, the runs it can show
+        and where ``hinted-locate serve`` answers (None: no drop zone)."""
+        return {
+            "region": region.name,
+            "camera": camera.model_dump(),
+            "altitude": list(altitude_range),
+            "runs": sorted(run_folders(runs)),
+            "localize_url": localize_url,
+        }
+
+    @app.get("/poses/random")
+    def poses_random(
+        seed: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
+        count: Annotated[int, Query(ge=1, le=MAX_POSES)] = 16,
+    ) -> list[dict[str, float]]:
+        """``count`` valid poses drawn from ``seed`` (an evaluation set's seeds), as
+        ``{x, y, altitude, yaw}``: the footprints of a seeded batch."""
+        sampler = PoseSampler(
+            camera, region.grid, region.validity, altitude_range, max_invalid, name=region.name
+        )
+        out = []
+        for s in eval_seeds(seed, count):
+            p = sampler.sample(np.random.default_rng(s))
+            out.append({"x": p.x, "y": p.y, "altitude": p.altitude, "yaw": p.yaw})
+        return out
+
+    @app.get("/runs")
+    def get_runs() -> list[str]:
+        """The run folders under ``--runs`` that hold predictions."""
+        return sorted(run_folders(runs))
+
+    @app.get("/runs/{name:path}/predictions")
+    def run_predictions(
+        name: str,
+        limit: Annotated[int, Query(ge=1, le=MAX_ROWS)] = 200,
+        model: Annotated[str | None, Query(max_length=200)] = None,
+    ) -> dict[str, Any]:
+        """Up to ``limit`` rows of a run's predictions (of one ``model`` when given), with
+        the predicted heading as an angle, and the models the file holds."""
+        folder = run_folders(runs).get(name)
+        path = predictions_file(folder) if folder is not None else None
+        if path is None:
+            raise HTTPException(404, f"no run {name!r} with predictions; see GET /runs")
+        try:
+            rows = read_rows(path)
+        except (OSError, csv.Error, ValueError, EOFError) as e:
+            raise HTTPException(422, f"{name}: cannot read its predictions ({e})") from e
+        models = sorted({r["model"] for r in rows})
+        out = []
+        for r in rows:
+            if model is not None and r["model"] != model:
+                continue
+            try:
+                out.append(
+                    {
+                        "model": r["model"],
+                        "index": int(r["index"]),
+                        "scene": r["scene"],
+                        **{k: _number(r, k) for k in ("x", "y", "altitude", "yaw")},
+                        "pred_x": _number(r, "pred_x"),
+                        "pred_y": _number(r, "pred_y"),
+                        "pred_altitude": _number(r, "pred_altitude"),
+                        "pred_yaw": math.atan2(_number(r, "pred_sin"), _number(r, "pred_cos")),
+                        **{k: _number(r, k) for k in ("lateral_m", "heading_deg", "altitude_m")},
+                    }
+                )
+            except (KeyError, ValueError):
+                continue  # a damaged row: skipped, the others drawn
+            if len(out) >= limit:
+                break
+        return {"run": name, "models": models, "rows": out}

@@ -1,0 +1,40 @@
+"""The per-sample predictions file (``predictions.csv``, or ``.csv.gz``): its columns, and
+reading it back with the standard library only.
+
+``trainer/predictions.py`` writes it (``hinted-eval --out``, ``hinted-experiment``); the
+generator's viewer reads it to draw a run's results. One row per (image, first hint):
+which run (seed, model, start), the sample (index, scene, true pose), the prediction in
+target form (``pred_cos``/``pred_sin`` as the network gave them), its errors and the
+refinement iterations it took.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+from pathlib import Path
+
+FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
+          "pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin",
+          "lateral_m", "heading_deg", "altitude_m", "iterations"]  # fmt: skip
+NAME = "predictions.csv"
+
+
+def predictions_file(folder: Path) -> Path | None:
+    """``folder``'s predictions file (plain or gzipped), or None."""
+    for name in (NAME, NAME + ".gz"):
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a predictions file, as strings; gzipped when its name ends in ``.gz``.
+    Raises OSError, csv.Error or ValueError (a missing column) on a bad file."""
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt", newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [f for f in FIELDS if f not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: not a predictions file (no column {missing[0]!r})")
+        return list(reader)

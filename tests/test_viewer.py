@@ -1,0 +1,244 @@
+"""The browser viewer: its endpoints, then the page itself in headless Chromium.
+
+The browser test drives Debian's chromium through its chromedriver (Selenium), against a
+preview and a ``hinted-locate serve`` app on 127.0.0.1: it drags the footprint and sees
+the crop change, loads a tiny run and finds its predicted footprints drawn, and gives a
+frame to the localize zone and sees the answer drawn. Screenshots go to
+``$HINTED_TEST_ARTIFACTS`` (default ``test-artifacts/``). Without a browser it is skipped,
+saying what to install.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+import uvicorn
+from fastapi.testclient import TestClient
+
+from generator.api import create_app
+from generator.cache import SceneCache
+from generator.regions import Region, build_region
+from generator.render import Renderer
+from generator.scenes import SceneSource
+from protocols import Camera, Pose
+from protocols.predictions import FIELDS
+from tests.conftest import write_tif
+
+ROOT = Path(__file__).resolve().parents[1]
+CAM = Camera(width=32, height=32)
+ALT = (120.0, 200.0)
+ARTIFACTS = Path(os.environ.get("HINTED_TEST_ARTIFACTS", ROOT / "test-artifacts"))
+
+
+def _tile(path: Path) -> Path:
+    rng = np.random.default_rng(7)
+    rows, cols = np.mgrid[0:100, 0:100]
+    base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
+    dn = (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
+    return write_tif(path, dn, descriptions=("B04", "B03", "B02"))
+
+
+@pytest.fixture(scope="module")
+def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
+    tmp = tmp_path_factory.mktemp("viewer")
+    return build_region(
+        "fake", [SceneSource(_tile(tmp / "fake.tif"), scene_id="fake")], cache=SceneCache(tmp / "c")
+    )
+
+
+def write_run(folder: Path, n: int = 6) -> list[dict[str, Any]]:
+    """A tiny run's predictions.csv: true poses across the tile, predictions 40 m east."""
+    import csv
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(n):
+        x, y, yaw = 600300.0 + 80 * i, 4999500.0 + 40 * i, 0.3 * i
+        rows.append({
+            "seed": 0, "model": "posenet2 (pn, step 9)", "start": "normal", "index": i,
+            "scene": "fake", "x": x, "y": y, "altitude": 150.0, "yaw": yaw,
+            "pred_x": x + 40.0, "pred_y": y, "pred_altitude": 160.0,
+            "pred_cos": math.cos(yaw + 0.1), "pred_sin": math.sin(yaw + 0.1),
+            "lateral_m": 40.0, "heading_deg": 5.73, "altitude_m": 10.0, "iterations": 1,
+        })  # fmt: skip
+    with (folder / "predictions.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    return rows
+
+
+def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs / "exp" / "pn")
+    (runs / "broken").mkdir(parents=True)
+    (runs / "broken" / "predictions.csv").write_text("seed,model\n0,x\n")
+    (runs / "empty").mkdir()
+    client = TestClient(create_app(region, CAM, ALT, runs=runs, localize_url="http://x:1"))
+    page = client.get("/viewer")
+    assert page.status_code == 200 and "<svg" in page.text and "cdn" not in page.text.lower()
+    assert "http://" not in page.text.replace('"http://www.w3.org/2000/svg"', "")  # no CDN
+    cfg = client.get("/viewer/config").json()
+    assert cfg["camera"] == CAM.model_dump() and cfg["altitude"] == list(ALT)
+    assert cfg["runs"] == ["broken", "exp/pn"] and cfg["localize_url"] == "http://x:1"
+    poses = client.get("/poses/random?seed=4&count=20").json()
+    assert len(poses) == 20 and poses == client.get("/poses/random?seed=4&count=20").json()
+    for p in poses:  # every one renders: the sampler's valid poses
+        Renderer(region.scenes[0], CAM).render(Pose(**p))
+    assert client.get("/poses/random?count=100000").status_code == 422
+    got = client.get("/runs/exp/pn/predictions?limit=4").json()
+    assert got["models"] == ["posenet2 (pn, step 9)"] and len(got["rows"]) == 4
+    assert got["rows"][1]["pred_yaw"] == pytest.approx(0.4)
+    assert client.get("/runs/exp/pn/predictions?model=other").json()["rows"] == []
+    assert client.get("/runs/broken/predictions").status_code == 422
+    for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
+        assert client.get(f"/runs/{name}/predictions").status_code == 404, name
+    assert TestClient(create_app(region, CAM, ALT)).get("/runs").json() == []
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def served(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """Serve apps on 127.0.0.1 in threads; returns each one's base URL."""
+    servers: list[tuple[uvicorn.Server, threading.Thread]] = []
+
+    def serve(app: Any) -> str:
+        port = _free_port()
+        server = uvicorn.Server(
+            uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
+        )
+        t = threading.Thread(target=server.run, daemon=True)
+        t.start()
+        deadline = time.monotonic() + 30
+        while not server.started:
+            if time.monotonic() > deadline or not t.is_alive():
+                raise RuntimeError("the test server did not start")
+            time.sleep(0.05)
+        servers.append((server, t))
+        return f"http://127.0.0.1:{port}"
+
+    yield serve
+    for server, t in servers:
+        server.should_exit = True
+        t.join(10)
+
+
+def _browser() -> tuple[str, str]:
+    chromium = (
+        os.environ.get("HINTED_CHROMIUM")
+        or shutil.which("chromium")
+        or shutil.which("chromium-browser")
+    )
+    driver = shutil.which("chromedriver")
+    if not chromium or not driver:
+        pytest.skip(
+            "no chromium and chromedriver here: apt-get install chromium chromium-driver "
+            "(.ci/run does) to run the browser test"
+        )
+    pytest.importorskip(
+        "selenium", reason="pip install selenium (the dev extra) for the browser test"
+    )
+    return chromium, driver
+
+
+@pytest.mark.slow
+def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) -> None:
+    chromium, chromedriver = _browser()
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select, WebDriverWait
+
+    from generator.batches import BatchMaker, batch_seeds
+    from orchestration.locate_api import create_app as locate_app
+    from protocols import decode_batch, encode_batch
+    from trainer.data import LocalSource
+    from trainer.locate import Locator
+    from trainer.models import ModelConfig
+    from trainer.train import TrainConfig, Trainer
+
+    # a tiny hinted model for the localize zone (its answer's quality is not the point here)
+    maker = BatchMaker(region, CAM, ALT, split=None)
+
+    def make(i: int) -> Any:
+        buf = np.empty((8, 32, 32, 3), np.uint8)
+        header, poses = maker.batch(batch_seeds(0, "v", i, 8), buf, replica="v", sequence=i)
+        return decode_batch([bytes(p) for p in encode_batch(header, buf, poses)])
+
+    cfg = TrainConfig(
+        model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
+        steps=5, whitening_poses=1000, eval_every=0, log_every=5, checkpoint_every=5,
+    )  # fmt: skip
+    Trainer(cfg, LocalSource(make), tmp_path / "hr").train()
+    locator = Locator(tmp_path / "hr" / "checkpoint.pt", n_hints=4)
+    localize = served(locate_app(locator, locator.crs))
+    rows = write_run(tmp_path / "runs" / "pn")
+    preview = served(create_app(region, CAM, ALT, runs=tmp_path / "runs", localize_url=localize))
+    frame = tmp_path / "frame.png"
+    crop = Renderer(region.scenes[0], CAM).render(maker.sample(3).pose, max_invalid=None)
+    cv2.imwrite(str(frame), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+              "--window-size=1300,900"):  # fmt: skip
+        opts.add_argument(a)
+    driver = webdriver.Chrome(service=Service(chromedriver), options=opts)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    wait = WebDriverWait(driver, 30)
+    try:
+        driver.get(f"{preview}/viewer")
+        wait.until(lambda d: d.find_element(By.TAG_NAME, "body").get_attribute("data-ready") == "1")
+
+        def loaded_crop() -> str | None:
+            img = driver.find_element(By.ID, "crop")
+            ok = driver.execute_script(
+                "return arguments[0].complete && arguments[0].naturalWidth > 0", img
+            )
+            return img.get_attribute("src") if ok else None
+
+        wait.until(lambda d: loaded_crop())
+        before = loaded_crop()
+        pose_before = driver.find_element(By.ID, "pose").text
+        footprint = driver.find_element(By.ID, "footprint")
+        ActionChains(driver).click_and_hold(footprint).move_by_offset(25, 15).pause(
+            0.2
+        ).release().perform()
+        wait.until(lambda d: loaded_crop() not in (None, before))
+        assert driver.find_element(By.ID, "pose").text != pose_before
+        driver.save_screenshot(str(ARTIFACTS / "viewer-dragged.png"))
+
+        driver.find_element(By.ID, "batch").click()
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#batch-layer polygon")) == 32)
+
+        Select(driver.find_element(By.ID, "run")).select_by_value("pn")
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "polygon.pred")) == len(rows))
+        assert len(driver.find_elements(By.CSS_SELECTOR, "polygon.truth")) == len(rows)
+        driver.find_elements(By.CSS_SELECTOR, "#samples div")[2].click()
+        wait.until(lambda d: "sample 2" in d.find_element(By.ID, "sample-info").text)
+        driver.save_screenshot(str(ARTIFACTS / "viewer-results.png"))
+
+        driver.find_element(By.ID, "localize-file").send_keys(str(frame))
+        wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "polygon.answer"))
+        text = driver.find_element(By.ID, "answer").text
+        assert text.startswith("frame.png: x ") and "heading" in text, text
+        driver.save_screenshot(str(ARTIFACTS / "viewer-localized.png"))
+    finally:
+        driver.quit()
