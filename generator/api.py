@@ -26,6 +26,7 @@ from generator.errors import (
     GeneratorError,
     NoValidPoseError,
     PoseError,
+    UnknownRunError,
     UnknownSceneError,
 )
 from generator.regions import Region
@@ -38,6 +39,7 @@ log = logging.getLogger("hinted.api")
 
 DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     UnknownSceneError: 404,
+    UnknownRunError: 404,
     FootprintOutsideSceneError: 422,
     FootprintTooLargeError: 422,
     NoValidPoseError: 422,
@@ -326,5 +328,6 @@ def create_app(
         max_invalid=max_invalid,
         runs=runs,
         localize_url=localize_url,
+        errors=ERRORS,
     )
     return app

@@ -53,6 +53,17 @@ class UnknownSceneError(GeneratorError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class UnknownRunError(GeneratorError, KeyError):
+    """The viewer was asked for a run folder it does not list."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class RunDataError(GeneratorError):
+    """A run's predictions file cannot be read (damaged, or another format)."""
+
+
 class ConfigError(GeneratorError):
     """A region manifest or setting cannot be used."""
 

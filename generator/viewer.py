@@ -19,11 +19,12 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import FastAPI, HTTPException, Query
+from fastapi import FastAPI, Query
 from fastapi.responses import HTMLResponse
 
 from generator.batches import eval_seeds
 from generator.camera import PoseSampler
+from generator.errors import RunDataError, UnknownRunError
 from generator.regions import Region
 from protocols import Camera
 from protocols.predictions import predictions_file, read_rows
@@ -70,7 +71,19 @@ def add_viewer(
     max_invalid: float = 0.0,
     runs: Path | None = None,
     localize_url: str | None = None,
+    errors: dict[int | str, dict[str, object]] | None = None,
 ) -> None:
+    """The viewer's page and endpoints on ``app``; ``errors`` documents the app's error
+    bodies (its 404 and 500), which these endpoints answer with too."""
+    errors = errors or {}
+    run_errors: dict[int | str, dict[str, Any]] = {
+        code: {**errors[code], "description": what}
+        for code, what in (
+            (404, "no such run under --runs"),
+            (500, "the run's predictions file cannot be read"),
+        )
+        if code in errors
+    }
     page = resources.files("generator").joinpath("static/viewer.html").read_text("utf-8")
 
     @app.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
@@ -110,7 +123,7 @@ def add_viewer(
         """The run folders under ``--runs`` that hold predictions."""
         return sorted(run_folders(runs))
 
-    @app.get("/runs/{name:path}/predictions")
+    @app.get("/runs/{name:path}/predictions", responses=run_errors)
     def run_predictions(
         name: str,
         limit: Annotated[int, Query(ge=1, le=MAX_ROWS)] = 200,
@@ -121,11 +134,14 @@ def add_viewer(
         folder = run_folders(runs).get(name)
         path = predictions_file(folder) if folder is not None else None
         if path is None:
-            raise HTTPException(404, f"no run {name!r} with predictions; see GET /runs")
+            raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
         try:
             rows = read_rows(path)
         except (OSError, csv.Error, ValueError, EOFError) as e:
-            raise HTTPException(422, f"{name}: cannot read its predictions ({e})") from e
+            raise RunDataError(
+                f"{name}: cannot read its predictions ({e}); write them again with hinted-eval "
+                "--out or hinted-experiment"
+            ) from e
         models = sorted({r["model"] for r in rows})
         out = []
         for r in rows:

@@ -42,7 +42,12 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
-    app = create_app(region, Camera(width=32, height=32), (120.0, 200.0), max_size=128)
+    from tests.test_viewer import write_run
+
+    write_run(tmp_path / "runs" / "one")  # the viewer's run endpoints have a run to serve
+    app = create_app(
+        region, Camera(width=32, height=32), (120.0, 200.0), max_size=128, runs=tmp_path / "runs"
+    )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     calls: dict[str, int] = {}
 
@@ -64,7 +69,8 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
 
     for result in schema.get_all_operations():
         exercise(result.ok())
-    # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the overview
-    assert len(calls) == 6, calls
-    assert sum(calls.values()) >= 6 * 10
+    # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the
+    # overview, and the viewer's config, poses, runs and a run's predictions
+    assert len(calls) == 10, calls
+    assert sum(calls.values()) >= 10 * 10
     print(f"schemathesis: {sum(calls.values())} requests over {len(calls)} operations: {calls}")
