@@ -52,6 +52,9 @@ x-generator-env: &generator-env
   HINTED_PREVIEW_PORT: "8000"
   HINTED_PREVIEW_MAX_SIZE: ${HINTED_PREVIEW_MAX_SIZE:-}
   HINTED_PREVIEW_MAX_CONNECTIONS: ${HINTED_PREVIEW_MAX_CONNECTIONS:-}
+  # the viewer: a runs folder inside the container (mount one to use it), and hinted-locate serve
+  HINTED_RUNS: ${HINTED_RUNS:-}
+  HINTED_LOCALIZE_URL: ${HINTED_LOCALIZE_URL:-}
   # CURVE encryption and authentication: set by docker-compose.curve.yml (off by default)
   HINTED_CURVE_KEYS: ${HINTED_CURVE_KEYS:-}
 

@@ -53,13 +53,22 @@ def write_tif(
     return path
 
 
-@pytest.fixture
-def fake_dn() -> np.ndarray:
+def make_fake_dn() -> np.ndarray:
     """(3, 100, 100) uint16 DN: smooth gradients plus noise, no zeros."""
     rng = np.random.default_rng(7)
     rows, cols = np.mgrid[0:100, 0:100]
     base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
     return (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
+
+
+def write_fake_tile(path: Path) -> Path:
+    """The fake tile without its no-data corner, for module-scoped fixtures."""
+    return write_tif(path, make_fake_dn(), descriptions=("B04", "B03", "B02"))
+
+
+@pytest.fixture
+def fake_dn() -> np.ndarray:
+    return make_fake_dn()
 
 
 @pytest.fixture

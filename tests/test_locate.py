@@ -25,7 +25,7 @@ from generator.scenes import SceneSource
 from orchestration.locate import main
 from orchestration.locate_api import create_app
 from protocols import Batch, Camera, decode_batch, encode_batch
-from tests.conftest import write_tif
+from tests.conftest import write_fake_tile
 from trainer.data import LocalSource
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.hints import RefineConfig
@@ -37,20 +37,12 @@ CAM = Camera(width=32, height=32)
 ALT = (120.0, 200.0)
 
 
-def _fake_tile(path: Path) -> Path:
-    rng = np.random.default_rng(7)
-    rows, cols = np.mgrid[0:100, 0:100]
-    base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
-    dn = (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
-    return write_tif(path, dn, descriptions=("B04", "B03", "B02"))
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("locate")
     region = build_region(
         "fake",
-        [SceneSource(_fake_tile(tmp / "fake.tif"), scene_id="fake")],
+        [SceneSource(write_fake_tile(tmp / "fake.tif"), scene_id="fake")],
         cache=SceneCache(tmp / "c"),
     )
     maker = BatchMaker(region, CAM, ALT, split=None)

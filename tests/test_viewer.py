@@ -33,7 +33,7 @@ from generator.render import Renderer
 from generator.scenes import SceneSource
 from protocols import Camera, Pose
 from protocols.predictions import FIELDS
-from tests.conftest import write_tif
+from tests.conftest import write_fake_tile
 
 ROOT = Path(__file__).resolve().parents[1]
 CAM = Camera(width=32, height=32)
@@ -41,19 +41,13 @@ ALT = (120.0, 200.0)
 ARTIFACTS = Path(os.environ.get("HINTED_TEST_ARTIFACTS", ROOT / "test-artifacts"))
 
 
-def _tile(path: Path) -> Path:
-    rng = np.random.default_rng(7)
-    rows, cols = np.mgrid[0:100, 0:100]
-    base = np.stack([500 + 20 * cols, 800 + 15 * rows, 1200 + 10 * (rows + cols)])
-    dn = (base + rng.integers(0, 50, size=base.shape)).astype(np.uint16)
-    return write_tif(path, dn, descriptions=("B04", "B03", "B02"))
-
-
 @pytest.fixture(scope="module")
 def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
     tmp = tmp_path_factory.mktemp("viewer")
     return build_region(
-        "fake", [SceneSource(_tile(tmp / "fake.tif"), scene_id="fake")], cache=SceneCache(tmp / "c")
+        "fake",
+        [SceneSource(write_fake_tile(tmp / "fake.tif"), scene_id="fake")],
+        cache=SceneCache(tmp / "c"),
     )
 
 
