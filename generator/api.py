@@ -18,6 +18,7 @@ import numpy.typing as npt
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from generator.camera import PoseSampler, half_extent, max_altitude
 from generator.errors import (
@@ -173,6 +174,16 @@ def create_app(
             )
 
         app.add_exception_handler(exc, handler)
+
+    @app.exception_handler(StarletteHTTPException)
+    def http_error(request: Request, e: StarletteHTTPException) -> JSONResponse:
+        """Starlette's own refusals (no such route, a wrong method) in the app's error shape."""
+        kind = {404: "NotFound", 405: "MethodNotAllowed"}.get(e.status_code, "HTTPException")
+        return JSONResponse(
+            status_code=e.status_code,
+            content={"detail": str(e.detail), "error": kind},
+            headers=getattr(e, "headers", None),
+        )
 
     @app.exception_handler(Exception)
     def server_error(request: Request, e: Exception) -> JSONResponse:

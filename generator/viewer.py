@@ -128,9 +128,11 @@ def add_viewer(
         name: str,
         limit: Annotated[int, Query(ge=1, le=MAX_ROWS)] = 200,
         model: Annotated[str | None, Query(max_length=200)] = None,
+        scene: Annotated[str | None, Query(max_length=200)] = None,
     ) -> dict[str, Any]:
-        """Up to ``limit`` rows of a run's predictions (of one ``model`` when given), with
-        the predicted heading as an angle, and the models the file holds."""
+        """Up to ``limit`` rows of a run's predictions (of one ``model``, on one ``scene``,
+        when given), with the predicted heading as an angle, and the models and scenes the
+        file holds."""
         folder = run_folders(runs).get(name)
         path = predictions_file(folder) if folder is not None else None
         if path is None:
@@ -143,14 +145,18 @@ def add_viewer(
                 "--out or hinted-experiment"
             ) from e
         models = sorted({r["model"] for r in rows})
+        scenes = sorted({r["scene"] for r in rows})
         out = []
         for r in rows:
-            if model is not None and r["model"] != model:
+            if (model is not None and r["model"] != model) or (
+                scene is not None and r["scene"] != scene
+            ):
                 continue
             try:
                 out.append(
                     {
                         "model": r["model"],
+                        "seed": int(r["seed"]),
                         "index": int(r["index"]),
                         "scene": r["scene"],
                         **{k: _number(r, k) for k in ("x", "y", "altitude", "yaw")},
@@ -165,4 +171,4 @@ def add_viewer(
                 continue  # a damaged row: skipped, the others drawn
             if len(out) >= limit:
                 break
-        return {"run": name, "models": models, "rows": out}
+        return {"run": name, "models": models, "scenes": scenes, "rows": out}

@@ -95,6 +95,8 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     assert got["models"] == ["posenet2 (pn, step 9)"] and len(got["rows"]) == 4
     assert got["rows"][1]["pred_yaw"] == pytest.approx(0.4)
     assert client.get("/runs/exp/pn/predictions?model=other").json()["rows"] == []
+    assert got["scenes"] == ["fake"] and got["rows"][0]["seed"] == 0
+    assert client.get("/runs/exp/pn/predictions?scene=other").json()["rows"] == []
     broken = client.get("/runs/broken/predictions")
     assert broken.status_code == 500 and "no column" in broken.json()["detail"]
     for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
