@@ -92,7 +92,8 @@ def refine_config(s: TrainerSettings) -> RefineConfig:
         tol=s.tol,
         max_iter=s.max_iter,
         start=s.start,
-        n_hints=s.n_hints,
+        n_hints=s.hints,
+        choose=s.choose,
         informed_sigma_m=s.informed_sigma,
         informed_heading_deg=s.informed_heading,
         bounds=s.uniform_bounds,
@@ -101,7 +102,7 @@ def refine_config(s: TrainerSettings) -> RefineConfig:
 
 
 def train_config(s: TrainerSettings) -> TrainConfig:
-    from trainer.hints import HintNoise
+    from trainer.hints import HintNoise, SelfHints
     from trainer.models import ModelConfig
     from trainer.train import TrainConfig
 
@@ -113,6 +114,7 @@ def train_config(s: TrainerSettings) -> TrainConfig:
         seed=s.seed,
         loss_in_whitened=s.loss_whitened,
         hint_noise=HintNoise(s.hint_sigma, s.hint_mixture),
+        self_hints=SelfHints(s.hint_self, s.hint_self_steps),
         augment=s.augment,
         whitening_poses=s.whitening_poses,
         eval_every=s.eval_every,
@@ -319,7 +321,7 @@ def _evaluate(
             name = f"{cfg.model.kind} ({path.parent.name}, step {step})"
             results.append(evaluate(model, images, poses, refine, name=name, device=device))
         assert whitening is not None
-        results.insert(0, trivial_baseline(whitening.cpu(), poses))
+        results.insert(0, trivial_baseline(whitening.on_cpu(), poses))
         print(table(results))
         if out:
             out.mkdir(parents=True, exist_ok=True)

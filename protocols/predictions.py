@@ -17,6 +17,10 @@ from pathlib import Path
 FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
           "pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin",
           "lateral_m", "heading_deg", "altitude_m", "iterations"]  # fmt: skip
+# written by a multi-hint evaluation with a choice rule (hinted-eval --choose), blank
+# otherwise; readers need only FIELDS: "top" is up to three hypotheses, "; "-separated,
+# each "x y altitude heading_deg support"
+OPTIONAL = ["hypotheses", "top"]
 NAME = "predictions.csv"
 
 

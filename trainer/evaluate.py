@@ -17,7 +17,7 @@ import numpy.typing as npt
 import torch
 
 from protocols import from_targets, heading_error_deg
-from trainer.hints import RefineConfig, first_hints, refine
+from trainer.hints import RefineConfig, choose, first_hints, refine
 from trainer.models import PoseNet
 from trainer.whitening import Whitening
 
@@ -52,6 +52,10 @@ class EvalResult:
     errors: dict[str, F64] = field(default_factory=dict)
     iterations: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     first: F64 = field(default_factory=lambda: np.zeros((0, 5)))  # the first hints, metric
+    # with a choice rule (cfg.choose): per image, its distinct hypotheses and the top three
+    # as (metric target (5,), support)
+    n_hypotheses: npt.NDArray[np.int64] | None = None
+    top: list[list[tuple[F64, float]]] | None = None
 
 
 @torch.no_grad()
@@ -66,7 +70,9 @@ def evaluate(
     seed: int = 0,
     device: torch.device | str = "cpu",
 ) -> EvalResult:
-    """Refine from ``cfg.start`` on every image (``cfg.n_hints`` first hints each)."""
+    """Refine from ``cfg.start`` on every image (``cfg.n_hints`` first hints each). With
+    ``cfg.choose`` and several hints, each image gets one answer by that rule (one row per
+    image; ``per_iteration`` still follows every hint's refinement), and its hypotheses."""
     cfg = cfg or RefineConfig()
     model.eval()
     gen = torch.Generator().manual_seed(seed)
@@ -74,37 +80,62 @@ def evaluate(
     t0 = time.perf_counter()
     trajs, iters = [], []
     pose_rows = []
+    choosing = cfg.choose is not None and cfg.n_hints > 1 and model.cfg.hinted
+    chosen, n_hyp, tops, chosen_iters, first0 = [], [], [], [], []
     for i in range(0, len(images), batch_size):
         img = images[i : i + batch_size].to(device)
         p = torch.from_numpy(poses[i : i + batch_size])
         emb = model.embed(img)  # once per image, however many iterations and hints
+        finals, its = [], []
         for _ in range(cfg.n_hints):
-            h0 = first_hints(cfg, w.cpu(), len(img), gen, p)
+            h0 = first_hints(cfg, w.on_cpu(), len(img), gen, p)
             r = refine(model, emb, h0.to(device), cfg.tol, cfg.max_iter)
             trajs.append(r.trajectory.cpu())
             iters.append(r.iterations.cpu())
             pose_rows.append(p.numpy())
+            finals.append(r.final.cpu())
+            its.append(r.iterations.cpu())
+            if len(finals) == 1:
+                first0.append(r.trajectory[0].cpu())
+        if choosing:
+            assert cfg.choose is not None
+            c = choose(model, emb, torch.stack(finals), cfg.choose)
+            chosen.append(c.chosen)
+            n_hyp.append(c.n_hypotheses)
+            tops += c.top
+            chosen_iters.append(torch.stack(its).float().mean(0).round().long())
     wall = time.perf_counter() - t0
     depth = max(t.shape[0] for t in trajs)
     # converged samples carry their estimate forward to every later iteration
     padded = [torch.cat([t, t[-1:].expand(depth - t.shape[0], -1, -1)]) for t in trajs]
     traj = torch.cat(padded, dim=1)  # (T + 1, N * n_hints, 5)
     all_poses = np.concatenate(pose_rows)
-    wc = w.cpu()
+    wc = w.on_cpu()
     per_iter = [medians(errors(wc.dewhiten64(traj[k]).numpy(), all_poses)) for k in range(depth)]
     final = wc.dewhiten64(traj[-1]).numpy()
-    e = errors(final, all_poses)
+    first = wc.dewhiten64(traj[0]).numpy()
+    all_iters = torch.cat(iters)
+    if not choosing:
+        e = errors(final, all_poses)
+        return EvalResult(
+            name, medians(e), per_iter, float(all_iters.float().mean()), wall, final,
+            all_poses, e, all_iters.numpy().astype(np.int64), first,
+        )  # fmt: skip
+    final = wc.dewhiten64(torch.cat(chosen)).numpy()
+    e = errors(final, poses)
     return EvalResult(
-        name,
+        f"{name} ({cfg.n_hints} hints, {cfg.choose})",
         medians(e),
         per_iter,
-        float(torch.cat(iters).float().mean()),
+        float(all_iters.float().mean()),
         wall,
         final,
-        all_poses,
+        np.asarray(poses, np.float64),
         e,
-        torch.cat(iters).numpy().astype(np.int64),
-        wc.dewhiten64(traj[0]).numpy(),
+        torch.cat(chosen_iters).numpy().astype(np.int64),
+        wc.dewhiten64(torch.cat(first0)).numpy(),
+        torch.cat(n_hyp).numpy().astype(np.int64),
+        [[(wc.dewhiten64(h[None])[0].numpy(), sup) for h, sup in t] for t in tops],
     )
 
 

@@ -4,24 +4,32 @@ Training: hint = whitened ground truth + Gaussian noise, sigma 0.2 on x, y, z an
 0.5 on cos, sin (whitened units), optionally as a mixture of scales so that
 training also sees the far-off hints an uninformed start produces.
 
+Inference-matched training hints (``SelfHints``, off by default): for a fraction of
+each batch the hint is instead the network's own answer, refined without gradient
+for k steps (k uniform in 0..K) from a first hint drawn as at inference, plus the
+usual noise: training then sees the far-off and self-made hints inference meets.
+
 Inference: the first hint is drawn from a unit normal in whitened space (or the
 whitened mean, or uniform within the region, or an informed fix such as a
 noisy GPS position); each prediction is fed back as the next hint until, per
 sample, the change falls under a tolerance or the iteration budget is spent.
-The image embedding is computed once.
+The image embedding is computed once. With several first hints per image,
+``choose`` turns their answers into one by a rule (``consensus``, ``residual``,
+``mean``) and keeps the distinct hypotheses.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import get_args
 
 import torch
 from torch import Tensor
 
 from protocols.defaults import HINT_SIGMA
 from trainer.models import PoseNet
-from trainer.settings import Start
+from trainer.settings import Choose, Start
 from trainer.whitening import POSE_DIM, Whitening, targets
 
 
@@ -45,11 +53,78 @@ class HintNoise:
 
 
 @dataclass(frozen=True)
+class SelfHints:
+    """Inference-matched training hints: ``fraction`` of each batch gets the network's own
+    answer after k refinement steps (k uniform in 0..``steps``) from a first hint drawn
+    as ``start`` draws it, plus the training noise. ``fraction`` 0 is the paper's setting."""
+
+    fraction: float = 0.0
+    steps: int = 3
+
+
+@dataclass(frozen=True)
+class SelfHintPlan:
+    """What one step's self-hints need, drawn before the forward pass."""
+
+    mask: Tensor  # (B,) bool: which samples get a self-made hint
+    start: Tensor  # (M, 5) whitened first hints of those samples
+    steps: Tensor  # (M,) refinement steps each takes, 0..K
+    noise: Tensor  # (M, 5) the training noise added after
+
+
+def plan_self_hints(
+    cfg: SelfHints,
+    refine_cfg: RefineConfig,
+    whitening: Whitening,
+    poses: Tensor,
+    noise: HintNoise,
+    gen: torch.Generator,
+) -> SelfHintPlan | None:
+    """Draw which samples of a batch get a self-made hint, and their first hints."""
+    if cfg.fraction <= 0:
+        return None
+    b = poses.shape[0]
+    mask = torch.rand(b, generator=gen) < cfg.fraction
+    m = int(mask.sum())
+    if m == 0:
+        return None
+    start = first_hints(refine_cfg, whitening, m, gen, poses.cpu()[mask]).float()
+    steps = torch.randint(0, cfg.steps + 1, (m,), generator=gen)
+    zeros = torch.zeros(m, POSE_DIM, dtype=torch.float32)
+    return SelfHintPlan(mask, start, steps, noise.sample(zeros, gen))
+
+
+@torch.no_grad()
+def self_hints(model: PoseNet, emb: Tensor, plan: SelfHintPlan) -> Tensor:
+    """(M, 5) whitened hints: each masked sample's answer after its own number of refinement
+    steps from its first hint (no gradient; the embedding given is reused for every pass),
+    plus the training noise."""
+    dev = emb.device
+    e = emb.detach()[plan.mask.to(dev)]
+    steps = plan.steps.to(dev)
+    h = plan.start.to(dev)
+    out = h.clone()
+    for k in range(1, int(plan.steps.max()) + 1):
+        h = model.predict(e, h).float()
+        out = torch.where((steps >= k)[:, None], h, out)
+    return out + plan.noise.to(dev)
+
+
+CHOOSE_RULES: tuple[str, ...] = get_args(Choose)
+CONSENSUS_RADIUS = 0.25
+"""Answers closer than this in whitened space (Euclidean over x, y, z, cos, sin) are one
+hypothesis. A quarter of a standard deviation of the training poses: in a region 10 km
+across, answers within about 700 m and a few degrees agree, while two places the network
+confuses (the paper's discrete set of collapse points) stay apart."""
+
+
+@dataclass(frozen=True)
 class RefineConfig:
     tol: float = 1e-3  # whitened units
     max_iter: int = 50
     start: Start = "normal"
     n_hints: int = 1  # independent first hints per image (the distributional variant)
+    choose: Choose | None = None  # with n_hints > 1: one answer per image by this rule
     informed_sigma_m: float = 300.0  # for start="informed": a position fix this far off ...
     informed_heading_deg: float = 30.0  # ... and a heading this far off (standard deviations)
     bounds: tuple[float, float, float, float] | None = (
@@ -132,3 +207,69 @@ def refine(
         if bool(done.all()):
             break
     return Refinement(torch.stack(traj), iters)
+
+
+@dataclass
+class Choice:
+    """One answer per image from several refined hints, and the hypotheses they formed."""
+
+    chosen: Tensor  # (B, 5) whitened
+    n_hypotheses: Tensor  # (B,) distinct answers (clusters within CONSENSUS_RADIUS)
+    top: list[list[tuple[Tensor, float]]] = field(default_factory=list)  # per image: up to 3
+    # (whitened mean, support), the largest first
+
+
+def hypotheses(finals: Tensor, radius: float = CONSENSUS_RADIUS) -> list[list[Tensor]]:
+    """Per image, the indices of each hypothesis among its K answers: greedy clusters around
+    the answer with the most neighbours within ``radius``, the largest first. ``finals``
+    is (K, B, 5)."""
+    out = []
+    for b in range(finals.shape[1]):
+        x = finals[:, b].double()
+        near = torch.cdist(x, x) <= radius
+        left = torch.ones(x.shape[0], dtype=torch.bool)
+        groups = []
+        while bool(left.any()):
+            counts = (near & left[None] & left[:, None]).sum(1)
+            counts[~left] = -1
+            centre = int(counts.argmax())
+            members = torch.nonzero(near[centre] & left).flatten()
+            groups.append(members)
+            left[members] = False
+        out.append(groups)
+    return out
+
+
+@torch.no_grad()
+def choose(
+    model: PoseNet, emb: Tensor, finals: Tensor, rule: Choose, radius: float = CONSENSUS_RADIUS
+) -> Choice:
+    """One answer per image from its K refined hints ``finals`` (K, B, 5):
+
+    - ``consensus``: the mean of the largest hypothesis (ties: the one whose answers move
+      least under one more pass, the most fixed);
+    - ``residual``: the single answer h with the smallest |f(h) - h|, the most fixed point;
+    - ``mean``: the plain average of the K answers.
+    """
+    if rule not in CHOOSE_RULES:
+        raise ValueError(f"unknown rule {rule!r}; choose one of {', '.join(CHOOSE_RULES)}")
+    k, b = finals.shape[:2]
+    finals = finals.float()
+    flat = finals.reshape(k * b, -1).to(emb.device)
+    again = model.predict(emb.repeat(k, 1), flat).float() if model.cfg.hinted else flat
+    resid = (again - flat).norm(dim=1).reshape(k, b).cpu()
+    finals = finals.cpu()
+    groups = hypotheses(finals, radius)
+    chosen = torch.empty(b, finals.shape[2])
+    top: list[list[tuple[Tensor, float]]] = []
+    for i, g in enumerate(groups):
+        g = sorted(g, key=lambda m: (-len(m), float(resid[m, i].mean())))
+        top.append([(finals[m, i].mean(0), len(m) / k) for m in g[:3]])
+        if rule == "consensus":
+            chosen[i] = finals[g[0], i].mean(0)
+        elif rule == "residual":
+            chosen[i] = finals[int(resid[:, i].argmin()), i]
+        else:
+            chosen[i] = finals[:, i].mean(0)
+    n = torch.tensor([len(g) for g in groups])
+    return Choice(chosen, n, top)

@@ -11,9 +11,10 @@ What the input is taken to be (the README's "Localize your own frame" says the s
   shrinks, bilinear when it grows.
 
 A hinted model answers from several first hints (``n_hints``, drawn as at evaluation):
-the refined answers are grouped into hypotheses (answers closer than a quarter of the
-footprint's width), each with its support (the fraction of first hints that ended there);
-the best-supported is the answer. PoseNet2 has one answer.
+the refined answers are grouped into hypotheses as ``hinted-eval --choose consensus``
+groups them (``trainer.hints.hypotheses``: answers within ``CONSENSUS_RADIUS`` whitened
+units agree), each with its support (the fraction of first hints that ended there); the
+best-supported is the answer. PoseNet2 has one answer.
 """
 
 from __future__ import annotations
@@ -31,13 +32,12 @@ import torch.nn.functional as F
 
 from protocols import Camera, Pose, footprint_corners, wrap_angle
 from trainer.errors import CheckpointError, ImageError, ImageTooLargeError, NotAnImageError
-from trainer.hints import RefineConfig, first_hints, refine
+from trainer.hints import RefineConfig, first_hints, hypotheses, refine
 from trainer.models import PoseNet
 from trainer.train import load_checkpoint, model_from_checkpoint
 
 MAX_IMAGE_BYTES = 64 * 2**20
 MAX_IMAGE_PIXELS = 64_000_000  # 8,000 x 8,000: decoding one holds 192 MB
-CLUSTER_FRACTION = 0.25  # answers closer than this fraction of the footprint width agree
 
 
 def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
@@ -136,22 +136,6 @@ class Location:
         return math.degrees(self.pose.yaw) % 360.0
 
 
-def _group(poses: npt.NDArray[np.float64], radius: float) -> list[npt.NDArray[np.intp]]:
-    """Indices of answers grouped greedily around the densest ones (lateral distance)."""
-    xy = poses[:, :2]
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-    left = np.ones(len(poses), bool)
-    groups = []
-    while left.any():
-        counts = ((d <= radius) & left[None] & left[:, None]).sum(axis=1)
-        counts[~left] = -1
-        centre = int(counts.argmax())
-        members = np.flatnonzero((d[centre] <= radius) & left)
-        groups.append(members)
-        left[members] = False
-    return groups
-
-
 def _mean_pose(poses: npt.NDArray[np.float64]) -> Pose:
     yaw = math.atan2(float(np.sin(poses[:, 3]).mean()), float(np.cos(poses[:, 3]).mean()))
     x, y, alt = (float(v) for v in poses[:, :3].mean(axis=0))
@@ -202,7 +186,7 @@ class Locator:
             emb = self.model.embed(x)
             n = self.n_hints
             gen = torch.Generator().manual_seed(self.seed)
-            h0 = first_hints(self.refine_cfg, self.model.whitening.cpu(), n, gen)
+            h0 = first_hints(self.refine_cfg, self.model.whitening.on_cpu(), n, gen)
             r = refine(
                 self.model,
                 emb.expand(n, -1),
@@ -210,10 +194,9 @@ class Locator:
                 self.refine_cfg.tol,
                 self.refine_cfg.max_iter,
             )
-            poses = self.model.whitening.cpu().to_poses(r.final.cpu())
+            poses = self.model.whitening.on_cpu().to_poses(r.final.cpu())
         iters = r.iterations.cpu().numpy().astype(float)
-        width = self.camera.footprint(float(np.median(poses[:, 2])))[0]
-        groups = _group(poses, CLUSTER_FRACTION * width)
+        groups = [g.numpy() for g in hypotheses(r.final.cpu()[:, None, :])[0]]
         scale = 1.0
         if hfov_deg is not None:  # the same ground footprint under the caller's lens
             scale = math.tan(math.radians(self.camera.hfov_deg) / 2) / math.tan(

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocols.predictions import FIELDS, read_rows
+from protocols.predictions import FIELDS, OPTIONAL, read_rows
 from trainer.errors import TrainerError
 from trainer.evaluate import EvalResult
 
@@ -36,7 +36,7 @@ def prediction_rows(
     """The rows of one evaluation; ``iterations`` defaults to the result's own (the mean pose
     and a position fix, which refine nothing, pass zeros)."""
     iters = r.iterations if iterations is None else iterations
-    out = []
+    out: list[Row] = []
     for i in range(len(r.truth)):
         t, p = r.truth[i], r.predictions[i]
         out.append({
@@ -48,6 +48,13 @@ def prediction_rows(
             "altitude_m": r.errors["altitude_m"][i],
             "iterations": int(iters[i]) if len(iters) > i else 0,
         })  # fmt: skip
+        if r.n_hypotheses is not None and r.top is not None:
+            out[-1]["hypotheses"] = int(r.n_hypotheses[i])
+            out[-1]["top"] = "; ".join(
+                f"{t[0]:.1f} {t[1]:.1f} {t[2]:.1f} "
+                f"{np.degrees(np.arctan2(t[4], t[3])) % 360:.1f} {support:.3f}"
+                for t, support in r.top[i]
+            )
     return out
 
 
@@ -56,7 +63,9 @@ def write_predictions(path: Path, rows: list[Row]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     opener = gzip.open if path.suffix == ".gz" else open
     with opener(tmp, "wt", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        # the optional columns only where a row has them: plain files keep the plain schema
+        extra = [f for f in OPTIONAL if any(f in r for r in rows)]
+        w = csv.DictWriter(fh, fieldnames=FIELDS + extra, restval="")
         w.writeheader()
         for r in rows:
             w.writerow(

@@ -20,6 +20,7 @@ ENV_PREFIX = "HINTED_TRAINER_"
 BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
 Backbone = Literal["googlenet", "resnet18", "resnet34", "resnet50", "small"]
 Start = Literal["normal", "mean", "uniform", "informed"]
+Choose = Literal["consensus", "residual", "mean"]
 
 
 class TrainerSettings(BaseSettings):
@@ -46,6 +47,15 @@ class TrainerSettings(BaseSettings):
         None, description="noise scales to mix"
     )
     augment: bool = Field(False, description="photometric augmentation")
+    hint_self: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="inference-matched hints: this fraction of each batch is hinted with the "
+        "network's own answer after 0..--hint-self-steps refinement steps from a first hint "
+        "drawn as --start draws it (0: the paper's noisy-truth hints only)",
+    )
+    hint_self_steps: int = Field(3, ge=0, le=50, description="most refinement steps (K)")
     eval_every: int = Field(500, ge=0, description="steps between convergence evals; 0: none")
     checkpoint_every: int = Field(500, ge=1)
     log_every: int = Field(50, ge=1)
@@ -84,7 +94,13 @@ class TrainerSettings(BaseSettings):
     start: Start = Field("normal", description="the first hint")
     tol: float = Field(1e-3, gt=0, description="whitened units")
     max_iter: int = Field(50, ge=1)
-    n_hints: int = Field(1, ge=1, description="independent first hints per image")
+    hints: int = Field(1, ge=1, le=1024, description="independent first hints per image")
+    choose: Choose | None = Field(
+        None,
+        description="with --hints K > 1: one answer per image, the mean of the largest "
+        "cluster of answers (consensus), the most fixed point (residual) or the mean; "
+        "unset: one row per hint",
+    )
     uniform_bounds: Annotated[tuple[float, float, float, float] | None, NoDecode] = Field(
         None, description="for --start uniform: the region's left bottom right top, metres"
     )
@@ -127,7 +143,8 @@ class TrainerSettings(BaseSettings):
 # what each command reads
 RUN_FIELDS = (
     "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
-    "loss_whitened", "hint_sigma", "hint_mixture", "augment", "eval_every", "checkpoint_every",
+    "loss_whitened", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "augment",
+    "eval_every", "checkpoint_every",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
 DATA_FIELDS = (
@@ -135,6 +152,6 @@ DATA_FIELDS = (
     "timeout", "max_frame_mib", "curve_keys",
 )  # fmt: skip
 REFINE_FIELDS = (
-    "start", "tol", "max_iter", "n_hints", "uniform_bounds", "uniform_altitude",
+    "start", "tol", "max_iter", "hints", "choose", "uniform_bounds", "uniform_altitude",
     "informed_sigma", "informed_heading", "device",
 )  # fmt: skip

@@ -34,7 +34,14 @@ from protocols import Camera
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
-from trainer.hints import HintNoise, RefineConfig
+from trainer.hints import (
+    HintNoise,
+    RefineConfig,
+    SelfHintPlan,
+    SelfHints,
+    plan_self_hints,
+    self_hints,
+)
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet
 from trainer.whitening import MIN_POSES, Whitening, targets
@@ -52,6 +59,7 @@ class TrainConfig:
     seed: int = 0
     loss_in_whitened: bool = False  # the paper: metres
     hint_noise: HintNoise = field(default_factory=HintNoise)
+    self_hints: SelfHints = field(default_factory=SelfHints)  # inference-matched, off: paper
     augment: bool = False  # photometric: brightness, contrast, colour balance, haze
     whitening_poses: int = MIN_POSES
     eval_every: int = 500
@@ -90,6 +98,7 @@ def from_dict(d: dict[str, Any]) -> TrainConfig:
     r = d["refine"]
     r = {k: tuple(v) if isinstance(v, list) else v for k, v in r.items()}
     d["refine"] = RefineConfig(**r)
+    d["self_hints"] = SelfHints(**d.get("self_hints", {}))  # absent before it existed: off
     return TrainConfig(**d)
 
 
@@ -116,9 +125,16 @@ class Objective(nn.Module):
         self.loss = loss
 
     def forward(
-        self, x: torch.Tensor, hint: torch.Tensor | None, poses: torch.Tensor
+        self,
+        x: torch.Tensor,
+        hint: torch.Tensor | None,
+        poses: torch.Tensor,
+        plan: SelfHintPlan | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         emb = self.model.backbone(x)  # (B, D)
+        if plan is not None and hint is not None:  # the embedding is reused for those passes
+            hint = hint.clone()
+            hint[plan.mask.to(hint.device)] = self_hints(self.model, emb, plan).to(hint.dtype)
         pred_w = self.model.predict(emb, hint).float()  # (B, 5) whitened
         # metres around UTM offsets need float64: no reduced precision in the loss
         with torch.autocast(x.device.type, enabled=False):
@@ -345,10 +361,19 @@ class Trainer:
             return None
         if self.crs is None and b.crs:
             self.crs = b.crs
-        hint = None
+        hint, plan = None, None
         if model.cfg.hinted:
             target_w = w.whiten(targets(poses.double())).float()  # (B, 5)
             hint = self.cfg.hint_noise.sample(target_w.cpu(), self.hint_gen).to(self.device)
+            if self.cfg.self_hints.fraction > 0:
+                plan = plan_self_hints(
+                    self.cfg.self_hints,
+                    self.cfg.refine,
+                    w.on_cpu(),
+                    poses.cpu(),
+                    self.cfg.hint_noise,
+                    self.hint_gen,
+                )
         with torch.autocast(
             self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
         ):
@@ -357,7 +382,7 @@ class Trainer:
                 x = augment(x, self.aug_gen)
             if self.device.type == "cuda":
                 x = x.contiguous(memory_format=torch.channels_last)
-            loss, parts = self.net(x, hint, poses)
+            loss, parts = self.net(x, hint, poses, plan)
         self.opt.zero_grad(set_to_none=True)
         if not bool(torch.isfinite(loss)):  # no step: the weights stay as they were
             self.skipped["non-finite-loss"] += 1

@@ -11,6 +11,8 @@ the loss (in metres) and at query time. The whitening is saved with the model.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -87,6 +89,13 @@ class Whitening(nn.Module):
         out.w.copy_(torch.from_numpy(w))
         out.w_inv.copy_(torch.from_numpy(w_inv))
         return out
+
+    def on_cpu(self) -> Whitening:
+        """This whitening on the CPU, leaving the model's own where it is: ``Module.cpu()``
+        moves a module in place, which would take a GPU model's whitening off its device."""
+        if self.mean.device.type == "cpu":
+            return self
+        return copy.deepcopy(self).cpu()
 
     def whiten(self, t: Tensor) -> Tensor:
         """(N, 5) targets to whitened (N, 5), in t's dtype."""

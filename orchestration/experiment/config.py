@@ -27,6 +27,9 @@ class ModelSpec(BaseModel):
     kind: ModelKind
     hint_sigma: tuple[float, float, float, float, float] = HINT_SIGMA
     hint_mixture: tuple[float, ...] | None = None
+    # inference-matched hints (hinted-train --hint-self P --hint-self-steps K); 0: the paper's
+    hint_self: float = Field(0.0, ge=0, le=1)
+    hint_self_steps: int = Field(3, ge=0, le=50)
     lr: float | None = None
 
 

@@ -41,7 +41,7 @@ from protocols import Split
 from trainer.data import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
 from trainer.evaluate import EvalResult, errors, evaluate, trivial_baseline
-from trainer.hints import HintNoise, RefineConfig
+from trainer.hints import HintNoise, RefineConfig, SelfHints
 from trainer.models import ModelConfig
 from trainer.predictions import prediction_rows, read_predictions
 from trainer.train import TrainConfig, Trainer
@@ -114,6 +114,7 @@ class Runner:
             lr=spec.lr or self.cfg.lr,
             seed=seed,
             hint_noise=HintNoise(spec.hint_sigma, spec.hint_mixture),
+            self_hints=SelfHints(spec.hint_self, spec.hint_self_steps),
             eval_every=self.cfg.eval_every,
             whitening_poses=self.cfg.whitening_poses,
             checkpoint_every=max(1, min(1000, steps)),
@@ -197,10 +198,10 @@ class Runner:
                     )
                     stats = self.train(spec, seed, steps, run_dir, (images, poses), held_out[:2])
                     if spec is specs[0]:
-                        trivial = trivial_baseline(self.model.whitening.cpu(), poses)
+                        trivial = trivial_baseline(self.model.whitening.on_cpu(), poses)
                         rows += self._rows(seed, TRIVIAL, "uninformed", trivial, scenes, None)
                         rows += self._rows(seed, TRIVIAL, "informed", trivial, scenes, None)
-                        t_train = trivial_baseline(self.model.whitening.cpu(), held_out[1])
+                        t_train = trivial_baseline(self.model.whitening.on_cpu(), held_out[1])
                         rows += self._rows(
                             seed, TRIVIAL, "uninformed-train", t_train, held_out[2], None
                         )

@@ -1,0 +1,247 @@
+"""Inference-matched training hints and multi-hint answers (issue 13, items 1 and 2)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from trainer.hints import (
+    HintNoise,
+    RefineConfig,
+    SelfHints,
+    choose,
+    first_hints,
+    hypotheses,
+    plan_self_hints,
+    refine,
+    self_hints,
+)
+from trainer.models import ModelConfig, PoseNet, mlp
+from trainer.whitening import Whitening, targets
+
+HILLS = (3.0, 7.0)
+
+
+def world(rng: np.random.Generator, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two-hills toy: the camera sees only its offset to the nearer of two identical
+    landmarks, so every view has two true places (x - 3 + 7 and x)."""
+    x = rng.uniform(1.0, 9.0, n)
+    d = x - np.where(x < 5.0, *HILLS)
+    poses = np.stack([x, np.zeros(n), np.full(n, 100.0), np.zeros(n)], axis=1)
+    return torch.tensor(d[:, None], dtype=torch.float32), torch.from_numpy(poses)
+
+
+@functools.cache
+def hills_model() -> tuple[PoseNet, Whitening]:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    w = Whitening.fit(world(rng, 10000)[1].numpy())
+    model = PoseNet(ModelConfig(kind="hinted_residual", backbone="small", hidden=(64, 64)), w)
+    model.backbone = nn.Identity()
+    model.head = mlp([6, 64, 64, 5])
+    opt = torch.optim.Adam(model.head.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(1500):
+        obs, poses = world(rng, 256)
+        tw = w.whiten(targets(poses)).float()
+        loss = ((model.predict(obs, HintNoise().sample(tw, gen)) - tw) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.eval(), w
+
+
+def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> None:
+    model, w = hills_model()
+    rng = np.random.default_rng(5)
+    obs, poses = world(rng, 4000)
+    tw = w.whiten(targets(poses)).float()
+    gen = torch.Generator().manual_seed(2)
+    noisy = HintNoise().sample(tw, gen)
+    plan = plan_self_hints(SelfHints(0.5, 3), RefineConfig(), w, poses, HintNoise(), gen)
+    assert plan is not None
+    assert 0.45 < plan.mask.float().mean() < 0.55
+    assert set(plan.steps.tolist()) == {0, 1, 2, 3}  # k uniform in 0..K
+    made = self_hints(model, obs, plan)
+    far = (made - tw[plan.mask]).norm(dim=1)
+    near = (noisy - tw).norm(dim=1)
+    # the paper's hints lie about 0.7 whitened units from the truth (hardly ever beyond 1.6);
+    # a unit-normal start (k = 0) some 2.4 away, as at inference, and refined ones on either
+    # hill, the wrong one as often as not (measured: 0.69, 2.40, and 54 % beyond 1.6)
+    assert float(near.median()) < 0.8 and float((near > 1.6).float().mean()) < 0.02
+    at_start = far[plan.steps == 0]
+    assert float(at_start.median()) > 1.8 and float(at_start.quantile(0.9)) > 2.5
+    assert float((far > 1.6).float().mean()) > 0.3
+    # refined self-hints sit near a fixed point of the network: one more pass moves them less
+    refined = plan.steps == 3
+    h = made[refined] - plan.noise[refined]
+    step = (model.predict(obs[plan.mask][refined], h) - h).norm(dim=1)
+    start_step = (
+        model.predict(obs[plan.mask][refined], plan.start[refined]) - plan.start[refined]
+    ).norm(dim=1)
+    assert float(step.detach().median()) < 0.5 * float(start_step.detach().median())
+    assert plan_self_hints(SelfHints(0.0), RefineConfig(), w, poses, HintNoise(), gen) is None
+
+
+def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from protocols import Batch, BatchHeader, Camera, SampleInfo
+    from trainer.data import LocalSource
+    from trainer.train import TrainConfig, Trainer, load_checkpoint
+
+    def make(i: int) -> Batch:
+        rng = np.random.default_rng(i)
+        poses = np.column_stack(
+            [rng.uniform(0, 4000, (16, 2)), rng.uniform(300, 400, 16), rng.uniform(-3, 3, 16)]
+        )
+        header = BatchHeader(
+            region="r", replica="t", sequence=i, batch_size=16, camera=Camera(width=32, height=32),
+            image_shape=(16, 32, 32, 3), samples=tuple(SampleInfo(scene_id="s", seed=k) for k in range(16)),
+        )  # fmt: skip
+        return Batch(header, rng.integers(0, 256, (16, 32, 32, 3), dtype=np.uint8), poses)
+
+    seen: list[torch.Tensor] = []
+    cfg = TrainConfig(
+        model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
+        steps=4, whitening_poses=1000, eval_every=0, log_every=1, checkpoint_every=4,
+        self_hints=SelfHints(0.5, 2),
+    )  # fmt: skip
+    t = Trainer(cfg, LocalSource(make), tmp_path / "run")
+    predict = t.model.predict
+
+    def spy(emb: torch.Tensor, hint: torch.Tensor | None = None) -> torch.Tensor:
+        if torch.is_grad_enabled() and hint is not None:  # the training pass, not a self pass
+            seen.append(hint.detach().clone())
+        return predict(emb, hint)
+
+    t.model.predict = spy  # type: ignore[method-assign]
+    t.train()
+    hints = torch.cat(seen)
+    assert len(seen) == 4 and float((hints.norm(dim=1) > 3).float().mean()) > 0  # far-off ones
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["config"]["self_hints"] == {"fraction": 0.5, "steps": 2}
+
+
+def _on_a_hill(x: torch.Tensor, w: Whitening) -> torch.Tensor:
+    metres = w.dewhiten64(x)[:, 0]
+    return (metres - HILLS[0]).abs().lt(0.3) | (metres - HILLS[1]).abs().lt(0.3)
+
+
+def test_every_rule_but_the_mean_finds_a_true_hill_on_the_trained_toy() -> None:
+    """Views right over a landmark (offset 0): both hills are true places. This network
+    learned them everywhere, so a single random start already ends on one; the mean of 16
+    answers falls in the valley between, and the hypotheses are the two hills."""
+    model, w = hills_model()
+    n, k = 200, 16
+    obs = torch.zeros(n, 1)
+    gen = torch.Generator().manual_seed(3)
+    cfg = RefineConfig(tol=1e-4, max_iter=50)
+    finals = torch.stack(
+        [
+            refine(model, obs, first_hints(cfg, w, n, gen), cfg.tol, cfg.max_iter).final
+            for _ in range(k)
+        ]
+    )
+    assert float(_on_a_hill(finals[0], w).float().mean()) > 0.9
+    picked = choose(model, obs, finals, "consensus")
+    assert float(_on_a_hill(picked.chosen, w).float().mean()) > 0.9
+    assert float(_on_a_hill(choose(model, obs, finals, "residual").chosen, w).float().mean()) > 0.9
+    assert float(_on_a_hill(choose(model, obs, finals, "mean").chosen, w).float().mean()) < 0.1
+    assert float((picked.n_hypotheses == 2).float().mean()) > 0.8
+    tops = picked.top[0]
+    assert len(tops) == 2 and tops[0][1] >= tops[1][1] and sum(t[1] for t in tops) == 1.0
+
+
+BASIN = 2.0
+
+
+class PassThroughHills(nn.Module):
+    """The failure the short runs show, made exact: a network that refines towards a hill
+    only within BASIN whitened units of it and passes every other hint through unchanged."""
+
+    def __init__(self, w: Whitening) -> None:
+        super().__init__()
+        self.cfg = ModelConfig(kind="hinted_residual", backbone="small")
+        self.hills = torch.cat(
+            [
+                w.whiten(targets(torch.tensor([[x, 0.0, 100.0, 0.0]], dtype=torch.float64))).float()
+                for x in HILLS
+            ]
+        )
+
+    def predict(self, emb: torch.Tensor, hint: torch.Tensor | None = None) -> torch.Tensor:
+        assert hint is not None
+        d = torch.cdist(hint.float(), self.hills)  # (B, 2)
+        near, which = d.min(dim=1)
+        target = self.hills[which]
+        pull = (near < BASIN).float()[:, None] * 0.5
+        return hint + pull * (target - hint)
+
+
+def test_consensus_beats_one_start_where_the_network_passes_hints_through() -> None:
+    """From one unit-normal start, refinement ends on a hill only where the start fell in
+    a hill's basin (about half the time here); the consensus of 16 starts is the hill
+    where the refined answers pile up, for more than 90 % of the views."""
+    _, w = hills_model()
+    model = PassThroughHills(w)
+    n, k = 300, 16
+    obs = torch.zeros(n, 1)
+    gen = torch.Generator().manual_seed(4)
+    cfg = RefineConfig(tol=1e-4, max_iter=60)
+    finals = torch.stack(
+        [
+            refine(model, obs, first_hints(cfg, w, n, gen), cfg.tol, cfg.max_iter).final
+            for _ in range(k)
+        ]  # type: ignore[arg-type]
+    )
+    single = float(_on_a_hill(finals[0], w).float().mean())
+    consensus = float(_on_a_hill(choose(model, obs, finals, "consensus").chosen, w).float().mean())  # type: ignore[arg-type]
+
+    assert 0.2 < single < 0.8, single
+    assert consensus > 0.9, consensus
+    # every passed-through hint is a fixed point too: the residual rule cannot tell them
+    # from a hill, which is why consensus is the default choice
+    residual = float(_on_a_hill(choose(model, obs, finals, "residual").chosen, w).float().mean())  # type: ignore[arg-type]
+    assert residual < consensus
+
+
+def test_hypotheses_group_answers_within_the_radius() -> None:
+    a = torch.tensor([[0.0] * 5, [0.1] + [0.0] * 4, [3.0] + [0.0] * 4, [0.05] + [0.0] * 4])
+    groups = hypotheses(a[:, None, :], radius=0.25)[0]
+    assert [sorted(g.tolist()) for g in groups] == [[0, 1, 3], [2]]
+    with pytest.raises(ValueError, match="unknown rule"):
+        choose(hills_model()[0], torch.zeros(1, 1), a[:, None, :], "vote")  # type: ignore[arg-type]
+
+
+def test_a_multi_hint_evaluation_answers_once_per_image_with_its_hypotheses(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from trainer.evaluate import evaluate
+    from trainer.predictions import prediction_rows, read_predictions, write_predictions
+
+    rng = np.random.default_rng(0)
+    poses = np.column_stack(
+        [rng.uniform(0, 4000, (12, 2)), rng.uniform(300, 400, 12), rng.uniform(-3, 3, 12)]
+    )
+    more = np.column_stack(
+        [rng.uniform(0, 4000, (2000, 2)), rng.uniform(300, 400, 2000), rng.uniform(-3, 3, 2000)]
+    )
+    w = Whitening.fit(more, min_poses=1000)
+    model = PoseNet(ModelConfig(kind="hinted_residual", backbone="small", hidden=(16,)), w).eval()
+    images = torch.from_numpy(rng.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8))
+    cfg = RefineConfig(max_iter=5, n_hints=4, choose="consensus")
+    r = evaluate(model, images, poses, cfg, name="hr", batch_size=5)
+    assert r.name == "hr (4 hints, consensus)"
+    assert r.predictions.shape == (12, 5) and r.truth.shape == (12, 4) and len(r.iterations) == 12
+    assert r.n_hypotheses is not None and r.top is not None and len(r.top) == 12
+    assert all(1 <= n <= 4 for n in r.n_hypotheses) and all(1 <= len(t) <= 3 for t in r.top)
+    rows = prediction_rows(r, seed=0, start="normal", scenes=["s"])
+    assert len(rows) == 12 and rows[0]["hypotheses"] == r.n_hypotheses[0]
+    assert len(rows[0]["top"].split("; ")) == len(r.top[0])
+    write_predictions(tmp_path / "p.csv", rows)
+    back = read_predictions(tmp_path / "p.csv")
+    assert back[0]["top"] == rows[0]["top"]
+    # one row per hint without a rule, as before
+    plain = evaluate(model, images, poses, RefineConfig(max_iter=5, n_hints=4), name="hr")
+    assert plain.predictions.shape == (48, 5) and plain.n_hypotheses is None
