@@ -2,6 +2,9 @@
 
 1. ``Trainer.train_step`` on pre-made 224 x 224 batches (no data wait), for the
    small CNN and GoogLeNet, Hinted Residual head, in one process;
+1b. the experiment's own setting, 64 x 64, small CNN, batch 64: the step as it was
+   before issue 13 (Adam's per-tensor loop, every figure read each step) and as it is
+   (fused Adam, figures read at log steps only), in alternating rounds, side by side;
 2. the small CNN trained from the stream of one local generator replica
    (``hinted-generator run``, 224 x 224) on the same machine: the fraction of
    step time spent waiting for the next batch.
@@ -10,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import statistics
 import subprocess
 import sys
 import time
@@ -24,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 from protocols import Batch, BatchHeader, Camera, Pose, SampleInfo, poses_array  # noqa: E402
 from trainer.data import LocalSource, StreamSource  # noqa: E402
 from trainer.models import ModelConfig  # noqa: E402
-from trainer.train import TrainConfig, Trainer  # noqa: E402
+from trainer.train import TrainConfig, Trainer, make_optimizer  # noqa: E402
 
 
 def fixed_batch(n: int, size: int = 224) -> Batch:
@@ -60,6 +64,35 @@ def step_rate(backbone: str, batch: int, steps: int, tmp: Path) -> float:
     for _ in range(steps):
         trainer.train_step(tb)
     return steps * batch / (time.perf_counter() - t)
+
+
+def before_after(rounds: int, steps: int, tmp: Path) -> tuple[list[float], list[float]]:
+    """64 x 64 images/s of the step before and after, alternating rounds in one process."""
+    b = fixed_batch(64, 64)
+    trainers = {}
+    for name in ("before", "after"):
+        cfg = TrainConfig(
+            model=ModelConfig(kind="hinted_residual", backbone="small"),
+            steps=10**9,
+            whitening_poses=64,
+            eval_every=0,
+        )
+        t = Trainer(cfg, LocalSource(lambda i: b), tmp / f"64-{name}")
+        if name == "before":
+            t.opt = make_optimizer([*t.model.parameters(), *t.loss.parameters()], cfg.lr, False)
+        trainers[name] = (t, t.source.next())
+    rates: dict[str, list[float]] = {"before": [], "after": []}
+    for _ in range(rounds):
+        for name, (t, tb) in trainers.items():
+            for _ in range(3):
+                t.train_step(tb)  # warm-up
+            start = time.perf_counter()
+            for _ in range(steps):
+                m = t.train_step(tb)
+                if name == "before" and m is not None:
+                    _ = {k: float(v) for k, v in m.items()}  # as every step did: .item() each
+            rates[name].append(steps * 64 / (time.perf_counter() - start))
+    return rates["before"], rates["after"]
 
 
 def stream_wait(steps: int, batch: int, tmp: Path) -> tuple[float, float]:
@@ -101,6 +134,18 @@ def main() -> None:
     print("\n1. training step, Hinted Residual head, 224 x 224, pre-made batches")
     print(f"   small CNN, batch 32:  {small:7.1f} images/s")
     print(f"   GoogLeNet, batch 16:  {goog:7.1f} images/s   small / GoogLeNet {small / goog:.1f}x")
+    before, after = before_after(max(2, args.steps // 2), max(5, args.steps * 2), args.tmp)
+    ratios = [a / b for a, b in zip(after, before, strict=True)]
+    print("\n1b. the experiment's setting: Hinted Residual, small CNN, 64 x 64, batch 64")
+    print(
+        f"   before (Adam loop, figures read every step): best {max(before):7.1f}, median {statistics.median(before):7.1f} images/s"
+    )
+    print(
+        f"   after (fused Adam, figures at log steps):    best {max(after):7.1f}, median {statistics.median(after):7.1f} images/s"
+    )
+    print(
+        f"   after / before, per round side by side: median {statistics.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
+    )
     frac, rate = stream_wait(args.steps * 3, 32, args.tmp)
     print("\n2. small CNN fed by one local generator replica (same 2 cores), 224 x 224, batch 32")
     print(

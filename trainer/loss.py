@@ -54,7 +54,9 @@ class PoseLoss(nn.Module):
 
     def forward(
         self, pred_w: Tensor, poses: Tensor, whitening: Whitening
-    ) -> tuple[Tensor, dict[str, float]]:
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The loss and its parts; the parts stay tensors (detached): reading them is a host
+        synchronisation, which the training loop does at log steps only."""
         ex, ez, eq = self.errors(pred_w, poses, whitening)
         lx, lz, lq = ex.mean(), ez.mean(), eq.mean()
         loss = (
@@ -62,5 +64,5 @@ class PoseLoss(nn.Module):
             + lz * torch.exp(-self.s_z) + self.s_z
             + lq * torch.exp(-self.s_q) + self.s_q
         )  # fmt: skip
-        parts = {"l_x": lx.item(), "l_z": lz.item(), "l_q": lq.item()}
+        parts = {"l_x": lx.detach(), "l_z": lz.detach(), "l_q": lq.detach()}
         return loss, parts

@@ -130,7 +130,7 @@ class Objective(nn.Module):
         hint: torch.Tensor | None,
         poses: torch.Tensor,
         plan: SelfHintPlan | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         emb = self.model.backbone(x)  # (B, D)
         if plan is not None and hint is not None:  # the embedding is reused for those passes
             hint = hint.clone()
@@ -139,6 +139,19 @@ class Objective(nn.Module):
         # metres around UTM offsets need float64: no reduced precision in the loss
         with torch.autocast(x.device.type, enabled=False):
             return self.loss(pred_w, poses, self.model.whitening)
+
+
+def make_optimizer(params: list[nn.Parameter], lr: float, fused: bool = True) -> torch.optim.Adam:
+    """Adam, fused where this PyTorch has it for the parameters' device (one kernel for all
+    tensors; measured 1.2 to 1.3x the 64 x 64 small-CNN step rate on this CPU, where the
+    per-tensor loop spent a quarter of each step; benchmarks/trainer_bench.py). The state
+    is the same either way, so checkpoints resume under both."""
+    if fused:
+        try:
+            return torch.optim.Adam(params, lr=lr, fused=True)
+        except (RuntimeError, ValueError):  # a device or dtype without the fused kernel
+            pass
+    return torch.optim.Adam(params, lr=lr)
 
 
 def _agree(flag: bool) -> bool:
@@ -241,7 +254,7 @@ class Trainer:
         self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_in_whitened).to(
             self.device
         )
-        self.opt = torch.optim.Adam([*self.model.parameters(), *self.loss.parameters()], lr=cfg.lr)
+        self.opt = make_optimizer([*self.model.parameters(), *self.loss.parameters()], cfg.lr)
         self.objective = Objective(self.model, self.loss)
         self.net: nn.Module = self.objective
         if dist.is_available() and dist.is_initialized():
@@ -328,9 +341,11 @@ class Trainer:
     # -- one step ----------------------------------------------------------------------------
 
     def plausible(self, poses: torch.Tensor) -> bool:
-        """Whether every pose of a batch lies within ``IMPLAUSIBLE`` whitened units."""
-        z = self.model.whitening.whiten(targets(poses.double()))
-        return bool(torch.isfinite(z).all()) and float(z.abs().max()) <= IMPLAUSIBLE
+        """Whether every pose of a batch lies within ``IMPLAUSIBLE`` whitened units (one host
+        synchronisation: a non-finite value counts as infinitely far)."""
+        z = self.model.whitening.whiten(targets(poses.double())).abs()
+        far = torch.where(torch.isfinite(z), z, torch.full_like(z, math.inf)).max()
+        return float(far) <= IMPLAUSIBLE
 
     def _progress(self, deadline: float) -> str:
         """'step 350/2000', or for a run limited by minutes 'step 350, 1.2 of 3 min'."""
@@ -339,9 +354,11 @@ class Trainer:
         spent = self.cfg.max_minutes - max(0.0, deadline - time.monotonic()) / 60
         return f"step {self.step}, {spent:.1f} of {self.cfg.max_minutes:g} min"
 
-    def train_step(self, b: TrainBatch) -> dict[str, float] | None:
+    def train_step(self, b: TrainBatch) -> dict[str, torch.Tensor] | None:
         """One optimizer step on a batch; None when the batch or its loss is refused (counted
-        in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken."""
+        in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken.
+        The figures come back as 0-d tensors, read (a host synchronisation) only when the
+        loop logs them."""
         model, w = self.model, self.model.whitening
         model.train()
         if b.camera is not None:
@@ -399,11 +416,11 @@ class Trainer:
         loss.backward()
         self.opt.step()
         return {
-            "loss": loss.item(),
+            "loss": loss.detach(),
             **parts,
-            "s_x": self.loss.s_x.item(),
-            "s_z": self.loss.s_z.item(),
-            "s_q": self.loss.s_q.item(),
+            "s_x": self.loss.s_x.detach().clone(),
+            "s_z": self.loss.s_z.detach().clone(),
+            "s_q": self.loss.s_q.detach().clone(),
         }
 
     def run_eval(self, which: tuple[torch.Tensor, np.ndarray] | None = None) -> EvalResult | None:
@@ -468,7 +485,7 @@ class Trainer:
                     dt = time.perf_counter() - t_last
                     row: dict[str, float] = {
                         "step": self.step,
-                        **m,
+                        **{k: float(v) for k, v in m.items()},
                         "images_per_s": seen / dt,
                         "wait_fraction": wait / dt,
                     }
