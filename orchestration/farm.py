@@ -98,6 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         *[f"--generator-arg={a}" for a in gen_args],
     ]  # fmt: skip
     checkpoints = []
+    print(
+        f"hinted-farm: logs in {args.out}/MODEL/train.log and {args.out}/MODEL/logs/; a first "
+        "run also prepares the region (a minute or so) before the first step",
+        file=sys.stderr,
+    )
     try:
         for model in MODELS:
             print(
@@ -122,7 +127,15 @@ def main(argv: list[str] | None = None) -> int:
                 return rc
             checkpoints.append(str(args.out / model / "checkpoint.pt"))
         print("hinted-farm: evaluating on the test scenes", file=sys.stderr)
-        return eval_main([*checkpoints, f"--out={args.out / 'eval'}", *common])
+        rc = eval_main([*checkpoints, f"--out={args.out / 'eval'}", *common])
+        if rc == 0:
+            print(
+                f"hinted-farm: results, predictions and plots in {args.out / 'eval'}; to see them "
+                f"on the map: hinted-generator preview --runs {args.out} (the same HINTED_* "
+                "settings), then open http://127.0.0.1:8000/viewer",
+                file=sys.stderr,
+            )
+        return rc
     except KeyboardInterrupt:
         print(
             "hinted-farm: interrupted; every process stopped. Rerun to resume from the checkpoints.",
