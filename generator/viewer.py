@@ -27,7 +27,7 @@ from generator.camera import PoseSampler
 from generator.errors import RunDataError, UnknownRunError
 from generator.regions import Region
 from protocols import Camera
-from protocols.predictions import predictions_file, read_rows
+from protocols.predictions import predictions_file, read_rows, read_trajectories
 
 MAX_POSES = 512  # footprints per /poses/random request
 MAX_ROWS = 2000  # predictions per /runs/{name}/predictions request
@@ -122,6 +122,31 @@ def add_viewer(
     def get_runs() -> list[str]:
         """The run folders under ``--runs`` that hold predictions."""
         return sorted(run_folders(runs))
+
+    @app.get("/runs/{name:path}/trajectory", responses=run_errors)
+    def run_trajectory(
+        name: str,
+        model: Annotated[str, Query(max_length=200)],
+        index: Annotated[int, Query(ge=0)],
+    ) -> dict[str, Any]:
+        """One sample's refinement path, ``[[x, y, altitude, yaw], ...]`` from its first hint
+        (empty where the run kept none for it: hinted-eval keeps the first rows' paths)."""
+        folder = run_folders(runs).get(name)
+        if folder is None:
+            raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
+        try:
+            paths = read_trajectories(folder)
+        except (OSError, ValueError) as e:
+            raise RunDataError(f"{name}: cannot read its refinement paths ({e})") from e
+        path = paths.get(model, {}).get(str(index), [])
+        clean = [
+            [float(v) for v in step]
+            for step in path
+            if isinstance(step, list)
+            and len(step) == 4
+            and all(isinstance(v, int | float) for v in step)
+        ]
+        return {"run": name, "model": model, "index": index, "path": clean}
 
     @app.get("/runs/{name:path}/predictions", responses=run_errors)
     def run_predictions(

@@ -304,9 +304,10 @@ def _evaluate(
 ) -> int:
     import torch
 
+    from protocols.predictions import TRAJECTORIES
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, plot, table, trivial_baseline
-    from trainer.predictions import prediction_rows, write_predictions
+    from trainer.predictions import prediction_rows, write_predictions, write_trajectories
     from trainer.train import model_from_checkpoint
 
     try:
@@ -342,6 +343,7 @@ def _evaluate(
                 for row in prediction_rows(r, seed=s.eval_seed, start=s.start, scenes=scenes)
             ]
             write_predictions(out / "predictions.csv", rows)
+            write_trajectories(out / TRAJECTORIES, results)
             plot(results, out)
         return 0
     except TrainerError as e:

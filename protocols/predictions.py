@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import gzip
+import json
 from pathlib import Path
 
 FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
@@ -22,6 +23,10 @@ FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw
 # each "x y altitude heading_deg support"
 OPTIONAL = ["hypotheses", "top"]
 NAME = "predictions.csv"
+# beside it (hinted-eval --out): the refinement paths of the first rows of each model,
+# {"models": {MODEL: {INDEX: [[x, y, altitude, yaw], ...]}}}, iteration 0 the first hint,
+# a converged path ending where it converged
+TRAJECTORIES = "trajectories.json"
 
 
 def predictions_file(folder: Path) -> Path | None:
@@ -30,6 +35,19 @@ def predictions_file(folder: Path) -> Path | None:
         if (folder / name).is_file():
             return folder / name
     return None
+
+
+def read_trajectories(folder: Path) -> dict[str, dict[str, list[list[float]]]]:
+    """The refinement paths beside a predictions file ({} where there are none). Raises
+    OSError or ValueError on a damaged file."""
+    path = folder / TRAJECTORIES
+    if not path.is_file():
+        return {}
+    doc = json.loads(path.read_text())
+    models = doc.get("models") if isinstance(doc, dict) else None
+    if not isinstance(models, dict):
+        raise ValueError(f"{path}: no 'models' object; write it again with hinted-eval --out")
+    return models
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:

@@ -70,7 +70,7 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
     for result in schema.get_all_operations():
         exercise(result.ok())
     # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the
-    # overview, and the viewer's config, poses, runs and a run's predictions
-    assert len(calls) == 10, calls
-    assert sum(calls.values()) >= 10 * 10
+    # overview, and the viewer's config, poses, runs, a run's predictions and a sample's path
+    assert len(calls) == 11, calls
+    assert sum(calls.values()) >= 11 * 10
     print(f"schemathesis: {sum(calls.values())} requests over {len(calls)} operations: {calls}")

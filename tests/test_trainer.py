@@ -318,6 +318,14 @@ def test_hinted_eval_on_a_checkpoint(
         assert len(rows) == 2 * 24 and rows[0]["model"] == "mean pose (trivial)"
         assert {r["scene"] for r in rows} <= {s.id for s in region.split(Split.test)}
         assert "hinted_residual" in rows[-1]["model"] and rows[-1]["start"] == "normal"
+        # the first rows' refinement paths, for the viewer: from the first hint to the answer
+        import json
+
+        paths = json.loads((out / "trajectories.json").read_text())["models"]
+        (name,) = [m for m in paths if "hinted_residual" in m]
+        assert len(paths[name]) == 24
+        p = paths[name]["0"]
+        assert 2 <= len(p) <= 6 and p[-1][0] == pytest.approx(float(rows[24]["pred_x"]), abs=0.01)
     finally:
         stop.set()
         t.join(10)

@@ -10,6 +10,7 @@ saying what to install.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -70,6 +71,10 @@ def write_run(folder: Path, n: int = 6) -> list[dict[str, Any]]:
         w = csv.DictWriter(fh, fieldnames=FIELDS)
         w.writeheader()
         w.writerows(rows)
+    # sample 2's refinement: from 300 m west of its answer, in three steps
+    r = rows[2]
+    path = [[r["pred_x"] - 300 + 100 * k, r["pred_y"], 160.0, r["yaw"]] for k in range(4)]
+    (folder / "trajectories.json").write_text(json.dumps({"models": {r["model"]: {"2": path}}}))
     return rows
 
 
@@ -97,6 +102,18 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     assert client.get("/runs/exp/pn/predictions?model=other").json()["rows"] == []
     assert got["scenes"] == ["fake"] and got["rows"][0]["seed"] == 0
     assert client.get("/runs/exp/pn/predictions?scene=other").json()["rows"] == []
+    model = "posenet2 (pn, step 9)"
+    path = client.get("/runs/exp/pn/trajectory", params={"model": model, "index": 2}).json()
+    assert len(path["path"]) == 4 and path["path"][-1][0] == pytest.approx(got["rows"][2]["pred_x"])
+    assert (
+        client.get("/runs/exp/pn/trajectory", params={"model": model, "index": 3}).json()["path"]
+        == []
+    )
+    (runs / "exp" / "pn" / "trajectories.json").write_text("[1, 2")
+    assert (
+        client.get("/runs/exp/pn/trajectory", params={"model": model, "index": 2}).status_code
+        == 500
+    )
     broken = client.get("/runs/broken/predictions")
     assert broken.status_code == 500 and "no column" in broken.json()["detail"]
     for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
@@ -230,6 +247,8 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
         assert len(driver.find_elements(By.CSS_SELECTOR, "polygon.truth")) == len(rows)
         driver.find_elements(By.CSS_SELECTOR, "#samples div")[2].click()
         wait.until(lambda d: "sample 2" in d.find_element(By.ID, "sample-info").text)
+        wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "circle.step")) == 4)
+        assert "refined in 3 steps" in driver.find_element(By.ID, "sample-info").text
         driver.save_screenshot(str(ARTIFACTS / "viewer-results.png"))
 
         driver.find_element(By.ID, "localize-file").send_keys(str(frame))

@@ -56,6 +56,12 @@ class EvalResult:
     # as (metric target (5,), support)
     n_hypotheses: npt.NDArray[np.int64] | None = None
     top: list[list[tuple[F64, float]]] | None = None
+    # the refinement path of the first TRAJECTORIES rows: (T + 1, M, 4) poses, iteration 0
+    # the first hint (converged samples repeat their answer); None with a choice rule
+    trajectories: F64 | None = None
+
+
+TRAJECTORIES = 200  # rows whose refinement path an evaluation keeps
 
 
 @torch.no_grad()
@@ -117,9 +123,12 @@ def evaluate(
     all_iters = torch.cat(iters)
     if not choosing:
         e = errors(final, all_poses)
+        kept = traj[:, :TRAJECTORIES]
+        paths = from_targets(wc.dewhiten64(kept.reshape(-1, kept.shape[-1])).numpy())
         return EvalResult(
             name, medians(e), per_iter, float(all_iters.float().mean()), wall, final,
             all_poses, e, all_iters.numpy().astype(np.int64), first,
+            trajectories=paths.reshape(kept.shape[0], kept.shape[1], 4),
         )  # fmt: skip
     final = wc.dewhiten64(torch.cat(chosen)).numpy()
     e = errors(final, poses)

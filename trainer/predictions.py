@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import gzip
+import json
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,24 @@ def write_predictions(path: Path, rows: list[Row]) -> None:
                     for k, v in r.items()
                 }
             )
+    tmp.replace(path)
+
+
+def write_trajectories(path: Path, results: list[EvalResult]) -> None:
+    """The kept refinement paths of ``results`` (``protocols.predictions.TRAJECTORIES``),
+    atomically; a path's repeats after convergence are dropped."""
+    models: dict[str, dict[str, list[list[float]]]] = {}
+    for r in results:
+        if r.trajectories is None:
+            continue
+        paths: dict[str, list[list[float]]] = {}
+        for i in range(r.trajectories.shape[1]):
+            p = r.trajectories[:, i]
+            keep = [0] + [k for k in range(1, len(p)) if not np.array_equal(p[k], p[k - 1])]
+            paths[str(i)] = [[round(float(v), 4) for v in p[k]] for k in keep]
+        models[r.name] = paths
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"models": models}))
     tmp.replace(path)
 
 
