@@ -181,6 +181,7 @@ class SceneCache:
         key: str,
         build: Callable[[], tuple[SceneDescriptor, npt.NDArray[np.uint8], npt.NDArray[np.bool_]]],
     ) -> PreparedScene:
+        t = time.monotonic()
         descriptor, rgb, valid = build()
         n, all_valid, arrays = _entry_arrays(rgb, valid)
         meta = {
@@ -189,6 +190,11 @@ class SceneCache:
             "descriptor": descriptor.model_dump(mode="json"),
         }
         self._publish(self.entry(key), arrays, meta, "scene.json")
+        # a first run prepares every scene once: one line each is its progress
+        log.info(
+            "prepared scene %s (%d x %d px, %d pyramid levels) in %.1f s, cached in %s",
+            descriptor.id, descriptor.width, descriptor.height, n, time.monotonic() - t, self.root,
+        )  # fmt: skip
         loaded = self.get(key)
         assert loaded is not None
         return loaded

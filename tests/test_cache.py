@@ -26,9 +26,12 @@ def reads(monkeypatch: pytest.MonkeyPatch) -> list[Path]:
 
 
 def test_second_load_reuses_the_memory_mapped_entry(
-    fake_tile: Path, cache: SceneCache, reads: list[Path]
+    fake_tile: Path, cache: SceneCache, reads: list[Path], caplog: pytest.LogCaptureFixture
 ) -> None:
-    a = load_scene(SceneSource(fake_tile), cache=cache)
+    with caplog.at_level("INFO", logger="hinted.cache"):
+        a = load_scene(SceneSource(fake_tile), cache=cache)
+    # a first preparation says so, one line per scene: the progress of a first run
+    assert "prepared scene fake (100 x 100 px" in caplog.text
     b = load_scene(SceneSource(fake_tile), cache=cache)
     assert len(reads) == 1 and a.path == b.path
     assert isinstance(b.levels[0], np.memmap) and isinstance(b.validity.any[0], np.memmap)

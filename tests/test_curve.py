@@ -129,7 +129,10 @@ def test_curve_stream_accepts_the_farm_key_and_refuses_another(
 
 
 def test_curve_render_server_serves_the_trainer_key_only(
-    tmp_path: Path, region: Region, ctx: zmq.Context[zmq.Socket[bytes]]
+    tmp_path: Path,
+    region: Region,
+    ctx: zmq.Context[zmq.Socket[bytes]],
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     sides = create_keys(tmp_path / "farm")
     gen_keys = load_keys(sides["generator"])
@@ -146,8 +149,14 @@ def test_curve_render_server_serves_the_trainer_key_only(
     t.start()
     try:
         assert ready.wait(10)
-        b = request_eval_set(server.endpoint, 7, 6, timeout_s=20, curve=load_keys(sides["trainer"]))
+        with caplog.at_level("INFO", logger="hinted.data"):
+            b = request_eval_set(
+                server.endpoint, 7, 6, timeout_s=20, curve=load_keys(sides["trainer"]), chunk=4
+            )
         assert b.images.shape == (6, 32, 32, 3)
+        # progress, one line per chunk: a large set is not a silent minute
+        assert "evaluation set: 4 of 6 crops" in caplog.text
+        assert "evaluation set: 6 of 6 crops" in caplog.text
         with pytest.raises(NoDataError, match="did not answer the evaluation set within 2 s"):
             request_eval_set(server.endpoint, 7, 6, timeout_s=2)  # no CURVE: no answer
     finally:

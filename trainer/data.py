@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections import Counter
@@ -28,6 +29,7 @@ import torch
 import zmq
 from torch import Tensor
 from torch.utils.data import IterableDataset
+from tqdm import tqdm
 from zmq.utils.monitor import recv_monitor_message
 
 from protocols import (
@@ -516,6 +518,8 @@ def request_eval_set(
     """A fixed evaluation set of the test scenes (or ``split``) from a generator's render
     server; ``gone`` as for ``_ask``."""
     parts: list[Batch] = []
+    t0 = time.monotonic()
+    bar = tqdm(total=count, desc="evaluation set", unit="crop", disable=not sys.stderr.isatty())
     for start in range(0, count, chunk):
         n = min(chunk, count - start)
         # chunks are sub-sets drawn from their own seeds: the same (seed, count) gives the same set
@@ -529,6 +533,12 @@ def request_eval_set(
             ) from e
         except FrameError as e:
             raise NoDataError(f"the render server at {address} sent a bad reply: {e}") from e
+        bar.update(n)
+        log.info(
+            "evaluation set: %d of %d crops from %s (%.0f s)",
+            start + n, count, address, time.monotonic() - t0,
+        )  # fmt: skip
+    bar.close()
     return concat_batches(parts)
 
 
