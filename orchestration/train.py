@@ -222,6 +222,7 @@ def _train(s: TrainerSettings) -> int:
                 device=device,
                 weights_file=s.weights,
                 allow_changes=s.change,
+                tensorboard=s.out / "tensorboard" if s.tensorboard else None,
             )
             t = time.perf_counter()
             trainer.train()

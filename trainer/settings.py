@@ -47,6 +47,11 @@ class TrainerSettings(BaseSettings):
         None, description="noise scales to mix"
     )
     augment: bool = Field(False, description="photometric augmentation")
+    tensorboard: bool = Field(
+        False,
+        description="also log to OUT/tensorboard: losses, s values, rates, evaluation medians "
+        "and crops with their predicted footprints (pip install tensorboard)",
+    )
     hint_self: float = Field(
         0.0,
         ge=0,
@@ -144,7 +149,7 @@ class TrainerSettings(BaseSettings):
 RUN_FIELDS = (
     "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "augment",
-    "eval_every", "checkpoint_every",
+    "eval_every", "checkpoint_every", "tensorboard",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
 DATA_FIELDS = (

@@ -31,6 +31,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from protocols import Camera
+from trainer.board import log_crops, log_row, open_board
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
@@ -203,6 +204,7 @@ class Trainer:
         device: str | None = None,
         weights_file: Path | None = None,
         allow_changes: tuple[str, ...] = (),
+        tensorboard: Path | None = None,
     ) -> None:
         """``eval_set`` is evaluated every ``cfg.eval_every`` steps into the log's ``eval_*``
         columns; each of ``more_evals`` (for example held-out poses of the training scenes)
@@ -214,6 +216,7 @@ class Trainer:
         self.out = out_dir
         self.eval_set = eval_set
         self.more_evals = dict(more_evals or {})
+        self.tensorboard = tensorboard  # a TensorBoard log folder (trainer/board.py), or None
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.out / CHECKPOINT
@@ -438,6 +441,8 @@ class Trainer:
     def train(self) -> list[dict[str, float]]:
         """Train to ``cfg.steps``; returns the logged rows (rank 0 logs, evaluates and saves)."""
         main = rank() == 0
+        # before anything is opened: a missing tensorboard package is a one-line error
+        board = open_board(self.tensorboard) if main and self.tensorboard else None
         fields = ["step", "loss", "l_x", "l_z", "l_q", "s_x", "s_z", "s_q", "images_per_s", "wait_fraction",
                   "eval_lateral_m", "eval_heading_deg", "eval_altitude_m"]  # fmt: skip
         fields += [f"eval_{name}_{k}" for name in self.more_evals for k in KEYS]
@@ -497,11 +502,23 @@ class Trainer:
                         r = self.run_eval()
                         if r is not None:
                             row.update({f"eval_{k}": v for k, v in r.median.items()})
+                            if board is not None and self.camera is not None and self.eval_set:
+                                log_crops(
+                                    board,
+                                    self.eval_set[0].numpy(),
+                                    r.truth,
+                                    r.predictions,
+                                    self.camera,
+                                    self.step,
+                                )
                         for name, held_out in self.more_evals.items():
                             if (r := self.run_eval(held_out)) is not None:
                                 row.update({f"eval_{name}_{k}": v for k, v in r.median.items()})
                     writer.writerow(row)
                     fh.flush()
+                    if board is not None:
+                        log_row(board, row, self.step)
+                        board.flush()
                     rows.append(row)
                     shown = {
                         k: v
@@ -527,6 +544,8 @@ class Trainer:
         finally:
             bar.close()
             fh.close()
+            if board is not None:
+                board.close()
             # every way out after a trained step keeps it: a data timeout, a signal, an error
             if self.step > self._saved_step and self.step > 0:
                 try:
