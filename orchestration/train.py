@@ -155,6 +155,25 @@ def eval_set(
     return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes
 
 
+def footprints(s: TrainerSettings, out: Path, results: list[Any], scenes: list[str]) -> None:
+    """``out/footprints.png``: true and predicted footprints of a few samples over the test
+    scene with most of them, from the render server's overview. A plot that cannot be drawn
+    (no overview) is a warning, not a failed evaluation."""
+    from orchestration.experiment.plots import draw_footprints
+    from trainer.data import request_eval_set, request_overview
+    from trainer.errors import TrainerError
+
+    scene = max(set(scenes), key=lambda x: (scenes.count(x), x))
+    try:
+        camera = request_eval_set(s.eval_address, s.eval_seed, 1, timeout_s=60, curve=_curve(s))
+        overview = request_overview(s.eval_address, scene, timeout_s=60, curve=_curve(s))
+    except TrainerError as e:
+        log.warning("no footprint plot: %s", e)
+        return
+    path = draw_footprints(overview, camera.header.camera, results, scenes, out / "footprints.png")
+    print(f"footprints: {path}", file=sys.stderr)
+
+
 def train_main(argv: list[str] | None = None) -> int:
     p = _parser("hinted-train", __doc__ or "", (*RUN_FIELDS, *DATA_FIELDS, *REFINE_FIELDS))
     s, _ = settings_from(p, argv)
@@ -345,6 +364,7 @@ def _evaluate(
             ]
             write_predictions(out / "predictions.csv", rows)
             write_trajectories(out / TRAJECTORIES, results)
+            footprints(s, out, results, scenes)
             plot(results, out)
         return 0
     except TrainerError as e:

@@ -30,3 +30,4 @@ def test_farm_trains_both_models_and_prints_the_table(
     for model in ("hinted_residual", "posenet2"):
         assert (tmp_path / "farm" / model / "checkpoint.pt").exists()
     assert (tmp_path / "farm" / "eval" / "results.json").exists()
+    assert (tmp_path / "farm" / "eval" / "footprints.png").stat().st_size > 10_000
