@@ -130,21 +130,27 @@ def _on_a_hill(x: torch.Tensor, w: Whitening) -> torch.Tensor:
     return (metres - HILLS[0]).abs().lt(0.3) | (metres - HILLS[1]).abs().lt(0.3)
 
 
+def refined_from_random_starts(
+    model: PoseNet, w: Whitening, n: int, k: int, seed: int, max_iter: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(observations, (k, n, 5) answers): n views right over a landmark, each refined from
+    k unit-normal first hints."""
+    obs = torch.zeros(n, 1)
+    gen = torch.Generator().manual_seed(seed)
+    cfg = RefineConfig(tol=1e-4, max_iter=max_iter)
+    finals = [
+        refine(model, obs, first_hints(cfg, w, n, gen), cfg.tol, cfg.max_iter).final
+        for _ in range(k)
+    ]
+    return obs, torch.stack(finals)
+
+
 def test_every_rule_but_the_mean_finds_a_true_hill_on_the_trained_toy() -> None:
     """Views right over a landmark (offset 0): both hills are true places. This network
     learned them everywhere, so a single random start already ends on one; the mean of 16
     answers falls in the valley between, and the hypotheses are the two hills."""
     model, w = hills_model()
-    n, k = 200, 16
-    obs = torch.zeros(n, 1)
-    gen = torch.Generator().manual_seed(3)
-    cfg = RefineConfig(tol=1e-4, max_iter=50)
-    finals = torch.stack(
-        [
-            refine(model, obs, first_hints(cfg, w, n, gen), cfg.tol, cfg.max_iter).final
-            for _ in range(k)
-        ]
-    )
+    obs, finals = refined_from_random_starts(model, w, n=200, k=16, seed=3, max_iter=50)
     assert float(_on_a_hill(finals[0], w).float().mean()) > 0.9
     picked = choose(model, obs, finals, "consensus")
     assert float(_on_a_hill(picked.chosen, w).float().mean()) > 0.9
@@ -187,16 +193,7 @@ def test_consensus_beats_one_start_where_the_network_passes_hints_through() -> N
     where the refined answers pile up, for more than 90 % of the views."""
     _, w = hills_model()
     model = PassThroughHills(w)
-    n, k = 300, 16
-    obs = torch.zeros(n, 1)
-    gen = torch.Generator().manual_seed(4)
-    cfg = RefineConfig(tol=1e-4, max_iter=60)
-    finals = torch.stack(
-        [
-            refine(model, obs, first_hints(cfg, w, n, gen), cfg.tol, cfg.max_iter).final
-            for _ in range(k)
-        ]  # type: ignore[arg-type]
-    )
+    obs, finals = refined_from_random_starts(model, w, n=300, k=16, seed=4, max_iter=60)  # type: ignore[arg-type]
     single = float(_on_a_hill(finals[0], w).float().mean())
     consensus = float(_on_a_hill(choose(model, obs, finals, "consensus").chosen, w).float().mean())  # type: ignore[arg-type]
 
