@@ -18,6 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
+from orchestration.processes import spawn_viewer, stop
 from orchestration.train import eval_main, train_main
 from protocols.curve import CurveError, create_keys
 from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS
@@ -59,6 +60,15 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--eval-address", default=REPLY_ADDRESS, help=f"default {REPLY_ADDRESS}")
     up.add_argument(
         "--generator-arg", action="append", default=[], help="passed to hinted-generator run"
+    )
+    up.add_argument(
+        "--view",
+        type=int,
+        nargs="?",
+        const=8000,
+        default=None,
+        metavar="PORT",
+        help="afterwards, serve the viewer over the results on 127.0.0.1:PORT (8000) until Ctrl-C",
     )
     keys = sub.add_parser(
         "keys",
@@ -128,13 +138,15 @@ def main(argv: list[str] | None = None) -> int:
             checkpoints.append(str(args.out / model / "checkpoint.pt"))
         print("hinted-farm: evaluating on the test scenes", file=sys.stderr)
         rc = eval_main([*checkpoints, f"--out={args.out / 'eval'}", *common])
-        if rc == 0:
+        if rc == 0 and args.view is None:
             print(
                 f"hinted-farm: results, predictions and plots in {args.out / 'eval'}; to see them "
                 f"on the map: hinted-generator preview --runs {args.out} (the same HINTED_* "
-                "settings), then open http://127.0.0.1:8000/viewer",
+                "settings), then open http://127.0.0.1:8000/viewer (or hinted-farm up --view)",
                 file=sys.stderr,
             )
+        if rc == 0 and args.view is not None:
+            return _view(args.out, args.view, [f"--width={args.size}", f"--height={args.size}"])
         return rc
     except KeyboardInterrupt:
         print(
@@ -142,6 +154,23 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
+
+
+def _view(out: Path, port: int, camera: list[str]) -> int:
+    """Serve the viewer over ``out`` until Ctrl-C (or the viewer exits)."""
+    proc = spawn_viewer(out, port, camera)
+    print(
+        f"hinted-farm: the viewer is at http://127.0.0.1:{port}/viewer (runs from {out}; "
+        f"Ctrl-C stops it; its log: {out / 'logs' / 'viewer.log'})",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        stop([proc])
 
 
 def _keys(folder: Path) -> int:

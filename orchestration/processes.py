@@ -114,6 +114,13 @@ def spawn_render_server(
     return _generator("serve", ["--reply-address", reply, *extra], log)
 
 
+def spawn_viewer(runs: Path, port: int, extra: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+    """A local ``hinted-generator preview --runs RUNS`` on 127.0.0.1:``port`` (the viewer)."""
+    require_generator("the viewer")
+    args = ["--runs", str(runs), "--preview-port", str(port), *extra]
+    return _generator("preview", args, runs / "logs" / "viewer.log")
+
+
 def stop(procs: Sequence[subprocess.Popen[bytes]], timeout_s: float = 20.0) -> None:
     """SIGTERM every process, then SIGKILL any that has not exited after ``timeout_s``."""
     for p in procs:

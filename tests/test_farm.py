@@ -31,3 +31,26 @@ def test_farm_trains_both_models_and_prints_the_table(
         assert (tmp_path / "farm" / model / "checkpoint.pt").exists()
     assert (tmp_path / "farm" / "eval" / "results.json").exists()
     assert (tmp_path / "farm" / "eval" / "footprints.png").stat().st_size > 10_000
+    # --view serves the viewer over the results: what it starts, checked here without blocking
+    import time
+
+    import httpx
+
+    from orchestration.processes import spawn_viewer, stop
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        view_port = s.getsockname()[1]
+    proc = spawn_viewer(tmp_path / "farm", view_port, ["--width=32", "--height=32"])
+    try:
+        deadline, cfg = time.monotonic() + 60, None
+        while cfg is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                cfg = httpx.get(f"http://127.0.0.1:{view_port}/viewer/config", timeout=2).json()
+            except httpx.HTTPError:
+                time.sleep(0.3)
+        assert cfg is not None, "the viewer did not answer"
+        assert cfg["runs"] == ["eval"] and cfg["camera"]["width"] == 32
+        assert "<svg" in httpx.get(f"http://127.0.0.1:{view_port}/viewer").text
+    finally:
+        stop([proc])
