@@ -211,3 +211,32 @@ def test_a_run_refuses_an_out_folder_of_other_settings(
     assert main(["run", str(cfg), "--out", str(out), "--steps", "0"]) == 1
     assert "at least one step" in capsys.readouterr().err
     assert not (out / "runs.json").exists()
+
+
+@pytest.mark.slow
+def test_a_long_run_goes_in_pieces_that_resume(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--until-step pauses every model at that step (exit 3, checkpoints written, no table);
+    the same command without it goes on from there, one curve from step 0 to the end."""
+    monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
+    tiny = {**TINY, "seeds": [0], "models": TINY["models"][:1]}
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(tiny))
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out), "--until-step", "10"]) == 3
+    assert "paused at step 10 of 24" in capsys.readouterr().err
+    log = out / "runs" / "seed-0" / slug("PoseNet2") / "train_log.csv"
+    with log.open() as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [10]
+    assert not (out / "table.md").exists()
+    assert main(["run", str(cfg), "--out", str(out), "--until-step", "0"]) == 1  # a bad limit
+    assert main(["run", str(cfg), "--out", str(out)]) == 0
+    with log.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == [10, 12, 24]
+    assert all(r["eval_lateral_m"] for r in rows)  # the convergence curve runs across pieces
+    runs = json.loads((out / "runs.json").read_text())
+    stats = runs["seeds"]["0"]["PoseNet2"]
+    assert stats["steps"] == 24 and [c[0] for c in stats["convergence"]] == [10, 12, 24]
+    assert "| PoseNet2 |" in (out / "table.md").read_text()

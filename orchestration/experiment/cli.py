@@ -35,7 +35,9 @@ import shutil
 import sys
 from pathlib import Path
 
-from orchestration.errors import OrchestrationError
+from orchestration.errors import OrchestrationError, PieceDone
+
+PIECE_DONE = 3  # the exit status of a piece that paused with steps left
 
 
 def merge(out: Path, sources: list[Path]) -> str:
@@ -92,6 +94,20 @@ def _parser() -> argparse.ArgumentParser:
         c.add_argument(
             "--steps", type=int, default=None, help="default: the config's steps per model"
         )
+        c.add_argument(
+            "--until-step",
+            type=int,
+            default=None,
+            help="a piece of a long run: train no model past this step, then exit 3 "
+            "(the same command with a later limit, or none, goes on)",
+        )
+        c.add_argument(
+            "--max-minutes",
+            type=float,
+            default=None,
+            help="a piece of a long run: stop training (checkpointed) after this wall time, "
+            "exit 3 while steps remain",
+        )
         if name == "run":
             c.add_argument(
                 "--models", default=None, help="comma-separated labels to run (default: all)"
@@ -136,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         from orchestration.experiment.run import Runner  # torch, only for training
 
+        if args.until_step is not None and args.until_step < 1:
+            raise TrainerError(f"--until-step {args.until_step}: give a step of at least 1")
+        if args.max_minutes is not None and args.max_minutes <= 0:
+            raise TrainerError(f"--max-minutes {args.max_minutes}: give a positive wall time")
+
         cfg = load_config(args.config)
         seeds = args.seeds if args.seeds is not None else cfg.seeds
         if args.steps is not None:  # config.yaml records the budget the models trained for
@@ -144,7 +165,12 @@ def main(argv: list[str] | None = None) -> int:
             key = "sweep_steps" if args.command == "sweep" else "steps"
             cfg = cfg.model_copy(update={key: args.steps})
         if args.command == "sweep":
-            runner = Runner(cfg, args.out or Path("runs") / f"{cfg.name}-sweep")
+            runner = Runner(
+                cfg,
+                args.out or Path("runs") / f"{cfg.name}-sweep",
+                args.until_step,
+                args.max_minutes,
+            )
             with stop_signals(lambda _sig: runner.request_stop()):
                 runner.sweep(seeds, cfg.sweep_steps or cfg.steps)
             return 0
@@ -157,11 +183,18 @@ def main(argv: list[str] | None = None) -> int:
                     f"--models: no model labelled {unknown} in {args.config}; labels: {[s.label for s in specs]}"
                 )
             specs = [s for s in specs if s.label in wanted]
-        runner = Runner(cfg, args.out or Path("runs") / cfg.name)
+        runner = Runner(cfg, args.out or Path("runs") / cfg.name, args.until_step, args.max_minutes)
         # SIGTERM, SIGINT: the model in training saves a checkpoint, the generators stop
         with stop_signals(lambda _sig: runner.request_stop()):
             runner.run(specs, seeds, cfg.steps)
         return 0
+    except PieceDone as e:
+        print(
+            f"hinted-experiment: {e}; every checkpoint is written: rerun with a later "
+            "--until-step (or none) to go on",
+            file=sys.stderr,
+        )
+        return PIECE_DONE
     except Interrupted as e:
         print(f"hinted-experiment: {e}; rerun the same command to resume", file=sys.stderr)
         return 130

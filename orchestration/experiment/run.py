@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from orchestration.errors import PieceDone
 from orchestration.experiment.config import (
     FIX,
     STARTS,
@@ -50,8 +51,17 @@ log = logging.getLogger("hinted.experiment")
 
 
 class Runner:
-    def __init__(self, cfg: ExperimentConfig, out: Path) -> None:
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        out: Path,
+        until_step: int | None = None,
+        max_minutes: float | None = None,
+    ) -> None:
         self.cfg, self.out = cfg, out
+        # a piece of a long run: train no model past until_step, spend at most max_minutes
+        self.until_step = until_step
+        self.deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
         self.device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
         out.mkdir(parents=True, exist_ok=True)
         port = free_port()
@@ -106,11 +116,18 @@ class Runner:
     def train(
         self, spec: ModelSpec, seed: int, steps: int, run_dir: Path, eval_set: Any, held_out: Any
     ) -> dict[str, Any]:
+        target = min(steps, self.until_step) if self.until_step else steps
+        minutes = None
+        if self.deadline is not None:
+            minutes = (self.deadline - time.monotonic()) / 60
+            if minutes <= 0:
+                raise PieceDone(f"the piece's time is spent before {run_dir} (of {steps} steps)")
         cfg = TrainConfig(
             model=ModelConfig(
                 kind=spec.kind, backbone=self.cfg.backbone, pretrained=self.cfg.pretrained
             ),
-            steps=steps,
+            steps=target,
+            max_minutes=minutes,
             lr=spec.lr or self.cfg.lr,
             seed=seed,
             hint_noise=HintNoise(spec.hint_sigma, spec.hint_mixture),
@@ -139,9 +156,22 @@ class Runner:
             wall = time.perf_counter() - t
             if self.stopping.is_set():  # the checkpoint is written; a rerun resumes from it
                 raise Interrupted(f"stopped at step {trainer.step} of {run_dir}")
+            if trainer.step < steps:  # a piece's limit, before the config's budget
+                self._record(run_dir, trainer, wall, before)
+                raise PieceDone(
+                    f"{run_dir}: paused at step {trainer.step} of {steps} (the piece's "
+                    f"{'step' if trainer.step >= target else 'time'} limit)"
+                )
         finally:
             self.trainer = None
             source.close()
+        stats = self._record(run_dir, trainer, wall, before)
+        self.model = trainer.model
+        return stats
+
+    @staticmethod
+    def _record(run_dir: Path, trainer: Trainer, wall: float, before: int) -> dict[str, Any]:
+        """The run's steps, training time (summed over pieces) and convergence curve."""
         stats_path = run_dir / "train_stats.json"
         old = json.loads(stats_path.read_text()) if stats_path.exists() else {"train_wall_s": 0.0}
         stats = {
@@ -150,7 +180,6 @@ class Runner:
             "convergence": read_convergence(run_dir / "train_log.csv"),
         }
         stats_path.write_text(json.dumps(stats))
-        self.model = trainer.model
         return stats
 
     def refine_cfg(self, start: str) -> RefineConfig:
