@@ -32,6 +32,7 @@ from orchestration.processes import (
     stop,
     stop_signals,
 )
+from protocols import Camera
 from protocols.settings import SettingsError, add_setting_flags, flags_of, load
 from trainer.settings import DATA_FIELDS, REFINE_FIELDS, RUN_FIELDS, TrainerSettings
 
@@ -139,9 +140,9 @@ def _curve(s: TrainerSettings) -> Any:
 
 def eval_set(
     s: TrainerSettings, procs: list[subprocess.Popen[bytes]] | None = None
-) -> tuple[torch.Tensor, np.ndarray, list[str]]:
-    """The seeded evaluation set from the render server: images, poses, scene ids. With the
-    local generator ``procs`` that serve it, their exit ends the wait at once."""
+) -> tuple[torch.Tensor, np.ndarray, list[str], Camera]:
+    """The seeded evaluation set from the render server: images, poses, scene ids and the
+    camera. With the local generator ``procs`` that serve it, their exit ends the wait at once."""
     import numpy as np
     import torch
 
@@ -152,25 +153,26 @@ def eval_set(
         s.eval_address, s.eval_seed, s.eval_count, timeout_s=s.timeout, curve=_curve(s), gone=gone
     )
     scenes = [x.scene_id for x in b.header.samples]
-    return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes
+    return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes, b.header.camera
 
 
-def footprints(s: TrainerSettings, out: Path, results: list[Any], scenes: list[str]) -> None:
+def footprints(
+    s: TrainerSettings, out: Path, results: list[Any], scenes: list[str], camera: Camera
+) -> None:
     """``out/footprints.png``: true and predicted footprints of a few samples over the test
     scene with most of them, from the render server's overview. A plot that cannot be drawn
     (no overview) is a warning, not a failed evaluation."""
     from orchestration.experiment.plots import draw_footprints
-    from trainer.data import request_eval_set, request_overview
+    from trainer.data import request_overview
     from trainer.errors import TrainerError
 
     scene = max(set(scenes), key=lambda x: (scenes.count(x), x))
     try:
-        camera = request_eval_set(s.eval_address, s.eval_seed, 1, timeout_s=60, curve=_curve(s))
         overview = request_overview(s.eval_address, scene, timeout_s=60, curve=_curve(s))
     except TrainerError as e:
         log.warning("no footprint plot: %s", e)
         return
-    path = draw_footprints(overview, camera.header.camera, results, scenes, out / "footprints.png")
+    path = draw_footprints(overview, camera, results, scenes, out / "footprints.png")
     print(f"footprints: {path}", file=sys.stderr)
 
 
@@ -331,7 +333,7 @@ def _evaluate(
     from trainer.train import model_from_checkpoint
 
     try:
-        images, poses, scenes = eval_set(s, procs)
+        images, poses, scenes, camera = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
         refine = refine_config(s)
         results = []
@@ -364,7 +366,7 @@ def _evaluate(
             ]
             write_predictions(out / "predictions.csv", rows)
             write_trajectories(out / TRAJECTORIES, results)
-            footprints(s, out, results, scenes)
+            footprints(s, out, results, scenes, camera)
             plot(results, out)
         return 0
     except TrainerError as e:

@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocols import Camera, Pose, footprint_corners
-from protocols.pose import from_targets
+from protocols import Camera, Pose, footprint_corners, from_targets
 from trainer.errors import TrainerError
 
 SAMPLES = 8  # evaluation crops drawn at each evaluation

@@ -159,7 +159,7 @@ class Locator:
         self.camera = Camera.model_validate(state["camera"])
         self.crs: str | None = state.get("crs")
         self.model: PoseNet
-        self.model, cfg, self.step = model_from_checkpoint(checkpoint, device)
+        self.model, cfg, self.step = model_from_checkpoint(checkpoint, device, state)
         self.kind = cfg.model.kind
         self.refine_cfg = RefineConfig(
             tol=cfg.refine.tol, max_iter=cfg.refine.max_iter, start="normal"

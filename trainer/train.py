@@ -568,8 +568,11 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
-def model_from_checkpoint(path: Path, device: str = "cpu") -> tuple[PoseNet, TrainConfig, int]:
-    state = load_checkpoint(path)
+def model_from_checkpoint(
+    path: Path, device: str = "cpu", state: dict[str, Any] | None = None
+) -> tuple[PoseNet, TrainConfig, int]:
+    """The model of a checkpoint (``state``: the checkpoint already loaded, not read again)."""
+    state = load_checkpoint(path) if state is None else state
     cfg = from_dict(state["config"])
     model = PoseNet(cfg.model, Whitening())
     model.load_state_dict(state["model"])
