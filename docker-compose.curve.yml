@@ -1,7 +1,7 @@
 # CURVE encryption and authentication between the generators and the trainer, for replicas on
 # an untrusted network (see the README, "Past one machine"). First make the keys:
 #
-#   hinted-farm keys ./keys        # ./keys/trainer and ./keys/generator
+#   hinted-farm keys ./keys        # ./keys/trainer and ./keys/generator (HINTED_KEYS: elsewhere)
 #   docker compose -f docker-compose.yml -f docker-compose.curve.yml up
 #
 # The secret key files are mode 600: make them readable by the images' user (uid 1000),
@@ -11,10 +11,10 @@ services:
     environment:
       HINTED_CURVE_KEYS: /keys
     volumes:
-      - ./keys/generator:/keys:ro
+      - ${HINTED_KEYS:-./keys}/generator:/keys:ro
 
   trainer:
     environment:
       HINTED_TRAINER_CURVE_KEYS: /keys
     volumes:
-      - ./keys/trainer:/keys:ro
+      - ${HINTED_KEYS:-./keys}/trainer:/keys:ro

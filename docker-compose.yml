@@ -9,7 +9,11 @@
 # environment variable below: set it in the shell or in a .env file beside this one; an empty
 # value means the default (see `hinted-generator run --help` and `hinted-train --help`):
 # HINTED_* for the generators and the preview, HINTED_TRAINER_* for the trainer.
-# These images are not built by this project's CI (no Docker engine there); see the README.
+#
+# Building: the bases are the official Python and PyTorch images unless HINTED_GENERATOR_BASE /
+# HINTED_TRAINER_BASE name others (docker/make-bases.sh builds one where no registry is
+# reachable); HINTED_TRAINER_TORCH=cpu builds a CPU-only trainer for hosts without a GPU (see
+# docker/trainer.Dockerfile). CI builds and runs this file on a real engine: tests/engine/.
 name: hinted-networks
 
 x-generator-env: &generator-env
@@ -63,6 +67,8 @@ services:
     build:
       context: .
       dockerfile: docker/generator.Dockerfile
+      args:
+        BASE: ${HINTED_GENERATOR_BASE:-python:3.11-slim}
     image: hinted-networks/generator:latest
     command: ["hinted-generator", "run"]
     environment:
@@ -80,12 +86,19 @@ services:
       interval: 30s
       timeout: 10s
       retries: 3
-      start_period: 180s
+      # the first start on an empty cache volume builds the scene (one replica builds, the
+      # others wait on the cache's lock): minutes for a large region; failures before then
+      # do not count, and the first answer makes the service healthy at once
+      start_period: 900s
 
   trainer:
     build:
       context: .
       dockerfile: docker/trainer.Dockerfile
+      args:
+        BASE: ${HINTED_TRAINER_BASE:-pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime}
+        # base: the base image's torch; cpu: the CPU-only build; or pip requirements
+        TORCH: ${HINTED_TRAINER_TORCH:-base}
     image: hinted-networks/trainer:latest
     command: ["hinted-train"]
     # every trainer setting is a HINTED_TRAINER_* variable (hinted-train --help lists them)
@@ -169,7 +182,10 @@ services:
       interval: 30s
       timeout: 10s
       retries: 3
-      start_period: 180s
+      # the first start on an empty cache volume builds the scene (one replica builds, the
+      # others wait on the cache's lock): minutes for a large region; failures before then
+      # do not count, and the first answer makes the service healthy at once
+      start_period: 900s
 
 volumes:
   cache:

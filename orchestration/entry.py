@@ -13,10 +13,12 @@ import importlib.util
 import sys
 from collections.abc import Callable
 
-# the module each extra's scripts cannot run without (top-level names)
+# the module each extra's scripts cannot run without (top-level names); torchvision is not one:
+# the small CNN trains without it (a CPU-only torch with no matching torchvision build, as in a
+# CPU trainer image), and its backbones say so when it is missing (trainer/models.py)
 EXTRAS: dict[str, tuple[str, ...]] = {
     "generator": ("rasterio", "cv2", "zmq", "fastapi", "uvicorn", "pydantic_settings", "yaml"),
-    "trainer": ("torch", "torchvision", "zmq", "pydantic_settings", "yaml", "PIL"),
+    "trainer": ("torch", "zmq", "pydantic_settings", "yaml", "PIL"),
     "fetch": ("httpx", "sentinelsat", "blake3", "yaml", "tqdm"),
 }
 PACKAGE = "hinted-networks"

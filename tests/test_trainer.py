@@ -446,3 +446,25 @@ def test_the_table_stays_aligned_whatever_the_names() -> None:
     for col in ("lateral", "heading", "altitude", "iters", "wall s"):
         end = rows[0].index(col) + len(col)
         assert all(r[end - 1] != " " and (end == len(r) or r[end] == " ") for r in rows), col
+
+
+def test_without_torchvision_the_small_cnn_trains_and_the_other_backbones_say_why(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A CPU-only torch with no torchvision build for it (the CPU trainer image here): the small
+    CNN needs none; googlenet and the resnets name what is missing and the way out."""
+    import sys
+
+    from trainer.errors import BackboneUnavailableError
+    from trainer.models import make_backbone
+
+    monkeypatch.setitem(sys.modules, "torchvision", None)  # import torchvision raises
+    net, dim = make_backbone("small", pretrained=False)
+    assert net(torch.zeros(1, 3, 64, 64)).shape == (1, dim)
+    assert dim > 0
+    for name in ("googlenet", "resnet18"):
+        with pytest.raises(
+            BackboneUnavailableError,
+            match=rf"--backbone {name} needs torchvision.*--backbone small",
+        ):
+            make_backbone(name, pretrained=False)

@@ -13,6 +13,10 @@ class WeightsError(TrainerError):
     """Pretrained weights could not be fetched or loaded."""
 
 
+class BackboneUnavailableError(TrainerError):
+    """A backbone's library (torchvision) is missing or does not load with this torch."""
+
+
 class CheckpointError(TrainerError):
     """A checkpoint is missing, corrupt or of another model."""
 

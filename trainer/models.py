@@ -12,14 +12,14 @@ import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 
 import torch
-import torchvision
 from torch import Tensor, nn
 
 from protocols.defaults import HINTED_KINDS as HINTED
 from protocols.defaults import ModelKind
-from trainer.errors import WeightsError
+from trainer.errors import BackboneUnavailableError, WeightsError
 from trainer.settings import BACKBONES
 from trainer.whitening import POSE_DIM, Whitening
 
@@ -46,7 +46,21 @@ class SmallCNN(nn.Module):
         return torch.flatten(self.pool(self.features(x)), 1)
 
 
+def _import_torchvision(name: str) -> ModuleType:
+    """torchvision, imported only for its backbones: the small CNN trains without it (a CPU-only
+    torch for which no matching torchvision build is at hand, as in a CPU trainer image)."""
+    try:
+        import torchvision
+    except (ImportError, RuntimeError, OSError) as e:  # a build for another torch fails at import
+        raise BackboneUnavailableError(
+            f"--backbone {name} needs torchvision, which does not load here ({e}); install the "
+            f"torchvision release built for torch {torch.__version__}, or use --backbone small"
+        ) from e
+    return torchvision
+
+
 def _torchvision(name: str, pretrained: bool, weights_file: Path | None) -> tuple[nn.Module, int]:
+    torchvision = _import_torchvision(name)
     if name == "googlenet":
         weights = torchvision.models.GoogLeNet_Weights.IMAGENET1K_V1 if pretrained else None
         # inputs are already in [-1, 1]: torchvision's own input transform must stay off
