@@ -16,14 +16,17 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-# The main job: train Hinted Residual and PoseNet2 on the built-in synthetic region for a few
-# minutes each on the CPU, fed by two local generators, and print the evaluation table.
+# The main job, in a demo setting (chosen so that a person sees it localize on this CPU; not a
+# paper result): Hinted Residual and PoseNet2 on a 20 km synthetic region (2048 px at 10 m)
+# for 4 minutes each, fed by two local generators, then the evaluation table, the footprint
+# plot and the viewer's address. `make view` serves the viewer over the same region.
+DEMO := HINTED_SYNTHETIC_SIZE=2048
 farm: setup
-	$(VENV)/bin/hinted-farm up --generators 2 --minutes 3
+	$(DEMO) $(VENV)/bin/hinted-farm up --generators 2 --minutes 4 --lr 3e-4
 
-# The browser viewer over the built-in synthetic region, with the runs under ./runs.
+# The browser viewer over the demo's synthetic region, with the runs under ./runs.
 view: setup
-	$(VENV)/bin/hinted-generator preview --runs runs
+	$(DEMO) $(VENV)/bin/hinted-generator preview --runs runs
 
 # Sample crops of the built-in synthetic region into ./crops.
 demo: setup

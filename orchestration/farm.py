@@ -14,14 +14,16 @@ network: DIR/trainer for the trainer, DIR/generator for every replica.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import sys
 from pathlib import Path
 
 from orchestration.processes import spawn_viewer, stop
 from orchestration.train import eval_main, train_main
 from protocols.curve import CurveError, create_keys
-from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS
+from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS, TRIVIAL_NAME
 
 MODELS = ("hinted_residual", "posenet2")
 
@@ -138,11 +140,18 @@ def main(argv: list[str] | None = None) -> int:
             checkpoints.append(str(args.out / model / "checkpoint.pt"))
         print("hinted-farm: evaluating on the test scenes", file=sys.stderr)
         rc = eval_main([*checkpoints, f"--out={args.out / 'eval'}", *common])
+        if rc == 0 and (line := _best(args.out / "eval" / "results.json")) is not None:
+            print(f"hinted-farm: {line}", file=sys.stderr)
         if rc == 0 and args.view is None:
+            # run from `make farm`, `make view` serves these runs with the same settings
+            how = (
+                "make view"
+                if os.environ.get("MAKELEVEL")
+                else f"hinted-generator preview --runs {args.out} (the same HINTED_* settings)"
+            )
             print(
-                f"hinted-farm: results, predictions and plots in {args.out / 'eval'}; to see them "
-                f"on the map: hinted-generator preview --runs {args.out} (the same HINTED_* "
-                "settings), then open http://127.0.0.1:8000/viewer (or hinted-farm up --view)",
+                f"hinted-farm: results, predictions and plots in {args.out / 'eval'}; on the "
+                f"map: {how}, then open http://127.0.0.1:8000/viewer (or rerun with --view)",
                 file=sys.stderr,
             )
         if rc == 0 and args.view is not None:
@@ -154,6 +163,24 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
+
+
+def _best(results: Path) -> str | None:
+    """'best: posenet2 at 0.23 x the mean pose's median lateral error (1,180 m against
+    5,091 m)', from hinted-eval's results.json; None where it cannot be read."""
+    try:
+        rows = json.loads(results.read_text())
+        lateral = {r["name"]: float(r["median"]["lateral_m"]) for r in rows}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    trivial = lateral.pop(TRIVIAL_NAME, None)
+    if not lateral or not trivial:
+        return None
+    name, best = min(lateral.items(), key=lambda kv: kv[1])
+    return (
+        f"best: {name.split(' (')[0]} at {best / trivial:.2f} x the mean pose's median lateral "
+        f"error ({best:,.0f} m against {trivial:,.0f} m)"
+    )
 
 
 def _view(out: Path, port: int, camera: list[str]) -> int:

@@ -26,3 +26,6 @@ ALTITUDE_RANGE: tuple[float, float] = (2000.0, 3000.0)
 HFOV_DEG = 100.0
 HFOV_RANGE: tuple[float, float] = (1.0, 170.0)
 """The fields of view a camera may have, degrees (outside it footprints vanish or explode)."""
+
+# the name of the mean-pose row in hinted-eval's and hinted-experiment's results
+TRIVIAL_NAME = "mean pose (trivial)"

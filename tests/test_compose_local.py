@@ -1,10 +1,11 @@
 """docker-compose.yml's services as local processes: train, preview, lose a replica, resume.
 
-No Docker engine here, so the test reads each service's command and environment
-from the file, interpolates them as compose does (``${VAR:-default}``, ``$$``),
-and stands in for the container network: service names and ``0.0.0.0`` become
-127.0.0.1 with a port of each process's own, and the volumes become temporary
-folders. Every wait is on an event (a log line, a file, a port), never a sleep.
+Without a Docker engine (tests/engine/ runs the file on a real one), the test reads
+each service's command and environment from the file, interpolates them as compose
+does (``${VAR:-default}``, ``$$``), and stands in for the container network: service
+names and ``0.0.0.0`` become 127.0.0.1 with a port of each process's own, and the
+volumes become temporary folders. Every wait is on an event (a log line, a file, a
+port), never a sleep.
 """
 
 from __future__ import annotations

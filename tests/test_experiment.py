@@ -150,7 +150,11 @@ def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]
 def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
     for path in sorted((ROOT / "experiments").glob("*.yaml")):
         cfg = load_config(path)
-        assert {m.kind for m in cfg.models} >= {"posenet2", "hinted_embedding", "hinted_residual"}
+        # the long runs (issue 13) keep the baseline and the hinted rows that compete with it
+        kinds = {"posenet2", "hinted_residual"}
+        if not path.stem.endswith("-long"):
+            kinds.add("hinted_embedding")
+        assert {m.kind for m in cfg.models} >= kinds, path.name
     paper = load_config(ROOT / "experiments" / "paper.yaml")
     assert (paper.backbone, paper.steps, paper.generator["width"]) == ("googlenet", 500_000, 224)
     bad = tmp_path / "bad.yaml"

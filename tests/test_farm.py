@@ -1,5 +1,6 @@
 """hinted-farm up, the Docker-free launcher, at a tiny budget."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -24,9 +25,19 @@ def test_farm_trains_both_models_and_prints_the_table(
             "--size", "32", "--batch-size", "32", "--eval-count", "32",
             "--stream-address", f"tcp://127.0.0.1:{port}", "--eval-address", f"tcp://127.0.0.1:{port + 1}",
     ]  # fmt: skip
+    monkeypatch.delenv("MAKELEVEL", raising=False)
     assert main(args) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "mean pose (trivial)" in out and "hinted_residual" in out and "posenet2" in out
+    # the closing lines: the best model against the mean pose, the plot, the viewer's address
+    closing = captured.err.strip().splitlines()[-2:]
+    assert re.fullmatch(
+        r"hinted-farm: best: (posenet2|hinted_residual) at \d+\.\d\d x the mean pose's median "
+        r"lateral error \([\d,]+ m against [\d,]+ m\)",
+        closing[0],
+    ), closing
+    assert "http://127.0.0.1:8000/viewer" in closing[1] and "--runs" in closing[1]
     for model in ("hinted_residual", "posenet2"):
         assert (tmp_path / "farm" / model / "checkpoint.pt").exists()
     assert (tmp_path / "farm" / "eval" / "results.json").exists()

@@ -468,3 +468,50 @@ def test_without_torchvision_the_small_cnn_trains_and_the_other_backbones_say_wh
             match=rf"--backbone {name} needs torchvision.*--backbone small",
         ):
             make_backbone(name, pretrained=False)
+
+
+class _Terminal:
+    """A stream that says it is a terminal, keeping what was written (tqdm's bar)."""
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("limit", ["steps", "minutes"])
+def test_the_progress_bar_shows_what_is_left_the_rate_and_the_loss(
+    fake_source, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, limit: str
+) -> None:  # type: ignore[no-untyped-def]
+    """On a terminal one bar per model: steps of the total, or for a run limited by minutes the
+    seconds of its budget (never 'step 350/100000000'), with the step, images/s and loss."""
+    import re
+    import sys
+    from dataclasses import replace
+
+    from trainer.data import LocalSource
+    from trainer.train import Trainer
+
+    _, make = fake_source
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    cfg = _cfg(12, checkpoint_every=1000)
+    if limit == "minutes":
+        cfg = replace(cfg, steps=100_000_000, max_minutes=0.05)
+    Trainer(cfg, LocalSource(make), tmp_path / "run").train()
+    last = re.split(r"[\r\n]", term.text.strip())[-1]
+    assert last.startswith("hinted_residual: ")
+    assert re.search(r", \d+ images/s, loss -?\d", last), last
+    assert "100000000" not in term.text
+    if limit == "steps":
+        assert re.search(r"\| 12/12 \[", last), last
+    else:  # 3 s of budget: the bar's total is seconds, full at the end
+        assert re.search(r"100%\|.*\| 00:0\d<00:00, step \d+, ", last), last

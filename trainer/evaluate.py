@@ -17,6 +17,7 @@ import numpy.typing as npt
 import torch
 
 from protocols import from_targets, heading_error_deg
+from protocols.defaults import TRIVIAL_NAME
 from trainer.hints import RefineConfig, choose, first_hints, refine
 from trainer.models import PoseNet
 from trainer.whitening import Whitening
@@ -154,7 +155,7 @@ def trivial_baseline(whitening: Whitening, poses: F64) -> EvalResult:
     e = errors(mean, poses)
     m = medians(e)
     return EvalResult(
-        "mean pose (trivial)", m, [m], 0.0, 0.0, mean, poses, e, np.zeros(len(poses), np.int64)
+        TRIVIAL_NAME, m, [m], 0.0, 0.0, mean, poses, e, np.zeros(len(poses), np.int64)
     )
 
 

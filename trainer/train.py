@@ -355,7 +355,7 @@ class Trainer:
         if not self.cfg.max_minutes:
             return f"step {self.step}/{self.cfg.steps}"
         spent = self.cfg.max_minutes - max(0.0, deadline - time.monotonic()) / 60
-        return f"step {self.step}, {spent:.1f} of {self.cfg.max_minutes:g} min"
+        return f"step {self.step}, {spent:.1f} of {self.cfg.max_minutes:.3g} min"
 
     def train_step(self, b: TrainBatch) -> dict[str, torch.Tensor] | None:
         """One optimizer step on a batch; None when the batch or its loss is refused (counted
@@ -451,14 +451,21 @@ class Trainer:
         writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         if main and fh.tell() == 0:
             writer.writeheader()
-        # a bar on a terminal; on a log file, one line per log interval
-        # a run limited by minutes counts its steps against no total (its cap is a formality)
+        # a bar on a terminal; on a log file, one line per log interval. A run limited by
+        # minutes fills its bar with seconds (its step cap is a formality), and both kinds show
+        # the step, images/s and loss beside it
+        minutes = self.cfg.max_minutes
         bar = tqdm(
-            total=None if self.cfg.max_minutes else self.cfg.steps,
-            initial=self.step,
+            total=round(60 * minutes) if minutes else self.cfg.steps,
+            initial=0 if minutes else self.step,
+            unit="s" if minutes else "step",
             disable=not (main and sys.stderr.isatty()),
             desc=self.cfg.model.kind,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}"
+            if minutes
+            else None,
         )
+        t_start, stats = time.monotonic(), ""
         rows: list[dict[str, float]] = []
         t_last, wait, seen = time.perf_counter(), 0.0, 0
         deadline = (
@@ -477,7 +484,12 @@ class Trainer:
                     continue
                 m = got
                 self.step += 1
-                bar.update(1)
+                if minutes:
+                    bar.update(max(0, min(bar.total, int(time.monotonic() - t_start)) - bar.n))
+                    if self.step == 1 or self.step % 10 == 0:
+                        bar.set_postfix_str(f"step {self.step}{stats}", refresh=False)
+                else:
+                    bar.update(1)
                 # every rank must stop at the same step: rank 0's clock (and signals) decide
                 stopping = self._stop.is_set() or (
                     bool(self.cfg.max_minutes) and time.monotonic() > deadline
@@ -520,13 +532,13 @@ class Trainer:
                         log_row(board, row, self.step)
                         board.flush()
                     rows.append(row)
-                    shown = {
-                        k: v
+                    evals = "".join(
+                        f", {k[5:]} {v:.3g}"
                         for k, v in row.items()
-                        if k in ("loss", "l_x", "images_per_s", "wait_fraction")
-                        or k.startswith("eval_")
-                    }
-                    bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()})
+                        if k.startswith("eval_") and not math.isnan(v)
+                    )
+                    stats = f", {row['images_per_s']:.0f} images/s, loss {row['loss']:.4g}{evals}"
+                    bar.set_postfix_str(f"step {self.step}{stats}")
                     if main and bar.disable:
                         msg = " ".join(
                             f"{k}={v:.4g}"

@@ -10,10 +10,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocols import first_error
-from protocols.defaults import HINT_SIGMA, HintedKind, ModelKind
+from protocols.defaults import HINT_SIGMA, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.errors import TrainerError
 
-TRIVIAL = "mean pose (trivial)"
+TRIVIAL = TRIVIAL_NAME
 FIX = "the position fix itself (no network)"
 # (row set, first hint, scenes): the test scenes twice, and held-out poses of the training scenes,
 # which tells "learned nothing" from "learned the training dates only"
