@@ -50,10 +50,11 @@ if ! docker compose version >/dev/null 2>&1; then
         as_root "Compose v2"
         say "installing docker-compose from Debian $SUITE_V2 (this suite has ${candidate:-none})"
         apt_dir=$(mktemp -d)
+        chmod 755 "$apt_dir"  # apt's download user reads and writes there
         echo "deb http://deb.debian.org/debian $SUITE_V2 main" >"$apt_dir/sources.list"
         opts=(-o "Dir::Etc::SourceList=$apt_dir/sources.list" -o Dir::Etc::SourceParts=/dev/null
-              -o "Dir::State::Lists=$apt_dir" -o "Dir::Cache=$apt_dir")
-        mkdir -p "$apt_dir/partial" "$apt_dir/archives/partial"
+              -o "Dir::State::Lists=$apt_dir/lists" -o "Dir::Cache=$apt_dir/cache")
+        mkdir -p "$apt_dir/lists/partial" "$apt_dir/cache/archives/partial"
         apt-get "${opts[@]}" update -qq
         (cd "$apt_dir" && apt-get "${opts[@]}" download docker-compose 2>/dev/null)
         dpkg -i "$apt_dir"/docker-compose_*.deb >/dev/null
