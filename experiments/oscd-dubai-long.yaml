@@ -23,6 +23,9 @@ eval_every: 2500
 max_iter: 30
 informed_sigma_m: 300
 informed_heading_deg: 30
+# each hinted row also from 16 first hints per image, one answer by each rule (hinted-eval --hints)
+multi_hints: 16
+multi_choose: [consensus, residual, mean]
 models:
   - {label: PoseNet2, kind: posenet2}
   # today's best hinted row at 2,000 and 4,000 steps (the hint-scale sweep's pick)

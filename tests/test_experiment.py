@@ -244,3 +244,40 @@ def test_a_long_run_goes_in_pieces_that_resume(
     stats = runs["seeds"]["0"]["PoseNet2"]
     assert stats["steps"] == 24 and [c[0] for c in stats["convergence"]] == [10, 12, 24]
     assert "| PoseNet2 |" in (out / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_hinted_rows_are_also_evaluated_from_several_hints_by_each_rule(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """multi_hints K: each hinted row gets one row per rule of multi_choose, on the uninformed
+    starts, with the hypotheses kept per image; PoseNet2 (no hint) gets none."""
+    from trainer.predictions import read_predictions
+
+    monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
+    tiny = {
+        **TINY,
+        "seeds": [0],
+        "steps": 12,
+        "multi_hints": 6,
+        "multi_choose": ["consensus", "residual"],
+    }
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(tiny))
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 0
+    runs = json.loads((out / "runs.json").read_text())
+    multi = ["Hinted Residual, 6 hints, consensus", "Hinted Residual, 6 hints, residual"]
+    assert runs["models"] == ["PoseNet2", "Hinted Residual", *multi]
+    assert runs["seeds"]["0"][multi[0]]["steps"] == 12
+    table = (out / "table.md").read_text()
+    for label in multi:
+        assert table.count(f"| {label} |") == 2  # the test scenes and the training ones
+    rows = [r for r in read_predictions(out / "predictions.csv") if r["model"] == multi[0]]
+    assert {r["start"] for r in rows} == {"uninformed", "uninformed-train"}
+    assert len(rows) == 2 * tiny["eval_count"]
+    assert all(1 <= int(r["hypotheses"]) <= 6 for r in rows)
+    with pytest.raises(TrainerError, match="multi_choose"):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(yaml.safe_dump({**tiny, "multi_choose": ["vote"]}))
+        load_config(bad)

@@ -10,14 +10,16 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from protocols import first_error
-from protocols.defaults import HINT_SIGMA, TRIVIAL_NAME, HintedKind, ModelKind
+from protocols.defaults import HINT_SIGMA, HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.errors import TrainerError
+from trainer.settings import Choose
 
 TRIVIAL = TRIVIAL_NAME
 FIX = "the position fix itself (no network)"
 # (row set, first hint, scenes): the test scenes twice, and held-out poses of the training scenes,
 # which tells "learned nothing" from "learned the training dates only"
 STARTS = ("uninformed", "informed", "uninformed-train")
+CONSENSUS: tuple[Choose, ...] = ("consensus",)
 
 
 class ModelSpec(BaseModel):
@@ -57,6 +59,11 @@ class ExperimentConfig(BaseModel):
     device: str | None = None
     timeout_s: float = 600.0
     whitening_poses: int = Field(10_000, ge=1000)
+    # multi-hint inference (hinted-eval --hints K --choose RULE): every hinted row is also
+    # evaluated from K first hints per image, one answer by each rule, as rows of their own
+    # (multi_label); 0: not. On the uninformed starts: an informed first hint is one fix.
+    multi_hints: int = Field(0, ge=0, le=256)
+    multi_choose: list[Choose] = Field(default_factory=lambda: list(CONSENSUS), min_length=1)
     models: list[ModelSpec] = Field(min_length=1)
     sweep_kind: HintedKind = "hinted_residual"
     sweep_scales: list[float] = Field(default_factory=lambda: [0.05, 0.1, 0.2, 0.5, 1.0])
@@ -99,6 +106,18 @@ def sweep_specs(c: ExperimentConfig) -> list[ModelSpec]:
         )
     )
     return specs
+
+
+def multi_label(label: str, hints: int, rule: str) -> str:
+    """The row of a hinted model evaluated from several first hints, chosen by ``rule``."""
+    return f"{label}, {hints} hints, {rule}"
+
+
+def multi_labels(cfg: ExperimentConfig, spec: ModelSpec) -> list[str]:
+    """The multi-hint rows of ``spec`` (none for PoseNet2, or with ``multi_hints`` below 2)."""
+    if cfg.multi_hints < 2 or spec.kind not in HINTED_KINDS:
+        return []
+    return [multi_label(spec.label, cfg.multi_hints, rule) for rule in cfg.multi_choose]
 
 
 # a config's fields that may differ between runs joined into one table

@@ -23,6 +23,7 @@ from orchestration.experiment.config import (
     ExperimentConfig,
     ModelSpec,
     compatible_configs,
+    multi_labels,
     read_config,
     slug,
     sweep_specs,
@@ -206,7 +207,8 @@ class Runner:
         if (self.out / "runs.json").is_file():
             earlier = with_curves(self.out, read_runs(self.out))
             parts.append((self.out, read_predictions(self.out / "predictions.csv"), earlier))
-        runs: dict[str, Any] = {"models": [s.label for s in specs], "seeds": {}}
+        labels = [label for s in specs for label in (s.label, *multi_labels(self.cfg, s))]
+        runs: dict[str, Any] = {"models": labels, "seeds": {}}
         rows: list[dict[str, Any]] = []
         flags = generator_flags(self.cfg.generator)
         for seed in seeds:
@@ -256,6 +258,23 @@ class Runner:
                         stats[f"eval_wall_s_{start}"] = r.wall_s
                         stats[f"per_iteration_{start}"] = r.per_iteration
                     per_seed[spec.label] = stats
+                    for label, rule in zip(
+                        multi_labels(self.cfg, spec), self.cfg.multi_choose, strict=False
+                    ):
+                        multi = {k: stats[k] for k in ("steps", "train_wall_s")}
+                        for start in ("uninformed", "uninformed-train"):
+                            imgs, ps, scn = (
+                                held_out if start.endswith("-train") else (images, poses, scenes)
+                            )
+                            rc = dataclasses.replace(
+                                self.refine_cfg(start), n_hints=self.cfg.multi_hints, choose=rule
+                            )
+                            r = evaluate(
+                                self.model, imgs, ps, rc, name=label, device=self.device, seed=seed
+                            )
+                            rows += self._rows(seed, label, start, r, scn, r.iterations)
+                            multi[f"eval_wall_s_{start}"] = r.wall_s
+                        per_seed[label] = multi
                 runs["seeds"][str(seed)] = per_seed
             finally:
                 stop(procs)
