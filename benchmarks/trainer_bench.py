@@ -3,8 +3,9 @@
 1. ``Trainer.train_step`` on pre-made 224 x 224 batches (no data wait), for the
    small CNN and GoogLeNet, Hinted Residual head, in one process;
 1b. the experiment's own setting, 64 x 64, small CNN, batch 64: the step as it was
-   before issue 13 (Adam's per-tensor loop, every figure read each step) and as it is
-   (fused Adam, figures read at log steps only), in alternating rounds, side by side;
+   before issue 13 (Adam's per-tensor loop, every figure read each step), as it is
+   (fused Adam, figures read at log steps only) and as it is with ``precision="bfloat16"``
+   (a bfloat16 autocast on the CPU), in alternating rounds, side by side;
 2. the small CNN trained from the stream of one local generator replica
    (``hinted-generator run``, 224 x 224) on the same machine: the fraction of
    step time spent waiting for the next batch.
@@ -13,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import subprocess
 import sys
@@ -66,22 +68,26 @@ def step_rate(backbone: str, batch: int, steps: int, tmp: Path) -> float:
     return steps * batch / (time.perf_counter() - t)
 
 
-def before_after(rounds: int, steps: int, tmp: Path) -> tuple[list[float], list[float]]:
-    """64 x 64 images/s of the step before and after, alternating rounds in one process."""
+VARIANTS = ("before", "after", "bf16")
+
+
+def before_after(rounds: int, steps: int, tmp: Path) -> dict[str, list[float]]:
+    """64 x 64 images/s of each variant's step, in alternating rounds in one process."""
     b = fixed_batch(64, 64)
     trainers = {}
-    for name in ("before", "after"):
+    for name in VARIANTS:
         cfg = TrainConfig(
             model=ModelConfig(kind="hinted_residual", backbone="small"),
             steps=10**9,
             whitening_poses=64,
             eval_every=0,
+            precision="bfloat16" if name == "bf16" else "auto",
         )
         t = Trainer(cfg, LocalSource(lambda i: b), tmp / f"64-{name}")
         if name == "before":
             t.opt = make_optimizer([*t.model.parameters(), *t.loss.parameters()], cfg.lr, False)
         trainers[name] = (t, t.source.next())
-    rates: dict[str, list[float]] = {"before": [], "after": []}
+    rates: dict[str, list[float]] = {name: [] for name in VARIANTS}
     for _ in range(rounds):
         for name, (t, tb) in trainers.items():
             for _ in range(3):
@@ -92,7 +98,7 @@ def before_after(rounds: int, steps: int, tmp: Path) -> tuple[list[float], list[
                 if name == "before" and m is not None:
                     _ = {k: float(v) for k, v in m.items()}  # as every step did: .item() each
             rates[name].append(steps * 64 / (time.perf_counter() - start))
-    return rates["before"], rates["after"]
+    return rates
 
 
 def stream_wait(steps: int, batch: int, tmp: Path) -> tuple[float, float]:
@@ -127,30 +133,50 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/hinted-bench/trainer"))
+    ap.add_argument(
+        "--parts", default="1,1b,2", help="which parts to run, comma-separated (default: all)"
+    )
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
-    small = step_rate("small", 32, args.steps, args.tmp)
-    goog = step_rate("googlenet", 16, max(3, args.steps // 2), args.tmp)
-    print("\n1. training step, Hinted Residual head, 224 x 224, pre-made batches")
-    print(f"   small CNN, batch 32:  {small:7.1f} images/s")
-    print(f"   GoogLeNet, batch 16:  {goog:7.1f} images/s   small / GoogLeNet {small / goog:.1f}x")
-    before, after = before_after(max(2, args.steps // 2), max(5, args.steps * 2), args.tmp)
-    ratios = [a / b for a, b in zip(after, before, strict=True)]
+    small = math.nan
+    if "1" in parts or "2" in parts:  # part 2 reports its rate against part 1's
+        small = step_rate("small", 32, args.steps, args.tmp)
+    if "1" in parts:
+        goog = step_rate("googlenet", 16, max(3, args.steps // 2), args.tmp)
+        print("\n1. training step, Hinted Residual head, 224 x 224, pre-made batches")
+        print(f"   small CNN, batch 32:  {small:7.1f} images/s")
+        print(
+            f"   GoogLeNet, batch 16:  {goog:7.1f} images/s   small / GoogLeNet {small / goog:.1f}x"
+        )
+    if "1b" in parts:
+        one_b(args)
+    if "2" in parts:
+        frac, rate = stream_wait(args.steps * 3, 32, args.tmp)
+        print(
+            "\n2. small CNN fed by one local generator replica (same 2 cores), 224 x 224, batch 32"
+        )
+        print(
+            f"   {rate:.1f} images/s, {100 * frac:.0f} % of step time waiting for data ({rate / small:.2f} of the no-wait rate)"
+        )
+
+
+def one_b(args: argparse.Namespace) -> None:
+    rates = before_after(max(2, args.steps // 2), max(5, args.steps * 2), args.tmp)
     print("\n1b. the experiment's setting: Hinted Residual, small CNN, 64 x 64, batch 64")
-    print(
-        f"   before (Adam loop, figures read every step): best {max(before):7.1f}, median {statistics.median(before):7.1f} images/s"
-    )
-    print(
-        f"   after (fused Adam, figures at log steps):    best {max(after):7.1f}, median {statistics.median(after):7.1f} images/s"
-    )
-    print(
-        f"   after / before, per round side by side: median {statistics.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
-    )
-    frac, rate = stream_wait(args.steps * 3, 32, args.tmp)
-    print("\n2. small CNN fed by one local generator replica (same 2 cores), 224 x 224, batch 32")
-    print(
-        f"   {rate:.1f} images/s, {100 * frac:.0f} % of step time waiting for data ({rate / small:.2f} of the no-wait rate)"
-    )
+    names = {
+        "before": "before (Adam loop, figures read every step)",
+        "after": "after (fused Adam, figures at log steps)",
+        "bf16": "after, --precision bfloat16 (CPU autocast)",
+    }
+    for name, label in names.items():
+        r = rates[name]
+        print(f"   {label:44s} best {max(r):7.1f}, median {statistics.median(r):7.1f} images/s")
+    for name in ("after", "bf16"):
+        ratios = [a / b for a, b in zip(rates[name], rates["before"], strict=True)]
+        print(
+            f"   {name} / before, per round side by side: median {statistics.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
+        )
 
 
 if __name__ == "__main__":

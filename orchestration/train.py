@@ -123,6 +123,7 @@ def train_config(s: TrainerSettings) -> TrainConfig:
         log_every=s.log_every,
         refine=refine_config(s),
         max_bad_steps=s.max_bad_steps,
+        precision=s.precision,
     )
 
 
@@ -196,6 +197,8 @@ def _train(s: TrainerSettings) -> int:
     from trainer.evaluate import fmt
     from trainer.train import Trainer
 
+    if s.threads is not None:
+        torch.set_num_threads(s.threads)
     source = None
     procs: list[subprocess.Popen[bytes]] = []
     trainer: Trainer | None = None

@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch import nn
 
+from trainer.errors import TrainerError
 from trainer.hints import HintNoise, RefineConfig, refine
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet, mlp
@@ -238,6 +239,54 @@ def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None
     assert (tmp_path / "run" / "checkpoint.pt").exists() and (
         tmp_path / "run" / "train_log.csv"
     ).exists()
+
+
+def test_bfloat16_on_a_cpu_trains_keeps_the_output_in_float32_and_is_recorded(
+    fake_source, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    """--precision bfloat16 autocasts the step on a CPU too; the head's last layer and the
+    Hinted Residual's sum with the hint stay float32 (bfloat16 would round a whitened 2.0 to
+    steps of 1/64), and the checkpoint records the setting, so a resume keeps it."""
+    from dataclasses import replace
+
+    from trainer.data import LocalSource
+    from trainer.models import PoseNet
+    from trainer.train import Trainer
+
+    model = PoseNet(ModelConfig(kind="hinted_residual", backbone="small", hidden=(64,)))
+    emb = torch.randn(4, model.emb_dim)
+    hint = torch.full((4, 5), 2.0 + 1 / 512)  # no bfloat16 holds this value
+    with torch.no_grad():
+        model.head[-1].weight.zero_()  # the head adds nothing: the answer is the hint itself
+        model.head[-1].bias.zero_()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model.predict(emb, hint)
+            assert model.head[:-1](torch.cat([emb, hint], 1)).dtype == torch.bfloat16
+    assert out.dtype == torch.float32 and torch.equal(out, hint)
+
+    _, make = fake_source
+    cfg = replace(
+        _cfg(150, checkpoint_every=1000, precision="bfloat16"),
+        model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
+    )
+    trainer = Trainer(cfg, LocalSource(make), tmp_path / "run")
+    assert trainer.bf16
+    rows = trainer.train()
+    first, last = rows[:10], rows[-10:]
+    assert np.mean([r["l_x"] for r in last]) < 0.7 * np.mean([r["l_x"] for r in first])
+    resumed = Trainer(replace(cfg, steps=151), LocalSource(make), tmp_path / "run")
+    assert resumed.step == 150 and resumed.bf16
+    with pytest.raises(TrainerError, match="precision"):  # another precision must be asked for
+        Trainer(replace(cfg, steps=151, precision="float32"), LocalSource(make), tmp_path / "run")
+    auto = Trainer(_cfg(1), LocalSource(make), tmp_path / "fp32")
+    assert not auto.bf16  # auto on a CPU
+    auto.train()
+    # a checkpoint written before the setting existed resumes: it trained at the default
+    path = tmp_path / "fp32" / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    del state["config"]["precision"]
+    torch.save(state, path)
+    assert Trainer(_cfg(2), LocalSource(make), tmp_path / "fp32").step == 1
 
 
 def test_resume_gives_identical_parameters_and_the_same_next_batch(

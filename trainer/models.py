@@ -180,11 +180,20 @@ class PoseNet(nn.Module):
     def predict(self, emb: Tensor, hint: Tensor | None = None) -> Tensor:
         """Whitened prediction from an embedding; the Hinted Residual adds the hint in whitened space."""
         if not self.cfg.hinted:
-            return self.head(emb)
+            return self._head(emb)
         if hint is None:
             raise ValueError(f"a {self.cfg.kind} model needs a hint")
-        out = self.head(torch.cat([emb, hint.to(emb.dtype)], dim=1))
-        return out + hint.to(out.dtype) if self.cfg.kind == "hinted_residual" else out
+        out = self._head(torch.cat([emb, hint.to(emb.dtype)], dim=1))
+        return out + hint.float() if self.cfg.kind == "hinted_residual" else out
+
+    def _head(self, z: Tensor) -> Tensor:
+        """The head, its last layer and output in float32 even under a bfloat16 autocast: the
+        output is a pose in whitened units, where bfloat16's 8 bits would round a value of 2 to
+        steps of 1/64 (tens of metres in a region a few km across), and the Hinted Residual's
+        sum with the hint would round the hint alike."""
+        h = self.head[:-1](z)
+        with torch.autocast(z.device.type, enabled=False):
+            return self.head[-1](h.float())
 
     def forward(self, images: Tensor, hint: Tensor | None = None) -> Tensor:
         return self.predict(self.embed(images), hint)

@@ -21,6 +21,7 @@ BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
 Backbone = Literal["googlenet", "resnet18", "resnet34", "resnet50", "small"]
 Start = Literal["normal", "mean", "uniform", "informed"]
 Choose = Literal["consensus", "residual", "mean"]
+Precision = Literal["auto", "float32", "bfloat16"]
 
 
 class TrainerSettings(BaseSettings):
@@ -61,6 +62,19 @@ class TrainerSettings(BaseSettings):
         "drawn as --start draws it (0: the paper's noisy-truth hints only)",
     )
     hint_self_steps: int = Field(3, ge=0, le=50, description="most refinement steps (K)")
+    precision: Precision = Field(
+        "auto",
+        description="the training step's arithmetic: auto is a bfloat16 autocast on CUDA and "
+        "float32 on a CPU; bfloat16 on a CPU pays where it has AMX or AVX512-BF16 (the head's "
+        "last layer, the loss and evaluation stay float32 either way)",
+    )
+    threads: int | None = Field(
+        None,
+        ge=1,
+        description="torch's threads for the step; unset: torch's default, one per core "
+        "(with local generators on the same 2 cores, 1 thread and 2 trained alike here: "
+        "benchmarks/README.md)",
+    )
     eval_every: int = Field(500, ge=0, description="steps between convergence evals; 0: none")
     checkpoint_every: int = Field(500, ge=1)
     log_every: int = Field(50, ge=1)
@@ -149,7 +163,7 @@ class TrainerSettings(BaseSettings):
 RUN_FIELDS = (
     "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "augment",
-    "eval_every", "checkpoint_every", "tensorboard",
+    "precision", "threads", "eval_every", "checkpoint_every", "tensorboard",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
 DATA_FIELDS = (

@@ -45,6 +45,7 @@ from trainer.hints import (
 )
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet
+from trainer.settings import Precision
 from trainer.whitening import MIN_POSES, Whitening, targets
 
 log = logging.getLogger("hinted.train")
@@ -68,6 +69,9 @@ class TrainConfig:
     log_every: int = 50
     refine: RefineConfig = field(default_factory=RefineConfig)
     max_bad_steps: int = 10  # non-finite losses in a row before training stops
+    # the step's arithmetic: "auto" is a bfloat16 autocast on CUDA and float32 on a CPU
+    # (bfloat16 on a CPU pays where it has AMX or AVX512-BF16; benchmarks/trainer_bench.py)
+    precision: Precision = "auto"
 
 
 # What a resumed run may change without saying so: budgets and bookkeeping. Anything else
@@ -239,7 +243,10 @@ class Trainer:
                     f"{self.ckpt_path} holds a {state['config']['model']} model, not {to_dict(cfg)['model']}; "
                     "use another --out folder or the same model settings"
                 )
-            self._changed = _changes(state["config"], to_dict(cfg), allow_changes, self.ckpt_path)
+            # through from_dict: a setting added since the checkpoint was written compares at
+            # its default, the value that run trained with
+            old = to_dict(from_dict(state["config"]))
+            self._changed = _changes(old, to_dict(cfg), allow_changes, self.ckpt_path)
             whitening = Whitening()
             self._saved_step = int(state["step"])
         else:
@@ -254,6 +261,9 @@ class Trainer:
         self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
+        self.bf16 = cfg.precision == "bfloat16" or (
+            cfg.precision == "auto" and self.device.type == "cuda"
+        )
         self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_in_whitened).to(
             self.device
         )
@@ -394,9 +404,7 @@ class Trainer:
                     self.cfg.hint_noise,
                     self.hint_gen,
                 )
-        with torch.autocast(
-            self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"
-        ):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             x = model.normalize(images)
             if self.cfg.augment:
                 x = augment(x, self.aug_gen)
@@ -484,16 +492,18 @@ class Trainer:
                     continue
                 m = got
                 self.step += 1
+                # one reading of the clock for the bar and the deadline: a bar read a moment
+                # before the deadline passed would end short of full
+                now = time.monotonic()
                 if minutes:
-                    bar.update(max(0, min(bar.total, int(time.monotonic() - t_start)) - bar.n))
+                    seconds = bar.total if now > deadline else int(now - t_start)
+                    bar.update(max(0, min(bar.total, seconds) - bar.n))
                     if self.step == 1 or self.step % 10 == 0:
                         bar.set_postfix_str(f"step {self.step}{stats}", refresh=False)
                 else:
                     bar.update(1)
                 # every rank must stop at the same step: rank 0's clock (and signals) decide
-                stopping = self._stop.is_set() or (
-                    bool(self.cfg.max_minutes) and time.monotonic() > deadline
-                )
+                stopping = self._stop.is_set() or (bool(self.cfg.max_minutes) and now > deadline)
                 out_of_time = (
                     _agree(stopping) if (self.cfg.max_minutes or _distributed()) else stopping
                 )

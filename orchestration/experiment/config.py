@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from protocols import first_error
 from protocols.defaults import HINT_SIGMA, HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.errors import TrainerError
-from trainer.settings import Choose
+from trainer.settings import Choose, Precision
 
 TRIVIAL = TRIVIAL_NAME
 FIX = "the position fix itself (no network)"
@@ -33,6 +33,7 @@ class ModelSpec(BaseModel):
     hint_self: float = Field(0.0, ge=0, le=1)
     hint_self_steps: int = Field(3, ge=0, le=50)
     lr: float | None = None
+    precision: Precision | None = None  # None: the experiment's
 
 
 class ExperimentConfig(BaseModel):
@@ -46,6 +47,8 @@ class ExperimentConfig(BaseModel):
     generators: int = Field(2, ge=1)
     backbone: str = "small"
     pretrained: bool = False
+    # the training step's arithmetic (hinted-train --precision): auto is float32 on a CPU
+    precision: Precision = "auto"
     steps: int = Field(2000, ge=1)
     lr: float = 1e-4
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)

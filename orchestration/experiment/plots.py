@@ -59,6 +59,8 @@ def plot_convergence(out: Path, runs: dict[str, Any]) -> Path | None:
         for i, label in enumerate(runs["models"]):
             by_step = curves.get(label, {})
             steps = [s for s in sorted(by_step) if not math.isnan(by_step[s][0][cols[0]])]
+            if not steps:  # a multi-hint row: no training of its own, no curve, no legend entry
+                continue
             for ax, c in zip(row, cols, strict=True):
                 ys = [np.nanmean([p[c] for p in by_step[s]]) for s in steps]
                 ax.plot(steps, ys, marker=".", color=f"C{i % 10}", label=label)

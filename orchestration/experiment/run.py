@@ -138,6 +138,7 @@ class Runner:
             checkpoint_every=max(1, min(1000, steps)),
             log_every=max(1, min(100, steps, self.cfg.eval_every or steps)),
             refine=RefineConfig(tol=self.cfg.tol, max_iter=self.cfg.max_iter),
+            precision=spec.precision or self.cfg.precision,
         )
         source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s)
         try:

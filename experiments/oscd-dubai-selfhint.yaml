@@ -1,0 +1,36 @@
+# Issue 13's short sweep of inference-matched training hints on the OSCD area "dubai":
+# the fraction P of each batch hinted with the network's own answer (hinted-train --hint-self P)
+# after 0..K refinement steps (--hint-self-steps K), beside today's best hinted row, at 2,000
+# steps, one seed, in bfloat16, everything else as the area's own config. Its pick, the P and
+# K with the lowest median lateral error from uninformed starts on held-out poses of the
+# training date (the one set every area's rows learn), is the long runs' inference-matched row.
+# About 15 minutes on a 2-core CPU:
+#   hinted-experiment run experiments/oscd-dubai-selfhint.yaml --out results/oscd-dubai-selfhint
+name: oscd-dubai-selfhint
+description: OSCD dubai, train on the first date, test on the second, 300-600 m; inference-matched hints, P and K, 2,000 steps
+generator:
+  tiles: ../shared/data/sentinel2-oscd
+  region: dubai
+  width: 64
+  height: 64
+  batch_size: 64
+  altitude: [300, 600]
+generators: 2
+backbone: small
+# a bfloat16 autocast: about 1.3x float32's rate here, as accurate at 2,000 steps
+# (oscd-pisa-precision.yaml, RESULTS.md)
+precision: bfloat16
+steps: 2000
+lr: 0.0003
+seeds: [0]
+eval_count: 500
+eval_every: 500
+max_iter: 30
+informed_sigma_m: 300
+informed_heading_deg: 30
+models:
+  - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
+  - {label: "Hinted Residual (hint noise 1, self P 0.25 K 1)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.25, hint_self_steps: 1}
+  - {label: "Hinted Residual (hint noise 1, self P 0.25 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.25, hint_self_steps: 3}
+  - {label: "Hinted Residual (hint noise 1, self P 0.5 K 1)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 1}
+  - {label: "Hinted Residual (hint noise 1, self P 0.5 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 3}
