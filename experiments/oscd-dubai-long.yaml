@@ -1,6 +1,7 @@
 # Issue 13's long runs: the OSCD area "dubai" (../shared/data/sentinel2-oscd; the first date
-# trains, the second tests) at 20,000 steps a row, one seed, everything else as oscd-dubai.yaml.
-# About 30 minutes a row on a 2-core CPU: run it in pieces, each of which stops cleanly and the
+# trains, the second tests) at 20,000 steps a row, one seed, in bfloat16, everything else as
+# oscd-dubai.yaml.
+# About 25 minutes a row on a 2-core CPU (bfloat16): run it in pieces, each of which stops cleanly and the
 # next resumes exactly (the convergence curves run from step 0 to the end across pieces):
 #   hinted-experiment run experiments/oscd-dubai-long.yaml --out runs/long-dubai --max-minutes 30
 #   (exit 3: steps remain; run the same command again)
@@ -15,6 +16,8 @@ generator:
   altitude: [300, 600]
 generators: 2
 backbone: small
+# a bfloat16 autocast (about 1.3x float32 here, as accurate: oscd-pisa-precision.yaml)
+precision: bfloat16
 steps: 20000
 lr: 0.0003
 seeds: [0]
@@ -30,3 +33,5 @@ models:
   - {label: PoseNet2, kind: posenet2}
   # today's best hinted row at 2,000 and 4,000 steps (the hint-scale sweep's pick)
   - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
+  # inference-matched hints: the P and K that oscd-dubai-selfhint.yaml picked at 2,000 steps
+  - {label: "Hinted Residual (hint noise 1, self P 0.5 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 3}

@@ -285,3 +285,26 @@ def test_hinted_rows_are_also_evaluated_from_several_hints_by_each_rule(
         bad = tmp_path / "bad.yaml"
         bad.write_text(yaml.safe_dump({**tiny, "multi_choose": ["vote"]}))
         load_config(bad)
+
+
+def test_models_takes_labels_that_hold_commas() -> None:
+    """--models is comma-separated, and a label such as "Hinted Residual (hint noise 1, self P
+    0.5 K 3)" holds a comma itself: the longest known label wins; an unknown name stays as
+    given, for the error that names it."""
+    from orchestration.experiment.cli import split_labels
+
+    labels = [
+        "PoseNet2",
+        "Hinted Residual (hint noise 1)",
+        "Hinted Residual (hint noise 1, self P 0.5 K 3)",
+    ]
+    assert split_labels("PoseNet2,Hinted Residual (hint noise 1, self P 0.5 K 3)", labels) == [
+        "PoseNet2",
+        "Hinted Residual (hint noise 1, self P 0.5 K 3)",
+    ]
+    assert split_labels("Hinted Residual (hint noise 1), nope", labels) == [
+        "Hinted Residual (hint noise 1)",
+        "nope",
+    ]
+    code = main(["run", str(ROOT / "experiments" / "oscd-pisa-long.yaml"), "--models", "nope"])
+    assert code == 1

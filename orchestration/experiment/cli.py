@@ -128,6 +128,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def split_labels(text: str, labels: list[str]) -> list[str]:
+    """``--models``: comma-separated labels, where a label may itself hold commas ("Hinted
+    Residual (hint noise 1, self P 0.5 K 3)"): pieces join up to the longest known label."""
+    pieces = [p.strip() for p in text.split(",")]
+    out, i = [], 0
+    while i < len(pieces):
+        for j in range(len(pieces), i, -1):  # the longest run of pieces that is a label
+            if ", ".join(pieces[i:j]) in labels:
+                out.append(", ".join(pieces[i:j]))
+                i = j
+                break
+        else:  # not a label: reported as unknown, as given
+            out.append(pieces[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -176,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         specs = cfg.models
         if args.models:
-            wanted = [m.strip() for m in args.models.split(",")]
+            wanted = split_labels(args.models, [s.label for s in specs])
             unknown = [w for w in wanted if w not in {s.label for s in specs}]
             if unknown:
                 raise TrainerError(
