@@ -13,6 +13,7 @@ generator:
 generators: 2
 backbone: small
 pretrained: false
+precision: auto
 steps: 20000
 lr: 0.0003
 seeds:
@@ -45,6 +46,7 @@ models:
   hint_self: 0.0
   hint_self_steps: 3
   lr: null
+  precision: null
 - label: Hinted Residual (hint noise 1)
   kind: hinted_residual
   hint_sigma:
@@ -57,6 +59,20 @@ models:
   hint_self: 0.0
   hint_self_steps: 3
   lr: null
+  precision: null
+- label: Hinted Residual (hint noise 1, self P 0.5 K 3)
+  kind: hinted_residual
+  hint_sigma:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  hint_mixture: null
+  hint_self: 0.5
+  hint_self_steps: 3
+  lr: null
+  precision: bfloat16
 sweep_kind: hinted_residual
 sweep_scales:
 - 0.05
