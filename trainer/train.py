@@ -476,9 +476,7 @@ class Trainer:
         t_start, stats = time.monotonic(), ""
         rows: list[dict[str, float]] = []
         t_last, wait, seen = time.perf_counter(), 0.0, 0
-        deadline = (
-            time.monotonic() + 60 * self.cfg.max_minutes if self.cfg.max_minutes else math.inf
-        )
+        deadline = t_start + 60 * minutes if minutes else math.inf
         try:
             while self.step < self.cfg.steps:
                 try:
@@ -503,7 +501,7 @@ class Trainer:
                 else:
                     bar.update(1)
                 # every rank must stop at the same step: rank 0's clock (and signals) decide
-                stopping = self._stop.is_set() or (bool(self.cfg.max_minutes) and now > deadline)
+                stopping = self._stop.is_set() or now > deadline  # inf without a budget
                 out_of_time = (
                     _agree(stopping) if (self.cfg.max_minutes or _distributed()) else stopping
                 )

@@ -193,11 +193,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         specs = cfg.models
         if args.models:
-            wanted = split_labels(args.models, [s.label for s in specs])
-            unknown = [w for w in wanted if w not in {s.label for s in specs}]
+            labels = [s.label for s in specs]
+            wanted = split_labels(args.models, labels)
+            unknown = [w for w in wanted if w not in labels]
             if unknown:
                 raise TrainerError(
-                    f"--models: no model labelled {unknown} in {args.config}; labels: {[s.label for s in specs]}"
+                    f"--models: no model labelled {unknown} in {args.config}; labels: {labels}"
                 )
             specs = [s for s in specs if s.label in wanted]
         runner = Runner(cfg, args.out or Path("runs") / cfg.name, args.until_step, args.max_minutes)
