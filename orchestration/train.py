@@ -293,7 +293,7 @@ the per-sample predictions (predictions.csv, the schema hinted-experiment writes
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    p = _parser("hinted-eval", EVAL_DOC, (*DATA_FIELDS, *REFINE_FIELDS))
+    p = _parser("hinted-eval", EVAL_DOC, (*DATA_FIELDS, *REFINE_FIELDS, "threads"))
     p.add_argument("checkpoints", type=Path, nargs="+")
     p.add_argument(
         "--out", type=Path, default=None, help="write results.json, predictions and plots here"
@@ -335,6 +335,8 @@ def _evaluate(
     from trainer.predictions import prediction_rows, write_predictions, write_trajectories
     from trainer.train import model_from_checkpoint
 
+    if s.threads is not None:
+        torch.set_num_threads(s.threads)
     try:
         images, poses, scenes, camera = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -347,7 +349,7 @@ def _evaluate(
             name = f"{cfg.model.kind} ({path.parent.name}, step {step})"
             results.append(evaluate(model, images, poses, refine, name=name, device=device))
         assert whitening is not None
-        results.insert(0, trivial_baseline(whitening.on_cpu(), poses))
+        results.insert(0, trivial_baseline(whitening.mean.cpu().numpy(), poses))
         print(table(results))
         if out:
             out.mkdir(parents=True, exist_ok=True)

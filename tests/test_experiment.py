@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -77,6 +78,15 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
         len(rows) == 2 * (3 * 3 + 1) * 24
     )  # seeds x ((models + mean pose) x row sets + the fix) x samples
     assert {r["start"] for r in rows} == {"uninformed", "informed", "uninformed-train"}
+    # the mean pose is one pose, the mean of the held-out training-date poses, for every seed
+    # and row set (not a model's whitening: it would move with the rows and seeds trained)
+    held = np.load(out / "eval_set_train.npz")["poses"]
+    means = {
+        tuple(float(r[k]) for k in ("pred_x", "pred_y", "pred_altitude"))
+        for r in rows
+        if r["model"] == "mean pose (trivial)"
+    }
+    assert len(means) == 1 and np.allclose(next(iter(means)), held[:, :3].mean(axis=0), atol=0.5)
     assert "Training scenes (held-out poses of the training dates)" in table
     for plot in (
         "error_distributions.png",

@@ -3,6 +3,7 @@ the reason counted, memory bounded and no process left behind its parent."""
 
 from __future__ import annotations
 
+import copy
 import csv
 import os
 import signal
@@ -287,6 +288,36 @@ def test_a_resume_with_other_settings_is_refused_unless_the_change_is_named(tmp_
     assert load_checkpoint(tmp_path / "run" / CHECKPOINT)["config"]["lr"] == 1e-2
     # a longer budget is no change of settings
     Trainer(_cfg(9, lr=1e-2), LocalSource(batch), tmp_path / "run").train()
+
+
+def test_a_checkpoint_from_a_newer_version_is_refused_by_name(tmp_path: Path) -> None:
+    """A setting this version does not know (written by a newer one), or a malformed config,
+    is a CheckpointError naming the checkpoint and the setting, both on resume and in
+    hinted-eval's loading; an older checkpoint without a newer setting still loads."""
+    from trainer.train import model_from_checkpoint
+
+    path = tmp_path / "run" / CHECKPOINT
+    Trainer(_cfg(2), LocalSource(batch), tmp_path / "run").train()
+    state = load_checkpoint(path)
+    del state["config"]["precision"]  # older: a setting added since is absent
+    torch.save(state, path)
+    assert model_from_checkpoint(path)[1].precision == "auto"
+    Trainer(_cfg(2), LocalSource(batch), tmp_path / "run")  # resumes, nothing changed
+    for key, where in (("config", "warp"), ("model", "depth_of_field"), ("self_hints", "every")):
+        bad = copy.deepcopy(state)
+        (bad["config"] if key == "config" else bad["config"][key])[where] = 1
+        torch.save(bad, path)
+        with pytest.raises(
+            CheckpointError, match=rf"{CHECKPOINT}'s .*does not know: {where}.*newer"
+        ):
+            model_from_checkpoint(path)
+        with pytest.raises(CheckpointError, match=rf"does not know: {where}"):
+            Trainer(_cfg(2), LocalSource(batch), tmp_path / "run")
+    bad = copy.deepcopy(state)
+    bad["config"]["hint_noise"] = {"mixture": None}  # no sigma
+    torch.save(bad, path)
+    with pytest.raises(CheckpointError, match=r"config is malformed \(KeyError"):
+        model_from_checkpoint(path)
 
 
 def _wait(cond: Callable[[], bool], what: str, timeout: float = 240.0) -> None:

@@ -323,6 +323,7 @@ def test_hinted_eval_on_a_checkpoint(
     from trainer.train import Trainer
 
     region, make = fake_source
+    threads = torch.get_num_threads()
     Trainer(_cfg(5, checkpoint_every=5), LocalSource(make), tmp_path / "run").train()
     # the fake region's one scene serves as its test split
     object.__setattr__(
@@ -351,11 +352,13 @@ def test_hinted_eval_on_a_checkpoint(
                 "24",
                 "--max-iter",
                 "5",
+                "--threads",
+                "1",
                 "--out",
                 str(out),
             ]
         )
-        assert rc == 0
+        assert rc == 0 and torch.get_num_threads() == 1
         text = capsys.readouterr().out
         assert "mean pose (trivial)" in text and "hinted_residual" in text
         assert (out / "results.json").exists() and (out / "median_vs_iteration.png").exists()
@@ -376,6 +379,7 @@ def test_hinted_eval_on_a_checkpoint(
         p = paths[name]["0"]
         assert 2 <= len(p) <= 6 and p[-1][0] == pytest.approx(float(rows[24]["pred_x"]), abs=0.01)
     finally:
+        torch.set_num_threads(threads)
         stop.set()
         t.join(10)
     assert (

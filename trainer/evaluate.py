@@ -16,11 +16,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from protocols import from_targets, heading_error_deg
+from protocols import from_targets, heading_error_deg, to_targets
 from protocols.defaults import TRIVIAL_NAME
 from trainer.hints import RefineConfig, choose, first_hints, refine
 from trainer.models import PoseNet
-from trainer.whitening import Whitening
 
 F64 = npt.NDArray[np.float64]
 
@@ -149,14 +148,21 @@ def evaluate(
     )
 
 
-def trivial_baseline(whitening: Whitening, poses: F64) -> EvalResult:
-    """Always the mean training pose."""
-    mean = whitening.mean.cpu().numpy()[None, :].repeat(len(poses), axis=0)
+def trivial_baseline(mean_t: F64, poses: F64) -> EvalResult:
+    """Always one pose: ``mean_t``, the (5,) metric target of the training poses' mean (a
+    whitening's ``mean``, or ``mean_target`` of a fixed set of training poses)."""
+    mean = np.asarray(mean_t, np.float64)[None, :].repeat(len(poses), axis=0)
     e = errors(mean, poses)
     m = medians(e)
     return EvalResult(
         TRIVIAL_NAME, m, [m], 0.0, 0.0, mean, poses, e, np.zeros(len(poses), np.int64)
     )
+
+
+def mean_target(poses: F64) -> F64:
+    """The (5,) metric target of (N, 4) poses' mean: position, altitude and the mean heading
+    vector (a mean heading, its length ignored: ``from_targets`` reads its angle)."""
+    return np.asarray(to_targets(np.asarray(poses, np.float64)).mean(axis=0), np.float64)
 
 
 def fmt(m: dict[str, float]) -> str:

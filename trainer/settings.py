@@ -71,9 +71,9 @@ class TrainerSettings(BaseSettings):
     threads: int | None = Field(
         None,
         ge=1,
-        description="torch's threads for the step; unset: torch's default, one per core "
-        "(with local generators on the same 2 cores, 1 thread and 2 trained alike here: "
-        "benchmarks/README.md)",
+        description="torch's threads (hinted-train's steps, hinted-eval's passes); unset: "
+        "torch's default, one per core (with local generators on the same 2 cores, 1 thread and "
+        "2 trained alike here: benchmarks/README.md)",
     )
     eval_every: int = Field(500, ge=0, description="steps between convergence evals; 0: none")
     checkpoint_every: int = Field(500, ge=1)

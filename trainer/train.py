@@ -88,23 +88,44 @@ def to_dict(cfg: Any) -> Any:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(d: dict[str, Any]) -> TrainConfig:
-    d = dict(d)
-    d["model"] = ModelConfig(
-        **{
-            **d["model"],
-            "hidden": tuple(d["model"]["hidden"]) if d["model"].get("hidden") else None,
-        }
-    )
-    hn = d["hint_noise"]
-    d["hint_noise"] = HintNoise(
-        tuple(hn["sigma"]), tuple(hn["mixture"]) if hn.get("mixture") else None
-    )
-    r = d["refine"]
-    r = {k: tuple(v) if isinstance(v, list) else v for k, v in r.items()}
-    d["refine"] = RefineConfig(**r)
-    d["self_hints"] = SelfHints(**d.get("self_hints", {}))  # absent before it existed: off
-    return TrainConfig(**d)
+def _fields(cls: Any, d: Any, where: str) -> dict[str, Any]:
+    """``d``'s items, checked against the dataclass ``cls``: a mapping with no key it lacks."""
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{where} is {type(d).__name__}, not a mapping of settings")
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise CheckpointError(
+            f"{where} has settings this version does not know: {', '.join(unknown)}; it was "
+            "written by a newer hinted-networks: upgrade it to read this checkpoint"
+        )
+    return dict(d)
+
+
+def from_dict(d: dict[str, Any], source: str = "the config") -> TrainConfig:
+    """The ``TrainConfig`` of ``to_dict``'s output (a checkpoint's ``config``).
+
+    A setting added since ``d`` was written takes its default (the value that run trained
+    with); one that this version does not know, or a malformed entry, is a
+    ``CheckpointError`` naming ``source``.
+    """
+    d = _fields(TrainConfig, d, source)
+    try:
+        m = _fields(ModelConfig, d["model"], f"{source}'s model")
+        d["model"] = ModelConfig(**{**m, "hidden": tuple(m["hidden"]) if m.get("hidden") else None})
+        hn = _fields(HintNoise, d["hint_noise"], f"{source}'s hint_noise")
+        d["hint_noise"] = HintNoise(
+            tuple(hn["sigma"]), tuple(hn["mixture"]) if hn.get("mixture") else None
+        )
+        r = _fields(RefineConfig, d["refine"], f"{source}'s refine")
+        refine: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in r.items()}
+        d["refine"] = RefineConfig(**refine)
+        # absent before it existed: off
+        d["self_hints"] = SelfHints(
+            **_fields(SelfHints, d.get("self_hints", {}), f"{source}'s self_hints")
+        )
+        return TrainConfig(**d)
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{source} is malformed ({type(e).__name__}: {e})") from e
 
 
 def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -238,14 +259,14 @@ class Trainer:
         self._changed: dict[str, tuple[Any, Any]] = {}
         if self.ckpt_path.exists():
             state = load_checkpoint(self.ckpt_path)
-            if state["config"]["model"] != to_dict(cfg)["model"]:
-                raise CheckpointError(
-                    f"{self.ckpt_path} holds a {state['config']['model']} model, not {to_dict(cfg)['model']}; "
-                    "use another --out folder or the same model settings"
-                )
             # through from_dict: a setting added since the checkpoint was written compares at
             # its default, the value that run trained with
-            old = to_dict(from_dict(state["config"]))
+            old = to_dict(from_dict(state["config"], f"{self.ckpt_path}'s config"))
+            if old["model"] != to_dict(cfg)["model"]:
+                raise CheckpointError(
+                    f"{self.ckpt_path} holds a {old['model']} model, not {to_dict(cfg)['model']}; "
+                    "use another --out folder or the same model settings"
+                )
             self._changed = _changes(old, to_dict(cfg), allow_changes, self.ckpt_path)
             whitening = Whitening()
             self._saved_step = int(state["step"])
@@ -593,7 +614,7 @@ def model_from_checkpoint(
 ) -> tuple[PoseNet, TrainConfig, int]:
     """The model of a checkpoint (``state``: the checkpoint already loaded, not read again)."""
     state = load_checkpoint(path) if state is None else state
-    cfg = from_dict(state["config"])
+    cfg = from_dict(state["config"], f"{path}'s config")
     model = PoseNet(cfg.model, Whitening())
     model.load_state_dict(state["model"])
     return model.to(device).eval(), cfg, int(state["step"])

@@ -42,7 +42,7 @@ from orchestration.processes import free_port, generator_flags, spawn_generators
 from protocols import Split
 from trainer.data import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
-from trainer.evaluate import EvalResult, errors, evaluate, trivial_baseline
+from trainer.evaluate import EvalResult, errors, evaluate, mean_target, trivial_baseline
 from trainer.hints import HintNoise, RefineConfig, SelfHints
 from trainer.models import ModelConfig
 from trainer.predictions import prediction_rows, read_predictions
@@ -230,10 +230,13 @@ class Runner:
                     )
                     stats = self.train(spec, seed, steps, run_dir, (images, poses), held_out[:2])
                     if spec is specs[0]:
-                        trivial = trivial_baseline(self.model.whitening.on_cpu(), poses)
+                        # the mean of the held-out poses of the training dates: one fixed,
+                        # seeded set, so the row is the same whichever rows or seeds ran
+                        mean_t = mean_target(held_out[1])
+                        trivial = trivial_baseline(mean_t, poses)
                         rows += self._rows(seed, TRIVIAL, "uninformed", trivial, scenes, None)
                         rows += self._rows(seed, TRIVIAL, "informed", trivial, scenes, None)
-                        t_train = trivial_baseline(self.model.whitening.on_cpu(), held_out[1])
+                        t_train = trivial_baseline(mean_t, held_out[1])
                         rows += self._rows(
                             seed, TRIVIAL, "uninformed-train", t_train, held_out[2], None
                         )
