@@ -6,6 +6,10 @@
 # training date (the one set every area's rows learn), is the long runs' inference-matched row.
 # About 15 minutes on a 2-core CPU:
 #   hinted-experiment run experiments/oscd-pisa-selfhint.yaml --out results/oscd-pisa-selfhint
+# PoseNet2 (the ratio at equal steps, in the same run) and P 0.75 and 1 (K 3) were added to the
+# first five rows later (the rows, not the settings, may differ between runs of one --out):
+#   hinted-experiment run experiments/oscd-pisa-selfhint.yaml --out results/oscd-pisa-selfhint \
+#     --models "PoseNet2,Hinted Residual (hint noise 1, self P 0.75 K 3),Hinted Residual (hint noise 1, self P 1 K 3)"
 name: oscd-pisa-selfhint
 description: OSCD pisa, train on the first date, test on the second, 300-600 m; inference-matched hints, P and K, 2,000 steps
 generator:
@@ -29,8 +33,11 @@ max_iter: 30
 informed_sigma_m: 300
 informed_heading_deg: 30
 models:
+  - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
   - {label: "Hinted Residual (hint noise 1, self P 0.25 K 1)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.25, hint_self_steps: 1}
   - {label: "Hinted Residual (hint noise 1, self P 0.25 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.25, hint_self_steps: 3}
   - {label: "Hinted Residual (hint noise 1, self P 0.5 K 1)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 1}
   - {label: "Hinted Residual (hint noise 1, self P 0.5 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 3}
+  - {label: "Hinted Residual (hint noise 1, self P 0.75 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.75, hint_self_steps: 3}
+  - {label: "Hinted Residual (hint noise 1, self P 1 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 1.0, hint_self_steps: 3}
