@@ -320,6 +320,63 @@ def test_a_checkpoint_from_a_newer_version_is_refused_by_name(tmp_path: Path) ->
         model_from_checkpoint(path)
 
 
+def _ddp_rank(rank: int, port: int, out: Path, q: Any) -> None:
+    """One of two gloo ranks training from its own batches: on rank 1, training batch 2 holds
+    an implausible pose (refused before the forward pass), and the loss of forward passes 4
+    and 6 is not finite (refused after it)."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    try:
+        poisoned = {125 + 2} if rank == 1 else set()  # the whitening takes the first 125
+        t = Trainer(
+            _cfg(6),
+            LocalSource(lambda i: batch(i, x=1e300 if i in poisoned else None)),
+            out / f"r{rank}",
+        )
+        forward, calls = t.objective.forward, []
+
+        def poisoning(*args: Any) -> Any:
+            loss, parts = forward(*args)
+            calls.append(1)
+            return (loss * float("nan") if rank == 1 and len(calls) in (4, 6) else loss), parts
+
+        t.objective.forward = poisoning  # type: ignore[method-assign]
+        t.train()
+        params = [p.detach().numpy().copy() for p in t.model.parameters()]  # by value, not shared
+        q.put((rank, t.step, dict(t.skipped), params))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_under_ddp_a_batch_one_rank_refuses_is_skipped_by_every_rank(tmp_path: Path) -> None:
+    """A batch one rank refuses before the forward pass is its own affair (it trains on its
+    next one); a non-finite loss after it is skipped by every rank, or the ranks' collective
+    calls would pair wrongly from there on (a hang, or gradients averaged across steps)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    port = _free_port()
+    procs = [ctx.Process(target=_ddp_rank, args=(r, port, tmp_path, q)) for r in (0, 1)]
+    for pr in procs:
+        pr.start()
+    try:
+        got = dict(
+            (r, (step, skipped, params))
+            for r, step, skipped, params in (q.get(timeout=240) for _ in procs)
+        )
+    finally:
+        for pr in procs:
+            pr.join(10)
+            if pr.is_alive():
+                pr.kill()
+    assert got[0][:2] == (6, {"another-rank": 2})
+    assert got[1][:2] == (6, {"implausible": 1, "non-finite-loss": 2})
+    assert all(np.array_equal(a, b) for a, b in zip(got[0][2], got[1][2], strict=True))
+
+
 def _wait(cond: Callable[[], bool], what: str, timeout: float = 240.0) -> None:
     deadline = time.monotonic() + timeout
     while not cond():

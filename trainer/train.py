@@ -192,6 +192,18 @@ def _agree(flag: bool) -> bool:
     return bool(t.item())
 
 
+def _everyone(ok: bool) -> bool:
+    """Whether ``ok`` holds on every rank (a no-op without torch.distributed)."""
+    if not _distributed():
+        return ok
+    device = (
+        torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    )
+    t = torch.tensor([1.0 if ok else 0.0], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return bool(t.item())
+
+
 def _distributed() -> bool:
     return dist.is_available() and dist.is_initialized()
 
@@ -390,7 +402,8 @@ class Trainer:
 
     def train_step(self, b: TrainBatch) -> dict[str, torch.Tensor] | None:
         """One optimizer step on a batch; None when the batch or its loss is refused (counted
-        in ``skipped``: ``implausible`` poses, a ``non-finite-loss``), and no step is taken.
+        in ``skipped``: ``implausible`` poses, another ``camera``, a ``non-finite-loss``, or
+        under DDP ``another-rank``'s refusal), and no step is taken.
         The figures come back as 0-d tensors, read (a host synchronisation) only when the
         loop logs them."""
         model, w = self.model, self.model.whitening
@@ -403,6 +416,8 @@ class Trainer:
                 return None
         images = b.images.to(self.device, non_blocking=True)
         poses = b.poses.to(self.device, non_blocking=True)
+        # (a refusal before the forward pass is this rank's alone: under DDP it trains on its
+        # next batch, and every rank still makes the same collective calls a step)
         if not self.plausible(poses):
             self.skipped["implausible"] += 1
             log.warning(
@@ -433,8 +448,12 @@ class Trainer:
                 x = x.contiguous(memory_format=torch.channels_last)
             loss, parts = self.net(x, hint, poses, plan)
         self.opt.zero_grad(set_to_none=True)
-        if not bool(torch.isfinite(loss)):  # no step: the weights stay as they were
-            self.skipped["non-finite-loss"] += 1
+        finite = bool(torch.isfinite(loss))
+        # no step: the weights stay as they were. Under DDP every rank skips when one does:
+        # the forward pass made its collective calls, and a rank that skipped the backward
+        # pass alone would pair its next step's calls with the others' all-reduce
+        if not _everyone(finite):
+            self.skipped["non-finite-loss" if not finite else "another-rank"] += 1
             self._bad_in_a_row += 1
             log.warning("skipped a step with a non-finite loss (%d in a row)", self._bad_in_a_row)
             if self._bad_in_a_row >= self.cfg.max_bad_steps:
