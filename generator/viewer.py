@@ -13,6 +13,7 @@ library: the generator imports nothing of the trainer.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from importlib import resources
 from pathlib import Path
@@ -53,6 +54,20 @@ def run_folders(root: Path | None) -> dict[str, Path]:
                 continue
         frontier = nxt
     return found
+
+
+@functools.lru_cache(maxsize=4)
+def _rows(path: str, mtime_ns: int, size: int) -> tuple[dict[str, str], ...]:
+    """A predictions file's rows, parsed once while it stays as it is (its modification time
+    and size are the key: a run rewritten in place is read again; a bad file is not kept)."""
+    return tuple(read_rows(Path(path)))
+
+
+def predictions_rows(path: Path) -> tuple[dict[str, str], ...]:
+    """``read_rows`` of ``path``, from the cache of the last few files the viewer read: a long
+    run's file of tens of thousands of rows is parsed once, not at every request."""
+    st = path.stat()
+    return _rows(str(path), st.st_mtime_ns, st.st_size)
 
 
 def _number(row: dict[str, str], key: str) -> float:
@@ -163,7 +178,7 @@ def add_viewer(
         if path is None:
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
         try:
-            rows = read_rows(path)
+            rows = predictions_rows(path)
         except (OSError, csv.Error, ValueError, EOFError) as e:
             raise RunDataError(
                 f"{name}: cannot read its predictions ({e}); write them again with hinted-eval "

@@ -27,6 +27,7 @@ import pytest
 import uvicorn
 from fastapi.testclient import TestClient
 
+from generator import viewer
 from generator.api import create_app
 from generator.cache import SceneCache
 from generator.regions import Region, build_region
@@ -116,6 +117,26 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     )
     broken = client.get("/runs/broken/predictions")
     assert broken.status_code == 500 and "no column" in broken.json()["detail"]
+    # a file is parsed once while it stays as it is, and again once it is rewritten
+    reads: list[Path] = []
+    real = viewer.read_rows
+
+    def counting(path: Path) -> list[dict[str, str]]:
+        reads.append(path)
+        return real(path)
+
+    viewer._rows.cache_clear()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(viewer, "read_rows", counting)
+        for _ in range(3):
+            assert len(client.get("/runs/exp/pn/predictions").json()["rows"]) == 6
+        assert len(reads) == 1
+        write_run(runs / "exp" / "pn", n=9)
+        assert len(client.get("/runs/exp/pn/predictions").json()["rows"]) == 9
+        assert len(reads) == 2
+        for _ in range(2):  # a damaged file is not kept: each request says so
+            assert client.get("/runs/broken/predictions").status_code == 500
+        assert len(reads) == 4
     for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
         assert client.get(f"/runs/{name}/predictions").status_code == 404, name
     assert TestClient(create_app(region, CAM, ALT)).get("/runs").json() == []
