@@ -1,7 +1,8 @@
 # Issue 13's long runs: the OSCD area "dubai" (../shared/data/sentinel2-oscd; the first date
 # trains, the second tests) at 20,000 steps a row, one seed, in bfloat16, everything else as
 # oscd-dubai.yaml.
-# About 25 minutes a row on a 2-core CPU (bfloat16): run it in pieces, each of which stops cleanly and the
+# About 24 minutes for PoseNet2 and 35 for each hinted row on a 2-core CPU (bfloat16;
+# results/oscd-dubai-long, RESULTS.md): run it in pieces, each of which stops cleanly and the
 # next resumes exactly (the convergence curves run from step 0 to the end across pieces):
 #   hinted-experiment run experiments/oscd-dubai-long.yaml --out runs/long-dubai --max-minutes 30
 #   (exit 3: steps remain; run the same command again)
