@@ -160,11 +160,11 @@ def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]
 def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
     for path in sorted((ROOT / "experiments").glob("*.yaml")):
         cfg = load_config(path)
-        # the long runs and the precision check (issue 13) keep the baseline and the hinted
-        # rows that compete with it; the self-hint sweeps compare Hinted Residual rows only
-        # (their PoseNet2 is the area's own config's)
+        # the long runs, the precision check and the OSCD self-hint sweeps (issue 13) keep the
+        # baseline and the hinted rows that compete with it; the synthetic sweep compares
+        # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's)
         kinds = {"hinted_residual"}
-        if not path.stem.endswith("-selfhint"):
+        if path.stem != "synthetic-selfhint":
             kinds.add("posenet2")
         if not path.stem.endswith(("-long", "-selfhint", "-precision")):
             kinds.add("hinted_embedding")

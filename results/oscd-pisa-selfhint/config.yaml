@@ -32,6 +32,19 @@ multi_hints: 0
 multi_choose:
 - consensus
 models:
+- label: PoseNet2
+  kind: posenet2
+  hint_sigma:
+  - 0.2
+  - 0.2
+  - 0.2
+  - 0.5
+  - 0.5
+  hint_mixture: null
+  hint_self: 0.0
+  hint_self_steps: 3
+  lr: null
+  precision: null
 - label: Hinted Residual (hint noise 1)
   kind: hinted_residual
   hint_sigma:
@@ -94,6 +107,32 @@ models:
   - 1.0
   hint_mixture: null
   hint_self: 0.5
+  hint_self_steps: 3
+  lr: null
+  precision: null
+- label: Hinted Residual (hint noise 1, self P 0.75 K 3)
+  kind: hinted_residual
+  hint_sigma:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  hint_mixture: null
+  hint_self: 0.75
+  hint_self_steps: 3
+  lr: null
+  precision: null
+- label: Hinted Residual (hint noise 1, self P 1 K 3)
+  kind: hinted_residual
+  hint_sigma:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  hint_mixture: null
+  hint_self: 1.0
   hint_self_steps: 3
   lr: null
   precision: null
