@@ -350,7 +350,7 @@ def _ddp_rank(rank: int, port: int, out: Path, q: Any) -> None:
 
 
 @pytest.mark.slow
-def test_under_ddp_a_batch_one_rank_refuses_is_skipped_by_every_rank(tmp_path: Path) -> None:
+def test_under_ddp_a_non_finite_loss_on_one_rank_is_skipped_by_every_rank(tmp_path: Path) -> None:
     """A batch one rank refuses before the forward pass is its own affair (it trains on its
     next one); a non-finite loss after it is skipped by every rank, or the ranks' collective
     calls would pair wrongly from there on (a hang, or gradients averaged across steps)."""

@@ -180,14 +180,19 @@ def make_optimizer(params: list[nn.Parameter], lr: float, fused: bool = True) ->
     return torch.optim.Adam(params, lr=lr)
 
 
-def _agree(flag: bool) -> bool:
-    """Rank 0's decision, on every rank (a no-op without torch.distributed)."""
-    if not (dist.is_available() and dist.is_initialized()):
-        return flag
+def _flag(flag: bool) -> torch.Tensor:
+    """``flag`` as a one-element tensor where the process group's backend reduces it."""
     device = (
         torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
     )
-    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    return torch.tensor([1.0 if flag else 0.0], device=device)
+
+
+def _agree(flag: bool) -> bool:
+    """Rank 0's decision, on every rank (a no-op without torch.distributed)."""
+    if not _distributed():
+        return flag
+    t = _flag(flag)
     dist.broadcast(t, src=0)
     return bool(t.item())
 
@@ -196,10 +201,7 @@ def _everyone(ok: bool) -> bool:
     """Whether ``ok`` holds on every rank (a no-op without torch.distributed)."""
     if not _distributed():
         return ok
-    device = (
-        torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
-    )
-    t = torch.tensor([1.0 if ok else 0.0], device=device)
+    t = _flag(ok)
     dist.all_reduce(t, op=dist.ReduceOp.MIN)
     return bool(t.item())
 
@@ -226,7 +228,7 @@ def _changes(
 
 
 def rank() -> int:
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+    return dist.get_rank() if _distributed() else 0
 
 
 class Trainer:
@@ -303,7 +305,7 @@ class Trainer:
         self.opt = make_optimizer([*self.model.parameters(), *self.loss.parameters()], cfg.lr)
         self.objective = Objective(self.model, self.loss)
         self.net: nn.Module = self.objective
-        if dist.is_available() and dist.is_initialized():
+        if _distributed():
             # parameters and buffers (whitening, s-values) are broadcast from rank 0 here
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = DistributedDataParallel(self.objective, device_ids=ids)
