@@ -21,9 +21,11 @@ generator:
   altitude: [300, 600]
 generators: 2
 backbone: small
-# a bfloat16 autocast: about 1.3x float32's rate here, as accurate at 2,000 steps
-# (oscd-pisa-precision.yaml, RESULTS.md)
-precision: bfloat16
+# auto: a bfloat16 autocast where the CPU or GPU does it natively (AMX, AVX512-BF16: about
+# 1.3x float32's rate on a CPU that has it, as accurate at 2,000 steps: oscd-pisa-precision.yaml),
+# float32 elsewhere (emulated bfloat16 ran about 25x slower on an AMD EPYC); RESULTS.md's
+# runs of this config trained in bfloat16 on a CPU that has it
+precision: auto
 steps: 2000
 lr: 0.0003
 seeds: [0]

@@ -31,6 +31,7 @@ models:
   # today's best hinted row at 2,000 and 4,000 steps (the hint-scale sweep's pick)
   - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
   # inference-matched hints: the P and K that oscd-pisa-selfhint.yaml (and the Dubai sweep)
-  # picked at 2,000 steps; in bfloat16, 1.3x the rate (trained after the float32 rows above,
-  # and as accurate at 2,000 steps: oscd-pisa-precision.yaml)
-  - {label: "Hinted Residual (hint noise 1, self P 0.5 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 3, precision: bfloat16}
+  # picked at 2,000 steps; precision auto: bfloat16 where the CPU does it natively (1.3x the
+  # rate where it is native; where RESULTS.md's run of this row trained in bfloat16 after the
+  # float32 rows above, as accurate at 2,000 steps: oscd-pisa-precision.yaml), else float32
+  - {label: "Hinted Residual (hint noise 1, self P 0.5 K 3)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.5, hint_self_steps: 3, precision: auto}

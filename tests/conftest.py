@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -14,6 +15,10 @@ from rasterio.transform import from_origin
 from generator.cache import SceneCache
 from generator.regions import Region
 from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+
+# every CPU runs the tests alike: precision auto is float32 here (and in the processes the tests
+# start), as on a CPU without bfloat16 units; tests/test_trainer.py simulates both kinds
+os.environ["HINTED_BFLOAT16_NATIVE"] = "0"
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FAKE_ORIGIN = (600000.0, 5000000.0)  # top-left corner, EPSG:32632

@@ -228,8 +228,9 @@ def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None
 
     _, make = fake_source
     # the fake tile's colours are gradients, so position can be read off a crop: PoseNet2 learns fast
+    # float32: a bound that holds on every CPU (emulated bfloat16 learns differently)
     cfg = replace(
-        _cfg(150, checkpoint_every=1000),
+        _cfg(150, checkpoint_every=1000, precision="float32"),
         model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
     )
     rows = Trainer(cfg, LocalSource(make), tmp_path / "run").train()
@@ -241,12 +242,14 @@ def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None
     ).exists()
 
 
-def test_bfloat16_on_a_cpu_trains_keeps_the_output_in_float32_and_is_recorded(
-    fake_source, tmp_path: Path
+def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded(
+    fake_source, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:  # type: ignore[no-untyped-def]
     """--precision bfloat16 autocasts the step on a CPU too; the head's last layer and the
     Hinted Residual's sum with the hint stay float32 (bfloat16 would round a whitened 2.0 to
-    steps of 1/64), and the checkpoint records the setting, so a resume keeps it."""
+    steps of 1/64), and the checkpoint records the setting, so a resume keeps it. No loss
+    bound: how well emulated bfloat16 kernels learn in 150 steps depends on the CPU (the
+    float32 learning check is test_cpu_smoke_training_lowers_the_loss)."""
     from dataclasses import replace
 
     from trainer.data import LocalSource
@@ -262,24 +265,33 @@ def test_bfloat16_on_a_cpu_trains_keeps_the_output_in_float32_and_is_recorded(
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out = model.predict(emb, hint)
             assert model.head[:-1](torch.cat([emb, hint], 1)).dtype == torch.bfloat16
+            assert model.backbone(torch.zeros(2, 3, 32, 32)).dtype == torch.bfloat16
     assert out.dtype == torch.float32 and torch.equal(out, hint)
 
     _, make = fake_source
     cfg = replace(
-        _cfg(150, checkpoint_every=1000, precision="bfloat16"),
+        _cfg(3, checkpoint_every=1000, precision="bfloat16"),
         model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
     )
     trainer = Trainer(cfg, LocalSource(make), tmp_path / "run")
     assert trainer.bf16
+    # the tests run as on a CPU without bfloat16 units (conftest): the cost is measured, said
+    assert "where it is emulated" in caplog.text and "as long as in float32" in caplog.text
+    seen: list[torch.dtype] = []
+    hook = trainer.model.backbone.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
     rows = trainer.train()
-    first, last = rows[:10], rows[-10:]
-    assert np.mean([r["l_x"] for r in last]) < 0.7 * np.mean([r["l_x"] for r in first])
-    resumed = Trainer(replace(cfg, steps=151), LocalSource(make), tmp_path / "run")
-    assert resumed.step == 150 and resumed.bf16
+    hook.remove()
+    assert seen and set(seen) == {torch.bfloat16}  # the step really ran under the autocast
+    assert len(rows) == 3 and all(np.isfinite(r["loss"]) for r in rows)
+    assert all(p.dtype == torch.float32 for p in trainer.model.parameters())  # master weights
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["config"]["precision"] == "bfloat16"
+    resumed = Trainer(replace(cfg, steps=4), LocalSource(make), tmp_path / "run")
+    assert resumed.step == 3 and resumed.bf16
     with pytest.raises(TrainerError, match="precision"):  # another precision must be asked for
-        Trainer(replace(cfg, steps=151, precision="float32"), LocalSource(make), tmp_path / "run")
+        Trainer(replace(cfg, steps=4, precision="float32"), LocalSource(make), tmp_path / "run")
     auto = Trainer(_cfg(1), LocalSource(make), tmp_path / "fp32")
-    assert not auto.bf16  # auto on a CPU
+    assert not auto.bf16  # auto where bfloat16 is emulated
     auto.train()
     # a checkpoint written before the setting existed resumes: it trained at the default
     path = tmp_path / "fp32" / "checkpoint.pt"
@@ -287,6 +299,56 @@ def test_bfloat16_on_a_cpu_trains_keeps_the_output_in_float32_and_is_recorded(
     del state["config"]["precision"]
     torch.save(state, path)
     assert Trainer(_cfg(2), LocalSource(make), tmp_path / "fp32").step == 1
+
+
+@pytest.mark.parametrize(
+    ("amx", "avx512_bf16", "native"),
+    [(False, False, False), (True, False, True), (False, True, True), (True, True, True)],
+)
+def test_auto_precision_picks_bfloat16_only_where_the_cpu_has_it(
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    amx: bool,
+    avx512_bf16: bool,
+    native: bool,
+) -> None:
+    """A CPU without AMX or AVX512-BF16 (simulated) trains float32 under auto, and the log says
+    why; one with either trains bfloat16. Explicit settings are honoured either way."""
+    import logging
+
+    import trainer.precision as precision
+
+    monkeypatch.delenv(precision.OVERRIDE)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    precision.native_bfloat16.cache_clear()
+    try:
+        with caplog.at_level(logging.INFO, "hinted.precision"):
+            assert precision.use_bfloat16("auto", torch.device("cpu")) is native
+        assert ("bfloat16 autocast" if native else "float32 (this CPU has neither") in caplog.text
+        assert precision.use_bfloat16("float32", torch.device("cpu")) is False
+        assert precision.use_bfloat16("bfloat16", torch.device("cpu")) is True
+        assert ("where it is emulated" in caplog.text) is not native
+        # the cpuinfo flags where PyTorch has no check of its own
+        monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported")
+        flags = [
+            "fpu",
+            "avx2",
+            *(["amx_bf16"] if amx else []),
+            *(["avx512_bf16"] if avx512_bf16 else []),
+        ]
+        monkeypatch.setattr(precision, "_cpu_flags", lambda: set(flags))
+        precision.native_bfloat16.cache_clear()
+        assert precision.native_bfloat16("cpu")[0] is native
+        # the override, for a machine the check misjudges
+        monkeypatch.setenv(precision.OVERRIDE, "1" if not native else "0")
+        precision.native_bfloat16.cache_clear()
+        assert precision.native_bfloat16("cpu") == (
+            not native,
+            f"{precision.OVERRIDE}={int(not native)}",
+        )
+    finally:
+        precision.native_bfloat16.cache_clear()
 
 
 def test_resume_gives_identical_parameters_and_the_same_next_batch(

@@ -64,9 +64,10 @@ class TrainerSettings(BaseSettings):
     hint_self_steps: int = Field(3, ge=0, le=50, description="most refinement steps (K)")
     precision: Precision = Field(
         "auto",
-        description="the training step's arithmetic: auto is a bfloat16 autocast on CUDA and "
-        "float32 on a CPU; bfloat16 on a CPU pays where it has AMX or AVX512-BF16 (the head's "
-        "last layer, the loss and evaluation stay float32 either way)",
+        description="the training step's arithmetic: auto is a bfloat16 autocast where the GPU "
+        "or CPU does it natively (AMX or AVX512-BF16; checked once and logged), float32 "
+        "elsewhere; bfloat16 where it is emulated warns with its measured cost (the head's last "
+        "layer, the loss and evaluation stay float32 either way)",
     )
     threads: int | None = Field(
         None,

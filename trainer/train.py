@@ -45,6 +45,7 @@ from trainer.hints import (
 )
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet
+from trainer.precision import use_bfloat16
 from trainer.settings import Precision
 from trainer.whitening import MIN_POSES, Whitening, targets
 
@@ -69,8 +70,8 @@ class TrainConfig:
     log_every: int = 50
     refine: RefineConfig = field(default_factory=RefineConfig)
     max_bad_steps: int = 10  # non-finite losses in a row before training stops
-    # the step's arithmetic: "auto" is a bfloat16 autocast on CUDA and float32 on a CPU
-    # (bfloat16 on a CPU pays where it has AMX or AVX512-BF16; benchmarks/trainer_bench.py)
+    # the step's arithmetic: "auto" is a bfloat16 autocast where the GPU or CPU does it
+    # natively (AMX, AVX512-BF16), float32 elsewhere (trainer/precision.py)
     precision: Precision = "auto"
 
 
@@ -296,9 +297,7 @@ class Trainer:
         self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
-        self.bf16 = cfg.precision == "bfloat16" or (
-            cfg.precision == "auto" and self.device.type == "cuda"
-        )
+        self.bf16 = use_bfloat16(cfg.precision, self.device)
         self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_in_whitened).to(
             self.device
         )

@@ -47,7 +47,8 @@ class ExperimentConfig(BaseModel):
     generators: int = Field(2, ge=1)
     backbone: str = "small"
     pretrained: bool = False
-    # the training step's arithmetic (hinted-train --precision): auto is float32 on a CPU
+    # the training step's arithmetic (hinted-train --precision): auto is bfloat16 where the
+    # hardware does it natively, float32 elsewhere (trainer/precision.py)
     precision: Precision = "auto"
     steps: int = Field(2000, ge=1)
     lr: float = 1e-4
