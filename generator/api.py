@@ -33,6 +33,7 @@ from generator.errors import (
 from generator.regions import Region
 from generator.render import Filter, Renderer
 from generator.render import overview as overview_image
+from generator.serving import RequestLimits, ServerLimits
 from generator.viewer import add_viewer
 from protocols import Camera, Pose, SceneDescriptor, footprint_corners
 
@@ -151,8 +152,10 @@ def create_app(
     runs: Path | None = None,
     localize_url: str | None = None,
     health: Callable[[], dict[str, object]] | None = None,
+    limits: ServerLimits | None = None,
 ) -> FastAPI:
-    """The preview app over one region; ``health`` adds live figures (the stream's) to /health."""
+    """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
+    ``limits`` bounds the requests in progress and their bodies (generator/serving.py)."""
     app = FastAPI(
         title="Hinted Networks generator preview",
         description="Rendered camera frames of the loaded region for any pose. Output sides are "
@@ -160,6 +163,7 @@ def create_app(
         version="2",
     )
     scenes = {s.id: s for s in region.scenes}
+    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
 
     for exc, code in DEFAULT_STATUS_CODES.items():
 

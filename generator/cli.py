@@ -30,6 +30,7 @@ from generator.batches import BatchMaker, new_replica_id
 from generator.errors import GeneratorError
 from generator.loader import open_region
 from generator.regions import Region
+from generator.serving import server_config
 from generator.settings import (
     CAMERA_FIELDS,
     PREVIEW_FIELDS,
@@ -191,16 +192,10 @@ def _preview_server(
         runs=settings.runs,
         localize_url=settings.localize_url,
         health=health,
+        limits=settings.preview_limits,
     )
-    config = uvicorn.Config(
-        app,
-        host=settings.preview_host,
-        port=settings.preview_port,
-        workers=1,
-        log_level="info",
-        # half-sent requests from slow clients hold a connection each: bound them
-        limit_concurrency=settings.preview_max_connections,
-        timeout_keep_alive=5,
+    config = server_config(
+        app, settings.preview_host, settings.preview_port, settings.preview_limits, log_level="info"
     )
     return uvicorn.Server(config)
 

@@ -8,7 +8,7 @@ so ``docker-compose.yml`` can list them all, and a ``--flag`` of the same name.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -19,6 +19,9 @@ from generator.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
 from protocols.settings import listish, load
+
+if TYPE_CHECKING:
+    from generator.serving import ServerLimits
 
 # The paper's altitude ranges, metres.
 ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
@@ -112,7 +115,20 @@ class GeneratorSettings(BaseSettings):
         description="viewer: where hinted-locate serve answers (e.g. http://127.0.0.1:8001)",
     )
     preview_max_connections: int = Field(
-        64, ge=1, description="open preview connections, at most; more get 503 (slow clients)"
+        256,
+        ge=1,
+        description="open preview sockets, at most; at the limit a new one closes the "
+        "longest-idle socket (idle sockets cannot deny anyone)",
+    )
+    preview_max_requests: int = Field(
+        16, ge=1, description="preview requests in progress, at most (503 past it; /health aside)"
+    )
+    preview_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a preview request's headers (and body) must arrive within this; idle "
+        "keep-alive sockets close after 5 s",
     )
 
     @field_validator("altitude", mode="before")
@@ -135,6 +151,18 @@ class GeneratorSettings(BaseSettings):
         if not 0 < v[0] <= v[1]:
             raise ValueError(f"altitude must be min and max metres with 0 < min <= max, got {v}")
         return v
+
+    @property
+    def preview_limits(self) -> ServerLimits:
+        """The preview server's bounds (generator/serving.py)."""
+        from generator.serving import ServerLimits
+
+        return ServerLimits(
+            header_timeout_s=self.preview_timeout_s,
+            body_timeout_s=self.preview_timeout_s,
+            max_connections=self.preview_max_connections,
+            max_requests=self.preview_max_requests,
+        )
 
     @property
     def camera(self) -> Camera:
@@ -169,7 +197,7 @@ STREAM_FIELDS = (
 REPLY_FIELDS = ("reply_address", "max_eval_count", "max_reply_mib")
 PREVIEW_FIELDS = (
     "serve_preview", "preview_host", "preview_port", "preview_max_size", "preview_max_connections",
-    "runs", "localize_url",
+    "preview_max_requests", "preview_timeout_s", "runs", "localize_url",
 )  # fmt: skip
 
 

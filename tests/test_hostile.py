@@ -546,7 +546,12 @@ def test_a_generator_refused_without_a_word_says_so(
 
 
 @pytest.mark.slow
-def test_slow_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) -> None:
+def test_idle_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) -> None:
+    """300 half-sent requests against a preview limited to 64 sockets: /health answers within
+    a second (the longest-idle sockets make room), every held socket is closed by the header
+    timeout, the scenes answer after, and they cost little memory (each bound on its own:
+    tests/test_serving.py)."""
+    import select
     import socket
 
     import httpx
@@ -557,29 +562,43 @@ def test_slow_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) ->
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    settings = load_settings(preview_port=port, preview_max_connections=16)
+    settings = load_settings(preview_port=port, preview_max_connections=64, preview_timeout_s=2)
     server = _preview_server(settings, region)
     t = threading.Thread(target=server.run, daemon=True)
     t.start()
     url = f"http://127.0.0.1:{port}/health"
     _wait(lambda: _answers(url), "the preview", 30)
+    scene = region.scenes[0].id
     before = rss()
     held = []
+
+    def closed(c: socket.socket) -> bool:
+        try:
+            while select.select([c], [], [], 0)[0]:
+                if not c.recv(65536):
+                    return True
+        except OSError:
+            return True
+        return False
+
     try:
         for _ in range(300):  # half-sent requests, never finished
             c = socket.create_connection(("127.0.0.1", port), timeout=5)
             c.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n")
             held.append(c)
-        time.sleep(1.0)
-        # past the limit the preview answers 503 at once rather than queueing without bound
-        assert httpx.get(url, timeout=10).status_code == 503
+        t0 = time.monotonic()
+        assert httpx.get(url, timeout=10).status_code == 200
+        assert time.monotonic() - t0 < 1.0
         assert rss() - before < 64 * 2**20
+        _wait(lambda: all(closed(c) for c in held), "the idle sockets to be closed", 4.0)
+        assert time.monotonic() - t0 < 4.0  # the 2 s header timeout, and slack
+        r = httpx.get(f"http://127.0.0.1:{port}/scenes/{scene}", timeout=10)
+        assert r.status_code == 200 and r.json()["id"] == scene
     finally:
         for c in held:
             c.close()
-    _wait(lambda: httpx.get(url, timeout=10).status_code == 200, "the preview to serve again", 30)
-    server.should_exit = True
-    t.join(10)
+        server.should_exit = True
+        t.join(10)
 
 
 def _answers(url: str) -> bool:
