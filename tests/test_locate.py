@@ -141,6 +141,95 @@ def _png_header_only(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
 
 
+def zero_png(width: int, height: int) -> bytes:
+    """An all-black RGB PNG, compressed row by row: 8,000 x 8,000 is 186,696 bytes that decode
+    to 192 MB (the image bomb of issue 23)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    z = zlib.compressobj(9)
+    row = b"\0" * (1 + 3 * width)  # filter byte, then the pixels
+    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _peak_rss(pid: int) -> int:
+    """The process's peak resident memory so far (VmHWM), in bytes."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmHWM")
+
+
+@pytest.mark.slow
+def test_image_bombs_one_and_six_at_once_stay_within_a_memory_bound(
+    trained: dict[str, Any], tmp_path: Path
+) -> None:
+    """The bomb is a valid (black) frame within the 64-megapixel limit, so it is answered; but
+    it is fitted to the camera in 8 bits (no float copy), and frames are decoded one at a time
+    on one thread (256 MB for a 64-megapixel frame): one upload, then six at once, raise the
+    server's peak memory by under 400 MB (measured 250 and 310 MB; it was about 1.8 GB for
+    each, and six at once failed with 500s)."""
+    import socket
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ckpt = str(trained["runs"]["posenet2"])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestration.locate", "serve", "--checkpoint", ckpt,
+         "--port", str(port), "--device", "cpu"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    bomb = zero_png(8000, 8000)
+    assert len(bomb) < 200_000
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None and time.monotonic() < deadline, "the server did not start"
+            try:
+                if httpx.get(f"{base}/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.3)
+        images, _ = _crops(trained["region"], trained["maker"], 1)
+        assert httpx.post(f"{base}/localize", content=png(images[0]), timeout=60).status_code == 200
+        before = _peak_rss(proc.pid)
+        r = httpx.post(f"{base}/localize?name=bomb.png", content=bomb, timeout=120)
+        assert r.status_code == 200, r.text
+        assert r.json()["input_shape"] == [8000, 8000]
+        one = _peak_rss(proc.pid) - before
+        codes: list[int] = []
+
+        def post() -> None:
+            codes.append(httpx.post(f"{base}/localize", content=bomb, timeout=180).status_code)
+
+        threads = [threading.Thread(target=post) for _ in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(200)
+        six = _peak_rss(proc.pid) - before
+        assert codes == [200] * 6, codes
+        assert one < 400 * 2**20 and six < 400 * 2**20, (one >> 20, six >> 20)
+        assert httpx.get(f"{base}/health", timeout=5).status_code == 200
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=30)
+    assert "Traceback" not in out, out
+
+
 def bad_frames() -> list[tuple[str, bytes, type[Exception], str]]:
     rgb = np.full((40, 40, 3), 120, np.uint8)
     good = png(rgb)

@@ -24,26 +24,32 @@ import math
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 import torch
-import torch.nn.functional as F
 
 from protocols import Camera, Pose, footprint_corners, wrap_angle
-from trainer.errors import CheckpointError, ImageError, ImageTooLargeError, NotAnImageError
+from trainer.errors import (
+    CheckpointError,
+    ImageError,
+    ImageTooLargeError,
+    NotAnImageError,
+)
 from trainer.hints import RefineConfig, first_hints, hypotheses, refine
 from trainer.models import PoseNet
 from trainer.train import load_checkpoint, model_from_checkpoint
 
+if TYPE_CHECKING:
+    from PIL import Image
+
 MAX_IMAGE_BYTES = 64 * 2**20
-MAX_IMAGE_PIXELS = 64_000_000  # 8,000 x 8,000: decoding one holds 192 MB
+MAX_IMAGE_PIXELS = 64_000_000  # 8,000 x 8,000: decoding one holds 256 MB (PIL keeps 4 B a pixel)
 
 
-def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
-    """(H, W, 3) uint8 RGB from an encoded image (PNG, JPEG, TIFF, WebP, ...), or an error
-    naming ``name`` and what to give instead. The size is checked from the header, before
-    any pixel is decoded."""
+def _open(data: bytes, name: str) -> Image.Image:
+    """The image's header, checked (bytes, format, pixels, mode) before any pixel is decoded."""
     from PIL import Image, UnidentifiedImageError
 
     if len(data) > MAX_IMAGE_BYTES:
@@ -53,7 +59,6 @@ def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
         )
     if not data:
         raise NotAnImageError(f"{name}: empty; give a PNG or JPEG camera frame")
-    img: Image.Image
     try:
         img = Image.open(io.BytesIO(data))
     except Image.DecompressionBombError as e:  # the header claims far more pixels than ours
@@ -72,46 +77,96 @@ def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
             f"{name}: {w} x {h} pixels is above the limit of {MAX_IMAGE_PIXELS:,}; downscale "
             "the frame first (it is resized to the model's input anyway)"
         )
-    if img.mode == "P":  # a palette of colours: still an RGB picture
-        img = img.convert("RGB")
-    if img.mode != "RGB":
+    if img.mode not in ("RGB", "P"):  # a palette of colours is still an RGB picture
         bands = len(img.getbands())
         raise ImageError(
             f"{name}: {bands} channel{'s' * (bands != 1)} ({img.mode}); the models take 8-bit "
             "RGB frames: convert it to RGB (drop the alpha channel, or stack a grey band "
             "three times only if the camera really was grey)"
         )
+    return img
+
+
+def _load(img: Image.Image, name: str) -> Image.Image:
+    """The decoded RGB pixels, or an error naming ``name`` for truncated or corrupt data."""
     try:
         img.load()
-        arr = np.asarray(img, dtype=np.uint8)
+        return img.convert("RGB") if img.mode == "P" else img
     except (OSError, ValueError, SyntaxError) as e:  # PIL's truncated or corrupt data
         raise ImageError(
             f"{name}: truncated or corrupt image data ({e}); send the whole file"
         ) from e
+
+
+def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB from an encoded image (PNG, JPEG, TIFF, WebP, ...), or an error
+    naming ``name`` and what to give instead. The size is checked from the header, before
+    any pixel is decoded. To localize, ``decode_frame`` holds far less memory."""
+    img = _load(_open(data, name), name)
+    w, h = img.size
+    arr = np.asarray(img, dtype=np.uint8)
     if arr.shape != (h, w, 3):
         raise ImageError(f"{name}: decoded to shape {arr.shape}, not {h} x {w} x 3")
     return np.ascontiguousarray(arr)
 
 
-def fit_to_camera(image: npt.NDArray[np.uint8], camera: Camera) -> npt.NDArray[np.uint8]:
-    """Centre-crop to the camera's aspect ratio, then resize to its pixels."""
-    h, w = image.shape[:2]
+def _crop_box(w: int, h: int, camera: Camera) -> tuple[int, int, int, int]:
+    """The centred box of a w x h image with the camera's aspect ratio."""
     aspect = camera.width / camera.height
     if w / h > aspect:  # too wide: keep the middle columns
         cw = max(1, round(h * aspect))
-        image = image[:, (w - cw) // 2 : (w - cw) // 2 + cw]
-    elif w / h < aspect:
+        return (w - cw) // 2, 0, (w - cw) // 2 + cw, h
+    if w / h < aspect:
         ch = max(1, round(w / aspect))
-        image = image[(h - ch) // 2 : (h - ch) // 2 + ch]
-    # a writable copy where needed: decoded images may be read-only views
-    x = torch.from_numpy(np.require(image, requirements=["C", "W"])).permute(2, 0, 1)[None].float()
-    size = (camera.height, camera.width)
-    if x.shape[2] >= size[0] and x.shape[3] >= size[1]:
-        x = F.interpolate(x, size=size, mode="area")
+        return 0, (h - ch) // 2, w, (h - ch) // 2 + ch
+    return 0, 0, w, h
+
+
+def _fit(img: Image.Image, camera: Camera) -> npt.NDArray[np.uint8]:
+    """Centre-crop to the camera's aspect, resize to its pixels: a box filter (each output
+    pixel the mean of the input pixels under it) when it shrinks, bilinear when it grows.
+    PIL works on the 8-bit pixels: no float copy of a large frame is ever made."""
+    from PIL import Image
+
+    box = _crop_box(*img.size, camera)
+    size = (camera.width, camera.height)
+    shrinks = box[2] - box[0] >= size[0] and box[3] - box[1] >= size[1]
+    if box == (0, 0, *img.size) and img.size == size:
+        out = img
     else:
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
-    out = x[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
-    return np.ascontiguousarray(out)
+        out = img.resize(
+            size, Image.Resampling.BOX if shrinks else Image.Resampling.BILINEAR, box=box
+        )
+    return np.array(out, dtype=np.uint8)  # a writable copy of the small result
+
+
+def decode_frame(
+    data: bytes, name: str, camera: Camera
+) -> tuple[npt.NDArray[np.uint8], tuple[int, int]]:
+    """An encoded frame, decoded and fitted to ``camera``: ((camera.height, camera.width, 3)
+    uint8 RGB, the frame's own (height, width)). The pixels are checked against
+    ``MAX_IMAGE_PIXELS`` from the header before a byte is decoded; a JPEG is decoded at a
+    reduced size where the camera needs no more (PIL's draft mode: 1/2 to 1/8 in the decoder
+    itself); the decoded frame (4 bytes a pixel) is held only until it is fitted, in 8 bits.
+    Concurrent callers each hold their own: ``POST /localize`` decodes on one thread."""
+    img = _open(data, name)
+    w, h = img.size
+    if img.format == "JPEG":
+        left, top, right, bottom = _crop_box(w, h, camera)
+        scale = max(camera.width / (right - left), camera.height / (bottom - top))
+        if scale < 1:  # the decoder keeps at least this much of each side
+            img.draft("RGB", (math.ceil(w * scale), math.ceil(h * scale)))
+    return _fit(_load(img, name), camera), (h, w)
+
+
+def fit_to_camera(image: npt.NDArray[np.uint8], camera: Camera) -> npt.NDArray[np.uint8]:
+    """Centre-crop an (H, W, 3) uint8 frame to the camera's aspect ratio, then resize it to
+    its pixels (as ``decode_frame`` does)."""
+    from PIL import Image
+
+    if image.shape[:2] == (camera.height, camera.width):
+        return np.require(image, requirements=["C", "W"])  # a copy only where read-only
+    return _fit(Image.fromarray(np.ascontiguousarray(image), "RGB"), camera)
 
 
 @dataclass(frozen=True)
@@ -171,10 +226,15 @@ class Locator:
 
     @torch.no_grad()
     def locate(
-        self, image: npt.NDArray[np.uint8], name: str = "frame", hfov_deg: float | None = None
+        self,
+        image: npt.NDArray[np.uint8],
+        name: str = "frame",
+        hfov_deg: float | None = None,
+        input_shape: tuple[int, int] | None = None,
     ) -> Location:
         """The pose of one (H, W, 3) uint8 RGB frame; ``hfov_deg`` is its lens's field of view
-        when it differs from the training camera's."""
+        when it differs from the training camera's; ``input_shape`` the frame's own (height,
+        width) where ``image`` was already fitted (``decode_frame``)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ImageError(
                 f"{name}: expected an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}"
@@ -216,6 +276,5 @@ class Locator:
             )
             for h in hyps
         )
-        return Location(
-            name, scaled[0].pose, scaled, self.camera, corners, (image.shape[0], image.shape[1])
-        )
+        shape = input_shape or (image.shape[0], image.shape[1])
+        return Location(name, scaled[0].pose, scaled, self.camera, corners, shape)
