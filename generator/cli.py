@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Callable
@@ -121,14 +122,34 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
             stats=stats,
             context=ctx,
         )
+    # every part that binds binds here, before any thread starts: an address in use fails the
+    # start with its message and a non-zero exit, not a dead thread behind a healthy /health
+    web, web_socket = None, None
+    try:
+        if settings.reply_address:
+            server.open()
+        if settings.serve_preview:
+            web, web_socket = (
+                _preview_server(settings, region, stats.snapshot),
+                _bind_preview(settings),
+            )
+    except GeneratorError:
+        if settings.reply_address and server._sock is not None:
+            server._sock.close(0)
+        if auth is not None:
+            auth.stop()
+        ctx.destroy(0)
+        raise
+    if settings.reply_address:
         server_thread = threading.Thread(
             target=server.run, args=(stop,), name="render-server", daemon=True
         )
         server_thread.start()
-    web = _preview_server(settings, region, stats.snapshot) if settings.serve_preview else None
     web_thread = None
     if web is not None:
-        web_thread = threading.Thread(target=web.run, name="preview", daemon=True)
+        web_thread = threading.Thread(
+            target=web.run, kwargs={"sockets": [web_socket]}, name="preview", daemon=True
+        )
         web_thread.start()
     maker = BatchMaker(
         region,
@@ -200,14 +221,41 @@ def _preview_server(
     return uvicorn.Server(config)
 
 
+def _bind_preview(settings: GeneratorSettings) -> socket.socket:
+    """The preview's listening socket, bound here: uvicorn binds in its own thread and, where
+    it cannot, exits that thread alone."""
+    host, port = settings.preview_host, settings.preview_port
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        family, kind, proto, _, addr = infos[0]
+        sock = socket.socket(family, kind, proto)
+    except OSError as e:
+        raise GeneratorError(
+            f"cannot serve the preview on {host}:{port}: {e}; check --preview-host"
+        ) from e
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(2048)
+    except OSError as e:
+        sock.close()
+        raise GeneratorError(
+            f"cannot bind the preview to {host}:{port}: {e.strerror or e}; choose another "
+            "--preview-port (or stop what holds it)"
+        ) from e
+    sock.set_inheritable(True)
+    return sock
+
+
 def _preview(settings: GeneratorSettings, region: Region) -> int:
     server = _preview_server(settings, region)
+    sock = _bind_preview(settings)
     print(
         f"viewer: http://{settings.preview_host}:{settings.preview_port}/viewer"
         + (f" (runs from {settings.runs})" if settings.runs else ""),
         flush=True,
     )
-    server.run()
+    server.run(sockets=[sock])
     return 0
 
 

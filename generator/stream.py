@@ -350,6 +350,7 @@ class RenderServer:
         self.ctx = context or zmq.Context.instance()
         self._makers: OrderedDict[tuple[Split, Camera], BatchMaker] = OrderedDict()
         self.endpoint = socket_opts.address
+        self._sock: zmq.Socket[bytes] | None = None
 
     def _maker(self, split: Split, camera: Camera) -> BatchMaker:
         """The batch maker of a (split, camera), from a small LRU cache: every distinct camera
@@ -462,21 +463,36 @@ class RenderServer:
         )
         return encode_batch(header, out, poses)
 
+    def open(self) -> None:
+        """Bind the reply socket now, in the caller's thread: a service starts its server this
+        way so that an address it cannot bind fails the start (``GeneratorError``) rather
+        than a thread that dies behind a healthy process. ``run`` then serves on it (a socket
+        moves to the serving thread once, as ZeroMQ allows)."""
+        if self._sock is not None:
+            return
+        opts = self.opts
+        if opts.max_message_bytes <= 0:  # a request is one JSON part
+            opts = replace(opts, max_message_bytes=MAX_HEADER_BYTES + 65536)
+        self._sock = _open(self.ctx, zmq.REP, opts)
+        # the bound address, with the port filled in when the address asked for "*"
+        self.endpoint = (
+            self._sock.getsockopt_string(zmq.LAST_ENDPOINT) if self.opts.bind else self.opts.address
+        )
+        log.info("render server on %s", self.endpoint)
+
     def run(
         self, stop: threading.Event | None = None, ready: threading.Event | None = None
     ) -> None:
         stop = stop or threading.Event()
-        opts = self.opts
-        if opts.max_message_bytes <= 0:  # a request is one JSON part
-            opts = replace(opts, max_message_bytes=MAX_HEADER_BYTES + 65536)
-        sock = _open(self.ctx, zmq.REP, opts)
-        # the bound address, with the port filled in when the address asked for "*"
-        self.endpoint = (
-            sock.getsockopt_string(zmq.LAST_ENDPOINT) if self.opts.bind else self.opts.address
-        )
+        try:
+            self.open()
+        except Exception as e:  # unbindable, and not opened first: /health must say so
+            self.stats.failed("render-server", f"{type(e).__name__}: {e}")
+            raise
+        sock = self._sock
+        assert sock is not None
         if ready is not None:
             ready.set()
-        log.info("render server on %s", self.endpoint)
         try:
             while not stop.is_set():
                 if not sock.poll(100, zmq.POLLIN):
@@ -492,3 +508,4 @@ class RenderServer:
             raise
         finally:
             sock.close(self.opts.linger_ms)
+            self._sock = None

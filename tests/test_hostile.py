@@ -660,3 +660,45 @@ def test_the_camera_is_saved_and_a_resumed_stream_accepts_only_it(tmp_path: Path
     finally:
         src.close()
         ctx.destroy(linger=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("part", ["render server", "preview"])
+def test_a_part_that_cannot_bind_fails_the_start(part: str, tmp_path: Path) -> None:
+    """An address already in use (the render server's ZeroMQ port, or the preview's TCP port)
+    ends `hinted-generator run` at once with a non-zero status and the reason, rather than a
+    dead thread behind a /health that says ok."""
+    import socket
+
+    ctx = zmq.Context()
+    holder = ctx.socket(zmq.REP)
+    reply_port = holder.bind_to_random_port("tcp://127.0.0.1")
+    tcp = socket.socket()
+    tcp.bind(("127.0.0.1", 0))
+    tcp.listen(1)
+    web_port = tcp.getsockname()[1]
+    free = _free_port()
+    args = [
+        sys.executable, "-m", "generator.cli", "run", "--synthetic-size", "256",
+        "--cache-dir", str(tmp_path / "cache"), "--width", "32", "--height", "32",
+        "--altitude", "300", "400", "--stream-address", f"tcp://127.0.0.1:{free}",
+        "--serve-preview",
+    ]  # fmt: skip
+    if part == "render server":
+        args += ["--reply-address", f"tcp://127.0.0.1:{reply_port}", "--preview-port", "0"]
+    else:
+        args += ["--reply-address", f"tcp://127.0.0.1:{_free_port()}", "--preview-port",
+                 str(web_port)]  # fmt: skip
+    try:
+        r = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    finally:
+        holder.close(0)
+        ctx.term()
+        tcp.close()
+    assert r.returncode == 1, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    if part == "render server":
+        assert last.startswith(f"hinted-generator: cannot bind 'tcp://127.0.0.1:{reply_port}'")
+    else:
+        assert last.startswith(f"hinted-generator: cannot bind the preview to 127.0.0.1:{web_port}")
+    assert "Traceback" not in r.stderr
