@@ -77,6 +77,18 @@ def _number(row: dict[str, str], key: str) -> float:
     return v
 
 
+def _step(step: Any) -> list[float] | None:
+    """One step of a refinement path, ``[x, y, altitude, yaw]``, or None where it is not four
+    finite numbers (a damaged file's step is skipped, the others drawn)."""
+    if not isinstance(step, list) or len(step) != 4:
+        return None
+    try:
+        out = [float(v) for v in step if isinstance(v, int | float) and not isinstance(v, bool)]
+    except OverflowError:  # an integer past float's range
+        return None
+    return out if len(out) == 4 and all(map(math.isfinite, out)) else None
+
+
 def add_viewer(
     app: FastAPI,
     region: Region,
@@ -154,13 +166,7 @@ def add_viewer(
         except (OSError, ValueError) as e:
             raise RunDataError(f"{name}: cannot read its refinement paths ({e})") from e
         path = paths.get(model, {}).get(str(index), [])
-        clean = [
-            [float(v) for v in step]
-            for step in path
-            if isinstance(step, list)
-            and len(step) == 4
-            and all(isinstance(v, int | float) for v in step)
-        ]
+        clean = [step for step in map(_step, path) if step is not None]
         return {"run": name, "model": model, "index": index, "path": clean}
 
     @app.get("/runs/{name:path}/predictions", responses=run_errors)
@@ -179,13 +185,13 @@ def add_viewer(
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
         try:
             rows = predictions_rows(path)
-        except (OSError, csv.Error, ValueError, EOFError) as e:
+        except (OSError, csv.Error, ValueError) as e:
             raise RunDataError(
                 f"{name}: cannot read its predictions ({e}); write them again with hinted-eval "
                 "--out or hinted-experiment"
             ) from e
-        models = sorted({r["model"] for r in rows})
-        scenes = sorted({r["scene"] for r in rows})
+        models = sorted({r["model"] for r in rows if r["model"]})
+        scenes = sorted({r["scene"] for r in rows if r["scene"]})
         out = []
         for r in rows:
             if (model is not None and r["model"] != model) or (

@@ -13,7 +13,9 @@ from __future__ import annotations
 import csv
 import gzip
 import json
+import zlib
 from pathlib import Path
+from typing import Any
 
 FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw",
           "pred_x", "pred_y", "pred_altitude", "pred_cos", "pred_sin",
@@ -37,16 +39,29 @@ def predictions_file(folder: Path) -> Path | None:
     return None
 
 
-def read_trajectories(folder: Path) -> dict[str, dict[str, list[list[float]]]]:
-    """The refinement paths beside a predictions file ({} where there are none). Raises
-    OSError or ValueError on a damaged file."""
+def read_trajectories(folder: Path) -> dict[str, dict[str, list[Any]]]:
+    """The refinement paths beside a predictions file ({} where there are none): model to
+    sample index to path. Raises OSError or ValueError, naming the file, on a damaged one (not
+    JSON, nested past reason, or not of that shape); the steps of a path are the reader's to
+    check."""
     path = folder / TRAJECTORIES
     if not path.is_file():
         return {}
-    doc = json.loads(path.read_text())
+    try:
+        doc = json.loads(path.read_text())
+    except RecursionError:  # nested thousands deep: not ours
+        raise ValueError(f"{path}: nested too deeply to be refinement paths") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
     models = doc.get("models") if isinstance(doc, dict) else None
-    if not isinstance(models, dict):
-        raise ValueError(f"{path}: no 'models' object; write it again with hinted-eval --out")
+    if not isinstance(models, dict) or not all(
+        isinstance(paths, dict) and all(isinstance(p, list) for p in paths.values())
+        for paths in models.values()
+    ):
+        raise ValueError(
+            f"{path}: not refinement paths (a 'models' object of index to path lists); write it "
+            "again with hinted-eval --out"
+        )
     return models
 
 
@@ -54,9 +69,13 @@ def read_rows(path: Path) -> list[dict[str, str]]:
     """The rows of a predictions file, as strings; gzipped when its name ends in ``.gz``.
     Raises OSError, csv.Error or ValueError (a missing column) on a bad file."""
     opener = gzip.open if path.suffix == ".gz" else open
-    with opener(path, "rt", newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = [f for f in FIELDS if f not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: not a predictions file (no column {missing[0]!r})")
-        return list(reader)
+    try:
+        with opener(path, "rt", newline="") as fh:
+            reader = csv.DictReader(fh, restval="")  # a short row's missing cells: empty
+            missing = [f for f in FIELDS if f not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path}: not a predictions file (no column {missing[0]!r})")
+            # cells past the header's columns (under the key None) are dropped
+            return [{k: v for k, v in row.items() if k is not None} for row in reader]
+    except (zlib.error, EOFError) as e:  # a damaged or cut-off .gz
+        raise OSError(f"{path}: damaged gzip data ({e})") from e

@@ -79,6 +79,85 @@ def write_run(folder: Path, n: int = 6) -> list[dict[str, Any]]:
     return rows
 
 
+def _damage(folder: Path, case: str) -> str:
+    """Damages one file of a good run in ``folder`` as ``case`` says; the file's name."""
+    import gzip
+
+    preds, trajs = folder / "predictions.csv", folder / "trajectories.json"
+    if case == "empty scene cells":
+        lines = preds.read_text().splitlines()
+        header = lines[0].split(",")
+        cut = header.index("scene")
+        lines[2] = ",".join(lines[2].split(",")[:cut])  # a short row: scene and after missing
+        lines[3] = lines[3].replace(",fake,", ",,")  # an empty scene cell
+        preds.write_text("\n".join(lines) + "\n")
+        return "predictions.csv"
+    if case == "extra cells":
+        lines = preds.read_text().splitlines()
+        preds.write_text("\n".join([lines[0], lines[1] + ",9,9,9", *lines[2:]]) + "\n")
+        return "predictions.csv"
+    if case.startswith("gz"):
+        data = gzip.compress(preds.read_bytes())
+        preds.unlink()
+        gz = folder / "predictions.csv.gz"
+        gz.write_bytes(
+            data[:40] + b"\xff" * 64 + data[104:]
+            if case == "gz corrupt"
+            else data[: len(data) // 2]
+        )
+        return "predictions.csv.gz"
+    body = {
+        "trajectories a list": "[1, 2, 3]",
+        "trajectories nested": "[" * 100_000 + "]" * 100_000,
+        "trajectories huge integer": json.dumps(
+            {"models": {"posenet2 (pn, step 9)": {"2": [[10**400, 1, 2, 3], [1, 2, 3, 4]]}}}
+        ),
+        "trajectories models of lists": json.dumps({"models": {"posenet2 (pn, step 9)": [1]}}),
+        "trajectories not utf-8": "\udcff",
+    }[case]
+    if case == "trajectories not utf-8":
+        trajs.write_bytes(b"\xff\xfe{")
+    else:
+        trajs.write_text(body)
+    return "trajectories.json"
+
+
+DAMAGE = [
+    "empty scene cells", "extra cells", "gz corrupt", "gz truncated", "trajectories a list",
+    "trajectories nested", "trajectories huge integer", "trajectories models of lists",
+    "trajectories not utf-8",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", DAMAGE)
+def test_a_damaged_run_file_gets_the_documented_error_and_the_rest_still_loads(
+    region: Region, tmp_path: Path, case: str
+) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs / "pn")
+    damaged = _damage(runs / "pn", case)
+    client = TestClient(create_app(region, CAM, ALT, runs=runs), raise_server_exceptions=False)
+    model = "posenet2 (pn, step 9)"
+    preds = client.get("/runs/pn/predictions")
+    path = client.get("/runs/pn/trajectory", params={"model": model, "index": 2})
+    for r in (preds, path):
+        assert r.status_code in (200, 500), (r.status_code, r.text)
+        if r.status_code == 500:  # the documented body, naming the damaged file
+            assert set(r.json()) == {"detail", "error"} and r.json()["error"] == "RunDataError"
+            assert damaged in r.json()["detail"], r.json()
+    if damaged == "predictions.csv":  # the damaged rows are skipped, the others drawn
+        assert preds.status_code == 200 and 3 <= len(preds.json()["rows"]) <= 6
+        assert preds.json()["scenes"] == ["fake"] and path.status_code == 200
+    elif damaged == "predictions.csv.gz":
+        assert preds.status_code == 500 and path.status_code == 200
+    else:  # the predictions load; the path is an error or, for a bad step, empty
+        assert preds.status_code == 200 and len(preds.json()["rows"]) == 6
+        assert path.status_code == 500 or path.json()["path"] == (
+            [[1.0, 2.0, 3.0, 4.0]] if case == "trajectories huge integer" else []
+        )
+    assert client.get("/viewer/config").json()["runs"] == ["pn"]
+
+
 def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     write_run(runs / "exp" / "pn")
