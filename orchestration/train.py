@@ -195,7 +195,7 @@ def _train(s: TrainerSettings) -> int:
     from trainer.data import StreamSource, offset_port
     from trainer.errors import Interrupted, TrainerError
     from trainer.evaluate import fmt
-    from trainer.train import Trainer
+    from trainer.train import CHECKPOINT, Trainer
 
     if s.threads is not None:
         torch.set_num_threads(s.threads)
@@ -232,12 +232,19 @@ def _train(s: TrainerSettings) -> int:
                 replica_timeout_s=s.replica_timeout,
                 curve=_curve(s),
                 max_message_mib=s.max_frame_mib,
+                # the run's camera is the render server's or the checkpoint's, not whoever
+                # sends first: no frame is read until it is known
+                hold_for_camera=(s.eval_count > 0 and rank == 0) or (s.out / CHECKPOINT).exists(),
             )
             reply = s.eval_address if rank == 0 else ""
             procs = spawn_generators(
                 s.generators, source.endpoint, reply, s.generator_arg, log_dir=s.out / "logs"
             )
-            evals = eval_set(s, procs)[:2] if s.eval_count > 0 and rank == 0 else None
+            evals = None
+            if s.eval_count > 0 and rank == 0:
+                images, poses, _, camera = eval_set(s, procs)
+                evals = (images, poses)
+                source.use_camera(camera, f"the render server's evaluation set ({s.eval_address})")
             trainer = Trainer(
                 cfg,
                 source,
@@ -248,6 +255,7 @@ def _train(s: TrainerSettings) -> int:
                 allow_changes=s.change,
                 tensorboard=s.out / "tensorboard" if s.tensorboard else None,
             )
+            source.accept_first_camera()  # no camera named (and none resumed): the first batch's
             t = time.perf_counter()
             trainer.train()
             summary: dict[str, Any] = {

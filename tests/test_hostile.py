@@ -118,20 +118,26 @@ def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
         ]
         assert first.images.shape == (8, 32, 32, 3)
         assert src.rejected["bad-json"] == 200  # deep nesting, huge integers, not UTF-8
-        assert src.rejected["shape"] == 100 and src.rejected["camera"] == 50
+        assert src.rejected["shape"] == 50 and src.rejected["camera"] == 100
         assert src.rejected["bad-parts"] == 50
         # 400 rejections, a handful of log lines: the first few of each reason, then summaries
         assert len(caplog.records) <= 5 * 6 + 6
         # 400 rejected frames keep no memory (a 16 MiB bound on the receiving process)
         assert rss() - before < 16 * 2**20
-        # a part above the limit drops the connection before it is allocated; a new one works
-        push.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])
+        # a part above the limit drops the connection before it is allocated, and is counted
+        # (a connection that closes before delivering a frame); a new one works
         push.close()
+        over = ctx.socket(zmq.PUSH)
+        over.setsockopt(zmq.LINGER, 2000)
+        over.connect(src.endpoint)
+        over.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])
+        over.close()
         again = ctx.socket(zmq.PUSH)
         again.setsockopt(zmq.LINGER, 2000)
         again.connect(src.endpoint)
         again.send_multipart(parts(batch(7)))
         assert src.next().poses.shape == (8, 4)
+        _wait(lambda: src.rejected["too-large"] == 1, "the dropped frame to be counted", 10)
         again.close()
     finally:
         src.close()
@@ -655,7 +661,7 @@ def test_the_camera_is_saved_and_a_resumed_stream_accepts_only_it(tmp_path: Path
         push.send_multipart(parts(batch(1, camera=Camera(width=48, height=48))))  # first, hostile
         push.send_multipart(parts(batch(2)))
         assert src.next().images.shape == (8, 32, 32, 3)  # the other camera never locked it
-        assert src.rejected["shape"] == 1
+        assert src.rejected["camera"] == 1
         push.close()
     finally:
         src.close()
@@ -702,3 +708,61 @@ def test_a_part_that_cannot_bind_fails_the_start(part: str, tmp_path: Path) -> N
     else:
         assert last.startswith(f"hinted-generator: cannot bind the preview to 127.0.0.1:{web_port}")
     assert "Traceback" not in r.stderr
+
+
+def test_frames_over_the_size_limit_are_counted_and_the_timeout_says_why(tmp_path: Path) -> None:
+    """Every frame dropped by --max-frame-mib is counted (``too-large``), and a run that gets
+    nothing else ends with a message that says how many frames arrived and why they were
+    refused, not that no generator sent anything."""
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=6, context=ctx, max_message_mib=0.01)
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    push.connect(src.endpoint)
+    try:
+        big = parts(batch(0))  # 24 KiB of images: over 0.01 MiB
+        for _ in range(20):
+            push.send_multipart(big)
+            time.sleep(0.05)
+        with pytest.raises(NoDataError) as e:
+            src.next()
+        assert 15 <= src.rejected["too-large"] <= 20, src.rejected
+        msg = str(e.value)
+        assert "frames arrived" in msg and "too-large" in msg and "--max-frame-mib" in msg
+        assert src.received == 0
+    finally:
+        push.close(0)
+        src.close()
+        ctx.destroy(linger=0)
+
+
+def test_the_run_camera_comes_from_the_render_server_not_the_first_sender() -> None:
+    """A stream that holds for its camera reads nothing until the run names it, so a foreign
+    camera sent first is refused (``camera``, naming where the run's camera came from) and
+    the run's own batches are accepted after it; a wait that gets only foreign frames says so."""
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=5, context=ctx, hold_for_camera=True)
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 2000)
+    push.connect(src.endpoint)
+    try:
+        push.send_multipart(parts(batch(1, camera=Camera(width=64, height=64))))  # first
+        for i in range(3):
+            push.send_multipart(parts(batch(2 + i)))
+        time.sleep(0.5)
+        assert src.received == 0 and not src.rejected  # nothing read before the camera is known
+        src.use_camera(CAM, "the render server's evaluation set")
+        got = [src.next() for _ in range(3)]
+        assert all(b.images.shape == (8, 32, 32, 3) for b in got)
+        assert src.rejected["camera"] == 1 and src.camera == CAM
+        for i in range(5):
+            push.send_multipart(parts(batch(10 + i, camera=Camera(width=64, height=64))))
+        with pytest.raises(NoDataError) as e:
+            src.next()
+        msg = str(e.value)
+        assert "9 frames arrived, 6 refused (camera: 6" in msg, msg
+        assert "64 x 64 px" in msg and "the render server's evaluation set" in msg
+    finally:
+        push.close(0)
+        src.close()
+        ctx.destroy(linger=0)

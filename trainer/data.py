@@ -150,12 +150,19 @@ class StreamSource:
     ``curve`` keys only generators whose public key is in the keys' ``peers``
     folder get in; a refused handshake is a warning.
 
-    Nothing a peer sends stops it. A message larger than ``max_message_mib`` drops its
-    connection before it is allocated. Every frame that does not decode, whose images
-    are not the camera and shape of the first accepted batch (``camera``, ``shape``) or
-    smaller than ``MIN_SIDE`` pixels (``shape``), or that fails in any other way
-    (``internal``), is counted in ``rejected`` by reason and logged at a bounded rate;
-    the next one is received as usual.
+    The run's camera is its own, not whoever sends first: with ``hold_for_camera`` no frame
+    is read (the generators wait, by back-pressure) until ``use_camera`` names it (from the
+    render server's evaluation set, or a resumed checkpoint); without, the first accepted
+    batch's camera is the run's.
+
+    Nothing a peer sends stops it. A message part larger than ``max_message_mib`` drops its
+    connection before it is allocated (ZeroMQ's MAXMSGSIZE): a connection that closes
+    before it delivered a whole frame is counted as ``too-large``. Every frame that does
+    not decode, whose camera is not the run's (``camera``), whose images are smaller than
+    ``MIN_SIDE`` pixels (``shape``), or that fails in any other way (``internal``), is
+    counted in ``rejected`` by reason and logged at a bounded rate; the next one is received
+    as usual. A wait for data that times out says how many frames arrived and why each kind
+    was refused.
     """
 
     def __init__(
@@ -170,15 +177,27 @@ class StreamSource:
         curve: CurveKeys | None = None,
         context: zmq.Context[zmq.Socket[bytes]] | None = None,
         max_message_mib: float = MAX_MESSAGE_MIB,
+        hold_for_camera: bool = False,
     ) -> None:
         self.address = address
         self.throttle = Throttle(log)
-        self.camera: Camera | None = None  # the first accepted batch's; every later one's too
+        self.camera: Camera | None = None  # the run's; every accepted batch's
+        self.camera_from = "its first batch"  # where the camera came from, for the messages
+        self._camera_known = threading.Event()
+        if not hold_for_camera:
+            self._camera_known.set()
+        self.max_message_mib = max_message_mib
         self.timeout_s = timeout_s
         self.replica_timeout_s = replica_timeout_s
         self.pin = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.rejected: Counter[str] = Counter()
+        self._why: dict[str, str] = {}  # reason -> its last message
         self.refused = 0  # handshakes refused (CURVE)
+        # connection fd -> frames it delivered; a connection that closes having delivered
+        # none was most likely dropped by MAXMSGSIZE mid-frame (its verdict waits until the
+        # frames already queued are read: they may be its)
+        self._delivered: dict[int, int] = {}
+        self._closing: list[int] = []
         self.received = 0
         self.connections = 0
         self.last_seen: dict[str, float] = {}  # replica -> monotonic time of its last batch
@@ -201,7 +220,8 @@ class StreamSource:
         if curve is not None:
             secure(self._sock, curve, server=True)
         self._monitor = self._sock.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_SUCCEEDED
+            zmq.EVENT_ACCEPTED
+            | zmq.EVENT_HANDSHAKE_SUCCEEDED
             | zmq.EVENT_DISCONNECTED
             | zmq.EVENT_HANDSHAKE_FAILED_AUTH
             | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
@@ -218,6 +238,16 @@ class StreamSource:
         self.endpoint = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._thread = threading.Thread(target=self._receive, name="stream-source", daemon=True)
         self._thread.start()
+
+    def use_camera(self, camera: Camera, source: str) -> None:
+        """The run's camera, from ``source`` (say "the render server's evaluation set"):
+        only its batches are accepted, and with ``hold_for_camera`` reading starts now."""
+        self.camera, self.camera_from = camera, source
+        self._camera_known.set()
+
+    def accept_first_camera(self) -> None:
+        """Start reading with no camera named: the first accepted batch's is the run's."""
+        self._camera_known.set()
 
     def _bind(self, address: str, wait_s: float = 10.0) -> None:
         """Bind, waiting a little while the port is in use: ZeroMQ closes sockets in the
@@ -238,13 +268,24 @@ class StreamSource:
         poller.register(self._sock, zmq.POLLIN)
         poller.register(self._monitor, zmq.POLLIN)
         while not self._stop.is_set():
+            if not self._camera_known.is_set():  # not a frame read before the camera is known
+                if self._monitor.poll(100, zmq.POLLIN):
+                    self._on_event(recv_monitor_message(self._monitor))
+                continue
             ready = dict(poller.poll(100))
             if self._monitor in ready:
                 self._on_event(recv_monitor_message(self._monitor))
             self._check_silence()
             if self._sock not in ready:
+                self._judge_closed()  # every queued frame is read: judge the closed ones
                 continue
             frames = self._sock.recv_multipart(copy=False)
+            try:
+                fd = int(frames[0].get(zmq.SRCFD))
+            except (zmq.ZMQError, ValueError, TypeError):  # a libzmq without the property
+                fd = -1
+            if fd in self._delivered:
+                self._delivered[fd] += 1
             try:
                 decoded = decode_batch(frames)
                 self._check_camera(decoded.header)
@@ -265,8 +306,22 @@ class StreamSource:
                 except queue.Full:
                     self._check_silence()
 
+    def _judge_closed(self) -> None:
+        """Count the closed connections that delivered no frame as ``too-large``."""
+        for fd in self._closing:
+            if self._delivered.pop(fd, 1) == 0:
+                self._reject(
+                    "too-large",
+                    f"a generator's connection closed before it delivered a frame: a frame part "
+                    f"over --max-frame-mib ({self.max_message_mib:g} MiB) drops its sender "
+                    "before it is allocated; raise --max-frame-mib, or send smaller frames (a "
+                    "generator that stopped mid-frame looks the same)",
+                )
+        self._closing.clear()
+
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
+        self._why[reason] = message
         self.throttle.warn(
             reason,
             "rejected a frame (%s; %d rejected so far)",
@@ -284,17 +339,13 @@ class StreamSource:
         if self.camera is None:
             self.camera = h.camera
             return
-        if (h.camera.height, h.camera.width) != (self.camera.height, self.camera.width):
-            raise FrameError(
-                "shape",
-                f"images of {height} x {width} pixels from {h.replica}; this run trains on "
-                f"{self.camera.height} x {self.camera.width} (its first batch's)",
-            )
         if h.camera != self.camera:
+            c, mine = h.camera, self.camera
             raise FrameError(
                 "camera",
-                f"a {h.camera.hfov_deg:g} degree camera from {h.replica}; this run trains on "
-                f"{self.camera.hfov_deg:g} degrees (its first batch's)",
+                f"a {c.width} x {c.height} px, {c.hfov_deg:g} degree camera from {h.replica}; "
+                f"this run trains on {mine.width} x {mine.height} px, {mine.hfov_deg:g} degrees "
+                f"(the camera of {self.camera_from}): give that generator the run's camera",
             )
 
     def _seen(self, replica: str) -> None:
@@ -344,7 +395,12 @@ class StreamSource:
 
     def _on_event(self, ev: Mapping[str, Any]) -> None:
         kind = ev["event"]
-        if kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+        if kind == zmq.EVENT_ACCEPTED:
+            fd = int(ev["value"])
+            if fd in self._closing:  # the number is reused: judge the old connection first
+                self._judge_closed()
+            self._delivered[fd] = 0
+        elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
             self.connections += 1
         elif kind in (
             zmq.EVENT_HANDSHAKE_FAILED_AUTH,
@@ -360,6 +416,8 @@ class StreamSource:
             )
             self.throttle.warn("refused", "refused a generator on %s: %s", self.endpoint, why)
         elif kind == zmq.EVENT_DISCONNECTED:
+            if int(ev["value"]) in self._delivered:
+                self._closing.append(int(ev["value"]))
             if self._failed_handshakes:  # the refused peer's connection closing
                 self._failed_handshakes -= 1
             else:
@@ -389,10 +447,7 @@ class StreamSource:
             except queue.Empty:
                 now = time.perf_counter()
                 if now > deadline:
-                    raise NoDataError(
-                        f"no generator sent a batch to {self.endpoint} for {self.timeout_s:.0f} s; start one "
-                        f"with: hinted-generator run --stream-address {self.endpoint}"
-                    ) from None
+                    raise NoDataError(self._no_data()) from None
                 if now > warn_at:
                     log.warning(
                         "waiting for data: no batch for %.0f s (%d generator connection(s)); "
@@ -404,6 +459,21 @@ class StreamSource:
                     warn_at = now + 30.0
             finally:
                 self._waiting.clear()
+
+    def _no_data(self) -> str:
+        """Why the wait ended: no frame at all, or frames that were all refused, and why."""
+        wait = f"no generator sent a usable batch to {self.endpoint} for {self.timeout_s:.0f} s"
+        refused = sum(self.rejected.values())
+        if not refused:
+            return (
+                f"{wait} ({self.received} accepted in all); start one with: hinted-generator "
+                f"run --stream-address {self.endpoint}"
+            )
+        why = "; ".join(
+            f"{reason}: {n} (last: {self._why.get(reason, '?')})"
+            for reason, n in self.rejected.most_common()
+        )
+        return f"{wait}: {self.received + refused} frames arrived, {refused} refused ({why})"
 
     def __iter__(self) -> Iterator[TrainBatch]:
         while True:

@@ -369,8 +369,18 @@ class Trainer:
         self.crs = state.get("crs") or None
         if state.get("camera"):
             self.camera = Camera.model_validate(state["camera"])
-            if getattr(self.source, "camera", "absent") is None:  # a fresh stream: lock it now
-                self.source.camera = self.camera  # type: ignore[attr-defined]
+            use = getattr(self.source, "use_camera", None)
+            served = getattr(self.source, "camera", None)
+            if served is not None and served != self.camera:
+                raise CheckpointError(
+                    f"{self.ckpt_path} was trained on a {self.camera.width} x "
+                    f"{self.camera.height} px, {self.camera.hfov_deg:g} degree camera; the "
+                    f"generators serve {served.width} x {served.height} px, "
+                    f"{served.hfov_deg:g} degrees: give them the checkpoint's camera, or use "
+                    "another --out folder"
+                )
+            if use is not None and served is None:
+                use(self.camera, f"the checkpoint {self.ckpt_path}")  # a stream: only this one
         log.info("resumed from %s at step %d", self.ckpt_path, self.step)
         if "lr" in self._changed:
             for group in self.opt.param_groups:
