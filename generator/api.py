@@ -50,6 +50,7 @@ DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     GeneratorError: 500,
 }
 PNG = "image/png"
+MIN_ALTITUDE = 1.0  # metres: the lowest altitude a preview or footprint is drawn from
 
 
 class ErrorBody(BaseModel):
@@ -254,6 +255,8 @@ def create_app(
 
     Size = Annotated[int, Query(ge=8, le=max_size, description=f"pixels, at most {max_size}")]
     Fov = Annotated[float, Query(ge=1, le=170, description="degrees")]
+    # below a metre a crop is one scene pixel blown up (and 5e-324 m is no altitude at all)
+    Altitude = Annotated[float, Query(ge=MIN_ALTITUDE, description="metres above ground")]
 
     def crop(scene_id: str, pose: Pose, cam: Camera) -> Response:
         if scene_id not in scenes:
@@ -266,7 +269,7 @@ def create_app(
         scene: Annotated[str, Query(description="scene id (GET /scenes)")],
         x: Annotated[float, Query(description="easting, metres, scene CRS")],
         y: Annotated[float, Query(description="northing, metres, scene CRS")],
-        altitude: Annotated[float, Query(gt=0, description="metres above ground")],
+        altitude: Altitude,
         yaw: Annotated[float, Query(description="radians, clockwise from grid north")] = 0.0,
         width: Size = camera.width,
         height: Size = camera.height,
@@ -286,14 +289,21 @@ def create_app(
         height: Size = camera.height,
         hfov_deg: Fov = camera.hfov_deg,
     ) -> Response:
-        """The crop at a valid pose drawn from ``seed`` (the same seed, the same crop)."""
+        """The crop at a valid pose drawn from ``seed`` (the same seed, the same crop): at an
+        altitude of the generator's range, or, for a lens too wide for the region there, at
+        one where every heading's footprint fits (X-Pose-Altitude says which)."""
         cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
         rng = np.random.default_rng(seed)
         ids = list(scenes)
         scene_id = scene or ids[int(rng.integers(len(ids)))]
+        # a footprint that fits at yaw 0 or 90 degrees up to max_altitude fits at any yaw up
+        # to 1/sqrt(2) of it (a square's diagonal), with room to spare
+        cap = 0.7 * max_altitude(cam, region.grid)
+        lo, hi = altitude_range
         sampler = PoseSampler(
-            cam, region.grid, region.validity, altitude_range, max_invalid, name=region.name
-        )
+            cam, region.grid, region.validity, (min(lo, cap), min(hi, cap)), max_invalid,
+            name=region.name,
+        )  # fmt: skip
         return crop(scene_id, sampler.sample(rng), cam)
 
     @app.get(
@@ -304,23 +314,35 @@ def create_app(
     def overview(
         scene_id: str,
         x: Annotated[
-            float | None, Query(description="footprint: easting (with y, altitude)")
+            float | None, Query(description="footprint: easting (default: the scene's centre)")
         ] = None,
-        y: Annotated[float | None, Query(description="footprint: northing")] = None,
-        altitude: Annotated[float | None, Query(gt=0, description="footprint: metres")] = None,
+        y: Annotated[
+            float | None, Query(description="footprint: northing (default: the centre)")
+        ] = None,
+        altitude: Annotated[
+            float | None,
+            Query(ge=MIN_ALTITUDE, description="footprint: metres (default: mid-range)"),
+        ] = None,
         yaw: float = 0.0,
         size: Annotated[int, Query(ge=64, le=max_size)] = 512,
     ) -> Response:
-        """The scene, with the footprint of a pose drawn (its heading edge yellow) when x, y and
-        altitude are given (the X-Pose-* headers then say the pose)."""
+        """The scene, with the footprint of a pose drawn (its heading edge yellow) when any of
+        x, y and altitude is given (the others default to the scene's centre and the middle of
+        the altitude range; the X-Pose-* headers then say the pose)."""
         scene = scenes.get(scene_id)
         if scene is None:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
         d = scene.descriptor
         img = overview_image(scene, size)
         headers = {"X-Scene": scene_id}
-        if x is not None and y is not None and altitude is not None:
-            pose = Pose(x=x, y=y, altitude=altitude, yaw=yaw)
+        if any(v is not None for v in (x, y, altitude)):
+            b = d.bounds
+            pose = Pose(
+                x=(b.left + b.right) / 2 if x is None else x,
+                y=(b.bottom + b.top) / 2 if y is None else y,
+                altitude=sum(altitude_range) / 2 if altitude is None else altitude,
+                yaw=yaw,
+            )
             corners = footprint_corners(pose, camera)
             px = (corners[:, 0] - d.bounds.left) / d.pixel_size * img.shape[1] / d.width
             py = (d.bounds.top - corners[:, 1]) / d.pixel_size * img.shape[0] / d.height
@@ -331,8 +353,6 @@ def create_app(
             # the top edge (the heading side) in yellow
             cv2.line(img, tuple(pts[0]), tuple(pts[1]), (255, 230, 0), 2, cv2.LINE_AA, shift=4)
             headers.update(_pose_headers(scene_id, pose))
-        elif any(v is not None for v in (x, y, altitude)):
-            raise ValueError("a footprint needs x, y and altitude (and yaw)")
         return Response(_png(img), media_type=PNG, headers=headers)
 
     add_viewer(

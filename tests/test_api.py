@@ -95,7 +95,11 @@ def test_preview_from_a_seed_is_reproducible(setup) -> None:  # type: ignore[no-
         ),
         ({"scene": "fake", "x": 600500, "y": 4999500, "altitude": 5000}, 422, "larger than scene"),
         ({"scene": "fake", "x": 600150, "y": 4999850, "altitude": 120}, 422, "covers no-data"),
-        ({"scene": "fake", "x": 600500, "y": 4999500, "altitude": -3}, 422, "greater than 0"),
+        (
+            {"scene": "fake", "x": 600500, "y": 4999500, "altitude": -3},
+            422,
+            "greater than or equal",
+        ),
         ({"scene": "fake", "x": "east", "y": 4999500, "altitude": 150}, 422, "valid number"),
         (
             {"scene": "fake", "x": 600500, "y": 4999500, "altitude": 150, "width": 5000},

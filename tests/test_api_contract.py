@@ -74,3 +74,35 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
     assert len(calls) == 11, calls
     assert sum(calls.values()) >= 11 * 10
     print(f"schemathesis: {sum(calls.values())} requests over {len(calls)} operations: {calls}")
+
+
+def test_what_the_document_allows_is_served_and_what_it_cannot_serve_it_states(
+    fake_tile: Path, tmp_path: Path
+) -> None:
+    """The two requests schemathesis found answered 422 though the document allowed them: a
+    lens too wide for the region at the altitude range (now drawn lower, where it fits), and a
+    footprint given in part (the rest now defaults); and the altitude the document states as
+    the least (1 m), below which the preview answered a one-pixel PNG."""
+    from fastapi.testclient import TestClient
+
+    region = build_region(
+        "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
+    )
+    app = create_app(region, Camera(width=32, height=32), (120.0, 200.0), max_size=128)
+    client = TestClient(app)
+    r = client.get("/preview/random?seed=3&scene=fake&width=32&height=32&hfov_deg=169")
+    assert r.status_code == 200 and r.content[:4] == b"\x89PNG"
+    assert float(r.headers["X-Pose-Altitude"]) < 120.0  # below the range, where it fits
+    r = client.get("/scenes/fake/overview?x=0&altitude=150")  # y and yaw default
+    assert r.status_code == 200 and float(r.headers["X-Pose-X"]) == 0.0
+    doc = app.openapi()
+    for path, name in (("/preview", "altitude"), ("/scenes/{scene_id}/overview", "altitude")):
+        (p,) = [p for p in doc["paths"][path]["get"]["parameters"] if p["name"] == name]
+        schema = p["schema"] if "minimum" in p["schema"] else p["schema"]["anyOf"][0]
+        assert schema["minimum"] == 1.0, (path, p)
+    for url in (
+        "/scenes/fake/overview?x=0&altitude=5e-324",
+        "/preview?scene=fake&x=600500&y=4999500&altitude=5e-324",
+    ):
+        r = client.get(url)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "altitude", url
