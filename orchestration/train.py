@@ -208,7 +208,8 @@ def _train(s: TrainerSettings) -> int:
         got.append(signum)
         if trainer is None:
             raise Interrupted(f"signal {signum} before training started")
-        log.warning("signal %d: saving a checkpoint at step %d and stopping", signum, trainer.step)
+        # no step number here: a step may be in progress (it completes and is saved) or not
+        log.warning("signal %d: stopping after the step in progress, with a checkpoint", signum)
         trainer.request_stop()
         if source is not None:
             source.interrupt()

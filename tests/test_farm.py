@@ -17,13 +17,16 @@ def test_farm_trains_both_models_and_prints_the_table(
     monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("HINTED_ALTITUDE", "300,400")
     monkeypatch.setenv("HINTED_SYNTHETIC_SIZE", "512")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    # two ports the OS says are free, held together so that they differ (the port after a
+    # free one may be taken)
+    with socket.socket() as a, socket.socket() as b:
+        a.bind(("127.0.0.1", 0))
+        b.bind(("127.0.0.1", 0))
+        port, reply = a.getsockname()[1], b.getsockname()[1]
     args = [
             "up", "--generators", "1", "--minutes", "0.05", "--out", str(tmp_path / "farm"),
             "--size", "32", "--batch-size", "32", "--eval-count", "32",
-            "--stream-address", f"tcp://127.0.0.1:{port}", "--eval-address", f"tcp://127.0.0.1:{port + 1}",
+            "--stream-address", f"tcp://127.0.0.1:{port}", "--eval-address", f"tcp://127.0.0.1:{reply}",
     ]  # fmt: skip
     monkeypatch.delenv("MAKELEVEL", raising=False)
     assert main(args) == 0

@@ -457,6 +457,8 @@ def test_a_signalled_trainer_leaves_no_generator_behind(
             state = load_checkpoint(out / CHECKPOINT)  # saved at the signal, not at the budget
             assert state["step"] >= 4
             assert "stopped by signal 15" in log.read_text()
+            if command == "train":  # the log says the step the checkpoint holds
+                assert f"holds step {state['step']}\n" in log.read_text(), log.read_text()[-3000:]
         else:
             assert rc == -signal.SIGKILL
     finally:

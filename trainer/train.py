@@ -623,6 +623,8 @@ class Trainer:
                     self.save()
                 except CheckpointError as e:
                     log.error("%s", e)
+            if self._stop.is_set() and main:
+                log.warning("stopped: %s holds step %d", self.ckpt_path, self._saved_step)
         return rows
 
 
