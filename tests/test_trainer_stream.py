@@ -47,8 +47,10 @@ def test_stream_source_receives_counts_rejects_and_times_out(tmp_path) -> None: 
         t.join(10)
         bad.close()
         src.timeout_s = 1.0
+        # the wait says what arrived and why some was refused, not that nothing came
         with pytest.raises(
-            NoDataError, match=r"no generator sent a batch .* hinted-generator run --stream-address"
+            NoDataError,
+            match=r"for 1 s: 5 frames arrived, 2 refused \(bad-json: 1 \(last: .*wrong-version: 1",
         ):
             src.next()
     finally:

@@ -461,19 +461,21 @@ class StreamSource:
                 self._waiting.clear()
 
     def _no_data(self) -> str:
-        """Why the wait ended: no frame at all, or frames that were all refused, and why."""
-        wait = f"no generator sent a usable batch to {self.endpoint} for {self.timeout_s:.0f} s"
+        """Why the wait ended: no frame at all, or frames that were refused, and why."""
         refused = sum(self.rejected.values())
         if not refused:
             return (
-                f"{wait} ({self.received} accepted in all); start one with: hinted-generator "
-                f"run --stream-address {self.endpoint}"
+                f"no generator sent a batch to {self.endpoint} for {self.timeout_s:.0f} s; start "
+                f"one with: hinted-generator run --stream-address {self.endpoint}"
             )
         why = "; ".join(
             f"{reason}: {n} (last: {self._why.get(reason, '?')})"
             for reason, n in self.rejected.most_common()
         )
-        return f"{wait}: {self.received + refused} frames arrived, {refused} refused ({why})"
+        return (
+            f"no batch this run can use arrived at {self.endpoint} for {self.timeout_s:.0f} s: "
+            f"{self.received + refused} frames arrived, {refused} refused ({why})"
+        )
 
     def __iter__(self) -> Iterator[TrainBatch]:
         while True:
