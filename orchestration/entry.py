@@ -9,38 +9,16 @@ Every extra installs every script (a wheel's scripts cannot depend on its extras
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import sys
 from collections.abc import Callable
 
-# the module each extra's scripts cannot run without (top-level names); torchvision is not one:
-# the small CNN trains without it (a CPU-only torch with no matching torchvision build, as in a
-# CPU trainer image), and its backbones say so when it is missing (trainer/models.py)
-EXTRAS: dict[str, tuple[str, ...]] = {
-    "generator": ("rasterio", "cv2", "zmq", "fastapi", "uvicorn", "pydantic_settings", "yaml"),
-    "trainer": ("torch", "zmq", "pydantic_settings", "yaml", "PIL"),
-    "fetch": ("httpx", "sentinelsat", "blake3", "yaml", "tqdm"),
-}
-PACKAGE = "hinted-networks"
-
-
-def _missing(extras: tuple[str, ...]) -> tuple[str, str] | None:
-    """(extra, module) of the first module an extra needs that is not installed."""
-    for extra in extras:
-        for module in EXTRAS[extra]:
-            try:
-                found = importlib.util.find_spec(module) is not None
-            except (ImportError, ValueError):
-                found = False
-            if not found:
-                return extra, module
-    return None
+from protocols.extras import install_hint
+from protocols.extras import missing as _missing
 
 
 def _say(script: str, extra: str, module: str) -> int:
     print(
-        f"{script}: needs the [{extra}] extra (no module {module!r} here): "
-        f"pip install '{PACKAGE}[{extra}]'",
+        f"{script}: needs the [{extra}] extra (no module {module!r} here): {install_hint(extra)}",
         file=sys.stderr,
     )
     return 1

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
-import importlib.util
 import signal
 import socket
 import subprocess
@@ -21,28 +20,20 @@ from pathlib import Path
 from typing import IO, Any
 
 from orchestration.errors import MissingExtraError
+from protocols.extras import install_hint, missing
 
 PR_SET_PDEATHSIG = 1
-# what `python -m generator.cli` needs beyond the core
-GENERATOR_MODULES = (
-    "generator",
-    "rasterio",
-    "cv2",
-    "zmq",
-    "fastapi",
-    "uvicorn",
-    "pydantic_settings",
-)
 
 
 def require_generator(why: str) -> None:
-    """Raise ``MissingExtraError`` unless the generator can run in this environment."""
-    missing = [m for m in GENERATOR_MODULES if importlib.util.find_spec(m) is None]
-    if missing:
+    """Raise ``MissingExtraError`` unless the generator can run in this environment (the
+    modules of its extra, ``protocols/extras.py``)."""
+    gap = missing(("generator",))
+    if gap is not None:
         raise MissingExtraError(
-            f"{why} needs the generator, which this installation lacks (no {', '.join(missing)}): "
-            "pip install 'hinted-networks[generator]', or start generators elsewhere and point "
-            "them at this trainer"
+            f"{why} needs the generator, which this installation lacks (no module "
+            f"{gap[1]!r}): {install_hint('generator')}, or start generators elsewhere and "
+            "point them at this trainer"
         )
 
 

@@ -169,3 +169,32 @@ def test_the_trainer_extra_alone_trains_evaluates_and_names_the_missing_extras(
     assert "give --crs" in r.stderr  # the frames said no CRS: no latitude, and how to get it
     r = _run(trainer_venv, "hinted-locate", "serve", "--checkpoint", ckpt, cwd=tmp_path)
     assert r.returncode == 1 and "serving needs FastAPI and uvicorn" in r.stderr, r.stderr
+
+
+def test_the_extras_table_is_pyprojects() -> None:
+    """protocols/extras.py lists, per extra, the distributions pyproject's extra installs (the
+    development tools aside), and each module it names is what that distribution installs."""
+    import importlib.metadata
+    import re
+    import tomllib
+
+    from protocols.extras import EXTRAS, PACKAGE, modules
+
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    assert set(declared) - {"dev"} == set(EXTRAS)
+    for extra, deps in EXTRAS.items():
+        names = set()
+        for req in declared[extra]:
+            m = re.fullmatch(rf"{PACKAGE}\[(\w+)\]", req)
+            names.add(f"[{m.group(1)}]" if m else re.split(r"[<>=!~; \[]", req, maxsplit=1)[0])
+        assert names == {dist for dist, _ in deps}, extra
+        for dist, module in deps:
+            if dist.startswith("["):
+                continue
+            files = importlib.metadata.files(dist) or []
+            tops = {f.parts[0].removesuffix(".py") for f in files}
+            assert module in tops, (extra, dist, module)
+    assert modules("fetch")[: len(modules("generator"))] == modules("generator")
+    assert "torchvision" not in modules("trainer")  # the small CNN starts without it
