@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -158,8 +159,11 @@ def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]
 
 
 def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
+    from orchestration.experiment.config import check_generator
+
     for path in sorted((ROOT / "experiments").glob("*.yaml")):
         cfg = load_config(path)
+        check_generator(cfg, path)  # the generator: section, by the generator's own settings
         # the long runs, the precision check and the OSCD self-hint sweeps (issue 13) keep the
         # baseline and the hinted rows that compete with it; the synthetic sweep compares
         # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's)
@@ -318,3 +322,37 @@ def test_models_takes_labels_that_hold_commas() -> None:
     ]
     code = main(["run", str(ROOT / "experiments" / "oscd-pisa-long.yaml"), "--models", "nope"])
     assert code == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [
+        ("backbone: resnet19\n", r"backbone: Input should be 'googlenet', .* or 'small'"),
+        (
+            "generator: {batch_sise: 32}\n",
+            r"generator\.batch_sise: hinted-generator run has no "
+            r"such setting \(did you mean batch_size\?\)",
+        ),
+        (
+            "generator: {batch_size: many}\n",
+            r"generator\.batch_size: Input should be a valid "
+            "integer",
+        ),
+        ("generator: {altitude: [400, 300]}\n", r"generator\.altitude: .*min <= max"),
+        ("generator: {seed: 3}\n", r"generator\.seed: set by the experiment itself"),
+        ("steps: lots\n", r"steps: Input should be a valid integer"),
+    ],
+)
+def test_a_bad_config_fails_in_one_line_before_any_child_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, says: str
+) -> None:
+    import psutil
+
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: bad\n" + text + "models: [{label: a, kind: posenet2}]\n")
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"hinted-experiment: {path}: ") and re.search(says, err), err
+    assert not out.exists() and not psutil.Process().children()

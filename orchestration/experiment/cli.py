@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     # torch loads only once the command line is known to be good
-    from orchestration.experiment.config import load_config
+    from orchestration.experiment.config import check_generator, load_config
     from orchestration.experiment.tables import recompute
     from orchestration.processes import stop_signals
     from trainer.errors import Interrupted, TrainerError
@@ -175,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             raise TrainerError(f"--max-minutes {args.max_minutes}: give a positive wall time")
 
         cfg = load_config(args.config)
+        check_generator(cfg, args.config)  # before any process starts
         seeds = args.seeds if args.seeds is not None else cfg.seeds
         if args.steps is not None:  # config.yaml records the budget the models trained for
             if args.steps < 1:

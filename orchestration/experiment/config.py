@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from protocols import first_error
 from protocols.defaults import HINT_SIGMA, HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.errors import TrainerError
-from trainer.settings import Choose, Precision
+from trainer.settings import Backbone, Choose, Precision
 
 TRIVIAL = TRIVIAL_NAME
 FIX = "the position fix itself (no network)"
@@ -45,7 +45,7 @@ class ExperimentConfig(BaseModel):
         default_factory=dict, description="hinted-generator settings (tiles, region, altitude...)"
     )
     generators: int = Field(2, ge=1)
-    backbone: str = "small"
+    backbone: Backbone = "small"
     pretrained: bool = False
     # the training step's arithmetic (hinted-train --precision): auto is bfloat16 where the
     # hardware does it natively, float32 elsewhere (trainer/precision.py)
@@ -87,6 +87,57 @@ def load_config(path: Path) -> ExperimentConfig:
         raise TrainerError(
             f"{path}: not a valid experiment config: {first_error(e, 'the file')}"
         ) from None
+
+
+# generator settings the experiment sets itself, per run (its ports and its seeds)
+SET_BY_THE_EXPERIMENT = ("stream_address", "stream_bind", "reply_address", "seed", "replica_id")
+
+
+def check_generator(cfg: ExperimentConfig, path: Path) -> None:
+    """The ``generator:`` section, checked by the generator's own settings model before any
+    generator starts: an unknown key, a wrong value or a key the experiment sets itself is
+    one line naming the file and the key. (Where the generator is not installed this does
+    nothing: starting the generators says which extra to install.)"""
+    from protocols.extras import missing
+
+    if missing(("generator",)) is not None:
+        return
+    from generator.settings import (
+        CAMERA_FIELDS,
+        PREVIEW_FIELDS,
+        REPLY_FIELDS,
+        SOURCE_FIELDS,
+        STREAM_FIELDS,
+        GeneratorSettings,
+    )
+
+    known = {*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS}
+    for key in cfg.generator:
+        if key in SET_BY_THE_EXPERIMENT:
+            raise TrainerError(
+                f"{path}: generator.{key}: set by the experiment itself (its local ports and "
+                "its seeds); remove it"
+            )
+        if key not in known:
+            close = sorted(known, key=lambda k: _distance(k, key))[0]
+            raise TrainerError(
+                f"{path}: generator.{key}: hinted-generator run has no such setting (did you "
+                f"mean {close}?)"
+            )
+    try:
+        GeneratorSettings.model_validate(cfg.generator)
+    except ValidationError as e:
+        raise TrainerError(f"{path}: generator.{first_error(e, 'generator')}") from None
+
+
+def _distance(a: str, b: str) -> int:
+    """Levenshtein distance: the setting a misspelt key most likely meant."""
+    row = list(range(len(b) + 1))
+    for i, ca in enumerate(a, 1):
+        prev, row[0] = row[0], i
+        for j, cb in enumerate(b, 1):
+            prev, row[j] = row[j], min(row[j] + 1, row[j - 1] + 1, prev + (ca != cb))
+    return row[-1]
 
 
 def slug(label: str) -> str:
