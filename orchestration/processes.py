@@ -158,6 +158,35 @@ def exited(procs: Sequence[subprocess.Popen[bytes]], what: str) -> Callable[[], 
     return check
 
 
+def tail(path: Path, lines: int = 5) -> list[str]:
+    """The last ``lines`` lines of a log file (none where it cannot be read)."""
+    try:
+        with path.open("rb") as fh:
+            fh.seek(0, 2)
+            fh.seek(max(0, fh.tell() - 16384))
+            text = fh.read().decode("utf-8", "replace")
+    except OSError:
+        return []
+    return [line for line in text.splitlines() if line.strip()][-lines:]
+
+
+def any_exited(
+    procs: Sequence[subprocess.Popen[bytes]], what: str, log_dir: Path | None = None
+) -> Callable[[], str | None]:
+    """A check that says when any one of ``procs`` has exited, with the last lines of its log
+    (``log_dir/generator-I.log``, as ``spawn_generators`` writes them); None while all run."""
+
+    def check() -> str | None:
+        for i, p in enumerate(procs):
+            if p.poll() is not None:
+                last = tail(log_dir / f"generator-{i}.log") if log_dir is not None else []
+                shown = "; its last lines:\n  " + "\n  ".join(last) if last else ""
+                return f"{what} {i} exited (status {p.returncode}){shown}"
+        return None
+
+    return check
+
+
 @contextlib.contextmanager
 def stop_signals(handler: Callable[[int], None]) -> Iterator[None]:
     """SIGTERM and SIGINT call ``handler(signum)`` inside the block (the previous handlers come

@@ -241,6 +241,8 @@ def _train(s: TrainerSettings) -> int:
             procs = spawn_generators(
                 s.generators, source.endpoint, reply, s.generator_arg, log_dir=s.out / "logs"
             )
+            if procs:  # with every local generator gone, no batch can come: say so at once
+                source.gone = exited(procs, "the local generators")
             evals = None
             if s.eval_count > 0 and rank == 0:
                 images, poses, _, camera = eval_set(s, procs)

@@ -768,3 +768,72 @@ def test_the_run_camera_comes_from_the_render_server_not_the_first_sender() -> N
         push.close(0)
         src.close()
         ctx.destroy(linger=0)
+
+
+def _experiment(tmp_path: Path, **overrides: Any) -> tuple[subprocess.Popen[bytes], Path, Path]:
+    import yaml
+
+    from tests.test_experiment import TINY
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({**TINY, "steps": 100_000, "seeds": [0], **overrides}))
+    out = tmp_path / "out"
+    env = {**os.environ, "HINTED_CACHE_DIR": str(tmp_path / "cache")}
+    log = tmp_path / "log.txt"
+    cmd = [sys.executable, "-m", "orchestration.experiment.cli", "run", str(cfg), "--out", str(out)]
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    return proc, out, log
+
+
+@pytest.mark.slow
+def test_an_experiment_whose_generator_dies_stops_at_once_with_its_last_lines(
+    tmp_path: Path,
+) -> None:
+    proc, out, log = _experiment(tmp_path)
+    run = out / "runs" / "seed-0" / "posenet2"
+    try:
+        _wait(lambda: _steps(run / "train_log.csv") >= 4 or proc.poll() is not None, "4 steps")
+        assert proc.poll() is None, log.read_text()
+        (generator,) = psutil.Process(proc.pid).children(recursive=True)
+        generator.kill()
+        t0 = time.monotonic()
+        assert proc.wait(30) == 1, log.read_text()
+        assert time.monotonic() - t0 < 5.0
+        text = log.read_text()
+        assert "local generator 0 exited (status -9)" in text, text[-3000:]
+        assert "its last lines:" in text  # the generator's own log, as it was
+        assert load_checkpoint(run / CHECKPOINT)["step"] >= 4  # the steps trained are kept
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.slow
+def test_an_experiment_signalled_while_it_waits_for_its_evaluation_set_stops_at_once(
+    tmp_path: Path,
+) -> None:
+    """The generator prepares a large region first (its render server answers only after),
+    so the experiment is waiting for its evaluation set when SIGTERM comes."""
+    from tests.test_experiment import TINY
+
+    proc, out, log = _experiment(tmp_path, generator={**TINY["generator"], "synthetic_size": 6144})
+    try:
+        _wait(
+            lambda: bool(psutil.Process(proc.pid).children()) or proc.poll() is not None,
+            "the generator to start",
+            60,
+        )
+        time.sleep(2.0)  # the experiment is in the evaluation set's wait by now
+        assert proc.poll() is None and not (out / "eval_set.npz").exists(), log.read_text()
+        children = psutil.Process(proc.pid).children(recursive=True)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 130, log.read_text()
+        assert time.monotonic() - t0 < 5.0, log.read_text()
+        _, alive = psutil.wait_procs(children, timeout=10)
+        assert not alive, f"generators outlived the experiment: {[p.pid for p in alive]}"
+        assert "stopped by a signal while waiting" in log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -178,6 +178,7 @@ class StreamSource:
         context: zmq.Context[zmq.Socket[bytes]] | None = None,
         max_message_mib: float = MAX_MESSAGE_MIB,
         hold_for_camera: bool = False,
+        gone: Callable[[], str | None] | None = None,
     ) -> None:
         self.address = address
         self.throttle = Throttle(log)
@@ -187,6 +188,9 @@ class StreamSource:
         if not hold_for_camera:
             self._camera_known.set()
         self.max_message_mib = max_message_mib
+        # polled at every next(): why no data can come any more (the local generators that
+        # feed this stream have exited, say); it may raise to stop the wait (a signal)
+        self.gone = gone
         self.timeout_s = timeout_s
         self.replica_timeout_s = replica_timeout_s
         self.pin = torch.cuda.is_available() if pin_memory is None else pin_memory
@@ -439,6 +443,9 @@ class StreamSource:
         while True:
             if self._interrupted.is_set():
                 raise Interrupted("stopped while waiting for a batch")
+            why = self.gone() if self.gone is not None else None
+            if why is not None:
+                raise NoDataError(f"no more batches can come to {self.endpoint}: {why}")
             self._waiting.set()
             try:
                 b = self._queue.get(timeout=0.5)
@@ -620,10 +627,12 @@ def request_overview(
     max_side: int = 512,
     timeout_s: float = 60.0,
     curve: CurveKeys | None = None,
+    gone: Callable[[], str | None] | None = None,
 ) -> Overview:
-    """A scene's thumbnail from a render server (its corners are the scene's bounds)."""
+    """A scene's thumbnail from a render server (its corners are the scene's bounds);
+    ``gone`` as for ``_ask``."""
     req = OverviewRequest(scene_id=scene_id, max_side=max_side, request_id=f"overview-{scene_id}")
-    frames = _ask(address, req, timeout_s, curve, f"the overview of {scene_id!r}")
+    frames = _ask(address, req, timeout_s, curve, f"the overview of {scene_id!r}", gone)
     try:
         return decode_overview(frames)
     except RemoteError as e:

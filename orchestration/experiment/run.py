@@ -9,6 +9,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ from orchestration.experiment.results import (
     write_overview,
     write_results,
 )
-from orchestration.processes import free_port, generator_flags, spawn_generators, stop
+from orchestration.processes import any_exited, free_port, generator_flags, spawn_generators, stop
 from protocols import Split
 from trainer.data import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
@@ -69,6 +70,15 @@ class Runner:
         self.stream, self.reply = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{free_port()}"
         self.stopping = threading.Event()
         self.trainer: Trainer | None = None
+        self.source: StreamSource | None = None
+        self.gone: Callable[[], str | None] | None = None  # the running generators' watch
+
+    def watch(self) -> str | None:
+        """Polled in every wait (evaluation sets, overviews, data): a signal stops the wait at
+        once, and so does a local generator that exited, with its last log lines."""
+        if self.stopping.is_set():
+            raise Interrupted("stopped by a signal while waiting")
+        return self.gone() if self.gone is not None else None
 
     def eval_set(self, split: Split = Split.test) -> tuple[torch.Tensor, np.ndarray, list[str]]:
         """One fixed set of samples for every model and seed (cached in --out).
@@ -86,6 +96,7 @@ class Runner:
             self.cfg.eval_count,
             timeout_s=self.cfg.timeout_s,
             split=split,
+            gone=self.watch,
         )
         images, poses = np.array(b.images), np.array(b.poses)
         scenes = [s.scene_id for s in b.header.samples]
@@ -99,6 +110,8 @@ class Runner:
         self.stopping.set()
         if self.trainer is not None:
             self.trainer.request_stop()
+        if self.source is not None:  # a wait for data before the trainer exists (its whitening)
+            self.source.interrupt()
 
     def keep_overview(self, scenes: list[str]) -> None:
         """The overview of the test scene with most samples, and the evaluation camera, into
@@ -107,8 +120,10 @@ class Runner:
             return
         scene = max(set(scenes), key=lambda s: (scenes.count(s), s))
         try:
-            camera = request_eval_set(self.reply, self.cfg.eval_seed, 1, timeout_s=60).header.camera
-            overview = request_overview(self.reply, scene, timeout_s=60)
+            camera = request_eval_set(
+                self.reply, self.cfg.eval_seed, 1, timeout_s=60, gone=self.watch
+            ).header.camera
+            overview = request_overview(self.reply, scene, timeout_s=60, gone=self.watch)
         except TrainerError as e:  # a plot must not stop the experiment
             log.warning("no overview of %s for the footprint plot: %s", scene, e)
             return
@@ -140,7 +155,8 @@ class Runner:
             refine=RefineConfig(tol=self.cfg.tol, max_iter=self.cfg.max_iter),
             precision=spec.precision or self.cfg.precision,
         )
-        source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s)
+        source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s, gone=self.watch)
+        self.source = source
         try:
             if self.stopping.is_set():
                 raise Interrupted("stopped before training")
@@ -165,7 +181,7 @@ class Runner:
                     f"{'step' if trainer.step >= target else 'time'} limit)"
                 )
         finally:
-            self.trainer = None
+            self.trainer = self.source = None
             source.close()
         stats = self._record(run_dir, trainer, wall, before)
         self.model = trainer.model
@@ -213,9 +229,11 @@ class Runner:
         rows: list[dict[str, Any]] = []
         flags = generator_flags(self.cfg.generator)
         for seed in seeds:
+            logs = self.out / "logs" / f"seed-{seed}"
             procs = spawn_generators(
-                self.cfg.generators, self.stream, self.reply, [*flags, f"--seed={seed}"]
+                self.cfg.generators, self.stream, self.reply, [*flags, f"--seed={seed}"], logs
             )
+            self.gone = any_exited(procs, "local generator", logs)
             try:
                 images, poses, scenes = self.eval_set()
                 held_out = self.eval_set(Split.train)
@@ -281,6 +299,7 @@ class Runner:
                         per_seed[label] = multi
                 runs["seeds"][str(seed)] = per_seed
             finally:
+                self.gone = None
                 stop(procs)
         parts.append((self.out, rows, runs))
         rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=True)
