@@ -32,8 +32,8 @@ seeds: [0]
 eval_count: 500
 eval_every: 500
 max_iter: 30
-informed_sigma_m: 300
-informed_heading_deg: 30
+informed_sigma: 300
+informed_heading: 30
 models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}

@@ -19,8 +19,8 @@ seeds: [0, 1, 2]
 eval_count: 500
 eval_every: 500
 max_iter: 30
-informed_sigma_m: 300
-informed_heading_deg: 30
+informed_sigma: 300
+informed_heading: 30
 models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding}

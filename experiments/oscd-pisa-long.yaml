@@ -21,8 +21,8 @@ seeds: [0]
 eval_count: 500
 eval_every: 2500
 max_iter: 30
-informed_sigma_m: 300
-informed_heading_deg: 30
+informed_sigma: 300
+informed_heading: 30
 # each hinted row also from 16 first hints per image, one answer by each rule (hinted-eval --hints)
 multi_hints: 16
 multi_choose: [consensus, residual, mean]

@@ -22,8 +22,8 @@ seeds: [0]
 eval_count: 500
 eval_every: 500
 max_iter: 30
-informed_sigma_m: 300
-informed_heading_deg: 30
+informed_sigma: 300
+informed_heading: 30
 models:
   - {label: PoseNet2, kind: posenet2, precision: float32}
   - {label: PoseNet2 (bfloat16), kind: posenet2, precision: bfloat16}

@@ -20,9 +20,9 @@ seeds: [0, 1, 2]
 eval_count: 2000
 eval_every: 10000
 max_iter: 50
-informed_sigma_m: 300
-informed_heading_deg: 30
-timeout_s: 1800
+informed_sigma: 300
+informed_heading: 30
+timeout: 1800
 models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding}

@@ -26,8 +26,8 @@ seeds: [0]
 eval_count: 500
 eval_every: 500
 max_iter: 30
-informed_sigma_m: 300
-informed_heading_deg: 30
+informed_sigma: 300
+informed_heading: 30
 models:
   - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
   - {label: "Hinted Residual (hint noise 1, self P 0.25 K 1)", kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1], hint_self: 0.25, hint_self_steps: 1}

@@ -101,7 +101,7 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
         )
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        locator = Locator(args.checkpoint, device, n_hints=args.hints, seed=args.seed)
+        locator = Locator(args.checkpoint, device, hints=args.hints, seed=args.seed)
     except TrainerError as e:
         raise OrchestrationError(str(e)) from e
     crs = args.crs or locator.crs

@@ -40,8 +40,6 @@ if TYPE_CHECKING:  # torch loads only once the command line is known to be good
     import numpy as np
     import torch
 
-    from trainer.hints import RefineConfig
-    from trainer.train import TrainConfig
 
 log = logging.getLogger("hinted.trainer")
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -84,47 +82,6 @@ def settings_from(
         return load(TrainerSettings, args.config, **flags_of(args, TrainerSettings)), args
     except SettingsError as e:
         p.exit(2, f"{p.prog}: {e}\n")
-
-
-def refine_config(s: TrainerSettings) -> RefineConfig:
-    from trainer.hints import RefineConfig
-
-    return RefineConfig(
-        tol=s.tol,
-        max_iter=s.max_iter,
-        start=s.start,
-        n_hints=s.hints,
-        choose=s.choose,
-        informed_sigma_m=s.informed_sigma,
-        informed_heading_deg=s.informed_heading,
-        bounds=s.uniform_bounds,
-        altitude=s.uniform_altitude,
-    )
-
-
-def train_config(s: TrainerSettings) -> TrainConfig:
-    from trainer.hints import HintNoise, SelfHints
-    from trainer.models import ModelConfig
-    from trainer.train import TrainConfig
-
-    return TrainConfig(
-        model=ModelConfig(kind=s.model, backbone=s.backbone, pretrained=s.pretrained),
-        steps=s.steps,
-        max_minutes=s.max_minutes,
-        lr=s.lr,
-        seed=s.seed,
-        loss_in_whitened=s.loss_whitened,
-        hint_noise=HintNoise(s.hint_sigma, s.hint_mixture),
-        self_hints=SelfHints(s.hint_self, s.hint_self_steps),
-        augment=s.augment,
-        whitening_poses=s.whitening_poses,
-        eval_every=s.eval_every,
-        checkpoint_every=s.checkpoint_every,
-        log_every=s.log_every,
-        refine=refine_config(s),
-        max_bad_steps=s.max_bad_steps,
-        precision=s.precision,
-    )
 
 
 def _curve(s: TrainerSettings) -> Any:
@@ -219,7 +176,7 @@ def _train(s: TrainerSettings) -> int:
     device, stream_address = s.device, s.stream_address
     try:
         with stop_signals(on_signal):
-            cfg = train_config(s)
+            cfg = s.run_config()  # every setting by its one name (trainer/config.py)
             if world > 1:  # under torchrun: each rank binds its own port; generators connect to all
                 local = int(os.environ.get("LOCAL_RANK", rank))
                 if torch.cuda.is_available():
@@ -351,7 +308,7 @@ def _evaluate(
     try:
         images, poses, scenes, camera = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        refine = refine_config(s)
+        refine = s.refine_config()
         results = []
         whitening = None
         for path in checkpoints:

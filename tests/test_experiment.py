@@ -351,8 +351,9 @@ def test_a_bad_config_fails_in_one_line_before_any_child_starts(
     path = tmp_path / "bad.yaml"
     path.write_text("name: bad\n" + text + "models: [{label: a, kind: posenet2}]\n")
     out = tmp_path / "out"
+    before = set(psutil.Process().children(recursive=True))
     assert main(["run", str(path), "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert err.startswith(f"hinted-experiment: {path}: ") and re.search(says, err), err
-    assert not out.exists() and not psutil.Process().children()
+    assert not out.exists() and set(psutil.Process().children(recursive=True)) <= before

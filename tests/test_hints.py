@@ -16,6 +16,7 @@ from trainer.hints import (
     choose,
     first_hints,
     hypotheses,
+    noisy_hints,
     plan_self_hints,
     refine,
     self_hints,
@@ -48,7 +49,7 @@ def hills_model() -> tuple[PoseNet, Whitening]:
     for _ in range(1500):
         obs, poses = world(rng, 256)
         tw = w.whiten(targets(poses)).float()
-        loss = ((model.predict(obs, HintNoise().sample(tw, gen)) - tw) ** 2).mean()
+        loss = ((model.predict(obs, noisy_hints(HintNoise(), tw, gen)) - tw) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -61,8 +62,10 @@ def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> N
     obs, poses = world(rng, 4000)
     tw = w.whiten(targets(poses)).float()
     gen = torch.Generator().manual_seed(2)
-    noisy = HintNoise().sample(tw, gen)
-    plan = plan_self_hints(SelfHints(0.5, 3), RefineConfig(), w, poses, HintNoise(), gen)
+    noisy = noisy_hints(HintNoise(), tw, gen)
+    plan = plan_self_hints(
+        SelfHints(hint_self=0.5, hint_self_steps=3), RefineConfig(), w, poses, HintNoise(), gen
+    )
     assert plan is not None
     assert 0.45 < plan.mask.float().mean() < 0.55
     assert set(plan.steps.tolist()) == {0, 1, 2, 3}  # k uniform in 0..K
@@ -84,7 +87,10 @@ def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> N
         model.predict(obs[plan.mask][refined], plan.start[refined]) - plan.start[refined]
     ).norm(dim=1)
     assert float(step.detach().median()) < 0.5 * float(start_step.detach().median())
-    assert plan_self_hints(SelfHints(0.0), RefineConfig(), w, poses, HintNoise(), gen) is None
+    assert (
+        plan_self_hints(SelfHints(hint_self=0.0), RefineConfig(), w, poses, HintNoise(), gen)
+        is None
+    )
 
 
 def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -107,7 +113,7 @@ def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:
     cfg = TrainConfig(
         model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
         steps=4, whitening_poses=1000, eval_every=0, log_every=1, checkpoint_every=4,
-        self_hints=SelfHints(0.5, 2),
+        self_hints=SelfHints(hint_self=0.5, hint_self_steps=2),
     )  # fmt: skip
     t = Trainer(cfg, LocalSource(make), tmp_path / "run")
     predict = t.model.predict
@@ -122,7 +128,7 @@ def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:
     hints = torch.cat(seen)
     assert len(seen) == 4 and float((hints.norm(dim=1) > 3).float().mean()) > 0  # far-off ones
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
-    assert state["config"]["self_hints"] == {"fraction": 0.5, "steps": 2}
+    assert state["config"]["self_hints"] == {"hint_self": 0.5, "hint_self_steps": 2}
 
 
 def _on_a_hill(x: torch.Tensor, w: Whitening) -> torch.Tensor:
@@ -227,7 +233,7 @@ def test_a_multi_hint_evaluation_answers_once_per_image_with_its_hypotheses(tmp_
     w = Whitening.fit(more, min_poses=1000)
     model = PoseNet(ModelConfig(kind="hinted_residual", backbone="small", hidden=(16,)), w).eval()
     images = torch.from_numpy(rng.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8))
-    cfg = RefineConfig(max_iter=5, n_hints=4, choose="consensus")
+    cfg = RefineConfig(max_iter=5, hints=4, choose="consensus")
     r = evaluate(model, images, poses, cfg, name="hr", batch_size=5)
     assert r.name == "hr (4 hints, consensus)"
     assert r.predictions.shape == (12, 5) and r.truth.shape == (12, 4) and len(r.iterations) == 12
@@ -240,5 +246,5 @@ def test_a_multi_hint_evaluation_answers_once_per_image_with_its_hypotheses(tmp_
     back = read_predictions(tmp_path / "p.csv")
     assert back[0]["top"] == rows[0]["top"]
     # one row per hint without a rule, as before
-    plain = evaluate(model, images, poses, RefineConfig(max_iter=5, n_hints=4), name="hr")
+    plain = evaluate(model, images, poses, RefineConfig(max_iter=5, hints=4), name="hr")
     assert plain.predictions.shape == (48, 5) and plain.n_hypotheses is None

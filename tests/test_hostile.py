@@ -313,16 +313,17 @@ def test_a_checkpoint_from_a_newer_version_is_refused_by_name(tmp_path: Path) ->
         bad = copy.deepcopy(state)
         (bad["config"] if key == "config" else bad["config"][key])[where] = 1
         torch.save(bad, path)
+        named = where if key == "config" else f"{key}.{where}"  # the setting, with its group
         with pytest.raises(
-            CheckpointError, match=rf"{CHECKPOINT}'s .*does not know: {where}.*newer"
+            CheckpointError, match=rf"{CHECKPOINT}'s .*does not know: {named}; .*newer"
         ):
             model_from_checkpoint(path)
-        with pytest.raises(CheckpointError, match=rf"does not know: {where}"):
+        with pytest.raises(CheckpointError, match=rf"does not know: {named}"):
             Trainer(_cfg(2), LocalSource(batch), tmp_path / "run")
     bad = copy.deepcopy(state)
-    bad["config"]["hint_noise"] = {"mixture": None}  # no sigma
+    bad["config"]["hint_noise"] = {"hint_sigma": "loud"}  # not five numbers
     torch.save(bad, path)
-    with pytest.raises(CheckpointError, match=r"config is malformed \(KeyError"):
+    with pytest.raises(CheckpointError, match=r"config is malformed \(hint_noise\.hint_sigma"):
         model_from_checkpoint(path)
 
 

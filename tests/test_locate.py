@@ -104,7 +104,7 @@ def test_a_rendered_crop_is_localized_better_than_the_mean_pose(trained: dict[st
 
 
 def test_a_hinted_model_answers_with_hypotheses(trained: dict[str, Any]) -> None:
-    loc = Locator(trained["runs"]["hinted_residual"], n_hints=12)
+    loc = Locator(trained["runs"]["hinted_residual"], hints=12)
     images, _ = _crops(trained["region"], trained["maker"], 1)
     a = loc.locate(images[0], "crop")
     assert sum(h.support for h in a.hypotheses) == pytest.approx(1.0)

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from trainer.errors import TrainerError
-from trainer.hints import HintNoise, RefineConfig, refine
+from trainer.hints import HintNoise, RefineConfig, noisy_hints, refine
 from trainer.loss import PoseLoss
 from trainer.models import ModelConfig, PoseNet, mlp
 from trainer.whitening import Whitening, targets
@@ -98,10 +98,10 @@ def test_loss_starts_balanced_in_metres() -> None:
 def test_hint_noise_has_the_stated_spread() -> None:
     gen = torch.Generator().manual_seed(0)
     zero = torch.zeros(40000, 5)
-    h = HintNoise().sample(zero, gen)
+    h = noisy_hints(HintNoise(), zero, gen)
     assert np.allclose(h.std(dim=0).numpy(), [0.2, 0.2, 0.2, 0.5, 0.5], rtol=0.03)
     assert np.allclose(h.mean(dim=0).numpy(), 0, atol=0.01)
-    mixed = HintNoise(mixture=(1.0, 5.0)).sample(zero, gen)
+    mixed = noisy_hints(HintNoise(hint_mixture=(1.0, 5.0)), zero, gen)
     expected = np.array([0.2, 0.2, 0.2, 0.5, 0.5]) * math.sqrt((1 + 25) / 2)
     assert np.allclose(mixed.std(dim=0).numpy(), expected, rtol=0.04)
 
@@ -126,7 +126,7 @@ def test_refinement_computes_the_embedding_once() -> None:
     )
     model.backbone = Counting(model.backbone)
     images = torch.randint(0, 256, (10, 32, 32, 3), dtype=torch.uint8)
-    r = evaluate(model, images, _poses(10, seed=1), RefineConfig(max_iter=20, tol=0.0, n_hints=3))
+    r = evaluate(model, images, _poses(10, seed=1), RefineConfig(max_iter=20, tol=0.0, hints=3))
     assert model.backbone.calls == 1  # one batch of images, however many iterations and hints
     assert len(r.per_iteration) == 21 and r.predictions.shape == (30, 5)
     # each prediction row sits beside its own image's true pose, hints included
@@ -156,7 +156,7 @@ def test_two_hills_toy() -> None:
         for _ in range(1500):
             obs, poses = world(256)
             tw = w.whiten(targets(poses)).float()
-            hint = HintNoise().sample(tw, gen) if model.cfg.hinted else None
+            hint = noisy_hints(HintNoise(), tw, gen) if model.cfg.hinted else None
             loss = ((model.predict(obs, hint) - tw) ** 2).mean()  # maximum likelihood, Gaussian
             opt.zero_grad()
             loss.backward()
@@ -221,17 +221,14 @@ def _cfg(steps: int, **kw: object):  # type: ignore[no-untyped-def]
 
 
 def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    from dataclasses import replace
-
     from trainer.data import LocalSource
     from trainer.train import Trainer
 
     _, make = fake_source
     # the fake tile's colours are gradients, so position can be read off a crop: PoseNet2 learns fast
     # float32: a bound that holds on every CPU (emulated bfloat16 learns differently)
-    cfg = replace(
-        _cfg(150, checkpoint_every=1000, precision="float32"),
-        model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
+    cfg = _cfg(150, checkpoint_every=1000, precision="float32").model_copy(
+        update={"model": ModelConfig(kind="posenet2", backbone="small", hidden=(64,))}
     )
     rows = Trainer(cfg, LocalSource(make), tmp_path / "run").train()
     first, last = rows[:10], rows[-10:]
@@ -250,8 +247,6 @@ def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded
     steps of 1/64), and the checkpoint records the setting, so a resume keeps it. No loss
     bound: how well emulated bfloat16 kernels learn in 150 steps depends on the CPU (the
     float32 learning check is test_cpu_smoke_training_lowers_the_loss)."""
-    from dataclasses import replace
-
     from trainer.data import LocalSource
     from trainer.models import PoseNet
     from trainer.train import Trainer
@@ -269,9 +264,8 @@ def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded
     assert out.dtype == torch.float32 and torch.equal(out, hint)
 
     _, make = fake_source
-    cfg = replace(
-        _cfg(3, checkpoint_every=1000, precision="bfloat16"),
-        model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)),
+    cfg = _cfg(3, checkpoint_every=1000, precision="bfloat16").model_copy(
+        update={"model": ModelConfig(kind="posenet2", backbone="small", hidden=(64,))}
     )
     trainer = Trainer(cfg, LocalSource(make), tmp_path / "run")
     assert trainer.bf16
@@ -286,10 +280,14 @@ def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())  # master weights
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["config"]["precision"] == "bfloat16"
-    resumed = Trainer(replace(cfg, steps=4), LocalSource(make), tmp_path / "run")
+    resumed = Trainer(cfg.model_copy(update={"steps": 4}), LocalSource(make), tmp_path / "run")
     assert resumed.step == 3 and resumed.bf16
     with pytest.raises(TrainerError, match="precision"):  # another precision must be asked for
-        Trainer(replace(cfg, steps=4, precision="float32"), LocalSource(make), tmp_path / "run")
+        Trainer(
+            cfg.model_copy(update={"steps": 4, "precision": "float32"}),
+            LocalSource(make),
+            tmp_path / "run",
+        )
     auto = Trainer(_cfg(1), LocalSource(make), tmp_path / "fp32")
     assert not auto.bf16  # auto where bfloat16 is emulated
     auto.train()
@@ -610,7 +608,6 @@ def test_the_progress_bar_shows_what_is_left_the_rate_and_the_loss(
     seconds of its budget (never 'step 350/100000000'), with the step, images/s and loss."""
     import re
     import sys
-    from dataclasses import replace
 
     from trainer.data import LocalSource
     from trainer.train import Trainer
@@ -620,7 +617,7 @@ def test_the_progress_bar_shows_what_is_left_the_rate_and_the_loss(
     monkeypatch.setattr(sys, "stderr", term)
     cfg = _cfg(12, checkpoint_every=1000)
     if limit == "minutes":
-        cfg = replace(cfg, steps=100_000_000, max_minutes=0.05)
+        cfg = cfg.model_copy(update={"steps": 100_000_000, "max_minutes": 0.05})
     Trainer(cfg, LocalSource(make), tmp_path / "run").train()
     last = re.split(r"[\r\n]", term.text.strip())[-1]
     assert last.startswith("hinted_residual: ")

@@ -301,7 +301,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
         steps=5, whitening_poses=1000, eval_every=0, log_every=5, checkpoint_every=5,
     )  # fmt: skip
     Trainer(cfg, LocalSource(make), tmp_path / "hr").train()
-    locator = Locator(tmp_path / "hr" / "checkpoint.pt", n_hints=4)
+    locator = Locator(tmp_path / "hr" / "checkpoint.pt", hints=4)
     localize = served(locate_app(locator, locator.crs))
     rows = write_run(tmp_path / "runs" / "pn")
     preview = served(create_app(region, CAM, ALT, runs=tmp_path / "runs", localize_url=localize))

@@ -47,8 +47,8 @@ class EvalResult:
     per_iteration: list[dict[str, float]]  # index 0: the first hint itself
     mean_iterations: float
     wall_s: float
-    predictions: F64  # (N * n_hints, 5) final metric targets
-    truth: F64  # (N * n_hints, 4) the true pose of each prediction's row
+    predictions: F64  # (N * hints, 5) final metric targets
+    truth: F64  # (N * hints, 4) the true pose of each prediction's row
     errors: dict[str, F64] = field(default_factory=dict)
     iterations: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     first: F64 = field(default_factory=lambda: np.zeros((0, 5)))  # the first hints, metric
@@ -76,7 +76,7 @@ def evaluate(
     seed: int = 0,
     device: torch.device | str = "cpu",
 ) -> EvalResult:
-    """Refine from ``cfg.start`` on every image (``cfg.n_hints`` first hints each). With
+    """Refine from ``cfg.start`` on every image (``cfg.hints`` first hints each). With
     ``cfg.choose`` and several hints, each image gets one answer by that rule (one row per
     image; ``per_iteration`` still follows every hint's refinement), and its hypotheses."""
     cfg = cfg or RefineConfig()
@@ -86,14 +86,14 @@ def evaluate(
     t0 = time.perf_counter()
     trajs, iters = [], []
     pose_rows = []
-    choosing = cfg.choose is not None and cfg.n_hints > 1 and model.cfg.hinted
+    choosing = cfg.choose is not None and cfg.hints > 1 and model.cfg.hinted
     chosen, n_hyp, tops, chosen_iters, first0 = [], [], [], [], []
     for i in range(0, len(images), batch_size):
         img = images[i : i + batch_size].to(device)
         p = torch.from_numpy(poses[i : i + batch_size])
         emb = model.embed(img)  # once per image, however many iterations and hints
         finals, its = [], []
-        for _ in range(cfg.n_hints):
+        for _ in range(cfg.hints):
             h0 = first_hints(cfg, w.on_cpu(), len(img), gen, p)
             r = refine(model, emb, h0.to(device), cfg.tol, cfg.max_iter)
             trajs.append(r.trajectory.cpu())
@@ -114,7 +114,7 @@ def evaluate(
     depth = max(t.shape[0] for t in trajs)
     # converged samples carry their estimate forward to every later iteration
     padded = [torch.cat([t, t[-1:].expand(depth - t.shape[0], -1, -1)]) for t in trajs]
-    traj = torch.cat(padded, dim=1)  # (T + 1, N * n_hints, 5)
+    traj = torch.cat(padded, dim=1)  # (T + 1, N * hints, 5)
     all_poses = np.concatenate(pose_rows)
     wc = w.on_cpu()
     per_iter = [medians(errors(wc.dewhiten64(traj[k]).numpy(), all_poses)) for k in range(depth)]
@@ -133,7 +133,7 @@ def evaluate(
     final = wc.dewhiten64(torch.cat(chosen)).numpy()
     e = errors(final, poses)
     return EvalResult(
-        f"{name} ({cfg.n_hints} hints, {cfg.choose})",
+        f"{name} ({cfg.hints} hints, {cfg.choose})",
         medians(e),
         per_iter,
         float(all_iters.float().mean()),

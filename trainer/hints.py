@@ -27,39 +27,23 @@ from typing import get_args
 import torch
 from torch import Tensor
 
-from protocols.defaults import HINT_SIGMA
+from trainer.config import Choose, HintNoise, RefineConfig, SelfHints
 from trainer.models import PoseNet
-from trainer.settings import Choose, Start
 from trainer.whitening import POSE_DIM, Whitening, targets
 
 
-@dataclass(frozen=True)
-class HintNoise:
-    sigma: tuple[float, float, float, float, float] = HINT_SIGMA
-    mixture: tuple[float, ...] | None = None  # scales; each sample draws one uniformly
-
-    def sample(self, target_w: Tensor, gen: torch.Generator) -> Tensor:
-        b = target_w.shape[0]
-        sigma = torch.tensor(self.sigma, dtype=target_w.dtype, device=target_w.device)
-        noise = (
-            torch.randn(b, POSE_DIM, generator=gen, dtype=target_w.dtype).to(target_w.device)
-            * sigma
-        )
-        if self.mixture:
-            scales = torch.tensor(self.mixture, dtype=target_w.dtype)
-            pick = torch.randint(len(self.mixture), (b,), generator=gen)
-            noise = noise * scales[pick].to(target_w.device)[:, None]
-        return target_w + noise
-
-
-@dataclass(frozen=True)
-class SelfHints:
-    """Inference-matched training hints: ``fraction`` of each batch gets the network's own
-    answer after k refinement steps (k uniform in 0..``steps``) from a first hint drawn
-    as ``start`` draws it, plus the training noise. ``fraction`` 0 is the paper's setting."""
-
-    fraction: float = 0.0
-    steps: int = 3
+def noisy_hints(noise: HintNoise, target_w: Tensor, gen: torch.Generator) -> Tensor:
+    """Training hints: ``target_w`` (B, 5), whitened, plus the noise (a scale drawn per
+    sample from ``hint_mixture`` where it is set)."""
+    b = target_w.shape[0]
+    sigma = torch.tensor(noise.hint_sigma, dtype=target_w.dtype, device=target_w.device)
+    draw = torch.randn(b, POSE_DIM, generator=gen, dtype=target_w.dtype).to(target_w.device)
+    draw = draw * sigma
+    if noise.hint_mixture:
+        scales = torch.tensor(noise.hint_mixture, dtype=target_w.dtype)
+        pick = torch.randint(len(noise.hint_mixture), (b,), generator=gen)
+        draw = draw * scales[pick].to(target_w.device)[:, None]
+    return target_w + draw
 
 
 @dataclass(frozen=True)
@@ -81,17 +65,17 @@ def plan_self_hints(
     gen: torch.Generator,
 ) -> SelfHintPlan | None:
     """Draw which samples of a batch get a self-made hint, and their first hints."""
-    if cfg.fraction <= 0:
+    if cfg.hint_self <= 0:
         return None
     b = poses.shape[0]
-    mask = torch.rand(b, generator=gen) < cfg.fraction
+    mask = torch.rand(b, generator=gen) < cfg.hint_self
     m = int(mask.sum())
     if m == 0:
         return None
     start = first_hints(refine_cfg, whitening, m, gen, poses.cpu()[mask]).float()
-    steps = torch.randint(0, cfg.steps + 1, (m,), generator=gen)
+    steps = torch.randint(0, cfg.hint_self_steps + 1, (m,), generator=gen)
     zeros = torch.zeros(m, POSE_DIM, dtype=torch.float32)
-    return SelfHintPlan(mask, start, steps, noise.sample(zeros, gen))
+    return SelfHintPlan(mask, start, steps, noisy_hints(noise, zeros, gen))
 
 
 @torch.no_grad()
@@ -118,21 +102,6 @@ across, answers within about 700 m and a few degrees agree, while two places the
 confuses (the paper's discrete set of collapse points) stay apart."""
 
 
-@dataclass(frozen=True)
-class RefineConfig:
-    tol: float = 1e-3  # whitened units
-    max_iter: int = 50
-    start: Start = "normal"
-    n_hints: int = 1  # independent first hints per image (the distributional variant)
-    choose: Choose | None = None  # with n_hints > 1: one answer per image by this rule
-    informed_sigma_m: float = 300.0  # for start="informed": a position fix this far off ...
-    informed_heading_deg: float = 30.0  # ... and a heading this far off (standard deviations)
-    bounds: tuple[float, float, float, float] | None = (
-        None  # (left, bottom, right, top), for "uniform"
-    )
-    altitude: tuple[float, float] | None = None  # for "uniform"
-
-
 def first_hints(
     cfg: RefineConfig,
     whitening: Whitening,
@@ -146,15 +115,16 @@ def first_hints(
     if cfg.start == "mean":
         return torch.zeros(n, POSE_DIM, dtype=torch.float64)
     if cfg.start == "uniform":
-        if cfg.bounds is None or cfg.altitude is None:
+        if cfg.uniform_bounds is None or cfg.uniform_altitude is None:
             raise ValueError("a uniform first hint needs the region's bounds and altitude range")
         u = torch.rand(n, 4, generator=gen, dtype=torch.float64)
-        left, bottom, right, top = cfg.bounds
+        left, bottom, right, top = cfg.uniform_bounds
         p = torch.stack(
             [
                 left + (right - left) * u[:, 0],
                 bottom + (top - bottom) * u[:, 1],
-                cfg.altitude[0] + (cfg.altitude[1] - cfg.altitude[0]) * u[:, 2],
+                cfg.uniform_altitude[0]
+                + (cfg.uniform_altitude[1] - cfg.uniform_altitude[0]) * u[:, 2],
                 -math.pi + 2 * math.pi * u[:, 3],
             ],
             dim=1,
@@ -164,9 +134,9 @@ def first_hints(
         raise ValueError("an informed first hint needs the true poses to perturb")
     e = torch.randn(n, 3, generator=gen, dtype=torch.float64)
     p = poses.double().clone()
-    p[:, 0] += cfg.informed_sigma_m * e[:, 0]
-    p[:, 1] += cfg.informed_sigma_m * e[:, 1]
-    p[:, 3] += math.radians(cfg.informed_heading_deg) * e[:, 2]
+    p[:, 0] += cfg.informed_sigma * e[:, 0]
+    p[:, 1] += cfg.informed_sigma * e[:, 1]
+    p[:, 3] += math.radians(cfg.informed_heading) * e[:, 2]
     return whitening.whiten(targets(p))
 
 

@@ -10,7 +10,7 @@ What the input is taken to be (the README's "Localize your own frame" says the s
   area filter (a box over each output pixel, like the generator's exact filter) when it
   shrinks, bilinear when it grows.
 
-A hinted model answers from several first hints (``n_hints``, drawn as at evaluation):
+A hinted model answers from several first hints (``hints``, drawn as at evaluation):
 the refined answers are grouped into hypotheses as ``hinted-eval --choose consensus``
 groups them (``trainer.hints.hypotheses``: answers within ``CONSENSUS_RADIUS`` whitened
 units agree), each with its support (the fraction of first hints that ended there); the
@@ -201,10 +201,10 @@ class Locator:
     """A checkpoint ready to localize frames; thread-safe (one frame at a time)."""
 
     def __init__(
-        self, checkpoint: Path, device: str = "cpu", n_hints: int = 16, seed: int = 0
+        self, checkpoint: Path, device: str = "cpu", hints: int = 16, seed: int = 0
     ) -> None:
-        if n_hints < 1:
-            raise ValueError(f"n_hints must be at least 1, got {n_hints}")
+        if hints < 1:
+            raise ValueError(f"hints must be at least 1, got {hints}")
         state = load_checkpoint(checkpoint)
         if not state.get("camera"):
             raise CheckpointError(
@@ -219,7 +219,7 @@ class Locator:
         self.refine_cfg = RefineConfig(
             tol=cfg.refine.tol, max_iter=cfg.refine.max_iter, start="normal"
         )
-        self.n_hints = n_hints if self.model.cfg.hinted else 1
+        self.hints = hints if self.model.cfg.hinted else 1
         self.device = device
         self.seed = seed
         self._lock = threading.Lock()
@@ -244,7 +244,7 @@ class Locator:
         x = torch.from_numpy(fit_to_camera(image, self.camera))[None].to(self.device)
         with self._lock:
             emb = self.model.embed(x)
-            n = self.n_hints
+            n = self.hints
             gen = torch.Generator().manual_seed(self.seed)
             h0 = first_hints(self.refine_cfg, self.model.whitening.on_cpu(), n, gen)
             r = refine(

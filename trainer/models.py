@@ -1,4 +1,5 @@
-"""Backbones and heads: PoseNet2, Hinted Embedding and Hinted Residual.
+"""Backbones and heads: PoseNet2, Hinted Embedding and Hinted Residual (their settings:
+``trainer.config.ModelConfig``, re-exported here).
 
 Every model maps an image to a 1024-d (GoogLeNet) or other embedding, then a
 head maps (embedding[, hint]) to a whitened 5-vector: planar position (2),
@@ -10,17 +11,14 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
 import torch
 from torch import Tensor, nn
 
-from protocols.defaults import HINTED_KINDS as HINTED
-from protocols.defaults import ModelKind
+from trainer.config import BACKBONES, ModelConfig
 from trainer.errors import BackboneUnavailableError, WeightsError
-from trainer.settings import BACKBONES
 from trainer.whitening import POSE_DIM, Whitening
 
 
@@ -133,23 +131,6 @@ def mlp(dims: list[int]) -> nn.Sequential:
         layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(dims[-2], dims[-1]))
     return nn.Sequential(*layers)
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    kind: ModelKind = "hinted_residual"
-    backbone: str = "googlenet"
-    pretrained: bool = False
-    hidden: tuple[int, ...] | None = None  # None: the paper's head for the kind
-
-    @property
-    def hinted(self) -> bool:
-        return self.kind in HINTED
-
-    def head_hidden(self) -> tuple[int, ...]:
-        if self.hidden is not None:
-            return self.hidden
-        return (2048,) if self.kind == "posenet2" else (1024, 2048, 1024)
 
 
 class PoseNet(nn.Module):

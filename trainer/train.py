@@ -9,7 +9,6 @@ states, the data source's position and the full run config.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import logging
 import math
 import os
@@ -19,114 +18,68 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from pydantic import ValidationError
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from protocols import Camera
+from protocols import Camera, first_error
 from trainer.board import log_crops, log_row, open_board
+from trainer.config import RefineConfig, TrainConfig, upgrade
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
-from trainer.hints import (
-    HintNoise,
-    RefineConfig,
-    SelfHintPlan,
-    SelfHints,
-    plan_self_hints,
-    self_hints,
-)
+from trainer.hints import SelfHintPlan, noisy_hints, plan_self_hints, self_hints
 from trainer.loss import PoseLoss
-from trainer.models import ModelConfig, PoseNet
+from trainer.models import PoseNet
 from trainer.precision import use_bfloat16
-from trainer.settings import Precision
-from trainer.whitening import MIN_POSES, Whitening, targets
+from trainer.whitening import Whitening, targets
 
 log = logging.getLogger("hinted.train")
 CHECKPOINT = "checkpoint.pt"
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    model: ModelConfig = field(default_factory=ModelConfig)
-    steps: int = 1000
-    max_minutes: float | None = None  # a wall-clock budget: stop (and checkpoint) when it is spent
-    lr: float = 1e-4
-    seed: int = 0
-    loss_in_whitened: bool = False  # the paper: metres
-    hint_noise: HintNoise = field(default_factory=HintNoise)
-    self_hints: SelfHints = field(default_factory=SelfHints)  # inference-matched, off: paper
-    augment: bool = False  # photometric: brightness, contrast, colour balance, haze
-    whitening_poses: int = MIN_POSES
-    eval_every: int = 500
-    checkpoint_every: int = 500
-    log_every: int = 50
-    refine: RefineConfig = field(default_factory=RefineConfig)
-    max_bad_steps: int = 10  # non-finite losses in a row before training stops
-    # the step's arithmetic: "auto" is a bfloat16 autocast where the GPU or CPU does it
-    # natively (AMX, AVX512-BF16), float32 elsewhere (trainer/precision.py)
-    precision: Precision = "auto"
-
-
-# What a resumed run may change without saying so: budgets and bookkeeping. Anything else
-# (the learning rate, the hint noise, the seed, ...) must be named in ``allow_changes``.
-RESUMABLE = {"steps", "max_minutes", "eval_every", "checkpoint_every", "log_every", "refine",
-             "whitening_poses", "max_bad_steps"}  # fmt: skip
+# What a resumed run may change without saying so: budgets, bookkeeping and the refinement
+# at query time. Anything else (the learning rate, the hint noise, the seed, ...) must be
+# named in ``allow_changes``, by its one name (``lr``, ``hint_sigma``).
+RESUMABLE = {"steps", "max_minutes", "eval_every", "checkpoint_every", "log_every",
+             "whitening_poses", "max_bad_steps", *RefineConfig.model_fields}  # fmt: skip
 IMPLAUSIBLE = 100.0
 """Training poses whose whitened target lies farther than this from the mean (in standard
 deviations of the whitening's training poses) are refused as implausible: no pose of the
 region is within a factor ten of it, and one such value poisons the loss."""
 
 
-def to_dict(cfg: Any) -> Any:
-    return dataclasses.asdict(cfg)
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """What a checkpoint stores of the run: ``TrainConfig``'s fields as JSON values."""
+    return cfg.model_dump(mode="json")
 
 
-def _fields(cls: Any, d: Any, where: str) -> dict[str, Any]:
-    """``d``'s items, checked against the dataclass ``cls``: a mapping with no key it lacks."""
+def from_dict(d: Any, source: str = "the config") -> TrainConfig:
+    """The ``TrainConfig`` of a checkpoint's ``config``, by ``model_validate``: one written
+    before the config was this model is upgraded first (``trainer.config.upgrade``), a
+    setting added since takes its default (the value that run trained with), and one this
+    version does not know, or a malformed entry, is a ``CheckpointError`` naming ``source``."""
     if not isinstance(d, dict):
-        raise CheckpointError(f"{where} is {type(d).__name__}, not a mapping of settings")
-    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-    if unknown:
-        raise CheckpointError(
-            f"{where} has settings this version does not know: {', '.join(unknown)}; it was "
-            "written by a newer hinted-networks: upgrade it to read this checkpoint"
-        )
-    return dict(d)
-
-
-def from_dict(d: dict[str, Any], source: str = "the config") -> TrainConfig:
-    """The ``TrainConfig`` of ``to_dict``'s output (a checkpoint's ``config``).
-
-    A setting added since ``d`` was written takes its default (the value that run trained
-    with); one that this version does not know, or a malformed entry, is a
-    ``CheckpointError`` naming ``source``.
-    """
-    d = _fields(TrainConfig, d, source)
+        raise CheckpointError(f"{source} is {type(d).__name__}, not a mapping of settings")
     try:
-        m = _fields(ModelConfig, d["model"], f"{source}'s model")
-        d["model"] = ModelConfig(**{**m, "hidden": tuple(m["hidden"]) if m.get("hidden") else None})
-        hn = _fields(HintNoise, d["hint_noise"], f"{source}'s hint_noise")
-        d["hint_noise"] = HintNoise(
-            tuple(hn["sigma"]), tuple(hn["mixture"]) if hn.get("mixture") else None
+        return TrainConfig.model_validate(upgrade(d))
+    except ValidationError as e:
+        unknown = sorted(
+            ".".join(map(str, err["loc"])) for err in e.errors() if err["type"] == "extra_forbidden"
         )
-        r = _fields(RefineConfig, d["refine"], f"{source}'s refine")
-        refine: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in r.items()}
-        d["refine"] = RefineConfig(**refine)
-        # absent before it existed: off
-        d["self_hints"] = SelfHints(
-            **_fields(SelfHints, d.get("self_hints", {}), f"{source}'s self_hints")
-        )
-        return TrainConfig(**d)
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{source} is malformed ({type(e).__name__}: {e})") from e
+        if unknown:
+            raise CheckpointError(
+                f"{source} has settings this version does not know: {', '.join(unknown)}; it "
+                "was written by a newer hinted-networks: upgrade it to read this checkpoint"
+            ) from None
+        raise CheckpointError(f"{source} is malformed ({first_error(e, 'the config')})") from None
 
 
 def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -276,13 +229,15 @@ class Trainer:
             state = load_checkpoint(self.ckpt_path)
             # through from_dict: a setting added since the checkpoint was written compares at
             # its default, the value that run trained with
-            old = to_dict(from_dict(state["config"], f"{self.ckpt_path}'s config"))
-            if old["model"] != to_dict(cfg)["model"]:
+            before = from_dict(state["config"], f"{self.ckpt_path}'s config")
+            if before.model != cfg.model:
                 raise CheckpointError(
-                    f"{self.ckpt_path} holds a {old['model']} model, not {to_dict(cfg)['model']}; "
-                    "use another --out folder or the same model settings"
+                    f"{self.ckpt_path} holds a {dict(before.model)} model, not "
+                    f"{dict(cfg.model)}; use another --out folder or the same model settings"
                 )
-            self._changed = _changes(old, to_dict(cfg), allow_changes, self.ckpt_path)
+            # compared by each setting's one name, as --change names them
+            old, new = before.flat(), cfg.flat()
+            self._changed = _changes(old, new, allow_changes, self.ckpt_path)
             whitening = Whitening()
             self._saved_step = int(state["step"])
         else:
@@ -298,9 +253,7 @@ class Trainer:
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
         self.bf16 = use_bfloat16(cfg.precision, self.device)
-        self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_in_whitened).to(
-            self.device
-        )
+        self.loss = PoseLoss(self.model.whitening, in_metres=not cfg.loss_whitened).to(self.device)
         self.opt = make_optimizer([*self.model.parameters(), *self.loss.parameters()], cfg.lr)
         self.objective = Objective(self.model, self.loss)
         self.net: nn.Module = self.objective
@@ -441,8 +394,8 @@ class Trainer:
         hint, plan = None, None
         if model.cfg.hinted:
             target_w = w.whiten(targets(poses.double())).float()  # (B, 5)
-            hint = self.cfg.hint_noise.sample(target_w.cpu(), self.hint_gen).to(self.device)
-            if self.cfg.self_hints.fraction > 0:
+            hint = noisy_hints(self.cfg.hint_noise, target_w.cpu(), self.hint_gen).to(self.device)
+            if self.cfg.self_hints.hint_self > 0:
                 plan = plan_self_hints(
                     self.cfg.self_hints,
                     self.cfg.refine,

@@ -11,7 +11,7 @@ with the same seeds, each fed by the same local generators (restarted per seed,
 so each seed has its own training stream), and evaluates each on one fixed set
 of the region's test scenes: from an uninformed first hint (a unit normal draw,
 refined until it converges) and from an informed one (a position fix with
-``informed_sigma_m`` metres and ``informed_heading_deg`` degrees of error). It
+``informed_sigma`` metres and ``informed_heading`` degrees of error). It
 writes ``config.yaml``, ``runs.json`` (steps, times), ``predictions.csv`` (every
 sample's truth, prediction, errors and iterations), ``table.md``, the training
 logs (median error against training steps) and plots. ``table`` recomputes the

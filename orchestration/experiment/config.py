@@ -7,12 +7,20 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocols import first_error
-from protocols.defaults import HINT_SIGMA, HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
+from protocols.defaults import HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
+from trainer.config import (
+    Backbone,
+    Choose,
+    HintNoise,
+    Precision,
+    RefineConfig,
+    SelfHints,
+    TrainConfig,
+)
 from trainer.errors import TrainerError
-from trainer.settings import Backbone, Choose, Precision
 
 TRIVIAL = TRIVIAL_NAME
 FIX = "the position fix itself (no network)"
@@ -22,18 +30,22 @@ STARTS = ("uninformed", "informed", "uninformed-train")
 CONSENSUS: tuple[Choose, ...] = ("consensus",)
 
 
-class ModelSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class ModelSpec(HintNoise, SelfHints):
+    """A table row: a model's kind and its own settings (``trainer/config.py``'s fields by
+    their one names, ``hint_sigma``, ``hint_self``, ...); ``lr`` and ``precision`` unset are
+    the experiment's."""
 
     label: str = Field(description="the table row")
     kind: ModelKind
-    hint_sigma: tuple[float, float, float, float, float] = HINT_SIGMA
-    hint_mixture: tuple[float, ...] | None = None
-    # inference-matched hints (hinted-train --hint-self P --hint-self-steps K); 0: the paper's
-    hint_self: float = Field(0.0, ge=0, le=1)
-    hint_self_steps: int = Field(3, ge=0, le=50)
-    lr: float | None = None
-    precision: Precision | None = None  # None: the experiment's
+    lr: float | None = Field(None, gt=0)
+    precision: Precision | None = None
+
+
+OLDER_NAMES = {
+    "informed_sigma_m": "informed_sigma",
+    "informed_heading_deg": "informed_heading",
+    "timeout_s": "timeout",
+}
 
 
 class ExperimentConfig(BaseModel):
@@ -57,11 +69,11 @@ class ExperimentConfig(BaseModel):
     eval_seed: int = 12345
     eval_every: int = Field(500, ge=0, description="training steps between convergence evals")
     max_iter: int = Field(30, ge=1)
-    tol: float = 1e-3
-    informed_sigma_m: float = 300.0
-    informed_heading_deg: float = 30.0
+    tol: float = RefineConfig.model_fields["tol"].default
+    informed_sigma: float = RefineConfig.model_fields["informed_sigma"].default
+    informed_heading: float = RefineConfig.model_fields["informed_heading"].default
     device: str | None = None
-    timeout_s: float = 600.0
+    timeout: float = Field(600.0, gt=0, description="seconds without data before giving up")
     whitening_poses: int = Field(10_000, ge=1000)
     # multi-hint inference (hinted-eval --hints K --choose RULE): every hinted row is also
     # evaluated from K first hints per image, one answer by each rule, as rows of their own
@@ -73,6 +85,44 @@ class ExperimentConfig(BaseModel):
     sweep_scales: list[float] = Field(default_factory=lambda: [0.05, 0.1, 0.2, 0.5, 1.0])
     sweep_mixture: tuple[float, ...] = (0.05, 0.2, 1.0)
     sweep_steps: int | None = None
+
+    def run_config(
+        self,
+        spec: ModelSpec,
+        seed: int,
+        steps: int,
+        *,
+        target: int | None = None,
+        minutes: float | None = None,
+    ) -> TrainConfig:
+        """The training run of a row: the experiment's settings for every row, then the
+        row's own, each by its one name (``trainer/config.py``). ``steps`` is the row's
+        budget, ``target`` the step this piece stops at (``--until-step``), ``minutes`` the
+        piece's time left."""
+        flat: dict[str, Any] = {
+            "backbone": self.backbone, "pretrained": self.pretrained, "lr": self.lr,
+            "precision": self.precision, "seed": seed, "steps": target or steps,
+            "max_minutes": minutes, "eval_every": self.eval_every,
+            "whitening_poses": self.whitening_poses,
+            "checkpoint_every": max(1, min(1000, steps)),
+            "log_every": max(1, min(100, steps, self.eval_every or steps)),
+            "tol": self.tol, "max_iter": self.max_iter,
+            **spec.model_dump(exclude={"label"}, exclude_none=True),
+        }  # fmt: skip
+        return TrainConfig.from_flat(flat)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _older_names(cls, v: Any) -> Any:
+        """A config (or a results folder's config.yaml) written with the names these settings
+        had before they took the trainer's: ``informed_sigma_m``, ``informed_heading_deg``,
+        ``timeout_s``."""
+        if isinstance(v, dict):
+            v = dict(v)
+            for old, new in OLDER_NAMES.items():
+                if old in v and new not in v:
+                    v[new] = v.pop(old)
+        return v
 
 
 def load_config(path: Path) -> ExperimentConfig:

@@ -41,13 +41,12 @@ from orchestration.experiment.results import (
 )
 from orchestration.processes import any_exited, free_port, generator_flags, spawn_generators, stop
 from protocols import Split
+from trainer.config import RefineConfig
 from trainer.data import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
 from trainer.evaluate import EvalResult, errors, evaluate, mean_target, trivial_baseline
-from trainer.hints import HintNoise, RefineConfig, SelfHints
-from trainer.models import ModelConfig
 from trainer.predictions import prediction_rows, read_predictions
-from trainer.train import TrainConfig, Trainer
+from trainer.train import Trainer
 
 log = logging.getLogger("hinted.experiment")
 
@@ -94,7 +93,7 @@ class Runner:
             self.reply,
             self.cfg.eval_seed,
             self.cfg.eval_count,
-            timeout_s=self.cfg.timeout_s,
+            timeout_s=self.cfg.timeout,
             split=split,
             gone=self.watch,
         )
@@ -138,24 +137,8 @@ class Runner:
             minutes = (self.deadline - time.monotonic()) / 60
             if minutes <= 0:
                 raise PieceDone(f"the piece's time is spent before {run_dir} (of {steps} steps)")
-        cfg = TrainConfig(
-            model=ModelConfig(
-                kind=spec.kind, backbone=self.cfg.backbone, pretrained=self.cfg.pretrained
-            ),
-            steps=target,
-            max_minutes=minutes,
-            lr=spec.lr or self.cfg.lr,
-            seed=seed,
-            hint_noise=HintNoise(spec.hint_sigma, spec.hint_mixture),
-            self_hints=SelfHints(spec.hint_self, spec.hint_self_steps),
-            eval_every=self.cfg.eval_every,
-            whitening_poses=self.cfg.whitening_poses,
-            checkpoint_every=max(1, min(1000, steps)),
-            log_every=max(1, min(100, steps, self.cfg.eval_every or steps)),
-            refine=RefineConfig(tol=self.cfg.tol, max_iter=self.cfg.max_iter),
-            precision=spec.precision or self.cfg.precision,
-        )
-        source = StreamSource(self.stream, timeout_s=self.cfg.timeout_s, gone=self.watch)
+        cfg = self.cfg.run_config(spec, seed, steps, target=target, minutes=minutes)
+        source = StreamSource(self.stream, timeout_s=self.cfg.timeout, gone=self.watch)
         self.source = source
         try:
             if self.stopping.is_set():
@@ -205,8 +188,8 @@ class Runner:
             tol=self.cfg.tol,
             max_iter=self.cfg.max_iter,
             start="informed" if start == "informed" else "normal",
-            informed_sigma_m=self.cfg.informed_sigma_m,
-            informed_heading_deg=self.cfg.informed_heading_deg,
+            informed_sigma=self.cfg.informed_sigma,
+            informed_heading=self.cfg.informed_heading,
         )
 
     def run(self, specs: list[ModelSpec], seeds: list[int], steps: int) -> dict[str, Any]:
@@ -288,8 +271,8 @@ class Runner:
                             imgs, ps, scn = (
                                 held_out if start.endswith("-train") else (images, poses, scenes)
                             )
-                            rc = dataclasses.replace(
-                                self.refine_cfg(start), n_hints=self.cfg.multi_hints, choose=rule
+                            rc = self.refine_cfg(start).model_copy(
+                                update={"hints": self.cfg.multi_hints, "choose": rule}
                             )
                             r = evaluate(
                                 self.model, imgs, ps, rc, name=label, device=self.device, seed=seed

@@ -1,0 +1,232 @@
+"""What a training run is, described once: a frozen, nested pydantic model.
+
+``TrainConfig`` holds the model, the hint noise, the inference-matched self-hints, the
+refinement at query time, and the run's optimisation and arithmetic. Each setting is one
+field here, with its default and description, and one name everywhere:
+
+- ``hinted-train`` and ``HINTED_TRAINER_*`` (``trainer/settings.py``): ``TrainerSettings``
+  inherits these fields, so a flag is ``--`` and the name (``--hint-sigma``), a variable
+  ``HINTED_TRAINER_`` and the name;
+- an experiment's YAML (``orchestration/experiment/config.py``): a model row is any of these
+  fields, over the experiment's own;
+- the checkpoint: ``model_dump`` is what it stores, ``model_validate`` what reads it back
+  (``upgrade`` first turns a checkpoint written before this model into its layout).
+
+The one exception is the model's kind: ``kind`` here, in configs and in checkpoints, and
+``--model`` (``HINTED_TRAINER_MODEL``) on the command line, its older and documented name.
+
+No torch here: ``--help`` and a bad value answer before torch is imported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_settings import NoDecode  # env lists as "a,b", not JSON (TrainerSettings)
+
+from protocols.defaults import HINT_SIGMA, HINTED_KINDS, ModelKind
+from protocols.settings import listish
+
+BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
+Backbone = Literal["googlenet", "resnet18", "resnet34", "resnet50", "small"]
+Start = Literal["normal", "mean", "uniform", "informed"]
+Choose = Literal["consensus", "residual", "mean"]
+Precision = Literal["auto", "float32", "bfloat16"]
+Sigma = tuple[float, float, float, float, float]
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Architecture(Frozen):
+    """The network's body: what ``--backbone`` and ``--pretrained`` set."""
+
+    backbone: Backbone = Field("googlenet", description="the CNN that embeds the image")
+    pretrained: bool = Field(False, description="ImageNet weights through torchvision")
+
+
+class ModelConfig(Architecture):
+    kind: ModelKind = Field("hinted_residual", description="which model (--model)")
+    hidden: tuple[int, ...] | None = Field(
+        None, description="the head's hidden layers; unset: the paper's for the kind"
+    )
+
+    @property
+    def hinted(self) -> bool:
+        return self.kind in HINTED_KINDS
+
+    def head_hidden(self) -> tuple[int, ...]:
+        if self.hidden is not None:
+            return self.hidden
+        return (2048,) if self.kind == "posenet2" else (1024, 2048, 1024)
+
+
+class HintNoise(Frozen):
+    """Training hints: the truth plus Gaussian noise in the whitened pose space."""
+
+    hint_sigma: Annotated[Sigma, NoDecode] = Field(
+        HINT_SIGMA, description="training hint noise, whitened x y z cos sin"
+    )
+    hint_mixture: Annotated[tuple[float, ...] | None, NoDecode] = Field(
+        None, description="noise scales to mix (each sample draws one)"
+    )
+
+    @field_validator("hint_sigma", "hint_mixture", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return listish(v)
+
+
+class SelfHints(Frozen):
+    """Inference-matched training hints; ``hint_self`` 0 is the paper's setting."""
+
+    hint_self: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="inference-matched hints: this fraction of each batch is hinted with the "
+        "network's own answer after 0..--hint-self-steps refinement steps from a first hint "
+        "drawn as --start draws it (0: the paper's noisy-truth hints only)",
+    )
+    hint_self_steps: int = Field(3, ge=0, le=50, description="most refinement steps (K)")
+
+
+class RefineConfig(Frozen):
+    """Refinement at query time: the first hint, and when to stop feeding answers back."""
+
+    start: Start = Field("normal", description="the first hint")
+    tol: float = Field(
+        1e-3, ge=0, description="whitened units: stop when a hint moves less (0: never early)"
+    )
+    max_iter: int = Field(50, ge=1)
+    hints: int = Field(1, ge=1, le=1024, description="independent first hints per image")
+    choose: Choose | None = Field(
+        None,
+        description="with --hints K > 1: one answer per image, the mean of the largest "
+        "cluster of answers (consensus), the most fixed point (residual) or the mean; "
+        "unset: one row per hint",
+    )
+    uniform_bounds: Annotated[tuple[float, float, float, float] | None, NoDecode] = Field(
+        None, description="for --start uniform: the region's left bottom right top, metres"
+    )
+    uniform_altitude: Annotated[tuple[float, float] | None, NoDecode] = Field(
+        None, description="for --start uniform: min and max metres"
+    )
+    informed_sigma: float = Field(
+        300.0, ge=0, description="for --start informed: position error, metres"
+    )
+    informed_heading: float = Field(
+        30.0, ge=0, description="for --start informed: heading error, degrees"
+    )
+
+    @field_validator("uniform_bounds", "uniform_altitude", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return listish(v)
+
+    @model_validator(mode="after")
+    def _uniform_needs_bounds(self) -> RefineConfig:
+        if self.start == "uniform" and (self.uniform_bounds is None or not self.uniform_altitude):
+            raise ValueError("--start uniform needs --uniform-bounds and --uniform-altitude")
+        return self
+
+
+class RunFields(Frozen):
+    """The run's budget, optimisation and arithmetic."""
+
+    steps: int = Field(1000, ge=1)
+    max_minutes: float | None = Field(
+        None, gt=0, description="also stop (and checkpoint) after this wall time"
+    )
+    lr: float = Field(1e-4, gt=0, description="Adam's learning rate")
+    seed: int = Field(0, ge=0)
+    loss_whitened: bool = Field(False, description="loss in whitened units, not metres")
+    augment: bool = Field(
+        False, description="photometric augmentation (brightness, contrast, colour, haze)"
+    )
+    whitening_poses: int = Field(10_000, ge=1, description="training poses the whitening fits")
+    eval_every: int = Field(500, ge=0, description="steps between convergence evals; 0: none")
+    checkpoint_every: int = Field(500, ge=1)
+    log_every: int = Field(50, ge=1)
+    max_bad_steps: int = Field(
+        10, ge=1, description="non-finite losses in a row before training stops"
+    )
+    precision: Precision = Field(
+        "auto",
+        description="the training step's arithmetic: auto is a bfloat16 autocast where the GPU "
+        "or CPU does it natively (AMX or AVX512-BF16; checked once and logged), float32 "
+        "elsewhere; bfloat16 where it is emulated warns with its measured cost (the head's last "
+        "layer, the loss and evaluation stay float32 either way)",
+    )
+
+
+GROUPS: dict[str, type[Frozen]] = {
+    "model": ModelConfig,
+    "hint_noise": HintNoise,
+    "self_hints": SelfHints,
+    "refine": RefineConfig,
+}
+
+
+class TrainConfig(RunFields):
+    """One training run: the flat ``RunFields`` and a group per part."""
+
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    hint_noise: HintNoise = Field(default_factory=HintNoise)
+    self_hints: SelfHints = Field(default_factory=SelfHints)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any]) -> TrainConfig:
+        """The run of flat settings (``TrainerSettings``'s, an experiment row's): each field
+        by its name, into its group; ``model`` is the kind. Names of no field are ignored."""
+        flat = dict(values)
+        if "model" in flat and not isinstance(flat["model"], Mapping | BaseModel):
+            flat["kind"] = flat.pop("model")
+        top = {k: flat[k] for k in RunFields.model_fields if k in flat}
+        groups = {
+            name: group.model_validate({k: flat[k] for k in group.model_fields if k in flat})
+            for name, group in GROUPS.items()
+        }
+        return cls.model_validate({**top, **groups})
+
+    def flat(self) -> dict[str, Any]:
+        """Every setting by its one name (``model`` the kind's group as a whole)."""
+        out = {k: getattr(self, k) for k in RunFields.model_fields}
+        for name in GROUPS:
+            out.update(dict(getattr(self, name)))
+        return out
+
+
+# a checkpoint written before TrainConfig was this model (dataclasses, before issue 24) named
+# some settings otherwise; ``upgrade`` renames them
+OLD_NAMES = {
+    "loss_in_whitened": ("", "loss_whitened"),
+    "hint_noise.sigma": ("hint_noise", "hint_sigma"),
+    "hint_noise.mixture": ("hint_noise", "hint_mixture"),
+    "self_hints.fraction": ("self_hints", "hint_self"),
+    "self_hints.steps": ("self_hints", "hint_self_steps"),
+    "refine.n_hints": ("refine", "hints"),
+    "refine.informed_sigma_m": ("refine", "informed_sigma"),
+    "refine.informed_heading_deg": ("refine", "informed_heading"),
+    "refine.bounds": ("refine", "uniform_bounds"),
+    "refine.altitude": ("refine", "uniform_altitude"),
+}
+
+
+def upgrade(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config in today's layout: the old names renamed (``OLD_NAMES``), the
+    rest as it is (a setting added since takes its default when validated)."""
+    out: dict[str, Any] = {k: dict(v) if isinstance(v, Mapping) else v for k, v in d.items()}
+    for old, (group, new) in OLD_NAMES.items():
+        where, _, key = old.rpartition(".")
+        holder = out.get(where) if where else out
+        if isinstance(holder, dict) and key in holder:
+            value = holder.pop(key)
+            target = out.setdefault(group, {}) if group else out
+            if isinstance(target, dict):
+                target.setdefault(new, value)
+    return out
