@@ -38,9 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from generator.cache import PreparedScene, SceneCache  # noqa: E402
-from generator.camera import PoseSampler, half_extent, warp_matrix  # noqa: E402
+from generator.camera import PoseSampler, half_extent  # noqa: E402
 from generator.regions import load_scene  # noqa: E402
-from generator.render import Renderer  # noqa: E402
+from generator.render import Renderer, warp_matrix  # noqa: E402
 from generator.scenes import SceneSource  # noqa: E402
 from protocols import Camera, Pose  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Scenes, the orthographic camera and the renderer (and, later, the stream).
+"""Scenes, the orthographic camera, the renderer, the stream and the HTTP preview.
 
 Data flow: source raster -> ``scenes`` (load, reproject, 8-bit ``convert``) ->
 ``cache`` (memory-mapped arrays and pyramid) -> ``regions`` (scenes on one grid,

@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from generator.errors import FootprintOutsideSceneError, FootprintTooLargeError, NoValidPoseError
 from generator.pyramid import Validity
@@ -28,27 +27,6 @@ from protocols import Camera, Pose
 
 TWO_PI = 2.0 * math.pi
 log = logging.getLogger("hinted.camera")
-
-
-def level_for(camera: Camera, altitude: float, pixel_size: float, n_levels: int) -> int:
-    """The pyramid level whose pixels are at most as large as the output's ground pixels."""
-    ratio = camera.gsd(altitude) / pixel_size
-    if ratio <= 1.0:
-        return 0
-    return min(math.floor(math.log2(ratio) + 1e-9), n_levels - 1)
-
-
-def warp_matrix(pose: Pose, camera: Camera, grid: Grid, level: int = 0) -> npt.NDArray[np.float64]:
-    """2 x 3 matrix from output pixel (c, r) to scene pixel (col, row) at ``level``, OpenCV centres."""
-    left, _, _, top = grid.bounds
-    scale = grid.pixel_size * (1 << level)  # metres per pixel at this level
-    s = camera.gsd(pose.altitude) / scale
-    cos, sin = math.cos(pose.yaw), math.sin(pose.yaw)
-    u0 = 0.5 - camera.width / 2.0
-    v0 = 0.5 - camera.height / 2.0
-    cx = (pose.x - left) / scale - 0.5 + s * (u0 * cos - v0 * sin)
-    cy = (top - pose.y) / scale - 0.5 + s * (u0 * sin + v0 * cos)
-    return np.array([[s * cos, -s * sin, cx], [s * sin, s * cos, cy]])
 
 
 def half_extent(camera: Camera, altitude: float, yaw: float) -> tuple[float, float]:

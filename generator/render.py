@@ -36,7 +36,8 @@ import numpy as np
 import numpy.typing as npt
 
 from generator.cache import PreparedScene
-from generator.camera import check_inside, check_valid, level_for, warp_matrix
+from generator.camera import check_inside, check_valid
+from generator.scenes import Grid
 from protocols import Camera, Pose
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -49,6 +50,28 @@ FILTERS: tuple[str, ...] = get_args(Filter)
 # an output pixel. Measured on 20 m checkers (tests/test_antialias.py), ceil(ratio) taps
 # leave up to 1.8x the reference's moire at 2.5 to 3 km; 4 taps leave none.
 MAX_TAPS = 4
+
+
+def fast_plan(camera: Camera, altitude: float, pixel_size: float, n_levels: int) -> int:
+    """The fast filter's pyramid level: the one whose pixels are at most as large as the
+    output's ground pixels (one bilinear warp from it)."""
+    ratio = camera.gsd(altitude) / pixel_size
+    if ratio <= 1.0:
+        return 0
+    return min(math.floor(math.log2(ratio) + 1e-9), n_levels - 1)
+
+
+def warp_matrix(pose: Pose, camera: Camera, grid: Grid, level: int = 0) -> npt.NDArray[np.float64]:
+    """2 x 3 matrix from output pixel (c, r) to scene pixel (col, row) at ``level``, OpenCV centres."""
+    left, _, _, top = grid.bounds
+    scale = grid.pixel_size * (1 << level)  # metres per pixel at this level
+    s = camera.gsd(pose.altitude) / scale
+    cos, sin = math.cos(pose.yaw), math.sin(pose.yaw)
+    u0 = 0.5 - camera.width / 2.0
+    v0 = 0.5 - camera.height / 2.0
+    cx = (pose.x - left) / scale - 0.5 + s * (u0 * cos - v0 * sin)
+    cy = (top - pose.y) / scale - 0.5 + s * (u0 * sin + v0 * cos)
+    return np.array([[s * cos, -s * sin, cx], [s * sin, s * cos, cy]])
 
 
 def exact_plan(
@@ -110,7 +133,7 @@ class Renderer:
         if self.filter == "exact":
             level, k = exact_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
         else:
-            level, k = level_for(cam, pose.altitude, self.grid.pixel_size, len(self._levels)), 1
+            level, k = fast_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels)), 1
         if out is None:
             out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         if k == 1:

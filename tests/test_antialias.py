@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from generator.cache import PreparedScene, SceneCache, prepare_in_memory
-from generator.camera import PoseSampler, warp_matrix
+from generator.camera import PoseSampler
 from generator.regions import build_region, descriptor_for
-from generator.render import Renderer, exact_plan
+from generator.render import Renderer, exact_plan, warp_matrix
 from generator.scenes import Grid, SceneSource
 from protocols import Camera, Pose
 from tests.conftest import FAKE_ORIGIN, SHARED_DATA

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from generator.cache import PreparedScene, prepare_in_memory
-from generator.camera import PoseSampler, warp_matrix
+from generator.camera import PoseSampler
 from generator.errors import FootprintOutsideSceneError, FootprintTooLargeError
 from generator.regions import descriptor_for
-from generator.render import Renderer
+from generator.render import Renderer, warp_matrix
 from generator.scenes import Grid
 from protocols import Camera, Pose, footprint_corners
 from tests.conftest import FAKE_ORIGIN
