@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import numpy.typing as npt
-from fastapi import FastAPI, Query, Request
+from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -142,30 +142,9 @@ def _pose_headers(scene: str, pose: Pose) -> dict[str, str]:
     }
 
 
-def create_app(
-    region: Region,
-    camera: Camera,
-    altitude_range: tuple[float, float],
-    *,
-    max_size: int = 1024,
-    max_invalid: float = 0.0,
-    filter: Filter = "exact",
-    runs: Path | None = None,
-    localize_url: str | None = None,
-    health: Callable[[], dict[str, object]] | None = None,
-    limits: ServerLimits | None = None,
-) -> FastAPI:
-    """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
-    ``limits`` bounds the requests in progress and their bodies (generator/serving.py)."""
-    app = FastAPI(
-        title="Hinted Networks generator preview",
-        description="Rendered camera frames of the loaded region for any pose. Output sides are "
-        f"limited to {max_size} pixels.",
-        version="2",
-    )
-    scenes = {s.id: s for s in region.scenes}
-    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
-
+def add_error_handlers(app: FastAPI) -> None:
+    """Library errors to status codes (``DEFAULT_STATUS_CODES``), every 422 in FastAPI's shape,
+    Starlette's own refusals and anything unforeseen in the app's error body."""
     for exc, code in DEFAULT_STATUS_CODES.items():
 
         def handler(request: Request, e: Exception, code: int = code) -> JSONResponse:
@@ -197,17 +176,73 @@ def create_app(
             status_code=500, content={"detail": "internal server error", "error": type(e).__name__}
         )
 
-    @app.middleware("http")
-    async def seeded_preview(request: Request, call_next: Callable[[Request], Any]) -> Any:
-        """``/preview?seed=N``, the older spelling of ``/preview/random?seed=N``."""
-        q = request.query_params
-        if request.url.path == "/preview" and "seed" in q:
-            if any(k in q for k in ("x", "y", "altitude")):
-                item = {"loc": ["query", "seed"], "msg": "give either x, y and altitude (and "
-                        "yaw), or a seed (GET /preview/random)", "type": "value_error"}  # fmt: skip
-                return JSONResponse(status_code=422, content={"detail": [item]})
-            request.scope["path"] = "/preview/random"
-        return await call_next(request)
+
+async def seeded_preview(request: Request, call_next: Callable[[Request], Any]) -> Any:
+    """``/preview?seed=N``, the older spelling of ``/preview/random?seed=N`` (middleware)."""
+    q = request.query_params
+    if request.url.path == "/preview" and "seed" in q:
+        if any(k in q for k in ("x", "y", "altitude")):
+            item = {"loc": ["query", "seed"], "msg": "give either x, y and altitude (and "
+                    "yaw), or a seed (GET /preview/random)", "type": "value_error"}  # fmt: skip
+            return JSONResponse(status_code=422, content={"detail": [item]})
+        request.scope["path"] = "/preview/random"
+    return await call_next(request)
+
+
+# below a metre a crop is one scene pixel blown up (and 5e-324 m is no altitude at all)
+Altitude = Annotated[float, Query(ge=MIN_ALTITUDE, description="metres above ground")]
+Fov = Annotated[float, Query(ge=1, le=170, description="degrees")]
+
+
+def pose_query(
+    x: Annotated[float, Query(description="easting, metres, scene CRS")],
+    y: Annotated[float, Query(description="northing, metres, scene CRS")],
+    altitude: Altitude,
+    yaw: Annotated[float, Query(description="radians, clockwise from grid north")] = 0.0,
+) -> Pose:
+    """A pose from its query parameters (a FastAPI dependency)."""
+    return Pose(x=x, y=y, altitude=altitude, yaw=yaw)
+
+
+def camera_query(camera: Camera, max_size: int) -> Callable[..., Camera]:
+    """A dependency that reads a camera from ``width``, ``height`` and ``hfov_deg``, each
+    defaulting to ``camera``'s, sides up to ``max_size``."""
+    Size = Annotated[int, Query(ge=8, le=max_size, description=f"pixels, at most {max_size}")]
+
+    def query(
+        width: Size = camera.width, height: Size = camera.height, hfov_deg: Fov = camera.hfov_deg
+    ) -> Camera:
+        return Camera(width=width, height=height, hfov_deg=hfov_deg)
+
+    return query
+
+
+def create_app(
+    region: Region,
+    camera: Camera,
+    altitude_range: tuple[float, float],
+    *,
+    max_size: int = 1024,
+    max_invalid: float = 0.0,
+    filter: Filter = "exact",
+    runs: Path | None = None,
+    localize_url: str | None = None,
+    health: Callable[[], dict[str, object]] | None = None,
+    limits: ServerLimits | None = None,
+) -> FastAPI:
+    """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
+    ``limits`` bounds the requests in progress and their bodies (generator/serving.py)."""
+    app = FastAPI(
+        title="Hinted Networks generator preview",
+        description="Rendered camera frames of the loaded region for any pose. Output sides are "
+        f"limited to {max_size} pixels.",
+        version="2",
+    )
+    scenes = {s.id: s for s in region.scenes}
+    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
+
+    add_error_handlers(app)
+    app.middleware("http")(seeded_preview)
 
     def scene_info(scene_id: str) -> SceneInfo:
         scene = scenes.get(scene_id)
@@ -253,10 +288,8 @@ def create_app(
     def get_scene(scene_id: str) -> SceneInfo:
         return scene_info(scene_id)
 
-    Size = Annotated[int, Query(ge=8, le=max_size, description=f"pixels, at most {max_size}")]
-    Fov = Annotated[float, Query(ge=1, le=170, description="degrees")]
-    # below a metre a crop is one scene pixel blown up (and 5e-324 m is no altitude at all)
-    Altitude = Annotated[float, Query(ge=MIN_ALTITUDE, description="metres above ground")]
+    LensQuery = Annotated[Camera, Depends(camera_query(camera, max_size))]
+    PoseQuery = Annotated[Pose, Depends(pose_query)]
 
     def crop(scene_id: str, pose: Pose, cam: Camera) -> Response:
         if scene_id not in scenes:
@@ -267,32 +300,23 @@ def create_app(
     @app.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview(
         scene: Annotated[str, Query(description="scene id (GET /scenes)")],
-        x: Annotated[float, Query(description="easting, metres, scene CRS")],
-        y: Annotated[float, Query(description="northing, metres, scene CRS")],
-        altitude: Altitude,
-        yaw: Annotated[float, Query(description="radians, clockwise from grid north")] = 0.0,
-        width: Size = camera.width,
-        height: Size = camera.height,
-        hfov_deg: Fov = camera.hfov_deg,
+        pose: PoseQuery,
+        cam: LensQuery,
     ) -> Response:
         """The crop a camera at this pose sees."""
-        cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
-        return crop(scene, Pose(x=x, y=y, altitude=altitude, yaw=yaw), cam)
+        return crop(scene, pose, cam)
 
     @app.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview_random(
         seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="draws a valid pose")],
+        cam: LensQuery,
         scene: Annotated[
             str | None, Query(description="scene id (default: drawn from the seed)")
         ] = None,
-        width: Size = camera.width,
-        height: Size = camera.height,
-        hfov_deg: Fov = camera.hfov_deg,
     ) -> Response:
         """The crop at a valid pose drawn from ``seed`` (the same seed, the same crop): at an
         altitude of the generator's range, or, for a lens too wide for the region there, at
         one where every heading's footprint fits (X-Pose-Altitude says which)."""
-        cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
         rng = np.random.default_rng(seed)
         ids = list(scenes)
         scene_id = scene or ids[int(rng.integers(len(ids)))]
