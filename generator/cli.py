@@ -35,9 +35,8 @@ from generator.serving import server_config
 from generator.settings import (
     CAMERA_FIELDS,
     PREVIEW_FIELDS,
-    REPLY_FIELDS,
+    RUN_FIELDS,
     SOURCE_FIELDS,
-    STREAM_FIELDS,
     GeneratorSettings,
     load_settings,
 )
@@ -53,12 +52,12 @@ log = logging.getLogger("hinted.generator")
 COMMANDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "run": (
         "render training batches onto the ZeroMQ stream and answer render requests",
-        (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS),
+        RUN_FIELDS,
     ),
     "serve": (
         "answer render requests only (evaluation sets, explicit poses, overviews); it takes "
         "run's settings, so one set of flags starts either, and ignores the stream's",
-        (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS),
+        RUN_FIELDS,
     ),
     "preview": (
         "serve the REST preview (FastAPI on uvicorn)",

@@ -199,6 +199,8 @@ PREVIEW_FIELDS = (
     "serve_preview", "preview_host", "preview_port", "preview_max_size", "preview_max_connections",
     "preview_max_requests", "preview_timeout_s", "runs", "localize_url",
 )  # fmt: skip
+# what `hinted-generator run` (and `serve`) read: every part of the service
+RUN_FIELDS = (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS)
 
 
 def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:

@@ -560,13 +560,13 @@ def test_idle_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) ->
     a second (the longest-idle sockets make room), every held socket is closed by the header
     timeout, the scenes answer after, and they cost little memory (each bound on its own:
     tests/test_serving.py)."""
-    import select
     import socket
 
     import httpx
 
     from generator.cli import _preview_server
     from generator.settings import load_settings
+    from tests.test_serving import _closed
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -580,16 +580,6 @@ def test_idle_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) ->
     scene = region.scenes[0].id
     before = rss()
     held = []
-
-    def closed(c: socket.socket) -> bool:
-        try:
-            while select.select([c], [], [], 0)[0]:
-                if not c.recv(65536):
-                    return True
-        except OSError:
-            return True
-        return False
-
     try:
         for _ in range(300):  # half-sent requests, never finished
             c = socket.create_connection(("127.0.0.1", port), timeout=5)
@@ -599,7 +589,7 @@ def test_idle_clients_cannot_hold_the_preview(region: Region, tmp_path: Path) ->
         assert httpx.get(url, timeout=10).status_code == 200
         assert time.monotonic() - t0 < 1.0
         assert rss() - before < 64 * 2**20
-        _wait(lambda: all(closed(c) for c in held), "the idle sockets to be closed", 4.0)
+        _wait(lambda: all(_closed(c) for c in held), "the idle sockets to be closed", 4.0)
         assert time.monotonic() - t0 < 4.0  # the 2 s header timeout, and slack
         r = httpx.get(f"http://127.0.0.1:{port}/scenes/{scene}", timeout=10)
         assert r.status_code == 200 and r.json()["id"] == scene

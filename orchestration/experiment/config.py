@@ -152,16 +152,9 @@ def check_generator(cfg: ExperimentConfig, path: Path) -> None:
 
     if missing(("generator",)) is not None:
         return
-    from generator.settings import (
-        CAMERA_FIELDS,
-        PREVIEW_FIELDS,
-        REPLY_FIELDS,
-        SOURCE_FIELDS,
-        STREAM_FIELDS,
-        GeneratorSettings,
-    )
+    from generator.settings import RUN_FIELDS, GeneratorSettings
 
-    known = {*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS}
+    known = set(RUN_FIELDS)
     for key in cfg.generator:
         if key in SET_BY_THE_EXPERIMENT:
             raise TrainerError(
