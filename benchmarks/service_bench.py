@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 import zmq
 
+from generator.render import RenderContext
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -51,7 +53,7 @@ def child_replica(addr: str, batches: int) -> None:
 
     cv2.setNumThreads(1)
     region = synthetic_region(cache=SceneCache(CACHE))
-    maker = BatchMaker(region, Camera(), (2000.0, 3000.0), split=Split.train)
+    maker = BatchMaker(region, RenderContext(Camera(), (2000.0, 3000.0)), split=Split.train)
     buf = np.empty((64, 224, 224, 3), np.uint8)
     maker.batch(batch_seeds(1, "warm", 0, 64), buf, replica="warm", sequence=0)  # map pages
     offline, streamed, blocked = [], [], 0.0

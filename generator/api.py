@@ -31,7 +31,7 @@ from generator.errors import (
     UnknownSceneError,
 )
 from generator.regions import Region
-from generator.render import Filter, Renderer
+from generator.render import RenderContext, Renderer
 from generator.render import overview as overview_image
 from generator.serving import RequestLimits, ServerLimits
 from generator.viewer import add_viewer
@@ -219,12 +219,9 @@ def camera_query(camera: Camera, max_size: int) -> Callable[..., Camera]:
 
 def create_app(
     region: Region,
-    camera: Camera,
-    altitude_range: tuple[float, float],
+    render: RenderContext,
     *,
     max_size: int = 1024,
-    max_invalid: float = 0.0,
-    filter: Filter = "exact",
     runs: Path | None = None,
     localize_url: str | None = None,
     health: Callable[[], dict[str, object]] | None = None,
@@ -232,6 +229,8 @@ def create_app(
 ) -> FastAPI:
     """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
     ``limits`` bounds the requests in progress and their bodies (generator/serving.py)."""
+    camera, altitude_range = render.camera, render.altitude_range
+    max_invalid, filter = render.max_invalid, render.filter
     app = FastAPI(
         title="Hinted Networks generator preview",
         description="Rendered camera frames of the loaded region for any pose. Output sides are "

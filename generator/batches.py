@@ -23,7 +23,7 @@ from generator.cache import PreparedScene
 from generator.camera import PoseSampler
 from generator.errors import RegionError
 from generator.regions import Region
-from generator.render import Filter, Renderer
+from generator.render import RenderContext, Renderer
 from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, poses_array
 
 
@@ -68,14 +68,7 @@ class BatchMaker:
     """Draws samples from seeds over a set of scenes and renders them into batches."""
 
     def __init__(
-        self,
-        region: Region,
-        camera: Camera,
-        altitude_range: tuple[float, float],
-        *,
-        split: Split | None = Split.train,
-        max_invalid: float = 0.0,
-        filter: Filter = "exact",
+        self, region: Region, render: RenderContext, *, split: Split | None = Split.train
     ) -> None:
         scenes: Sequence[PreparedScene] = (
             region.split(split) if split is not None else region.scenes
@@ -86,12 +79,17 @@ class BatchMaker:
                 "give some scenes that split in the manifest, or let the split be drawn"
             )
         self.region = region
-        self.camera = camera
+        self.camera = camera = render.camera
         self.scenes = tuple(scenes)
         self.sampler = PoseSampler(
-            camera, region.grid, region.validity, altitude_range, max_invalid, name=region.name
+            camera,
+            region.grid,
+            region.validity,
+            render.altitude_range,
+            render.max_invalid,
+            name=region.name,
         )
-        self.renderers = {s.id: Renderer(s, camera, filter) for s in region.scenes}
+        self.renderers = {s.id: Renderer(s, camera, render.filter) for s in region.scenes}
 
     def sample(self, seed: int, scene_index: int | None = None) -> Sample:
         """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""

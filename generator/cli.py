@@ -97,7 +97,6 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
     if threading.current_thread() is threading.main_thread():  # tests run it in a thread
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
-    camera = settings.camera
     curve = load_keys(settings.curve_keys) if settings.curve_keys else None
     # our own context: terminating it at the end waits for queued batches to go out
     ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
@@ -111,11 +110,8 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
     if settings.reply_address:
         server = RenderServer(
             region,
-            camera,
-            settings.altitude,
+            settings.render,
             SocketOptions(settings.reply_address, bind=True, curve=curve),
-            max_invalid=settings.max_invalid,
-            filter=settings.filter,
             max_count=settings.max_eval_count,
             max_reply_bytes=settings.max_reply_mib * 2**20,
             stats=stats,
@@ -150,14 +146,7 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
             target=web.run, kwargs={"sockets": [web_socket]}, name="preview", daemon=True
         )
         web_thread.start()
-    maker = BatchMaker(
-        region,
-        camera,
-        settings.altitude,
-        split=Split.train,
-        max_invalid=settings.max_invalid,
-        filter=settings.filter,
-    )
+    maker = BatchMaker(region, settings.render, split=Split.train)
     stream = SampleStream(
         maker,
         SocketOptions(
@@ -204,11 +193,8 @@ def _preview_server(
 
     app = create_app(
         region,
-        settings.camera,
-        settings.altitude,
+        settings.render,
         max_size=settings.preview_max_size,
-        max_invalid=settings.max_invalid,
-        filter=settings.filter,
         runs=settings.runs,
         localize_url=settings.localize_url,
         health=health,

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import cv2
@@ -88,6 +89,18 @@ def exact_plan(
     level = min(max(0, math.floor(math.log2(ratio) + 1e-9) - 1), n_levels - 1)
     k = min(MAX_TAPS, math.ceil(2.0 * ratio / (1 << level) - 1e-9))
     return level, k
+
+
+@dataclass(frozen=True)
+class RenderContext:
+    """What a service renders with, one object from the settings to every part that draws
+    poses or crops (the batch maker, the render server, the preview): the camera, the
+    altitudes poses are drawn from, the no-data fraction a crop may hold and the filter."""
+
+    camera: Camera
+    altitude_range: tuple[float, float]
+    max_invalid: float = 0.0
+    filter: Filter = "exact"
 
 
 def _corners(cam: Camera) -> npt.NDArray[np.float64]:

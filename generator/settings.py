@@ -14,7 +14,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from generator.convert import Conversion
-from generator.render import Filter
+from generator.render import Filter, RenderContext
 from generator.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
@@ -163,6 +163,11 @@ class GeneratorSettings(BaseSettings):
             max_connections=self.preview_max_connections,
             max_requests=self.preview_max_requests,
         )
+
+    @property
+    def render(self) -> RenderContext:
+        """What every part of the service renders with (one object, generator/render.py)."""
+        return RenderContext(self.camera, self.altitude, self.max_invalid, self.filter)
 
     @property
     def camera(self) -> Camera:

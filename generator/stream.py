@@ -31,7 +31,7 @@ from zmq.utils.monitor import recv_monitor_message
 from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
 from generator.errors import GeneratorError, UnknownSceneError
 from generator.regions import Region
-from generator.render import Filter, Renderer, overview
+from generator.render import RenderContext, Renderer, overview
 from protocols import (
     Camera,
     FrameError,
@@ -326,12 +326,9 @@ class RenderServer:
     def __init__(
         self,
         region: Region,
-        camera: Camera,
-        altitude_range: tuple[float, float],
+        render: RenderContext,
         socket_opts: SocketOptions,
         *,
-        max_invalid: float = 0.0,
-        filter: Filter = "exact",
         max_count: int = 4096,
         max_reply_bytes: int = MAX_REPLY_BYTES,
         stats: StreamStats | None = None,
@@ -340,11 +337,9 @@ class RenderServer:
         self.max_reply_bytes = max_reply_bytes
         self.throttle = Throttle(log)
         self.region = region
-        self.camera = camera
-        self.altitude_range = altitude_range
+        self.render = render
+        self.camera = render.camera  # the default; a request may name its own
         self.opts = socket_opts
-        self.max_invalid = max_invalid
-        self.filter: Filter = filter
         self.max_count = max_count
         self.stats = stats or StreamStats()
         self.ctx = context or zmq.Context.instance()
@@ -358,14 +353,7 @@ class RenderServer:
         key = (split, camera)
         maker = self._makers.pop(key, None)
         if maker is None:
-            maker = BatchMaker(
-                self.region,
-                camera,
-                self.altitude_range,
-                split=split,
-                max_invalid=self.max_invalid,
-                filter=self.filter,
-            )
+            maker = BatchMaker(self.region, replace(self.render, camera=camera), split=split)
         self._makers[key] = maker  # most recent last
         while len(self._makers) > MAX_CAMERAS:
             self._makers.pop(next(iter(self._makers)))
@@ -435,9 +423,9 @@ class RenderServer:
     def _render(self, req: RenderRequest) -> list[bytes | memoryview]:
         camera = req.camera or self.camera
         if req.poses is not None and req.scene_id is not None:
-            images = Renderer(self.region.scene(req.scene_id), camera, self.filter).render_batch(
-                req.poses, max_invalid=self.max_invalid
-            )
+            images = Renderer(
+                self.region.scene(req.scene_id), camera, self.render.filter
+            ).render_batch(req.poses, max_invalid=self.render.max_invalid)
             samples = [SampleInfo(scene_id=req.scene_id, seed=0) for _ in req.poses]
             header = make_header(
                 self.region.name,

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from generator.api import create_app
 from generator.cache import SceneCache
 from generator.regions import build_region
-from generator.render import Renderer
+from generator.render import RenderContext, Renderer
 from generator.scenes import SceneSource
 from protocols import Camera, Pose
 
@@ -23,7 +23,9 @@ def setup(fake_tile: Path, tmp_path: Path):  # type: ignore[no-untyped-def]
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
-    app = create_app(region, CAM, ALT, max_size=256, health=lambda: {"crops_per_s": 0.0})
+    app = create_app(
+        region, RenderContext(CAM, ALT), max_size=256, health=lambda: {"crops_per_s": 0.0}
+    )
     return region, TestClient(app)
 
 

@@ -25,6 +25,7 @@ from schemathesis.checks import (
 from generator.api import create_app
 from generator.cache import SceneCache
 from generator.regions import build_region
+from generator.render import RenderContext
 from generator.scenes import SceneSource
 from protocols import Camera
 
@@ -46,7 +47,10 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
 
     write_run(tmp_path / "runs" / "one")  # the viewer's run endpoints have a run to serve
     app = create_app(
-        region, Camera(width=32, height=32), (120.0, 200.0), max_size=128, runs=tmp_path / "runs"
+        region,
+        RenderContext(Camera(width=32, height=32), (120.0, 200.0)),
+        max_size=128,
+        runs=tmp_path / "runs",
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     calls: dict[str, int] = {}
@@ -88,7 +92,9 @@ def test_what_the_document_allows_is_served_and_what_it_cannot_serve_it_states(
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
-    app = create_app(region, Camera(width=32, height=32), (120.0, 200.0), max_size=128)
+    app = create_app(
+        region, RenderContext(Camera(width=32, height=32), (120.0, 200.0)), max_size=128
+    )
     client = TestClient(app)
     r = client.get("/preview/random?seed=3&scene=fake&width=32&height=32&hfov_deg=169")
     assert r.status_code == 200 and r.content[:4] == b"\x89PNG"

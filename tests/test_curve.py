@@ -16,6 +16,7 @@ import zmq
 
 from generator.batches import BatchMaker
 from generator.regions import Region
+from generator.render import RenderContext
 from generator.stream import RenderServer, SampleStream, SocketOptions
 from orchestration.farm import main as farm_main
 from protocols import Camera, Split
@@ -43,7 +44,7 @@ def region(tmp_path_factory: pytest.TempPathFactory) -> Region:
 def start_stream(
     region: Region, ctx: zmq.Context[zmq.Socket[bytes]], opts: SocketOptions, replica: str
 ) -> tuple[SampleStream, threading.Event, threading.Thread]:
-    maker = BatchMaker(region, CAMERA, (300.0, 400.0), split=Split.train)
+    maker = BatchMaker(region, RenderContext(CAMERA, (300.0, 400.0)), split=Split.train)
     stream = SampleStream(maker, opts, batch_size=4, replica=replica, context=ctx)
     stop = threading.Event()
     t = threading.Thread(target=stream.run, args=(stop,), daemon=True)
@@ -139,8 +140,7 @@ def test_curve_render_server_serves_the_trainer_key_only(
     auth = start_authenticator(ctx, gen_keys)
     server = RenderServer(
         region,
-        CAMERA,
-        (300.0, 400.0),
+        RenderContext(CAMERA, (300.0, 400.0)),
         SocketOptions("tcp://127.0.0.1:*", bind=True, curve=gen_keys),
         context=ctx,
     )

@@ -22,6 +22,7 @@ import torch
 import zmq
 
 from generator.regions import Region
+from generator.render import RenderContext
 from generator.stream import RenderServer, SocketOptions, StreamStats
 from protocols import (
     Batch,
@@ -148,7 +149,7 @@ def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
 def render_server(region: Region) -> Any:
     ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
     srv = RenderServer(
-        region, CAM, (300.0, 400.0), SocketOptions("tcp://127.0.0.1:*", bind=True),
+        region, RenderContext(CAM, (300.0, 400.0)), SocketOptions("tcp://127.0.0.1:*", bind=True),
         stats=StreamStats(), context=ctx, max_count=64, max_reply_bytes=2 * 2**20,
     )  # fmt: skip
     stop, ready = threading.Event(), threading.Event()
@@ -210,7 +211,9 @@ def test_health_says_503_once_a_serving_thread_stopped(region: Region) -> None:
     from generator.api import create_app
 
     stats = StreamStats()
-    client = TestClient(create_app(region, CAM, (300.0, 400.0), health=stats.snapshot))
+    client = TestClient(
+        create_app(region, RenderContext(CAM, (300.0, 400.0)), health=stats.snapshot)
+    )
     assert client.get("/health").status_code == 200
     stats.failed("render-server", "ZMQError: boom")
     r = client.get("/health")
@@ -536,7 +539,7 @@ def test_a_generator_refused_without_a_word_says_so(
         "tcp://127.0.0.1:*", timeout_s=5, context=ctx, curve=load_keys(keys["trainer"])
     )
     stop = threading.Event()
-    maker = BatchMaker(region, CAM, (300.0, 400.0))
+    maker = BatchMaker(region, RenderContext(CAM, (300.0, 400.0)))
     stream = SampleStream(
         maker, SocketOptions(src.endpoint), batch_size=2, replica="plain", context=ctx
     )

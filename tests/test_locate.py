@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 from generator.batches import BatchMaker, batch_seeds
 from generator.cache import SceneCache
 from generator.regions import Region, build_region
-from generator.render import Renderer
+from generator.render import RenderContext, Renderer
 from generator.scenes import SceneSource
 from orchestration.locate import main
 from orchestration.locate_api import create_app
@@ -45,7 +45,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         [SceneSource(write_fake_tile(tmp / "fake.tif"), scene_id="fake")],
         cache=SceneCache(tmp / "c"),
     )
-    maker = BatchMaker(region, CAM, ALT, split=None)
+    maker = BatchMaker(region, RenderContext(CAM, ALT), split=None)
 
     def make(i: int) -> Batch:
         buf = np.empty((16, CAM.height, CAM.width, 3), np.uint8)

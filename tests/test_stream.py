@@ -15,7 +15,7 @@ import zmq
 
 from generator.batches import BatchMaker
 from generator.regions import Region
-from generator.render import Renderer
+from generator.render import RenderContext, Renderer
 from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
 from protocols import (
     Batch,
@@ -72,7 +72,7 @@ def start(stream: SampleStream) -> tuple[threading.Thread, threading.Event]:
 def stream_of(
     region: Region, address: str, ctx: zmq.Context[zmq.Socket[bytes]], replica: str, **kw: object
 ) -> SampleStream:
-    maker = BatchMaker(region, CAM, ALT, split=Split.train)
+    maker = BatchMaker(region, RenderContext(CAM, ALT), split=Split.train)
     opts = SocketOptions(address, hwm=int(kw.pop("hwm", 4)), sndbuf=int(kw.pop("sndbuf", 0)))  # type: ignore[call-overload]
     return SampleStream(
         maker, opts, batch_size=int(kw.pop("batch_size", 5)), replica=replica, context=ctx, **kw
@@ -148,7 +148,7 @@ def test_stalled_receiver_makes_the_sender_block(region: Region, ctx) -> None:  
 @pytest.fixture
 def server(region: Region, ctx) -> Iterator[tuple[zmq.Socket[bytes], RenderServer]]:  # type: ignore[no-untyped-def]
     opts = SocketOptions("tcp://127.0.0.1:*", bind=True)  # a random free port
-    srv = RenderServer(region, CAM, ALT, opts, stats=StreamStats(), context=ctx)
+    srv = RenderServer(region, RenderContext(CAM, ALT), opts, stats=StreamStats(), context=ctx)
     stop, ready = threading.Event(), threading.Event()
     t = threading.Thread(target=srv.run, args=(stop, ready), daemon=True)
     t.start()

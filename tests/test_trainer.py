@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch import nn
 
+from generator.render import RenderContext
 from trainer.errors import TrainerError
 from trainer.hints import HintNoise, RefineConfig, noisy_hints, refine
 from trainer.loss import PoseLoss
@@ -194,7 +195,9 @@ def fake_source(fake_tile: Path, tmp_path: Path):  # type: ignore[no-untyped-def
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
-    maker = BatchMaker(region, Camera(width=32, height=32), (120.0, 200.0), split=None)
+    maker = BatchMaker(
+        region, RenderContext(Camera(width=32, height=32), (120.0, 200.0)), split=None
+    )
 
     def make(i: int) -> Batch:
         buf = np.empty((16, 32, 32, 3), np.uint8)
@@ -393,8 +396,7 @@ def test_hinted_eval_on_a_checkpoint(
     )
     srv = RenderServer(
         region,
-        Camera(width=32, height=32),
-        (120.0, 200.0),
+        RenderContext(Camera(width=32, height=32), (120.0, 200.0)),
         SocketOptions("tcp://127.0.0.1:*", bind=True),
     )
     stop, ready = threading.Event(), threading.Event()

@@ -9,6 +9,7 @@ import zmq
 
 from generator.batches import BatchMaker
 from generator.cache import SceneCache
+from generator.render import RenderContext
 from generator.stream import SampleStream, SocketOptions
 from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 from protocols import Camera, Split
@@ -30,7 +31,9 @@ def test_stream_source_receives_counts_rejects_and_times_out(tmp_path) -> None: 
             size=512, lookalike_px=100, n_towns=1, dates=(DEFAULT_DATES[2], DEFAULT_DATES[3])
         )
         region = synthetic_region(cfg, cache=SceneCache(tmp_path / "c"))
-        maker = BatchMaker(region, Camera(width=32, height=32), (300.0, 400.0), split=Split.train)
+        maker = BatchMaker(
+            region, RenderContext(Camera(width=32, height=32), (300.0, 400.0)), split=Split.train
+        )
         stream = SampleStream(
             maker,
             SocketOptions(src.endpoint),

@@ -31,7 +31,7 @@ from generator import viewer
 from generator.api import create_app
 from generator.cache import SceneCache
 from generator.regions import Region, build_region
-from generator.render import Renderer
+from generator.render import RenderContext, Renderer
 from generator.scenes import SceneSource
 from protocols import Camera, Pose
 from protocols.predictions import FIELDS
@@ -136,7 +136,9 @@ def test_a_damaged_run_file_gets_the_documented_error_and_the_rest_still_loads(
     runs = tmp_path / "runs"
     write_run(runs / "pn")
     damaged = _damage(runs / "pn", case)
-    client = TestClient(create_app(region, CAM, ALT, runs=runs), raise_server_exceptions=False)
+    client = TestClient(
+        create_app(region, RenderContext(CAM, ALT), runs=runs), raise_server_exceptions=False
+    )
     model = "posenet2 (pn, step 9)"
     preds = client.get("/runs/pn/predictions")
     path = client.get("/runs/pn/trajectory", params={"model": model, "index": 2})
@@ -164,7 +166,9 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     (runs / "broken").mkdir(parents=True)
     (runs / "broken" / "predictions.csv").write_text("seed,model\n0,x\n")
     (runs / "empty").mkdir()
-    client = TestClient(create_app(region, CAM, ALT, runs=runs, localize_url="http://x:1"))
+    client = TestClient(
+        create_app(region, RenderContext(CAM, ALT), runs=runs, localize_url="http://x:1")
+    )
     page = client.get("/viewer")
     assert page.status_code == 200 and "<svg" in page.text and "cdn" not in page.text.lower()
     assert "http://" not in page.text.replace('"http://www.w3.org/2000/svg"', "")  # no CDN
@@ -218,7 +222,7 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
         assert len(reads) == 4
     for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
         assert client.get(f"/runs/{name}/predictions").status_code == 404, name
-    assert TestClient(create_app(region, CAM, ALT)).get("/runs").json() == []
+    assert TestClient(create_app(region, RenderContext(CAM, ALT))).get("/runs").json() == []
 
 
 def _free_port() -> int:
@@ -289,7 +293,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     from trainer.train import TrainConfig, Trainer
 
     # a tiny hinted model for the localize zone (its answer's quality is not the point here)
-    maker = BatchMaker(region, CAM, ALT, split=None)
+    maker = BatchMaker(region, RenderContext(CAM, ALT), split=None)
 
     def make(i: int) -> Any:
         buf = np.empty((8, 32, 32, 3), np.uint8)
@@ -304,7 +308,9 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     locator = Locator(tmp_path / "hr" / "checkpoint.pt", hints=4)
     localize = served(locate_app(locator, locator.crs))
     rows = write_run(tmp_path / "runs" / "pn")
-    preview = served(create_app(region, CAM, ALT, runs=tmp_path / "runs", localize_url=localize))
+    preview = served(
+        create_app(region, RenderContext(CAM, ALT), runs=tmp_path / "runs", localize_url=localize)
+    )
     frame = tmp_path / "frame.png"
     crop = Renderer(region.scenes[0], CAM).render(maker.sample(3).pose, max_invalid=None)
     cv2.imwrite(str(frame), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
