@@ -18,7 +18,7 @@ import torch
 from orchestration.experiment.config import ExperimentConfig
 from protocols import Batch, BatchHeader, Camera, SampleInfo
 from protocols.settings import load
-from trainer.config import GROUPS, RunFields, TrainConfig, upgrade
+from trainer.config import GROUPS, DataSource, RunFields, TrainConfig, upgrade
 from trainer.data import LocalSource
 from trainer.settings import TrainerSettings
 from trainer.train import Trainer, model_from_checkpoint
@@ -45,6 +45,7 @@ VALUES: dict[str, Any] = {
     "seed": 4, "steps": 3, "eval_every": 0, "whitening_poses": 1000, "checkpoint_every": 3,
     "log_every": 3, "tol": 2e-3, "max_iter": 7, "hint_sigma": (1.0, 1.0, 0.5, 0.5, 0.5),
     "hint_mixture": (0.5, 1.0), "hint_self": 0.25, "hint_self_steps": 2,
+    "eval_count": 24, "eval_seed": 9, "generators": 1, "timeout": 45.0,
 }  # fmt: skip
 
 
@@ -67,6 +68,10 @@ def test_settings_an_experiment_row_and_a_checkpoint_make_one_config(
             "whitening_poses": 1000,
             "tol": VALUES["tol"],
             "max_iter": VALUES["max_iter"],
+            "eval_count": VALUES["eval_count"],
+            "eval_seed": VALUES["eval_seed"],
+            "generators": VALUES["generators"],
+            "timeout": VALUES["timeout"],
             "models": [{"label": "row", **{k: VALUES[k] for k in row_keys}}],
         }
     )
@@ -103,7 +108,9 @@ def _old_layout(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def test_a_checkpoint_of_the_older_layout_loads_and_resumes(tmp_path: Path) -> None:
-    cfg = TrainConfig.from_flat({**VALUES, "hints": 3, "informed_sigma": 120.0})
+    # the older layout had no data source: the values of everything else
+    older = {k: v for k, v in VALUES.items() if k not in DataSource.model_fields}
+    cfg = TrainConfig.from_flat({**older, "hints": 3, "informed_sigma": 120.0})
     Trainer(cfg, LocalSource(batch), tmp_path / "run").train()
     path = tmp_path / "run" / "checkpoint.pt"
     state = torch.load(path, weights_only=True)
@@ -128,6 +135,7 @@ def test_every_run_field_is_a_trainer_setting_of_the_same_name() -> None:
     for group in GROUPS.values():
         names |= set(group.model_fields)
     names -= {"kind", "hidden"}  # --model; the head's layers are for tests and the paper's
+    assert {"stream_address", "timeout", "curve_keys"} <= names  # the data source too
     assert names <= set(TrainerSettings.model_fields), names - set(TrainerSettings.model_fields)
     for name in names:  # one default and one description: the config's
         owner = next(

@@ -1,7 +1,7 @@
 """What a training run is, described once: a frozen, nested pydantic model.
 
 ``TrainConfig`` holds the model, the hint noise, the inference-matched self-hints, the
-refinement at query time, and the run's optimisation and arithmetic. Each setting is one
+refinement at query time, the run's optimisation and arithmetic, and its data source. Each setting is one
 field here, with its default and description, and one name everywhere:
 
 - ``hinted-train`` and ``HINTED_TRAINER_*`` (``trainer/settings.py``): ``TrainerSettings``
@@ -21,12 +21,13 @@ No torch here: ``--help`` and a bad value answer before torch is imported.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import NoDecode  # env lists as "a,b", not JSON (TrainerSettings)
 
-from protocols.defaults import HINT_SIGMA, HINTED_KINDS, ModelKind
+from protocols.defaults import HINT_SIGMA, HINTED_KINDS, REPLY_ADDRESS, STREAM_ADDRESS, ModelKind
 from protocols.settings import listish
 
 BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
@@ -163,11 +164,49 @@ class RunFields(Frozen):
     )
 
 
+class DataSource(Frozen):
+    """Where a run's batches and evaluation set come from. Recorded with the run (so a
+    checkpoint says what it trained on), never a reason to refuse a resume: a run may move."""
+
+    stream_address: str = Field(STREAM_ADDRESS, description="bound PULL address")
+    eval_address: str = Field(REPLY_ADDRESS, description="a generator's render server")
+    eval_count: int = Field(2000, ge=0)
+    eval_seed: int = Field(12345, ge=0)
+    generators: int = Field(0, ge=0, description="start this many local generator processes")
+    generator_arg: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="passed to each local hinted-generator run"
+    )
+    timeout: float = Field(300.0, gt=0, description="seconds without data before giving up")
+    replica_timeout: float = Field(
+        60.0, gt=0, description="warn when a replica has sent nothing for this many seconds"
+    )
+    max_frame_mib: float = Field(
+        256.0, gt=0, description="largest frame part accepted, MiB; a larger one drops its sender"
+    )
+    curve_keys: Path | None = Field(
+        None,
+        description="CURVE key folder (hinted-farm keys DIR: DIR/trainer); only generators "
+        "whose public key is in its peers folder get in; unset: off. Local --generators need "
+        "--generator-arg=--curve-keys=DIR/generator",
+    )
+
+    @field_validator("generator_arg", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return listish(v)
+
+    @field_validator("curve_keys", mode="before")
+    @classmethod
+    def _no_keys(cls, v: Any) -> Any:
+        return None if v in ("", ".") else v
+
+
 GROUPS: dict[str, type[Frozen]] = {
     "model": ModelConfig,
     "hint_noise": HintNoise,
     "self_hints": SelfHints,
     "refine": RefineConfig,
+    "data": DataSource,
 }
 
 
@@ -178,6 +217,7 @@ class TrainConfig(RunFields):
     hint_noise: HintNoise = Field(default_factory=HintNoise)
     self_hints: SelfHints = Field(default_factory=SelfHints)
     refine: RefineConfig = Field(default_factory=RefineConfig)
+    data: DataSource = Field(default_factory=DataSource)
 
     @classmethod
     def from_flat(cls, values: Mapping[str, Any]) -> TrainConfig:

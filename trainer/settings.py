@@ -13,13 +13,14 @@ from typing import Annotated, Any
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS, ModelKind
+from protocols.defaults import ModelKind
 from protocols.settings import listish
 from trainer.config import (
     BACKBONES,
     Architecture,
     Backbone,
     Choose,
+    DataSource,
     HintNoise,
     ModelConfig,
     Precision,
@@ -34,9 +35,11 @@ ENV_PREFIX = "HINTED_TRAINER_"
 __all__ = ["BACKBONES", "Backbone", "Choose", "Precision", "Start", "TrainerSettings"]
 
 
-class TrainerSettings(BaseSettings, RunFields, Architecture, HintNoise, SelfHints, RefineConfig):
+class TrainerSettings(
+    BaseSettings, RunFields, Architecture, HintNoise, SelfHints, RefineConfig, DataSource
+):
     """The run's settings are ``trainer/config.py``'s fields, inherited (one default and
-    description each); the rest say where the run lives and where its data comes from."""
+    description each); the rest say where the run lives and how this process runs it."""
 
     # empty variables count as unset, so a compose file can list every one as ${X:-}
     model_config = SettingsConfigDict(
@@ -70,39 +73,12 @@ class TrainerSettings(BaseSettings, RunFields, Architecture, HintNoise, SelfHint
         description="settings a resumed run may change from its checkpoint's (lr, hint_sigma, "
         "...), applied and logged; others differing are refused",
     )
-    replica_timeout: float = Field(
-        60.0, gt=0, description="warn when a replica has sent nothing for this many seconds"
-    )
-    # where the data comes from
-    stream_address: str = Field(STREAM_ADDRESS, description="bound PULL address")
-    eval_address: str = Field(REPLY_ADDRESS, description="a generator's render server")
-    eval_count: int = Field(2000, ge=0)
-    eval_seed: int = Field(12345, ge=0)
-    generators: int = Field(0, ge=0, description="start this many local generator processes")
-    generator_arg: Annotated[tuple[str, ...], NoDecode] = Field(
-        (), description="passed to each local hinted-generator run"
-    )
-    timeout: float = Field(300.0, gt=0, description="seconds without data before giving up")
-    max_frame_mib: float = Field(
-        256.0, gt=0, description="largest frame part accepted, MiB; a larger one drops its sender"
-    )
-    curve_keys: Path | None = Field(
-        None,
-        description="CURVE key folder (hinted-farm keys DIR: DIR/trainer); only generators "
-        "whose public key is in its peers folder get in; unset: off. Local --generators need "
-        "--generator-arg=--curve-keys=DIR/generator",
-    )
     device: str | None = Field(None, description="unset: cuda where there is one, else cpu")
 
-    @field_validator("generator_arg", "change", mode="before")
+    @field_validator("change", mode="before")
     @classmethod
     def _more_lists(cls, v: Any) -> Any:
         return listish(v)
-
-    @field_validator("curve_keys", mode="before")
-    @classmethod
-    def _no_keys(cls, v: Any) -> Any:
-        return None if v in ("", ".") else v
 
     def run_config(self) -> TrainConfig:
         """The training run these settings describe (each field by its name)."""

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from protocols import Camera, first_error
 from trainer.board import log_crops, log_row, open_board
-from trainer.config import RefineConfig, TrainConfig, upgrade
+from trainer.config import DataSource, RefineConfig, TrainConfig, upgrade
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, EvalResult, evaluate
@@ -45,11 +45,12 @@ log = logging.getLogger("hinted.train")
 CHECKPOINT = "checkpoint.pt"
 
 
-# What a resumed run may change without saying so: budgets, bookkeeping and the refinement
-# at query time. Anything else (the learning rate, the hint noise, the seed, ...) must be
+# What a resumed run may change without saying so: budgets, bookkeeping, the refinement at
+# query time and where the data comes from. Anything else (the learning rate, the hint noise, the seed, ...) must be
 # named in ``allow_changes``, by its one name (``lr``, ``hint_sigma``).
 RESUMABLE = {"steps", "max_minutes", "eval_every", "checkpoint_every", "log_every",
-             "whitening_poses", "max_bad_steps", *RefineConfig.model_fields}  # fmt: skip
+             "whitening_poses", "max_bad_steps", *RefineConfig.model_fields,
+             *DataSource.model_fields}  # fmt: skip
 IMPLAUSIBLE = 100.0
 """Training poses whose whitened target lies farther than this from the mean (in standard
 deviations of the whitening's training poses) are refused as implausible: no pose of the

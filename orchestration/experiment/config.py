@@ -94,11 +94,12 @@ class ExperimentConfig(BaseModel):
         *,
         target: int | None = None,
         minutes: float | None = None,
+        data: dict[str, Any] | None = None,
     ) -> TrainConfig:
         """The training run of a row: the experiment's settings for every row, then the
         row's own, each by its one name (``trainer/config.py``). ``steps`` is the row's
         budget, ``target`` the step this piece stops at (``--until-step``), ``minutes`` the
-        piece's time left."""
+        piece's time left, ``data`` where the runner's batches come from (its addresses)."""
         flat: dict[str, Any] = {
             "backbone": self.backbone, "pretrained": self.pretrained, "lr": self.lr,
             "precision": self.precision, "seed": seed, "steps": target or steps,
@@ -107,6 +108,8 @@ class ExperimentConfig(BaseModel):
             "checkpoint_every": max(1, min(1000, steps)),
             "log_every": max(1, min(100, steps, self.eval_every or steps)),
             "tol": self.tol, "max_iter": self.max_iter,
+            "eval_count": self.eval_count, "eval_seed": self.eval_seed,
+            "generators": self.generators, "timeout": self.timeout, **(data or {}),
             **spec.model_dump(exclude={"label"}, exclude_none=True),
         }  # fmt: skip
         return TrainConfig.from_flat(flat)

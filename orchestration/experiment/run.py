@@ -137,7 +137,8 @@ class Runner:
             minutes = (self.deadline - time.monotonic()) / 60
             if minutes <= 0:
                 raise PieceDone(f"the piece's time is spent before {run_dir} (of {steps} steps)")
-        cfg = self.cfg.run_config(spec, seed, steps, target=target, minutes=minutes)
+        data = {"stream_address": self.stream, "eval_address": self.reply}
+        cfg = self.cfg.run_config(spec, seed, steps, target=target, minutes=minutes, data=data)
         source = StreamSource(self.stream, timeout_s=self.cfg.timeout, gone=self.watch)
         self.source = source
         try:
