@@ -322,3 +322,36 @@ def test_post_localize_answers_and_refuses_bad_uploads(
     small = TestClient(create_app(loc, loc.crs))
     r = small.post("/localize", content=b"\0" * 5000)
     assert r.status_code == 413 and "limit" in r.json()["detail"]
+
+
+def test_a_large_jpeg_is_decoded_at_reduced_size_and_fits_as_the_png_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """PIL's draft mode: a 2,048 px JPEG for a 32 px camera is decoded at 1/8 in the decoder
+    (256 px), and the fitted frame matches the same picture given as a PNG."""
+    from PIL import JpegImagePlugin
+
+    from trainer.locate import decode_frame
+
+    rows, cols = np.mgrid[0:2048, 0:1536]
+    img = np.stack([cols % 256, rows % 256, (rows + cols) // 16 % 256], -1).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 3)
+    ok, jpeg = cv2.imencode(
+        ".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95]
+    )
+    assert ok
+    sizes: list[tuple[int, int]] = []
+    real = JpegImagePlugin.JpegImageFile.draft
+
+    def spy(self: Any, mode: Any, size: Any) -> Any:
+        out = real(self, mode, size)
+        sizes.append(self.size)
+        return out
+
+    monkeypatch.setattr(JpegImagePlugin.JpegImageFile, "draft", spy)
+    cam = Camera(width=32, height=32)
+    from_jpeg, shape = decode_frame(jpeg.tobytes(), "big.jpg", cam)
+    assert shape == (2048, 1536) and sizes == [(192, 256)]  # 1/8 of each side, before decoding
+    from_png, _ = decode_frame(png(img), "big.png", cam)
+    assert from_jpeg.shape == from_png.shape == (32, 32, 3)
+    assert np.abs(from_jpeg.astype(int) - from_png.astype(int)).mean() < 4.0
