@@ -129,8 +129,8 @@ def _run(settings: GeneratorSettings, region: Region, stream_batches: bool = Tru
                 _bind_preview(settings),
             )
     except GeneratorError:
-        if settings.reply_address and server._sock is not None:
-            server._sock.close(0)
+        if settings.reply_address:
+            server.close()
         if auth is not None:
             auth.stop()
         ctx.destroy(0)

@@ -468,6 +468,12 @@ class RenderServer:
         )
         log.info("render server on %s", self.endpoint)
 
+    def close(self) -> None:
+        """Close a socket ``open`` bound that ``run`` never took (a start that failed later)."""
+        if self._sock is not None:
+            self._sock.close(0)
+            self._sock = None
+
     def run(
         self, stop: threading.Event | None = None, ready: threading.Event | None = None
     ) -> None:

@@ -3,6 +3,7 @@ the reason counted, memory bounded and no process left behind its parent."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import os
@@ -11,7 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -81,18 +82,30 @@ def rss() -> int:
     return int(psutil.Process().memory_info().rss)
 
 
+@contextlib.contextmanager
+def _stream(linger_ms: int = 2000, **kw: Any) -> Iterator[tuple[Any, StreamSource, Any]]:
+    """A stream source on a random local port and a PUSH socket connected to it (the
+    context too, for more senders); everything closed after."""
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", context=ctx, **kw)
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, linger_ms)
+    push.connect(src.endpoint)
+    try:
+        yield ctx, src, push
+    finally:
+        push.close(0)
+        src.close()
+        ctx.destroy(linger=0)
+
+
 def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     import logging
 
     caplog.set_level(logging.WARNING, logger="hinted.data")
-    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
-    src = StreamSource("tcp://127.0.0.1:*", timeout_s=20, context=ctx, max_message_mib=1)
-    push = ctx.socket(zmq.PUSH)
-    push.setsockopt(zmq.LINGER, 2000)
-    push.connect(src.endpoint)
-    try:
+    with _stream(timeout_s=20, max_message_mib=1) as (ctx, src, push):
         push.send_multipart(parts(batch(0)))  # the first valid batch sets the run's camera
         first = src.next()
         before = rss()
@@ -140,9 +153,6 @@ def test_the_stream_source_survives_every_hostile_frame_and_keeps_training_data(
         assert src.next().poses.shape == (8, 4)
         _wait(lambda: src.rejected["too-large"] == 1, "the dropped frame to be counted", 10)
         again.close()
-    finally:
-        src.close()
-        ctx.destroy(linger=0)
 
 
 @pytest.fixture
@@ -614,18 +624,7 @@ def _answers(url: str) -> bool:
 
 @pytest.mark.slow
 def test_a_signalled_experiment_saves_its_model_and_leaves_no_generator(tmp_path: Path) -> None:
-    import yaml
-
-    from tests.test_experiment import TINY
-
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(yaml.safe_dump({**TINY, "steps": 100_000, "seeds": [0]}))
-    out = tmp_path / "out"
-    env = {**os.environ, "HINTED_CACHE_DIR": str(tmp_path / "cache")}
-    log = tmp_path / "log.txt"
-    cmd = [sys.executable, "-m", "orchestration.experiment.cli", "run", str(cfg), "--out", str(out)]
-    with log.open("wb") as fh:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    proc, out, log = _experiment(tmp_path)
     run = out / "runs" / "seed-0" / "posenet2"
     try:
         _wait(lambda: _steps(run / "train_log.csv") >= 24 or proc.poll() is not None, "24 steps")
@@ -710,12 +709,7 @@ def test_frames_over_the_size_limit_are_counted_and_the_timeout_says_why(tmp_pat
     """Every frame dropped by --max-frame-mib is counted (``too-large``), and a run that gets
     nothing else ends with a message that says how many frames arrived and why they were
     refused, not that no generator sent anything."""
-    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
-    src = StreamSource("tcp://127.0.0.1:*", timeout_s=6, context=ctx, max_message_mib=0.01)
-    push = ctx.socket(zmq.PUSH)
-    push.setsockopt(zmq.LINGER, 0)
-    push.connect(src.endpoint)
-    try:
+    with _stream(linger_ms=0, timeout_s=6, max_message_mib=0.01) as (_, src, push):
         big = parts(batch(0))  # 24 KiB of images: over 0.01 MiB
         for _ in range(20):
             push.send_multipart(big)
@@ -726,22 +720,13 @@ def test_frames_over_the_size_limit_are_counted_and_the_timeout_says_why(tmp_pat
         msg = str(e.value)
         assert "frames arrived" in msg and "too-large" in msg and "--max-frame-mib" in msg
         assert src.received == 0
-    finally:
-        push.close(0)
-        src.close()
-        ctx.destroy(linger=0)
 
 
 def test_the_run_camera_comes_from_the_render_server_not_the_first_sender() -> None:
     """A stream that holds for its camera reads nothing until the run names it, so a foreign
     camera sent first is refused (``camera``, naming where the run's camera came from) and
     the run's own batches are accepted after it; a wait that gets only foreign frames says so."""
-    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
-    src = StreamSource("tcp://127.0.0.1:*", timeout_s=5, context=ctx, hold_for_camera=True)
-    push = ctx.socket(zmq.PUSH)
-    push.setsockopt(zmq.LINGER, 2000)
-    push.connect(src.endpoint)
-    try:
+    with _stream(timeout_s=5, hold_for_camera=True) as (_, src, push):
         push.send_multipart(parts(batch(1, camera=Camera(width=64, height=64))))  # first
         for i in range(3):
             push.send_multipart(parts(batch(2 + i)))
@@ -758,10 +743,6 @@ def test_the_run_camera_comes_from_the_render_server_not_the_first_sender() -> N
         msg = str(e.value)
         assert "9 frames arrived, 6 refused (camera: 6" in msg, msg
         assert "64 x 64 px" in msg and "the render server's evaluation set" in msg
-    finally:
-        push.close(0)
-        src.close()
-        ctx.destroy(linger=0)
 
 
 def _experiment(tmp_path: Path, **overrides: Any) -> tuple[subprocess.Popen[bytes], Path, Path]:

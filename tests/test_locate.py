@@ -29,7 +29,7 @@ from tests.conftest import write_fake_tile
 from trainer.data import LocalSource
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.hints import RefineConfig
-from trainer.locate import Locator, decode_image
+from trainer.locate import Locator, decode_frame
 from trainer.models import ModelConfig
 from trainer.train import TrainConfig, Trainer
 
@@ -94,7 +94,10 @@ def test_a_rendered_crop_is_localized_better_than_the_mean_pose(trained: dict[st
     got = np.array(
         [
             (a.pose.x, a.pose.y)
-            for a in (loc.locate(decode_image(png(im), f"crop {i}")) for i, im in enumerate(images))
+            for a in (
+                loc.locate(decode_frame(png(im), f"crop {i}", CAM)[0])
+                for i, im in enumerate(images)
+            )
         ]
     )
     err = np.linalg.norm(got - truth, axis=1)
@@ -247,7 +250,7 @@ def bad_frames() -> list[tuple[str, bytes, type[Exception], str]]:
 @pytest.mark.parametrize(("name", "data", "error", "says"), bad_frames())
 def test_bad_frames_get_clear_errors(name: str, data: bytes, error: type, says: str) -> None:
     with pytest.raises(error, match=says) as e:
-        decode_image(data, name)
+        decode_frame(data, name, CAM)
     assert str(e.value).startswith(name)
 
 
@@ -330,8 +333,6 @@ def test_a_large_jpeg_is_decoded_at_reduced_size_and_fits_as_the_png_does(
     """PIL's draft mode: a 2,048 px JPEG for a 32 px camera is decoded at 1/8 in the decoder
     (256 px), and the fitted frame matches the same picture given as a PNG."""
     from PIL import JpegImagePlugin
-
-    from trainer.locate import decode_frame
 
     rows, cols = np.mgrid[0:2048, 0:1536]
     img = np.stack([cols % 256, rows % 256, (rows + cols) // 16 % 256], -1).astype(np.uint8)

@@ -98,18 +98,6 @@ def _load(img: Image.Image, name: str) -> Image.Image:
         ) from e
 
 
-def decode_image(data: bytes, name: str) -> npt.NDArray[np.uint8]:
-    """(H, W, 3) uint8 RGB from an encoded image (PNG, JPEG, TIFF, WebP, ...), or an error
-    naming ``name`` and what to give instead. The size is checked from the header, before
-    any pixel is decoded. To localize, ``decode_frame`` holds far less memory."""
-    img = _load(_open(data, name), name)
-    w, h = img.size
-    arr = np.asarray(img, dtype=np.uint8)
-    if arr.shape != (h, w, 3):
-        raise ImageError(f"{name}: decoded to shape {arr.shape}, not {h} x {w} x 3")
-    return np.ascontiguousarray(arr)
-
-
 def _crop_box(w: int, h: int, camera: Camera) -> tuple[int, int, int, int]:
     """The centred box of a w x h image with the camera's aspect ratio."""
     aspect = camera.width / camera.height
