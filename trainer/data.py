@@ -274,11 +274,13 @@ class StreamSource:
         while not self._stop.is_set():
             if not self._camera_known.is_set():  # not a frame read before the camera is known
                 if self._monitor.poll(100, zmq.POLLIN):
-                    self._on_event(recv_monitor_message(self._monitor))
+                    self._drain_events()
                 continue
             ready = dict(poller.poll(100))
-            if self._monitor in ready:
-                self._on_event(recv_monitor_message(self._monitor))
+            # every event, before the next frame: a connection's ACCEPTED is queued before its
+            # first frame can be read, so the frame is credited to it and not to an earlier
+            # connection that had the same descriptor (and was dropped mid-frame)
+            self._drain_events()
             self._check_silence()
             if self._sock not in ready:
                 self._judge_closed()  # every queued frame is read: judge the closed ones
@@ -396,6 +398,10 @@ class StreamSource:
                     len(self._live()) - 1,
                 )
                 self.silent.add(replica)
+
+    def _drain_events(self) -> None:
+        while self._monitor.poll(0, zmq.POLLIN):
+            self._on_event(recv_monitor_message(self._monitor))
 
     def _on_event(self, ev: Mapping[str, Any]) -> None:
         kind = ev["event"]
