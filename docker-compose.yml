@@ -105,8 +105,9 @@ services:
     command: ["hinted-train"]
     # every trainer setting is a HINTED_TRAINER_* variable (hinted-train --help lists them)
     environment:
-      HINTED_TRAINER_OUT: /runs/${HINTED_TRAINER_MODEL:-hinted_residual}
-      HINTED_TRAINER_MODEL: ${HINTED_TRAINER_MODEL:-hinted_residual}
+      # the model's kind; HINTED_TRAINER_MODEL is its older name, still read
+      HINTED_TRAINER_OUT: /runs/${HINTED_TRAINER_KIND:-${HINTED_TRAINER_MODEL:-hinted_residual}}
+      HINTED_TRAINER_KIND: ${HINTED_TRAINER_KIND:-${HINTED_TRAINER_MODEL:-hinted_residual}}
       HINTED_TRAINER_BACKBONE: ${HINTED_TRAINER_BACKBONE:-}
       HINTED_TRAINER_PRETRAINED: ${HINTED_TRAINER_PRETRAINED:-}
       HINTED_TRAINER_WEIGHTS: ${HINTED_TRAINER_WEIGHTS:-}

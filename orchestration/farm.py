@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             rc = train_main(
                 [
                     f"--out={args.out / model}",
-                    f"--model={model}",
+                    f"--kind={model}",
                     f"--backbone={args.backbone}",
                     "--steps=100000000",
                     f"--max-minutes={args.minutes}",

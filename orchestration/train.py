@@ -69,7 +69,13 @@ def _parser(prog: str, description: str, fields: tuple[str, ...]) -> argparse.Ar
         prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--config", type=Path, default=None, help="YAML or JSON trainer settings")
-    add_setting_flags(p, TrainerSettings, only=fields, append=("generator_arg", "change"))
+    add_setting_flags(
+        p,
+        TrainerSettings,
+        only=fields,
+        append=("generator_arg", "change"),
+        aliases={"kind": ["--model"]},  # its older name (TrainerSettings.RENAMED)
+    )
     return p
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import enum
 import json
+import logging
 import os
 import typing
 from collections.abc import Iterable
@@ -26,15 +27,28 @@ from typing import Any, TypeVar
 from pydantic import ValidationError
 from pydantic_settings import (
     BaseSettings,
+    InitSettingsSource,
     PydanticBaseSettingsSource,
     YamlConfigSettingsSource,
 )
 
 S = TypeVar("S", bound=BaseSettings)
+log = logging.getLogger("hinted.settings")
 
 
 class SettingsError(ValueError):
     """A bad setting: the message is one line naming it, where it came from and the fix."""
+
+
+class OlderNames(YamlConfigSettingsSource):
+    """A YAML or JSON config file whose keys may be a setting's older name."""
+
+    def __init__(self, settings_cls: type[BaseSettings], path: Path) -> None:
+        self._cls, self._path = settings_cls, path
+        super().__init__(settings_cls, yaml_file=path)
+
+    def _read_files(self, files: Any, deep_merge: bool = False) -> dict[str, Any]:
+        return _older_names(self._cls, super()._read_files(files, deep_merge), str(self._path))
 
 
 def listish(v: Any) -> Any:
@@ -128,11 +142,55 @@ def flags_of(ns: argparse.Namespace, cls: type[BaseSettings]) -> dict[str, Any]:
     return {k: v for k, v in vars(ns).items() if k in cls.model_fields}
 
 
+def renamed(cls: type[BaseSettings]) -> dict[str, str]:
+    """A settings class's older names: ``RENAMED`` (old field name -> today's), if it has one."""
+    return dict(getattr(cls, "RENAMED", {}))
+
+
+def _older_names(cls: type[BaseSettings], values: dict[str, Any], where: str) -> dict[str, Any]:
+    """``values`` with each older name (``renamed(cls)``) under today's, logged; a value given
+    under both names is refused (which one is meant?)."""
+    out = dict(values)
+    for old, new in renamed(cls).items():
+        if old not in out:
+            continue
+        if new in out:
+            raise SettingsError(
+                f"{where}: both {old!r} and {new!r} are set; {old!r} is the older name of "
+                f"{new!r}: keep one"
+            )
+        out[new] = out.pop(old)
+        log.warning("%s: %r is now %r (the older name still works)", where, old, new)
+    return out
+
+
+def _older_env(cls: type[BaseSettings]) -> dict[str, Any]:
+    """The environment's values under an older name (``HINTED_TRAINER_MODEL``), by today's."""
+    values = {}
+    for old, new in renamed(cls).items():
+        value = os.environ.get(env_name(cls, old))
+        if not value:
+            continue
+        if os.environ.get(env_name(cls, new)):
+            raise SettingsError(
+                f"both {env_name(cls, old)} and {env_name(cls, new)} are set; the first is the "
+                "older name of the second: keep one"
+            )
+        log.warning(
+            "%s is now %s (the older name still works)", env_name(cls, old), env_name(cls, new)
+        )
+        values[new] = value
+    return values
+
+
 def load(cls: type[S], config_file: Path | None = None, **flags: Any) -> S:
     """``cls`` from its defaults, then ``config_file`` (YAML or JSON), then its environment
-    variables, then ``flags``. A bad value raises ``SettingsError`` naming the setting."""
+    variables, then ``flags``; a setting's older name (``RENAMED``) is read in each layer.
+    A bad value raises ``SettingsError`` naming the setting."""
     if config_file is not None and not Path(config_file).is_file():
         raise SettingsError(f"--config {config_file}: no such file; give a YAML or JSON file")
+    flags = _older_names(cls, flags, "flags")
+    older_env = _older_env(cls)
 
     def sources(
         _cls: type[BaseSettings],
@@ -143,8 +201,10 @@ def load(cls: type[S], config_file: Path | None = None, **flags: Any) -> S:
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         layers = [init_settings, env_settings]
+        if older_env:
+            layers.append(InitSettingsSource(settings_cls, init_kwargs=older_env))
         if config_file is not None:
-            layers.append(YamlConfigSettingsSource(settings_cls, yaml_file=config_file))
+            layers.append(OlderNames(settings_cls, config_file))
         return tuple(layers)
 
     # the same name as the class, so that nothing internal shows in an error
@@ -175,7 +235,7 @@ def one_line(
     elif config_file is not None and name not in _env_fields(cls):
         where = f"{flag_name(name)} (from {config_file})"
     else:
-        where = f"{flag_name(name)} (env {env_name(cls, name)})"
+        where = f"{flag_name(name)} (env {_env_of(cls, name)})"
     more = f"; {len(e.errors()) - 1} more" if len(e.errors()) > 1 else ""
     value = err.get("input")
     msg = str(err.get("msg"))
@@ -183,5 +243,11 @@ def one_line(
     return f"{where}: {msg}{shown}{more}"
 
 
+def _env_of(cls: type[BaseSettings], name: str) -> str:
+    """The variable that set ``name``: its own, or one of an older name."""
+    older = [env_name(cls, old) for old, new in renamed(cls).items() if new == name]
+    return next((v for v in older if os.environ.get(v)), env_name(cls, name))
+
+
 def _env_fields(cls: type[BaseSettings]) -> set[str]:
-    return {n for n in cls.model_fields if os.environ.get(env_name(cls, n))}
+    return {n for n in cls.model_fields if os.environ.get(_env_of(cls, n))}

@@ -46,18 +46,19 @@ DOTENV = {
     "HINTED_TRAINER_TIMEOUT": "300",
     "HINTED_LOG_INTERVAL_S": "2",
 }
-VAR = re.compile(r"\$\$|\$\{(\w+)(?::?-([^}]*))?\}")
+# a variable whose default holds no other: the innermost of nested ones
+VAR = re.compile(r"\$\{(\w+)(?::?-([^${}]*))?\}")
 
 
 def interpolate(value: str, env: dict[str, str]) -> str:
-    """Compose interpolation: ${X}, ${X:-default} (unset or empty: default), $$ for $."""
-
-    def sub(m: re.Match[str]) -> str:
-        if m.group(0) == "$$":
-            return "$"
-        return env.get(m.group(1)) or (m.group(2) or "")
-
-    return VAR.sub(sub, value)
+    """Compose interpolation: ${X}, ${X:-default} (unset or empty: default), a default that
+    is itself a variable (${X:-${Y:-d}}, innermost first), $$ for $."""
+    parts = value.split("$$")
+    for i, part in enumerate(parts):
+        while (done := VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), part)) != part:
+            part = done
+        parts[i] = part
+    return "$".join(parts)
 
 
 def free_port() -> int:
@@ -218,3 +219,14 @@ def test_compose_services_as_processes_survive_a_lost_replica_and_a_killed_train
         assert farm.procs[g0].poll() is None and farm.procs[preview].poll() is None
     finally:
         farm.stop_all()
+
+
+def test_the_interpolation_is_compose_s() -> None:
+    """The file's nested defaults (the kind's older variable) read as compose reads them."""
+    kind = "${HINTED_TRAINER_KIND:-${HINTED_TRAINER_MODEL:-hinted_residual}}"
+    assert interpolate(kind, {}) == "hinted_residual"
+    assert interpolate(kind, {"HINTED_TRAINER_MODEL": "posenet2"}) == "posenet2"
+    assert (
+        interpolate(kind, {"HINTED_TRAINER_MODEL": "posenet2", "HINTED_TRAINER_KIND": "x"}) == "x"
+    )
+    assert interpolate("/runs/$${A:-b}/${A}", {"A": ""}) == "/runs/${A:-b}/"

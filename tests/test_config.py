@@ -55,8 +55,7 @@ def test_settings_an_experiment_row_and_a_checkpoint_make_one_config(
     for k in list(os.environ):
         if k.startswith("HINTED_TRAINER_"):
             monkeypatch.delenv(k)
-    flags = {("model" if k == "kind" else k): v for k, v in VALUES.items()}
-    from_settings = load(TrainerSettings, **flags).run_config()
+    from_settings = load(TrainerSettings, **VALUES).run_config()
 
     row_keys = ("kind", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "lr")
     experiment = ExperimentConfig.model_validate(
@@ -134,7 +133,7 @@ def test_every_run_field_is_a_trainer_setting_of_the_same_name() -> None:
     names = set(RunFields.model_fields)
     for group in GROUPS.values():
         names |= set(group.model_fields)
-    names -= {"kind", "hidden"}  # --model; the head's layers are for tests and the paper's
+    names -= {"hidden"}  # the head's layers are for tests and the paper's
     assert {"stream_address", "timeout", "curve_keys"} <= names  # the data source too
     assert names <= set(TrainerSettings.model_fields), names - set(TrainerSettings.model_fields)
     for name in names:  # one default and one description: the config's
@@ -143,3 +142,40 @@ def test_every_run_field_is_a_trainer_setting_of_the_same_name() -> None:
         ).model_fields[name]
         mine = TrainerSettings.model_fields[name]
         assert (mine.default, mine.description) == (owner.default, owner.description), name
+
+
+def test_the_kind_s_older_name_is_read_in_every_layer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """``kind`` was ``--model`` and ``HINTED_TRAINER_MODEL`` on the command line: a documented
+    command line, a compose file's variable and a config file of the older name still work."""
+    from orchestration.train import _parser, settings_from
+    from protocols.settings import SettingsError
+
+    for k in list(os.environ):
+        if k.startswith("HINTED_TRAINER_"):
+            monkeypatch.delenv(k)
+    fields = ("kind", "backbone")
+    for flag in ("--model", "--kind"):
+        s, _ = settings_from(_parser("t", "", fields), [flag, "posenet2"])
+        assert s.kind == "posenet2" and s.run_config().model.kind == "posenet2"
+    old = tmp_path / "old.yaml"
+    old.write_text("model: hinted_embedding\nbackbone: small\n")
+    assert load(TrainerSettings, old).kind == "hinted_embedding"
+    assert "'model' is now 'kind'" in caplog.text
+    monkeypatch.setenv("HINTED_TRAINER_MODEL", "posenet2_deep")
+    assert load(TrainerSettings, old).kind == "posenet2_deep"  # the environment over the file
+    assert load(TrainerSettings, old, kind="posenet2").kind == "posenet2"  # a flag over both
+    monkeypatch.setenv("HINTED_TRAINER_KIND", "posenet2")
+    with pytest.raises(SettingsError, match="HINTED_TRAINER_MODEL and HINTED_TRAINER_KIND"):
+        load(TrainerSettings)
+    monkeypatch.delenv("HINTED_TRAINER_MODEL")
+    assert load(TrainerSettings).kind == "posenet2"
+    both = tmp_path / "both.yaml"
+    both.write_text("model: posenet2\nkind: hinted_residual\n")
+    with pytest.raises(SettingsError, match="both 'model' and 'kind'"):
+        load(TrainerSettings, both)
+    monkeypatch.setenv("HINTED_TRAINER_MODEL", "nonsense")
+    monkeypatch.delenv("HINTED_TRAINER_KIND")
+    with pytest.raises(SettingsError, match=r"--kind \(env HINTED_TRAINER_MODEL\).*'nonsense'"):
+        load(TrainerSettings)

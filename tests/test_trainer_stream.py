@@ -102,7 +102,7 @@ def test_torchrun_two_ranks_train_from_their_own_generators(tmp_path) -> None:  
     out = tmp_path / "ddp"
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(master),
-        "-m", "orchestration.train", "--out", str(out), "--model", "hinted_residual", "--backbone", "small",
+        "-m", "orchestration.train", "--out", str(out), "--kind", "hinted_residual", "--backbone", "small",
         "--steps", "6", "--log-every", "3", "--eval-every", "6", "--checkpoint-every", "6",
         "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{reply}",
         "--generators", "1", "--eval-count", "32", "--max-iter", "3", "--whitening-poses", "1000",

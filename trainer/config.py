@@ -12,8 +12,9 @@ field here, with its default and description, and one name everywhere:
 - the checkpoint: ``model_dump`` is what it stores, ``model_validate`` what reads it back
   (``upgrade`` first turns a checkpoint written before this model into its layout).
 
-The one exception is the model's kind: ``kind`` here, in configs and in checkpoints, and
-``--model`` (``HINTED_TRAINER_MODEL``) on the command line, its older and documented name.
+The model's kind is ``kind`` everywhere (``--kind``, ``HINTED_TRAINER_KIND``, ``kind:`` in a
+row); its older name on the command line, ``--model`` and ``HINTED_TRAINER_MODEL``, is still
+read (``TrainerSettings.RENAMED``).
 
 No torch here: ``--help`` and a bad value answer before torch is imported.
 """
@@ -49,8 +50,16 @@ class Architecture(Frozen):
     pretrained: bool = Field(False, description="ImageNet weights through torchvision")
 
 
-class ModelConfig(Architecture):
-    kind: ModelKind = Field("hinted_residual", description="which model (--model)")
+class Kind(Frozen):
+    kind: ModelKind = Field(
+        "hinted_residual",
+        description="which model: posenet2 (one 2048 hidden layer), posenet2_deep (with the "
+        "hinted head's 1024/2048/1024), hinted_embedding (the hint beside the embedding), "
+        "hinted_residual (the hint also added to the output)",
+    )
+
+
+class ModelConfig(Kind, Architecture):
     hidden: tuple[int, ...] | None = Field(
         None, description="the head's hidden layers; unset: the paper's for the kind"
     )
@@ -222,10 +231,8 @@ class TrainConfig(RunFields):
     @classmethod
     def from_flat(cls, values: Mapping[str, Any]) -> TrainConfig:
         """The run of flat settings (``TrainerSettings``'s, an experiment row's): each field
-        by its name, into its group; ``model`` is the kind. Names of no field are ignored."""
+        by its name, into its group. Names of no field are ignored."""
         flat = dict(values)
-        if "model" in flat and not isinstance(flat["model"], Mapping | BaseModel):
-            flat["kind"] = flat.pop("model")
         top = {k: flat[k] for k in RunFields.model_fields if k in flat}
         groups = {
             name: group.model_validate({k: flat[k] for k in group.model_fields if k in flat})

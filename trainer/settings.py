@@ -8,12 +8,11 @@ here: ``--help`` and a bad value answer before torch is imported.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from protocols.defaults import ModelKind
 from protocols.settings import listish
 from trainer.config import (
     BACKBONES,
@@ -22,7 +21,7 @@ from trainer.config import (
     Choose,
     DataSource,
     HintNoise,
-    ModelConfig,
+    Kind,
     Precision,
     RefineConfig,
     RunFields,
@@ -36,10 +35,13 @@ __all__ = ["BACKBONES", "Backbone", "Choose", "Precision", "Start", "TrainerSett
 
 
 class TrainerSettings(
-    BaseSettings, RunFields, Architecture, HintNoise, SelfHints, RefineConfig, DataSource
+    BaseSettings, RunFields, Kind, Architecture, HintNoise, SelfHints, RefineConfig, DataSource
 ):
     """The run's settings are ``trainer/config.py``'s fields, inherited (one default and
     description each); the rest say where the run lives and how this process runs it."""
+
+    # older names still read, as a flag, a variable or a config file's key (protocols.settings)
+    RENAMED: ClassVar[dict[str, str]] = {"model": "kind"}
 
     # empty variables count as unset, so a compose file can list every one as ${X:-}
     model_config = SettingsConfigDict(
@@ -52,9 +54,6 @@ class TrainerSettings(
 
     # the run
     out: Path | None = Field(None, description="run folder: checkpoint, log, results")
-    model: ModelKind = Field(
-        ModelConfig.model_fields["kind"].default, description="which model (kind in configs)"
-    )
     weights: Path | None = Field(None, description="backbone state_dict file")
     tensorboard: bool = Field(
         False,
@@ -90,7 +89,7 @@ class TrainerSettings(
 
 # what each command reads
 RUN_FIELDS = (
-    "out", "model", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
+    "out", "kind", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "augment",
     "precision", "threads", "eval_every", "checkpoint_every", "tensorboard",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",

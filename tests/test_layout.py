@@ -1,0 +1,110 @@
+"""The packages' layout: no import circle among the project's modules.
+
+A circle (orchestration/locate.py and locate_api.py had one) means two modules that cannot be
+read, tested or imported one without the other. Every import counts, a function's deferred
+ones too: deferring an import hides a circle from Python, not from the reader.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("protocols", "generator", "trainer", "orchestration")
+
+
+def _modules(root: Path, packages: tuple[str, ...]) -> dict[str, Path]:
+    out = {}
+    for pkg in packages:
+        for f in sorted((root / pkg).rglob("*.py")):
+            parts = f.relative_to(root).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return out
+
+
+def import_graph(root: Path, packages: tuple[str, ...]) -> dict[str, set[str]]:
+    """Each module -> the project's modules it imports (``from a import b``: ``a.b`` where
+    that is a module, else ``a``)."""
+    mods = _modules(root, packages)
+
+    def resolve(name: str) -> str | None:
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        here = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        wanted: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                wanted.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = here[: len(here) - node.level + 1]
+                    base = ".".join([*up, base] if base else up)
+                wanted.add(base)
+                wanted.update(f"{base}.{a.name}" for a in node.names)
+        graph[name] = {m for w in wanted if (m := resolve(w)) is not None and m != name}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            v, edges = work[-1]
+            w = next(edges, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    found.append(sorted(comp))
+    return found
+
+
+def test_no_module_imports_itself_through_others() -> None:
+    graph = import_graph(ROOT, PACKAGES)
+    assert "orchestration.answers" in graph["orchestration.locate"]  # the graph sees imports
+    assert circles(graph) == []
+
+
+def test_a_circle_is_found(tmp_path: Path) -> None:
+    pkg = tmp_path / "p"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from p import b\n")
+    (pkg / "b.py").write_text("def f():\n    from .c import g\n")  # deferred: still counts
+    (pkg / "c.py").write_text("import p.a\n")
+    (pkg / "d.py").write_text("from p.a import x\n")  # imports into the circle, not part of it
+    assert circles(import_graph(tmp_path, ("p",))) == [["p.a", "p.b", "p.c"]]
