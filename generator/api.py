@@ -9,6 +9,7 @@ Scene ids are looked up among the loaded scenes; none reaches the file system.
 import logging
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -35,7 +36,7 @@ from generator.render import RenderContext, Renderer
 from generator.render import overview as overview_image
 from generator.serving import RequestLimits, ServerLimits
 from generator.viewer import add_viewer
-from protocols import Camera, Pose, SceneDescriptor, footprint_corners
+from protocols import Bounds, Camera, Pose, SceneDescriptor, footprint_corners
 
 log = logging.getLogger("hinted.api")
 
@@ -204,6 +205,43 @@ def pose_query(
     return Pose(x=x, y=y, altitude=altitude, yaw=yaw)
 
 
+@dataclass(frozen=True)
+class FootprintQuery:
+    """An overview's footprint: any of x, y and altitude given draws one; the others default
+    to the scene's centre and the middle of the altitude range."""
+
+    x: float | None
+    y: float | None
+    altitude: float | None
+    yaw: float
+
+    def pose(self, bounds: Bounds, altitude_range: tuple[float, float]) -> Pose | None:
+        if self.x is None and self.y is None and self.altitude is None:
+            return None
+        return Pose(
+            x=(bounds.left + bounds.right) / 2 if self.x is None else self.x,
+            y=(bounds.bottom + bounds.top) / 2 if self.y is None else self.y,
+            altitude=sum(altitude_range) / 2 if self.altitude is None else self.altitude,
+            yaw=self.yaw,
+        )
+
+
+def footprint_query(
+    x: Annotated[
+        float | None, Query(description="footprint: easting (default: the scene's centre)")
+    ] = None,
+    y: Annotated[
+        float | None, Query(description="footprint: northing (default: the centre)")
+    ] = None,
+    altitude: Annotated[
+        float | None, Query(ge=MIN_ALTITUDE, description="footprint: metres (default: mid-range)")
+    ] = None,
+    yaw: Annotated[float, Query(description="footprint: radians, clockwise from grid north")] = 0.0,
+) -> FootprintQuery:
+    """An overview's optional footprint pose from its query parameters (a FastAPI dependency)."""
+    return FootprintQuery(x=x, y=y, altitude=altitude, yaw=yaw)
+
+
 def camera_query(camera: Camera, max_size: int) -> Callable[..., Camera]:
     """A dependency that reads a camera from ``width``, ``height`` and ``hfov_deg``, each
     defaulting to ``camera``'s, sides up to ``max_size``."""
@@ -336,17 +374,7 @@ def create_app(
     )
     def overview(
         scene_id: str,
-        x: Annotated[
-            float | None, Query(description="footprint: easting (default: the scene's centre)")
-        ] = None,
-        y: Annotated[
-            float | None, Query(description="footprint: northing (default: the centre)")
-        ] = None,
-        altitude: Annotated[
-            float | None,
-            Query(ge=MIN_ALTITUDE, description="footprint: metres (default: mid-range)"),
-        ] = None,
-        yaw: float = 0.0,
+        footprint: Annotated[FootprintQuery, Depends(footprint_query)],
         size: Annotated[int, Query(ge=64, le=max_size)] = 512,
     ) -> Response:
         """The scene, with the footprint of a pose drawn (its heading edge yellow) when any of
@@ -358,14 +386,8 @@ def create_app(
         d = scene.descriptor
         img = overview_image(scene, size)
         headers = {"X-Scene": scene_id}
-        if any(v is not None for v in (x, y, altitude)):
-            b = d.bounds
-            pose = Pose(
-                x=(b.left + b.right) / 2 if x is None else x,
-                y=(b.bottom + b.top) / 2 if y is None else y,
-                altitude=sum(altitude_range) / 2 if altitude is None else altitude,
-                yaw=yaw,
-            )
+        pose = footprint.pose(d.bounds, altitude_range)
+        if pose is not None:
             corners = footprint_corners(pose, camera)
             px = (corners[:, 0] - d.bounds.left) / d.pixel_size * img.shape[1] / d.width
             py = (d.bounds.top - corners[:, 1]) / d.pixel_size * img.shape[0] / d.height
