@@ -15,7 +15,6 @@ grant, then refresh-token grant); a product's files are listed by
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import logging
 import os
@@ -28,7 +27,12 @@ from urllib.parse import quote, urlsplit
 import httpx
 
 from generator.fetch.credentials import Credentials
-from generator.fetch.errors import AuthError, FetchError, NoNodesError, OfflineError
+from generator.fetch.errors import (
+    AuthError,
+    FetchError,
+    NoNodesError,
+    OfflineError,
+)
 from generator.fetch.products import (
     PRODUCT_TYPES,
     Product,
@@ -37,8 +41,9 @@ from generator.fetch.products import (
     product_name,
     within,
 )
-from generator.fetch.safe import MANIFEST, needed_objects, parse_manifest
-from generator.fetch.transfer import Retry, Trust, download, open_stream
+from generator.fetch.safe import MANIFEST, DataObject, parse_manifest
+from generator.fetch.staging import PARTIAL, product_lock, remove_empty_partial, stage_partial
+from generator.fetch.transfer import Retry, Trust, download, open_stream, retry_after
 
 log = logging.getLogger("hinted.fetch")
 
@@ -221,6 +226,7 @@ class CdseHub:
 
     def _get_json(self, url: str, params: dict[str, str] | None = None) -> Any:
         for attempt in range(self.retry.attempts):
+            after = None
             try:
                 r = self.client.get(url, params=params)
             except httpx.TransportError as e:
@@ -237,10 +243,10 @@ class CdseHub:
                     raise FetchError(
                         f"the catalogue refused the search (HTTP {r.status_code}): {r.text[:300]}"
                     )
-                why = f"HTTP {r.status_code}"
+                why, after = f"HTTP {r.status_code}", retry_after(r)
             if attempt + 1 == self.retry.attempts:
                 raise FetchError(f"the catalogue at {self.catalogue} failed: {why}")
-            self.retry.wait(attempt, why, "search")
+            self.retry.wait(attempt, why, "search", after)
         raise AssertionError("unreachable")
 
     def search(self, query: Query) -> list[Product]:
@@ -296,6 +302,7 @@ class CdseHub:
         url = self._nodes_url(product, parts) + "/Nodes"
         refreshed = False
         for attempt in range(self.retry.attempts):
+            after = None
             try:
                 r = open_stream(
                     self.client, url, headers={}, auth=self.tokens.header, trust=self.trust
@@ -313,13 +320,13 @@ class CdseHub:
                     continue
                 if r.status_code < 500 and r.status_code != 429:
                     break
-                why = f"listing its files failed (HTTP {r.status_code})"
+                why, after = f"listing its files failed (HTTP {r.status_code})", retry_after(r)
             if attempt + 1 == self.retry.attempts:
                 raise FetchError(
                     f"{why}; check the download address (--download-url, CDSE_DOWNLOAD_URL) "
                     "and the network"
                 )
-            self.retry.wait(attempt, why, f"{product.name}: listing")
+            self.retry.wait(attempt, why, f"{product.name}: listing", after)
         else:
             raise FetchError("listing its files failed: no attempt left")
         if r.status_code == 401:
@@ -341,7 +348,7 @@ class CdseHub:
         size: int | None,
         sums: dict[str, str],
         label: str,
-        source: str = "the catalogue's",
+        source: str = "the catalogue",
     ) -> None:
         download(
             self.client,
@@ -349,7 +356,8 @@ class CdseHub:
             dest,
             size=size,
             checksums=sums,
-            checksum_source=source,
+            checksum_source=f"{source}'s",
+            size_source=source,
             auth=self.tokens.header,
             refresh_auth=self.tokens.expire,
             trust=self.trust,
@@ -365,43 +373,50 @@ class CdseHub:
                 "Copernicus Data Space restores archived products on request: order it at "
                 "https://browser.dataspace.copernicus.eu and rerun when it is online"
             )
-        dest.mkdir(parents=True, exist_ok=True)
-        if partial:
-            try:
-                return self._download_partial(product, dest)
-            except NoNodesError as e:
-                log.warning("%s; downloading the whole zip instead", e)
+        try:
+            with product_lock(dest, product.name):  # one run at a time per product
+                if partial:
+                    try:
+                        return self._download_partial(product, dest)
+                    except NoNodesError as e:
+                        log.warning("%s; downloading the whole zip instead", e)
+                return self._download_whole(product, dest)
+        finally:
+            remove_empty_partial(dest)
+
+    def _download_whole(self, product: Product, dest: Path) -> Path:
         target = dest / f"{product.name}.zip"
         if target.exists():
             return target
         # under .partial/ like every partial download, renamed into place once verified
-        staging = dest / ".partial" / target.name
+        staging = dest / PARTIAL / target.name
         older = dest / f"{target.name}.part"  # where releases before this one kept it
         if older.exists() and not staging.with_name(staging.name + ".part").exists():
             staging.parent.mkdir(parents=True, exist_ok=True)
             os.replace(older, staging.with_name(staging.name + ".part"))
-        try:
-            self._file(
-                f"{self.download_base}/Products({product.id})/$value",
-                staging,
-                product.size,
-                product.checksums,
-                f"{product.short} zip",
-            )
-            os.replace(staging, target)
-        finally:
-            with contextlib.suppress(OSError):  # only when nothing is left there to resume
-                (dest / ".partial").rmdir()
+        self._file(
+            f"{self.download_base}/Products({product.id})/$value",
+            staging,
+            product.size,
+            product.checksums,
+            f"{product.short} zip",
+        )
+        os.replace(staging, target)
         return target
 
-    def _manifest(self, product: Product, root: str, staging: Path) -> Any:
+    def _manifest(
+        self, product: Product, root: str, staging: Path, fresh: bool
+    ) -> list[DataObject]:
         """The product's ``manifest.safe``, parsed: verified by the size the Nodes listing
-        gives, and fetched again (a bounded number of times) when a kept or a fresh copy
-        does not parse, so that one corrupted answer never sticks."""
+        gives (a kept copy too), and fetched again (a bounded number of times) when a kept or
+        a fresh copy does not parse, so that one corrupted answer never sticks. ``fresh``:
+        not the copy kept in ``staging``, whatever it is."""
         path = staging / MANIFEST
         listed = {n.get("Name"): n for n in self._list(product, [root])}
         size = listed.get(MANIFEST, {}).get("ContentLength")
         size = int(size) if isinstance(size, int | str) and str(size).isdigit() else None
+        if path.exists() and (fresh or (size is not None and path.stat().st_size != size)):
+            path.unlink()  # a kept copy the listing disowns: never trusted, never promoted
         why = ""
         for attempt in range(self.retry.attempts):
             self._file(
@@ -410,6 +425,7 @@ class CdseHub:
                 size,
                 {},
                 f"{product.short} {MANIFEST}",
+                source="the file listing",
             )
             try:
                 return parse_manifest(path.read_bytes(), product.name)
@@ -435,19 +451,25 @@ class CdseHub:
         )
         if not root:
             raise NoNodesError(f"{product.name}: the Nodes listing has no {product.safe_name}")
-        # everything goes under .partial/ and the folder appears whole, once every file is verified
-        staging = dest / ".partial" / product.safe_name
-        objects = needed_objects(self._manifest(product, root, staging), product.name)
-        for obj in objects:
+        # everything goes under .partial/ and the folder appears whole, once every file is
+        # verified against the manifest that goes with them
+        staging = dest / PARTIAL / product.safe_name
+
+        def fetch(obj: DataObject, path: Path) -> None:
             self._file(
                 self._nodes_url(product, [root, *obj.path.split("/")]) + "/$value",
-                staging / obj.path,
+                path,
                 obj.size,
                 obj.checksums,
                 f"{product.short} {obj.path.rsplit('/', 1)[-1]}",
-                source=f"{MANIFEST}'s",
+                source=MANIFEST,
             )
+
+        stage_partial(
+            product.name,
+            staging,
+            lambda fresh: self._manifest(product, root, staging, fresh),
+            fetch,
+        )
         staging.rename(final)
-        with contextlib.suppress(OSError):  # only when no other product is half-way there
-            (dest / ".partial").rmdir()
         return final

@@ -24,11 +24,14 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import logging
+import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 import httpx
@@ -76,6 +79,25 @@ def _join_values(argv: list[str]) -> list[str]:
 ORDERS = ("date", "cloud", "size")
 
 
+def _number(kind: type[int] | type[float], low: float, high: float | None = None) -> Any:
+    """An argparse type: a finite number in [low, high]; anything else is a usage error (exit
+    2) before anything is searched (nan, for one, would reach the catalogue)."""
+
+    def parse(text: str) -> int | float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
+        if not math.isfinite(v) or v < low or (high is not None and v > high):
+            where = f"from {low:g} to {high:g}" if high is not None else f"{low:g} or more"
+            whole = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"{text!r}: give {whole} {where}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
 def _query_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("what to find")
     g.add_argument("--tile", action="append", default=[], help="MGRS tile, e.g. 18TXR (repeatable)")
@@ -87,8 +109,13 @@ def _query_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--start", help="first acquisition date, e.g. 2021-01-01")
     g.add_argument("--end", help="last acquisition date (inclusive)")
     g.add_argument("--level", choices=["L1C", "L2A"], default="L2A", help="product level")
-    g.add_argument("--max-cloud", type=float, default=None, help="maximum cloud cover, percent")
-    g.add_argument("--limit", type=int, default=None, help="at most this many products")
+    g.add_argument(
+        "--max-cloud",
+        type=_number(float, 0, 100),
+        default=None,
+        help="maximum cloud cover, percent",
+    )
+    g.add_argument("--limit", type=_number(int, 1), default=None, help="at most this many products")
     g.add_argument("--name", action="append", default=[], help="a product name (repeatable)")
     g.add_argument("--id", action="append", default=[], help="a product id (repeatable)")
     g.add_argument(
@@ -114,8 +141,14 @@ def _hub_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--download-url", default=os.environ.get("CDSE_DOWNLOAD_URL", cdse.DOWNLOAD_URL))
     g.add_argument("--token-url", default=os.environ.get("CDSE_TOKEN_URL", cdse.TOKEN_URL))
     g.add_argument("--netrc", type=Path, default=None, help="another netrc file")
-    g.add_argument("--attempts", type=int, default=5, help="tries per request or file")
-    g.add_argument("--backoff", type=float, default=2.0, help="first retry delay, seconds")
+    g.add_argument("--attempts", type=_number(int, 1), default=5, help="tries per request or file")
+    g.add_argument(
+        "--backoff",
+        type=_number(float, 0),
+        default=2.0,
+        help="first retry delay, seconds (doubled each time; a server's Retry-After wins, up "
+        "to a minute)",
+    )
     g.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -139,7 +172,7 @@ def _parser() -> argparse.ArgumentParser:
     _hub_flags(d)
     d.add_argument("--out", type=Path, default=Path("downloads"), help="where products go")
     d.add_argument("--whole", action="store_true", help="the full zip, not only what is needed")
-    d.add_argument("--concurrency", type=int, default=CDSE_MAX_CONNECTIONS)
+    d.add_argument("--concurrency", type=_number(int, 1), default=CDSE_MAX_CONNECTIONS)
     r = sub.add_parser(
         "prepare", help="turn downloaded products into a tiles folder", parents=[after]
     )
@@ -228,13 +261,31 @@ def _search(hub: Hub, query: Query, args: argparse.Namespace) -> list[Product]:
 
 def _check_download_flags(args: argparse.Namespace) -> None:
     """What can be refused before anything is searched or asked for."""
-    if args.concurrency < 1:
-        raise UsageError(f"--concurrency {args.concurrency}: give at least 1")
     if args.backend == "cdse" and args.concurrency > CDSE_MAX_CONNECTIONS:
         raise UsageError(
             f"--concurrency {args.concurrency}: the Copernicus Data Space allows "
             f"{CDSE_MAX_CONNECTIONS} connections per user"
         )
+    check_out(args.out)
+
+
+def check_out(out: Path) -> None:
+    """``--out`` is a folder this process can write in (made if missing): a file there, a file
+    above it, a read-only or forbidden place is a usage error before anything is searched."""
+    for above in (out, *out.parents):
+        if above.exists() and not above.is_dir():
+            where = "is a file" if above == out else f"is under {above}, a file"
+            raise UsageError(f"--out {out} {where}; give a folder (it is made if missing)")
+        if above.is_dir():
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out, prefix=".sentinel-fetch-probe-"):
+            pass
+    except OSError as e:
+        raise UsageError(
+            f"--out {out}: cannot write there ({e.strerror or e}); give a folder you can write"
+        ) from None
 
 
 class _Progress:
@@ -313,6 +364,10 @@ def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> in
                 raise
             except FetchError as e:  # the product's name once, whether the message has it or not
                 failed.append(str(e) if p.name in str(e) else f"{p.name}: {e}")
+                progress.failed += 1
+            except OSError as e:  # a folder that cannot be made or renamed: this product fails
+                where = f" {e.filename}" if e.filename else ""
+                failed.append(f"{p.name}: cannot write{where}: {e.strerror or e}")
                 progress.failed += 1
             progress.ended()
     finally:

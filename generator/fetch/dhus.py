@@ -178,10 +178,9 @@ class DhusHub:
             keywords["cloudcoverpercentage"] = (0, query.max_cloud)
         if query.start or query.end:
             # the hub's range is inclusive at both ends: --end is the last millisecond of that
-            # day, not the next midnight
-            last = (
-                dt.datetime.combine(query.end, dt.time(23, 59, 59, 999000)) if query.end else "NOW"
-            )
+            # day, not the next midnight. As text: sentinelsat formats a datetime to the second
+            # (23:59:59Z), which would miss a product sensed at 23:59:59.5
+            last = f"{query.end.isoformat()}T23:59:59.999Z" if query.end else "NOW"
             keywords["date"] = (query.start or "*", last)
         patterns: list[str | None] = [f"*_T{t}_*" for t in query.tiles]
         patterns += [product_name(n) + "*" for n in query.names]

@@ -15,7 +15,11 @@ class OfflineError(FetchError):
     """The product is archived (not online); it cannot be downloaded now."""
 
 
-class ChecksumError(FetchError):
+class VerifyError(FetchError):
+    """A file kept failing its size or checksum; nothing was kept."""
+
+
+class ChecksumError(VerifyError):
     """A download kept failing its checksum; nothing was kept."""
 
 

@@ -18,9 +18,13 @@ under the download host's own domain).
 
 from __future__ import annotations
 
+import datetime as dt
+import email.utils
+import errno
 import hashlib
 import logging
 import os
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -32,7 +36,13 @@ from urllib.parse import urljoin, urlsplit
 import httpx
 from tqdm import tqdm
 
-from generator.fetch.errors import AuthError, ChecksumError, FetchError, OfflineError
+from generator.fetch.errors import (
+    AuthError,
+    ChecksumError,
+    FetchError,
+    OfflineError,
+    VerifyError,
+)
 
 log = logging.getLogger("hinted.fetch")
 CHUNK = 1 << 20
@@ -76,6 +86,14 @@ def file_digest(path: Path, algorithm: str) -> str:
     return h.hexdigest().lower()
 
 
+def matches(path: Path, size: int | None, checksums: Mapping[str, str]) -> bool:
+    """Whether the file at ``path`` has this size and the strongest of these checksums."""
+    if size is not None and path.stat().st_size != size:
+        return False
+    want = pick_checksum(checksums)
+    return want is None or file_digest(path, want[0]) == want[1]
+
+
 def origin(url: str) -> tuple[str, str, int]:
     u = urlsplit(url)
     port = u.port or (443 if u.scheme == "https" else 80)
@@ -114,8 +132,12 @@ class Retry:
     max_backoff_s: float = 60.0
     sleep: Callable[[float], None] = time.sleep
 
-    def wait(self, attempt: int, why: str, what: str) -> None:
-        delay = min(self.max_backoff_s, self.backoff_s * 2**attempt)
+    def wait(self, attempt: int, why: str, what: str, after: float | None = None) -> None:
+        """Sleep before attempt ``attempt + 2``: the backoff, or the server's ``Retry-After``
+        (``after`` seconds) where it asks for longer, up to ``max_backoff_s``."""
+        delay = min(self.max_backoff_s, max(self.backoff_s * 2**attempt, after or 0.0))
+        if after:
+            why = f"{why}, Retry-After {after:g} s"
         log.warning(
             "%s: %s; retrying in %s s (attempt %d of %d)",
             what,
@@ -132,7 +154,66 @@ class Cancelled(FetchError):
 
 
 class _Transient(Exception):
-    """A failure worth retrying (network, 5xx); the message says which."""
+    """A failure worth retrying (network, 5xx, 429); the message says which, and ``after``
+    the server's Retry-After, if it gave one."""
+
+    def __init__(self, message: str, after: float | None = None) -> None:
+        super().__init__(message)
+        self.after = after
+
+
+def retry_after(r: httpx.Response) -> float | None:
+    """A 429 or 503 answer's ``Retry-After`` in seconds (delta-seconds or an HTTP date)."""
+    value = r.headers.get("retry-after", "").strip()
+    if not value:
+        return None
+    if value.isdigit():
+        return float(value)
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        return None
+    return max(0.0, (when - dt.datetime.now(dt.UTC)).total_seconds())
+
+
+def short_label(label: str, width: int = 48) -> str:
+    """A progress label that fits ``width``: cut in the middle, so the file's end (its band
+    and extension) stays."""
+    if len(label) <= width:
+        return label
+    tail = width * 2 // 3
+    return label[: width - tail - 1] + "…" + label[-tail:]
+
+
+def disk_error(e: OSError, path: Path, label: str, needed: int | None = None) -> FetchError:
+    """A filesystem error as one line: the file, the cause and, when the disk is full, the
+    space the file still needs and what is free there."""
+    why = e.strerror or str(e)
+    more = ""
+    if e.errno == errno.ENOSPC:
+        try:
+            free = shutil.disk_usage(next(p for p in (path, *path.parents) if p.exists())).free
+        except (OSError, StopIteration):
+            free = None
+        from generator.fetch.products import human_size
+
+        need = f"it needs {human_size(needed)} more, " if needed else ""
+        more = f" ({need}{human_size(free)} free there): free some space and rerun to resume"
+    return FetchError(f"{label}: cannot write {path}: {why}{more}")
+
+
+def open_in(path: Path, mode: str) -> Any:
+    """``path.open(mode)``, making its folder first; again if another process removed that
+    folder between the two (a run that ends removes an empty ``.partial/``)."""
+    for _ in range(10):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            return path.open(mode)
+        except FileNotFoundError:
+            continue
+    return path.open(mode)
 
 
 def open_stream(
@@ -173,6 +254,7 @@ def download(
     size: int | None = None,
     checksums: Mapping[str, str] | None = None,
     checksum_source: str = "the catalogue's",
+    size_source: str = "the catalogue",
     auth: Callable[[], dict[str, str]] | None = None,
     refresh_auth: Callable[[], None] | None = None,
     trust: Trust | None = None,
@@ -186,7 +268,6 @@ def download(
     label = label or dest.name
     want = pick_checksum(checksums or {})
     part = dest.with_name(dest.name + ".part")
-    dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists():
         return dest  # only ever renamed into place once verified
     if CANCEL.is_set():
@@ -204,8 +285,11 @@ def download(
                 raise FetchError(
                     f"{label}: {e}; gave up after {retry.attempts} attempts{kept}"
                 ) from None
-            retry.wait(attempt, str(e), label)
+            retry.wait(attempt, str(e), label, e.after)
             continue
+        except OSError as e:  # the disk is full, read-only, gone: this file fails, said once
+            have = part.stat().st_size if part.exists() else 0
+            raise disk_error(e, part, label, None if size is None else size - have) from None
         except AuthError:
             if refresh_auth is None or refreshed:
                 raise
@@ -216,8 +300,8 @@ def download(
         if size is not None and got != size:
             part.unlink()
             if attempt + 1 == retry.attempts:
-                raise FetchError(f"{label}: got {got} bytes, the catalogue says {size}")
-            retry.wait(attempt, f"got {got} bytes, expected {size}", label)
+                raise VerifyError(f"{label}: got {got} bytes, {size_source} says {size}")
+            retry.wait(attempt, f"got {got} bytes, {size_source} says {size}", label)
             continue
         if want is not None:
             algorithm, expected = want
@@ -237,7 +321,10 @@ def download(
             log.info("%s: no checksum is published for it; checked the size only", label)
         else:
             log.info("%s: no checksum or size is published for it; nothing to check", label)
-        os.replace(part, dest)
+        try:
+            os.replace(part, dest)
+        except OSError as e:
+            raise disk_error(e, dest, label) from None
         return dest
     raise FetchError(f"{label}: gave up after {retry.attempts} attempts")
 
@@ -274,7 +361,15 @@ def _fetch(
                 "archived and not online yet; rerun later"
             )
         if r.status_code >= 500 or r.status_code == 429:
-            raise _Transient(f"HTTP {r.status_code} from {urlsplit(str(r.url)).hostname}")
+            raise _Transient(
+                f"HTTP {r.status_code} from {urlsplit(str(r.url)).hostname}", retry_after(r)
+            )
+        if r.status_code == 422 and "offline" in _reason(r).lower():
+            # the download service's word, whatever the catalogue said a moment ago
+            raise OfflineError(
+                f"{label}: the download service says the product is offline (HTTP 422: "
+                f"{_reason(r)}); it is archived: rerun once it is restored"
+            )
         if r.status_code >= 400:
             raise FetchError(
                 f"{label}: HTTP {r.status_code} from {r.url.copy_with(query=None)}: {_reason(r)}"
@@ -291,12 +386,12 @@ def _fetch(
             unit="B",
             unit_scale=True,
             unit_divisor=1024,
-            desc=label[:48],
+            desc=short_label(label),
             disable=not progress,
             leave=False,
         )
         try:
-            with part.open("ab" if have else "wb") as fh:
+            with open_in(part, "ab" if have else "wb") as fh:
                 for chunk in r.iter_bytes():  # as it arrives: a drop keeps every byte so far
                     fh.write(chunk)
                     bar.update(len(chunk))
