@@ -16,7 +16,8 @@ lists), OData v1 verbose JSON (``{"d": {...}}`` with ``/Date(ms)/`` times and on
 authentication, ``Content-Disposition`` on ``$value``, range requests.
 
 Both count requests and can inject faults: a connection dropped mid-file, 5xx
-answers, corrupted bytes, products offline. Every server runs in a thread and
+answers, 429 with Retry-After, corrupted or other bytes (a wrong manifest of the right
+size), slow streams, products offline (in the catalogue, or at the download service only). Every server runs in a thread and
 is stopped by the fixture that started it.
 """
 
@@ -124,6 +125,18 @@ class Faults:
         self.errors: Counter[str] = Counter()  # path suffix -> 503 answers still to give
         self.corrupt: Counter[str] = Counter()  # path suffix -> corrupted answers still to give
         self.slow: dict[str, float] = {}  # path suffix -> bytes per second, for every answer
+        # path suffix -> 429 answers still to give, each with Retry-After: retry_after_s
+        self.throttle: Counter[str] = Counter()
+        self.retry_after_s = 1
+        # path suffix -> [answers still to give, the bytes to give instead of the file's]
+        self.replace: dict[str, list[Any]] = {}
+
+    def replacement(self, path: str) -> bytes | None:
+        for suffix, left in self.replace.items():
+            if path.endswith(suffix) and left[0] > 0:
+                left[0] -= 1
+                return bytes(left[1])
+        return None
 
     def take(self, table: Counter[str] | dict[str, int], path: str) -> Any:
         for suffix in list(table):
@@ -138,6 +151,13 @@ class Faults:
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        import sys
+
+        if isinstance(sys.exc_info()[1], ConnectionError):
+            return  # a client that hung up (a full disk, a signal): not the server's fault
+        super().handle_error(request, client_address)
 
 
 class FakeServer:
@@ -222,6 +242,18 @@ class FakeServer:
         if self.faults.take(self.faults.errors, path):
             self.send(h, 503, b"<html><body>Service Unavailable</body></html>", "text/html")
             return
+        if self.faults.take(self.faults.throttle, path):
+            self.send(
+                h,
+                429,
+                b'{"detail": "Too Many Requests"}',
+                "application/json",
+                {"Retry-After": str(self.faults.retry_after_s)},
+            )
+            return
+        other = self.faults.replacement(path)
+        if other is not None:
+            data = other
         if self.faults.take(self.faults.corrupt, path):
             data = bytes(b ^ 0xFF for b in data[:64]) + data[64:]
         start = 0
@@ -299,6 +331,8 @@ class FakeCdse:
         self.page_size = 1  # small pages, so that paging by @odata.nextLink is exercised
         self.nodes_enabled = True
         self.listing_401 = 0  # listings still to refuse with 401, whatever the token
+        # ids the catalogue lists as online that the download service calls offline (422)
+        self.offline_on_download: set[str] = set()
         outer = self
 
         class Catalogue(FakeServer):
@@ -476,6 +510,15 @@ class FakeCdse:
         if s.faults.take(s.faults.errors, path):
             s.send(h, 503, b'{"detail": "Service Unavailable"}', "application/json")
             return
+        if s.faults.take(s.faults.throttle, path):
+            s.send(
+                h,
+                429,
+                b'{"detail": "Too Many Requests"}',
+                "application/json",
+                {"Retry-After": str(s.faults.retry_after_s)},
+            )
+            return
         m = _PRODUCTS_BY_ID.match(path)
         if m and not m[2]:
             p = self.products.get(m[1])
@@ -527,6 +570,9 @@ class FakeCdse:
             s.json(h, 401, {"detail": "Expired signature!"})
             return
         rest = m[2] or ""
+        if p.id in self.offline_on_download and rest.endswith("/$value"):
+            s.json(h, 422, {"detail": "Product is offline"})
+            return
         if rest == "/$value":
             if not p.online:
                 s.json(h, 422, {"detail": "Product is offline"})

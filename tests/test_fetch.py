@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 from urllib.parse import unquote_plus
 
 import numpy as np
@@ -28,6 +32,7 @@ from tests.fake_hubs import (
 )
 
 FAST = ["--attempts", "3", "--backoff", "0", "--quiet"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -797,3 +802,358 @@ def test_failure_messages_say_whose_checksum_and_what_was_kept(
     assert main(["download", "--id", p.id, "--whole", "--out", str(tmp_path / "b"), *FAST]) == 1
     err = capsys.readouterr().err
     assert "gave up after 3 attempts" in err and "is kept" not in err
+
+
+# -- concurrent and full-disk runs, and the last fault paths (issue 27) ------------------------
+
+
+def _env() -> dict[str, str]:
+    import os
+
+    keep = ("CDSE_", "DHUS_", "NETRC", "PATH", "HOME")
+    return {k: v for k, v in os.environ.items() if k.startswith(keep)}
+
+
+def _run(args: list[str]) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "generator.fetch.cli", *args]
+    return subprocess.Popen(
+        cmd, env=_env(), stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
+
+
+def _verified(folder: Path, p: FakeProduct) -> None:
+    """Every file of ``p`` under ``folder`` is the hub's, byte for byte, and nothing is left
+    half-written."""
+    safe = folder / f"{p.name}.SAFE"
+    got = sorted(f.relative_to(safe).as_posix() for f in safe.rglob("*") if f.is_file())
+    assert got == sorted(f for f in p.files if "QI_DATA" not in f)
+    for rel in got:
+        assert (safe / rel).read_bytes() == p.files[rel], rel
+
+
+def test_two_runs_into_one_folder_never_overwrite_a_verified_file(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    hub.download.faults.slow["/$value"] = 300_000.0  # long enough for the two runs to meet
+    ids = ["--id", products[0].id, "--id", products[1].id]
+    for mode in ([], ["--whole"]):
+        out = tmp_path / ("whole" if mode else "nodes")
+        args = ["download", *ids, "--out", str(out), *mode, *FAST]
+        first, second = _run(args), _run(args)
+        results = [(p.wait(60), p.communicate()[1]) for p in (first, second)]
+        for rc, err in results:
+            assert rc == 0, err
+            assert "Traceback" not in err
+        for p in products:
+            if mode:
+                assert (out / f"{p.name}.zip").read_bytes() == p.zip_bytes
+            else:
+                _verified(out, p)
+        assert not leftovers(out)
+        # each product was fetched once: the second run waited for the first, then found it done
+        assert any("another sentinel-fetch run is downloading it" in err for _, err in results)
+
+
+def test_whole_zips_at_concurrency_4_share_the_staging_folder(
+    hub: FakeCdse, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rng = np.random.default_rng(3)
+    dn = rng.integers(100, 3000, (3, 100, 100)).astype(np.uint16)
+    extra = [
+        make_product(tmp_path / "build", dn, date=f"2023-0{m}-15", cloud=1.0) for m in (2, 3, 4, 5)
+    ]
+    hub.products.update({p.id: p for p in extra})
+    hub.download.faults.slow["/$value"] = 400_000.0  # the four overlap, and end apart
+    ids = [a for p in extra for a in ("--id", p.id)]
+    out = tmp_path / "out"
+    for _ in range(3):  # the crash was a race: a few runs
+        assert (
+            main(["download", *ids, "--whole", "--concurrency", "4", "--out", str(out), *FAST]) == 0
+        )
+        assert "4 downloaded, 0 offline, 0 failed" in capsys.readouterr().err
+        for p in extra:
+            assert (out / f"{p.name}.zip").read_bytes() == p.zip_bytes
+        assert not leftovers(out)
+        for p in extra:
+            (out / f"{p.name}.zip").unlink()
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A 64 KiB filesystem: a tmpfs where the tests run as root and may mount, else a folder
+    whose writes fail with ENOSPC once 64 KiB are written (injected)."""
+    import errno
+    import os
+
+    where = tmp_path / "disk"
+    where.mkdir()
+    if os.geteuid() == 0:
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(where)], capture_output=True
+        )
+        if r.returncode == 0:
+            try:
+                yield where
+            finally:
+                subprocess.run(["umount", str(where)], check=False)
+            return
+    import generator.fetch.transfer as transfer
+
+    real = transfer.open_in
+    written = [0]
+
+    class Full:
+        def __init__(self, fh: Any) -> None:
+            self.fh = fh
+
+        def __enter__(self) -> Full:
+            return self
+
+        def __exit__(self, *a: object) -> None:
+            self.fh.close()
+
+        def write(self, data: bytes) -> int:
+            if written[0] + len(data) > 64 * 1024:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            written[0] += len(data)
+            return int(self.fh.write(data))
+
+        def tell(self) -> int:
+            return int(self.fh.tell())
+
+    monkeypatch.setattr(transfer, "open_in", lambda path, mode: Full(real(path, mode)))
+    yield where
+
+
+def test_a_full_disk_fails_the_product_with_one_line_and_a_summary(
+    hub: FakeCdse, products: list[FakeProduct], small_disk: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ids = ["--id", products[0].id, "--id", products[1].id]  # 70 KB zips: neither fits
+    assert (
+        main(["download", *ids, "--whole", "--concurrency", "1", "--out", str(small_disk), *FAST])
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    fails = [line for line in err.splitlines() if line.startswith("failed: ")]
+    assert len(fails) == 2
+    for p in products:  # one line each: the product, the file, the cause, the space
+        (line,) = [f for f in fails if p.name in f]
+        assert f"{p.name}.zip.part" in line and "No space left on device" in line
+        assert "more, " in line and "free there): free some space and rerun" in line
+    assert "0 downloaded, 0 offline, 2 failed" in err
+    assert not [f for f in small_disk.rglob("*.zip")]  # nothing under a final name
+
+
+@pytest.mark.parametrize("shape", ["file", "under-file", "read-only"])
+def test_an_out_that_cannot_be_a_folder_is_a_usage_error_before_the_search(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, shape: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    import os
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = {
+        "file": afile,
+        "under-file": afile / "sub" / "out",
+        "read-only": tmp_path / "ro" / "out",
+    }[shape]
+    if shape == "read-only":
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        if os.geteuid() == 0:  # root writes through permissions: a read-only mount instead
+            if subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)]
+            ).returncode:
+                pytest.skip("cannot mount a read-only filesystem here")
+        else:
+            ro.chmod(0o500)
+    try:
+        assert main(["download", "--id", products[0].id, "--out", str(out), *FAST]) == 2
+    finally:
+        if shape == "read-only" and os.geteuid() == 0:
+            subprocess.run(["umount", str(tmp_path / "ro")], check=False)
+    err = capsys.readouterr().err
+    assert f"--out {out}" in err and "Traceback" not in err
+    assert {
+        "file": "is a file",
+        "under-file": f"is under {afile}, a file",
+        "read-only": "cannot write there",
+    }[shape] in err
+    assert not hub.catalogue.requests  # refused before anything was searched
+
+
+def _wrong_manifest(p: FakeProduct) -> bytes:
+    """``p``'s manifest with B04's checksum changed: the same size, and it parses."""
+    text = p.files["manifest.safe"].decode()
+    band = next(k for k in p.files if k.endswith("_B04.jp2"))
+    digest = hashlib.md5(p.files[band]).hexdigest()
+    wrong = digest[:-1] + ("0" if digest[-1] != "0" else "1")
+    assert digest in text
+    return text.replace(digest, wrong).encode()
+
+
+def test_a_wrong_manifest_of_the_right_size_is_fetched_again_and_never_promoted(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = products[0]  # an MD5 manifest
+    wrong = _wrong_manifest(p)
+    assert len(wrong) == len(p.files["manifest.safe"])
+    # one wrong answer: B04 fails against it, the manifest is fetched again, and all is well
+    hub.download.faults.replace["manifest.safe)/$value"] = [1, wrong]
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "a"), *FAST]) == 0
+    _verified(tmp_path / "a", p)
+    # a wrong manifest kept in .partial/ by an earlier run: the rerun recovers by itself
+    staging = tmp_path / "b" / ".partial" / f"{p.name}.SAFE"
+    staging.mkdir(parents=True)
+    (staging / "manifest.safe").write_bytes(wrong)
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "b"), *FAST]) == 0
+    _verified(tmp_path / "b", p)
+    # a longer kept copy is refused by the listing's size before anything is fetched against it
+    staging = tmp_path / "c" / ".partial" / f"{p.name}.SAFE"
+    staging.mkdir(parents=True)
+    (staging / "manifest.safe").write_bytes(p.files["manifest.safe"] + b"<!-- more -->")
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "c"), *FAST]) == 0
+    _verified(tmp_path / "c", p)
+    # a hub that always serves the wrong one: the product fails and nothing is promoted
+    capsys.readouterr()
+    hub.download.faults.replace["manifest.safe)/$value"] = [10**6, wrong]
+    assert main(["download", "--id", p.id, "--out", str(tmp_path / "d"), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "B04.jp2: the MD5 checksum did not match manifest.safe's" in err
+    assert not (tmp_path / "d" / f"{p.name}.SAFE").exists()
+
+
+def test_dhus_ctrl_c_stops_at_the_next_chunk(
+    dhus: FakeDhus, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    import signal
+    import time
+
+    dhus.faults.slow["/$value"] = 20_000.0  # seconds per product at this rate
+    for mode in ([], ["--whole"]):
+        out = tmp_path / ("whole" if mode else "nodes")
+        names = [a for p in products for a in ("--name", p.name)]
+        proc = _run(
+            [
+                "download",
+                *names,
+                "--level",
+                "L1C",
+                "--out",
+                str(out),
+                "--backend",
+                "dhus",
+                *mode,
+                *FAST,
+            ]
+        )
+        deadline = time.monotonic() + 60
+        while (
+            not [*out.rglob("*.part"), *out.rglob("*.incomplete")] and time.monotonic() < deadline
+        ):
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(signal.SIGINT)
+        t = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        assert time.monotonic() - t < 2.0, err  # at the next chunk, not when transfers end
+        assert proc.returncode == 130, err
+        assert "0 downloaded" in err and "resume on the next run" in err
+        assert "Traceback" not in err
+
+
+def test_dhus_includes_the_last_millisecond_of_the_end_day(
+    dhus: FakeDhus, products: list[FakeProduct], capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dataclasses
+    import datetime as dt
+    import uuid
+
+    late = dataclasses.replace(
+        products[0],
+        name=products[0].name.replace("20230615T101559", "20230615T235959"),
+        date=dt.datetime(2023, 6, 15, 23, 59, 59, 999000, tzinfo=dt.UTC),
+        id=str(uuid.uuid4()),
+    )
+    dhus.products[late.id] = late
+    args = ["search", "--tile", "32TPP", "--level", "L1C", "--backend", "dhus", *FAST]
+    assert main([*args, "--end", "2023-06-15"]) == 0
+    assert late.name in capsys.readouterr().out
+    assert main([*args, "--end", "2023-06-14"]) == 0
+    assert late.name not in capsys.readouterr().out
+
+
+def test_dhus_attempts_count_per_file(
+    dhus: FakeDhus, products: list[FakeProduct], tmp_path: Path
+) -> None:
+    p = products[0]
+    needed = [k for k in p.files if k.endswith((".jp2", ".xml")) and "QI_DATA" not in k]
+    assert len(needed) >= 4
+    for k in needed:  # each file's connection drops once, half-way
+        dhus.faults.drop_after[f"Nodes('{k.rsplit('/', 1)[-1]}')/$value"] = len(p.files[k]) // 2
+    args = ["download", "--name", p.name, "--level", "L1C", "--out", str(tmp_path),
+            "--backend", "dhus", "--attempts", "2", "--backoff", "0", "--quiet"]  # fmt: skip
+    assert main(args) == 0  # two tries per file are enough; per product they were not
+    _verified(tmp_path, p)
+
+
+def test_retry_after_is_honoured(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import time
+
+    hub.catalogue.faults.retry_after_s = hub.download.faults.retry_after_s = 1
+    hub.catalogue.faults.throttle["/odata/v1/Products"] = 1
+    hub.download.faults.throttle["/$value"] = 1
+    t = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="hinted.fetch"):
+        args = ["download", "--tile", "32TPP", "--level", "L1C", "--limit", "1", "--whole"]
+        assert main([*args, "--out", str(tmp_path), *FAST]) == 0  # --backoff 0: its own is 0 s
+    assert time.monotonic() - t >= 2.0  # the server's two seconds
+    assert caplog.text.count("Retry-After 1 s; retrying in 1 s") == 2
+
+
+@pytest.mark.parametrize(
+    "flag",
+    [["--max-cloud", "nan"], ["--max-cloud", "-5"], ["--max-cloud", "101"], ["--attempts", "0"],
+     ["--backoff", "-1"], ["--limit", "0"], ["--concurrency", "0"], ["--attempts", "inf"]],
+)  # fmt: skip
+def test_values_that_make_no_sense_are_usage_errors(
+    hub: FakeCdse, tmp_path: Path, flag: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["download", "--tile", "32TPP", "--out", str(tmp_path), *flag])
+    assert e.value.code == 2
+    assert f"argument {flag[0]}" in capsys.readouterr().err
+    assert not hub.catalogue.requests
+
+
+def test_a_download_service_that_says_offline_is_offline(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    hub.offline_on_download.add(products[0].id)  # the catalogue still says Online: true
+    for mode in ([], ["--whole"]):
+        assert main(["download", "--id", products[0].id, "--out", str(tmp_path), *mode, *FAST]) == 3
+        err = capsys.readouterr().err
+        assert "offline: " in err and "says the product is offline (HTTP 422" in err
+        assert "0 downloaded, 1 offline, 0 failed" in err
+
+
+def test_sizes_name_their_source_and_labels_keep_the_extension(
+    hub: FakeCdse, products: list[FakeProduct], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from generator.fetch.transfer import short_label
+
+    p = products[0]
+    band = next(k for k in p.files if k.endswith("_B04.jp2"))
+    hub.download.faults.replace["B04.jp2)/$value"] = [100, p.files[band] + b"extra"]
+    assert main(["download", "--id", p.id, "--out", str(tmp_path), *FAST]) == 1
+    err = capsys.readouterr().err
+    assert f"bytes, manifest.safe says {len(p.files[band])}" in err and "catalogue" not in err
+    label = "T32TPP 2023-06-15 T32TPP_20230615T101559_B04_10m.jp2"  # an L2A band's progress bar
+    cut = short_label(label)
+    assert len(label) > 48 and len(cut) == 48
+    assert cut.endswith("_B04_10m.jp2") and cut.startswith("T32TPP 2023")
+    assert short_label(label[:48]) == label[:48]

@@ -4,16 +4,23 @@ sentinelsat speaks the DHuS OpenSearch and OData v1 APIs. The official archive
 left DHuS in 2023 for the Copernicus Data Space Ecosystem, whose APIs are
 different (sentinelsat's documentation says so): pointing this backend at the
 old or new official addresses is refused with a message that suggests
-``--backend cdse``. sentinelsat downloads into ``*.incomplete`` files, resumes
-them with range requests and checks the MD5 / SHA3-256 of the product, or of each
-file against ``manifest.safe`` with a node filter; this module adds the retry
-with backoff, the staging folder that keeps a half-fetched product out of sight,
+``--backend cdse``.
+
+Searches, product entries and whole zips go through sentinelsat, which downloads a zip
+into ``*.incomplete``, resumes it with range requests, checks its MD5 and stops at its
+next chunk when ``CANCEL`` is set. Single files do not: sentinelsat's node filter counts
+its attempts per product (one dropped connection per file fails a product of five) and
+cannot stop mid-file, so they are fetched by ``transfer.download`` against the hub's
+documented ``Nodes('...')/$value`` addresses, as the CDSE client fetches its own, and
+staged the same way (``staging.stage_partial``). This module adds the retry with backoff,
+the per-product lock and staging folder that keep a half-fetched product out of sight,
 and clear errors.
 """
 
 from __future__ import annotations
 
-import contextlib
+import base64
+import concurrent.futures
 import datetime as dt
 import logging
 import os
@@ -21,7 +28,9 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import quote, urlsplit
+
+import httpx
 
 from generator.fetch.credentials import Credentials
 from generator.fetch.errors import AuthError, ChecksumError, FetchError, OfflineError
@@ -33,8 +42,17 @@ from generator.fetch.products import (
     product_name,
     within,
 )
-from generator.fetch.safe import needed
-from generator.fetch.transfer import Retry
+from generator.fetch.safe import MANIFEST, DataObject, parse_manifest
+from generator.fetch.staging import PARTIAL, product_lock, remove_empty_partial, stage_partial
+from generator.fetch.transfer import (
+    CANCEL,
+    Cancelled,
+    Retry,
+    Trust,
+    disk_error,
+    download,
+    retry_after,
+)
 
 log = logging.getLogger("hinted.fetch")
 OFFICIAL_HOSTS = ("scihub.copernicus.eu", "apihub.copernicus.eu", "colhub.copernicus.eu")
@@ -74,9 +92,9 @@ class _Transient(FetchError):
 
 class DhusHub:
     name = "dhus"
-    # sentinelsat writes whole chunks: a dropped connection loses at most one, so resumes
-    # lose little (its default is 1 MiB)
-    chunk_size = 1 << 16
+    # sentinelsat reads and writes whole chunks (its default is 1 MiB): a dropped connection
+    # loses at most one, and Ctrl-C waits for at most one (under a second at 20 KB/s)
+    chunk_size = 1 << 14
 
     def __init__(
         self,
@@ -98,9 +116,12 @@ class DhusHub:
             creds.username, creds.password.get_secret_value(), url, show_progressbars=progress
         )
         self.api.concurrent_dl_limit = concurrency
+        self.client = httpx.Client(timeout=httpx.Timeout(60.0, connect=30.0))
+        self.trust = Trust.of([url])
 
     def close(self) -> None:
         self.api.session.close()
+        self.client.close()
 
     def _call(self, what: str, fn: Callable[[], Any], attempts: int | None = None) -> Any:
         """``fn()`` with the retry policy (``attempts`` tries; default the policy's)."""
@@ -115,6 +136,7 @@ class DhusHub:
 
         tries = attempts or self.retry.attempts
         for attempt in range(tries):
+            after = None
             try:
                 return fn()
             except (LTATriggered, LTAError):
@@ -126,11 +148,13 @@ class DhusHub:
                 ) from None
             except (ServerError, RequestException) as e:
                 why = f"{type(e).__name__}: {getattr(e, 'msg', None) or e}"
+                answer = getattr(e, "response", None)
+                after = retry_after(answer) if answer is not None else None
             except SentinelAPIError as e:
                 raise FetchError(f"{what}: the hub at {self.url} answered: {e.msg}") from None
             if attempt + 1 == tries:
                 raise _Transient(f"{what}: the hub at {self.url} failed: {why}")
-            self.retry.wait(attempt, why, what)
+            self.retry.wait(attempt, why, what, after)
         raise AssertionError("unreachable")
 
     def _product(self, uuid: str, p: dict[str, Any]) -> Product:
@@ -201,38 +225,161 @@ class DhusHub:
         return order_products(within(products, query), query.order)[: query.limit]
 
     def download(self, product: Product, dest: Path, *, partial: bool) -> Path:
+        try:
+            with product_lock(dest, product.name):  # one run at a time per product
+                if partial:
+                    return self._download_partial(product, dest)
+                return self._download_whole(product, dest)
+        finally:
+            remove_empty_partial(dest)
+
+    def _download_whole(self, product: Product, dest: Path) -> Path:
+        """The zip, through sentinelsat (its checksum, resume and archive handling), stopped
+        at its next chunk by ``CANCEL``."""
+        from requests import RequestException
         from sentinelsat.download import Downloader
 
-        final = dest / (product.safe_name if partial else f"{product.name}.zip")
+        final = dest / f"{product.name}.zip"
         if final.exists():
             return final
-        staging = dest / ".partial"
-        staging.mkdir(parents=True, exist_ok=True)
-        downloader = Downloader(
-            self.api,
-            node_filter=(lambda info: needed(str(info["node_path"]))) if partial else None,
-            verify_checksum=True,
-            max_attempts=1,
-        )
+        staging = dest / PARTIAL
+        downloader = Downloader(self.api, verify_checksum=True, max_attempts=1)
         downloader.chunk_size = self.chunk_size
 
         def once() -> dict[str, Any]:
-            return downloader.download(product.id, staging)
+            try:
+                return downloader.download(product.id, staging, stop_event=CANCEL)
+            except concurrent.futures.CancelledError:
+                raise Cancelled(f"{product.name}: interrupted (the .incomplete is kept)") from None
+            except RequestException:
+                raise  # an OSError too, but the network's: retried by _call
+            except OSError as e:
+                raise disk_error(e, Path(e.filename or staging), product.name) from None
 
-        try:
-            info = self._download_once(product, once)
-        finally:
-            with contextlib.suppress(OSError):  # an offline or failed product leaves no .partial
-                staging.rmdir()
-        if partial:
-            got = staging / str(info.get("product_root_dir", product.safe_name))
-        else:
-            got = Path(info["path"])
-            final = dest / got.name
+        got = Path(self._download_once(product, once)["path"])
+        final = dest / got.name
         os.replace(got, final)
-        with contextlib.suppress(OSError):  # only when no other product is half-way there
-            staging.rmdir()
         return final
+
+    # single files: sentinelsat's node filter counts its attempts per product and cannot
+    # be stopped mid-file, so the files go through transfer.download (attempts per file,
+    # stopped at the next chunk, resumed, verified), as the CDSE ones do
+    def _node_url(self, product: Product, root: str, parts: list[str], tail: str) -> str:
+        nodes = "".join(f"/Nodes('{quote(p, safe='._-')}')" for p in [root, *parts])
+        return f"{self.url.rstrip('/')}/odata/v1/Products('{product.id}'){nodes}{tail}"
+
+    def _file(
+        self, url: str, dest: Path, size: int | None, sums: dict[str, str], label: str, source: str
+    ) -> None:
+        download(
+            self.client,
+            url,
+            dest,
+            size=size,
+            checksums=sums,
+            checksum_source=f"{source}'s",
+            size_source=source,
+            auth=self._basic,
+            trust=self.trust,
+            retry=self.retry,
+            progress=self.progress,
+            label=label,
+        )
+
+    def _basic(self) -> dict[str, str]:
+        pair = f"{self.creds.username}:{self.creds.password.get_secret_value()}".encode()
+        return {"Authorization": "Basic " + base64.b64encode(pair).decode()}
+
+    def _node_size(self, product: Product, root: str, name: str) -> int | None:
+        """A node's ContentLength from its OData entry, or None where the hub gives none."""
+        url = self._node_url(product, root, [name], "?$format=json")
+        try:
+            r = self.client.get(url, headers=self._basic())
+            size = r.json()["d"]["ContentLength"] if r.status_code == 200 else None
+        except (httpx.HTTPError, ValueError, KeyError, TypeError):
+            return None
+        return int(str(size)) if str(size).isdigit() else None
+
+    def _manifest(self, product: Product, root: str, staging: Path, fresh: bool) -> Any:
+        path = staging / MANIFEST
+        size = self._node_size(product, root, MANIFEST)
+        if path.exists() and (fresh or (size is not None and path.stat().st_size != size)):
+            path.unlink()  # a kept copy the hub disowns: never trusted, never promoted
+        why = ""
+        for attempt in range(self.retry.attempts):
+            self._file(
+                self._node_url(product, root, [MANIFEST], "/$value"),
+                path,
+                size,
+                {},
+                f"{product.short} {MANIFEST}",
+                "the hub's node entry",
+            )
+            try:
+                return parse_manifest(path.read_bytes(), product.name)
+            except FetchError as e:
+                why = str(e)
+                path.unlink(missing_ok=True)
+                if attempt + 1 < self.retry.attempts:
+                    self.retry.wait(attempt, f"{MANIFEST} does not parse", product.name)
+        raise FetchError(
+            f"{why}; fetched {self.retry.attempts} times, none parsed (nothing was kept: a "
+            "rerun starts afresh); the hub may be serving a damaged manifest, try again later"
+        )
+
+    def _download_partial(self, product: Product, dest: Path) -> Path:
+        from sentinelsat import LTAError, LTATriggered
+        from sentinelsat.download import Downloader
+
+        final = dest / product.safe_name
+        if final.exists():
+            return final
+        info = self._call(product.name, lambda: self.api.get_product_odata(product.id))
+        root = str(info.get("product_root_dir") or product.safe_name)
+        staging = dest / PARTIAL / root
+        if not (staging / MANIFEST).exists():  # sentinelsat's check: archived, restore asked
+
+            def trigger() -> bool:
+                return bool(Downloader(self.api).trigger_offline_retrieval(product.id))
+
+            try:
+                if self._call(product.name, trigger):
+                    raise LTATriggered(product.id)
+            except (LTATriggered, LTAError) as e:
+                raise self._offline(product, e) from None
+
+        def fetch(obj: DataObject, path: Path) -> None:
+            self._file(
+                self._node_url(product, root, obj.path.split("/"), "/$value"),
+                path,
+                obj.size,
+                obj.checksums,
+                f"{product.short} {obj.path.rsplit('/', 1)[-1]}",
+                MANIFEST,
+            )
+
+        stage_partial(
+            product.name,
+            staging,
+            lambda fresh: self._manifest(product, root, staging, fresh),
+            fetch,
+        )
+        staging.rename(final)
+        return final
+
+    @staticmethod
+    def _offline(product: Product, e: Exception) -> OfflineError:
+        from sentinelsat import LTATriggered
+
+        if isinstance(e, LTATriggered):
+            return OfflineError(
+                f"{product.name} is archived (offline); the hub has started restoring it from "
+                "its long-term archive: rerun in a while (often hours)"
+            )
+        return OfflineError(
+            f"{product.name} is archived (offline) and the hub did not accept a restore "
+            f"request now ({getattr(e, 'msg', e)}); rerun later"
+        )
 
     def _download_once(self, product: Product, once: Callable[[], Any]) -> Any:
         """One retry layer for a download: transport and server errors and checksum
@@ -247,16 +394,8 @@ class DhusHub:
                 if attempt + 1 == self.retry.attempts:
                     raise FetchError(f"{e}; gave up after {self.retry.attempts} attempts") from None
                 self.retry.wait(attempt, str(e), product.name)
-            except LTATriggered:
-                raise OfflineError(
-                    f"{product.name} is archived (offline); the hub has started restoring it from "
-                    "its long-term archive: rerun in a while (often hours)"
-                ) from None
-            except LTAError as e:
-                raise OfflineError(
-                    f"{product.name} is archived (offline) and the hub did not accept a restore "
-                    f"request now ({e.msg}); rerun later"
-                ) from None
+            except (LTATriggered, LTAError) as e:
+                raise self._offline(product, e) from None
             except InvalidChecksumError:
                 bad_sums += 1  # sentinelsat deleted the bad bytes
                 if attempt + 1 == self.retry.attempts:

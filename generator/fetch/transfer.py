@@ -162,8 +162,9 @@ class _Transient(Exception):
         self.after = after
 
 
-def retry_after(r: httpx.Response) -> float | None:
-    """A 429 or 503 answer's ``Retry-After`` in seconds (delta-seconds or an HTTP date)."""
+def retry_after(r: Any) -> float | None:
+    """A 429 or 503 answer's ``Retry-After`` in seconds (delta-seconds or an HTTP date), from
+    an httpx or a requests response."""
     value = r.headers.get("retry-after", "").strip()
     if not value:
         return None
