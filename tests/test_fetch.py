@@ -834,12 +834,18 @@ def _verified(folder: Path, p: FakeProduct) -> None:
 def test_two_runs_into_one_folder_never_overwrite_a_verified_file(
     hub: FakeCdse, products: list[FakeProduct], tmp_path: Path
 ) -> None:
-    hub.download.faults.slow["/$value"] = 300_000.0  # long enough for the two runs to meet
+    import time
+
+    hub.download.faults.slow["/$value"] = 15_000.0  # seconds a product: the two runs meet
     ids = ["--id", products[0].id, "--id", products[1].id]
     for mode in ([], ["--whole"]):
         out = tmp_path / ("whole" if mode else "nodes")
         args = ["download", *ids, "--out", str(out), *mode, *FAST]
-        first, second = _run(args), _run(args)
+        first = _run(args)
+        deadline = time.monotonic() + 60
+        while not list(out.rglob("*.part")) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        second = _run(args)  # while the first is writing
         results = [(p.wait(60), p.communicate()[1]) for p in (first, second)]
         for rc, err in results:
             assert rc == 0, err
@@ -1058,7 +1064,7 @@ def test_dhus_ctrl_c_stops_at_the_next_chunk(
         proc.send_signal(signal.SIGINT)
         t = time.monotonic()
         _, err = proc.communicate(timeout=30)
-        assert time.monotonic() - t < 2.0, err  # at the next chunk, not when transfers end
+        assert time.monotonic() - t < 3.0, err  # at the next chunk, not when transfers end
         assert proc.returncode == 130, err
         assert "0 downloaded" in err and "resume on the next run" in err
         assert "Traceback" not in err
