@@ -219,6 +219,14 @@ class FakeServer:
         if h.command != "HEAD":
             h.wfile.write(body)
 
+    def throttled(self, h: BaseHTTPRequestHandler, path: str) -> bool:
+        """A 429 with Retry-After, where the faults say so (then True: answered)."""
+        if not self.faults.take(self.faults.throttle, path):
+            return False
+        retry = {"Retry-After": str(self.faults.retry_after_s)}
+        self.send(h, 429, b'{"detail": "Too Many Requests"}', "application/json", retry)
+        return True
+
     def json(self, h: BaseHTTPRequestHandler, status: int, doc: Any) -> None:
         self.send(h, status, json.dumps(doc).encode(), "application/json")
 
@@ -242,14 +250,7 @@ class FakeServer:
         if self.faults.take(self.faults.errors, path):
             self.send(h, 503, b"<html><body>Service Unavailable</body></html>", "text/html")
             return
-        if self.faults.take(self.faults.throttle, path):
-            self.send(
-                h,
-                429,
-                b'{"detail": "Too Many Requests"}',
-                "application/json",
-                {"Retry-After": str(self.faults.retry_after_s)},
-            )
+        if self.throttled(h, path):
             return
         other = self.faults.replacement(path)
         if other is not None:
@@ -510,14 +511,7 @@ class FakeCdse:
         if s.faults.take(s.faults.errors, path):
             s.send(h, 503, b'{"detail": "Service Unavailable"}', "application/json")
             return
-        if s.faults.take(s.faults.throttle, path):
-            s.send(
-                h,
-                429,
-                b'{"detail": "Too Many Requests"}',
-                "application/json",
-                {"Retry-After": str(s.faults.retry_after_s)},
-            )
+        if s.throttled(h, path):
             return
         m = _PRODUCTS_BY_ID.match(path)
         if m and not m[2]:

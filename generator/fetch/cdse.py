@@ -41,8 +41,14 @@ from generator.fetch.products import (
     product_name,
     within,
 )
-from generator.fetch.safe import MANIFEST, DataObject, parse_manifest
-from generator.fetch.staging import PARTIAL, product_lock, remove_empty_partial, stage_partial
+from generator.fetch.safe import MANIFEST, DataObject
+from generator.fetch.staging import (
+    PARTIAL,
+    product_lock,
+    remove_empty_partial,
+    stage_manifest,
+    stage_partial,
+)
 from generator.fetch.transfer import Retry, Trust, download, open_stream, retry_after
 
 log = logging.getLogger("hinted.fetch")
@@ -407,37 +413,18 @@ class CdseHub:
     def _manifest(
         self, product: Product, root: str, staging: Path, fresh: bool
     ) -> list[DataObject]:
-        """The product's ``manifest.safe``, parsed: verified by the size the Nodes listing
-        gives (a kept copy too), and fetched again (a bounded number of times) when a kept or
-        a fresh copy does not parse, so that one corrupted answer never sticks. ``fresh``:
-        not the copy kept in ``staging``, whatever it is."""
-        path = staging / MANIFEST
+        """The product's ``manifest.safe`` (``staging.stage_manifest``), checked against the
+        size its Nodes listing gives."""
         listed = {n.get("Name"): n for n in self._list(product, [root])}
         size = listed.get(MANIFEST, {}).get("ContentLength")
         size = int(size) if isinstance(size, int | str) and str(size).isdigit() else None
-        if path.exists() and (fresh or (size is not None and path.stat().st_size != size)):
-            path.unlink()  # a kept copy the listing disowns: never trusted, never promoted
-        why = ""
-        for attempt in range(self.retry.attempts):
-            self._file(
-                self._nodes_url(product, [root, MANIFEST]) + "/$value",
-                path,
-                size,
-                {},
-                f"{product.short} {MANIFEST}",
-                source="the file listing",
-            )
-            try:
-                return parse_manifest(path.read_bytes(), product.name)
-            except FetchError as e:
-                why = str(e)
-                path.unlink(missing_ok=True)  # never kept: the next run fetches it afresh
-                if attempt + 1 < self.retry.attempts:
-                    self.retry.wait(attempt, f"{MANIFEST} does not parse", product.name)
-        raise FetchError(
-            f"{why}; fetched {self.retry.attempts} times, none parsed (nothing was kept: a "
-            "rerun starts afresh); the hub may be serving a damaged manifest, try again later"
-        )
+
+        def fetch(path: Path, size: int | None) -> None:
+            url = self._nodes_url(product, [root, MANIFEST]) + "/$value"
+            label = f"{product.short} {MANIFEST}"
+            self._file(url, path, size, {}, label, source="the file listing")
+
+        return stage_manifest(product.name, staging / MANIFEST, size, fresh, fetch, self.retry)
 
     def _download_partial(self, product: Product, dest: Path) -> Path:
         final = dest / product.safe_name

@@ -42,8 +42,14 @@ from generator.fetch.products import (
     product_name,
     within,
 )
-from generator.fetch.safe import MANIFEST, DataObject, parse_manifest
-from generator.fetch.staging import PARTIAL, product_lock, remove_empty_partial, stage_partial
+from generator.fetch.safe import MANIFEST, DataObject
+from generator.fetch.staging import (
+    PARTIAL,
+    product_lock,
+    remove_empty_partial,
+    stage_manifest,
+    stage_partial,
+)
 from generator.fetch.transfer import (
     CANCEL,
     Cancelled,
@@ -300,32 +306,19 @@ class DhusHub:
             return None
         return int(str(size)) if str(size).isdigit() else None
 
-    def _manifest(self, product: Product, root: str, staging: Path, fresh: bool) -> Any:
-        path = staging / MANIFEST
+    def _manifest(
+        self, product: Product, root: str, staging: Path, fresh: bool
+    ) -> list[DataObject]:
+        """The product's ``manifest.safe`` (``staging.stage_manifest``), checked against the
+        size its node entry gives."""
+
+        def fetch(path: Path, size: int | None) -> None:
+            url = self._node_url(product, root, [MANIFEST], "/$value")
+            label = f"{product.short} {MANIFEST}"
+            self._file(url, path, size, {}, label, "the hub's node entry")
+
         size = self._node_size(product, root, MANIFEST)
-        if path.exists() and (fresh or (size is not None and path.stat().st_size != size)):
-            path.unlink()  # a kept copy the hub disowns: never trusted, never promoted
-        why = ""
-        for attempt in range(self.retry.attempts):
-            self._file(
-                self._node_url(product, root, [MANIFEST], "/$value"),
-                path,
-                size,
-                {},
-                f"{product.short} {MANIFEST}",
-                "the hub's node entry",
-            )
-            try:
-                return parse_manifest(path.read_bytes(), product.name)
-            except FetchError as e:
-                why = str(e)
-                path.unlink(missing_ok=True)
-                if attempt + 1 < self.retry.attempts:
-                    self.retry.wait(attempt, f"{MANIFEST} does not parse", product.name)
-        raise FetchError(
-            f"{why}; fetched {self.retry.attempts} times, none parsed (nothing was kept: a "
-            "rerun starts afresh); the hub may be serving a damaged manifest, try again later"
-        )
+        return stage_manifest(product.name, staging / MANIFEST, size, fresh, fetch, self.retry)
 
     def _download_partial(self, product: Product, dest: Path) -> Path:
         from sentinelsat import LTAError, LTATriggered

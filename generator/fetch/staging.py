@@ -15,9 +15,9 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from generator.fetch.errors import VerifyError
-from generator.fetch.safe import MANIFEST, DataObject, needed_objects
-from generator.fetch.transfer import CANCEL, Cancelled, matches, open_in
+from generator.fetch.errors import FetchError, VerifyError
+from generator.fetch.safe import MANIFEST, DataObject, needed_objects, parse_manifest
+from generator.fetch.transfer import CANCEL, Cancelled, Retry, matches, open_in
 
 log = logging.getLogger("hinted.fetch")
 PARTIAL = ".partial"  # under --out: every file being fetched, out of sight until verified
@@ -122,3 +122,34 @@ def stage_partial(
                 e,
                 MANIFEST,
             )
+
+
+def stage_manifest(
+    name: str,
+    path: Path,
+    size: int | None,
+    fresh: bool,
+    fetch: Callable[[Path, int | None], None],
+    retry: Retry,
+) -> list[DataObject]:
+    """``manifest.safe`` staged at ``path`` and parsed: verified by the ``size`` the hub
+    lists for it (a copy kept from an earlier run too), and fetched again, a bounded number
+    of times, when a kept or a fresh copy does not parse, so that one corrupted answer
+    never sticks. ``fresh``: not the kept copy, whatever it is. ``fetch(path, size)``
+    downloads it."""
+    if path.exists() and (fresh or (size is not None and path.stat().st_size != size)):
+        path.unlink()  # a kept copy the hub disowns: never trusted, never promoted
+    why = ""
+    for attempt in range(retry.attempts):
+        fetch(path, size)
+        try:
+            return parse_manifest(path.read_bytes(), name)
+        except FetchError as e:
+            why = str(e)
+            path.unlink(missing_ok=True)  # never kept: the next run fetches it afresh
+            if attempt + 1 < retry.attempts:
+                retry.wait(attempt, f"{MANIFEST} does not parse", name)
+    raise FetchError(
+        f"{why}; fetched {retry.attempts} times, none parsed (nothing was kept: a rerun starts "
+        "afresh); the hub may be serving a damaged manifest, try again later"
+    )
