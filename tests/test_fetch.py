@@ -869,10 +869,11 @@ def test_whole_zips_at_concurrency_4_share_the_staging_folder(
         make_product(tmp_path / "build", dn, date=f"2023-0{m}-15", cloud=1.0) for m in (2, 3, 4, 5)
     ]
     hub.products.update({p.id: p for p in extra})
-    hub.download.faults.slow["/$value"] = 400_000.0  # the four overlap, and end apart
+    # at full speed a product ends while another has asked for its zip but not yet opened
+    # its .part: the old clean-up removed .partial/ then (FileNotFoundError)
     ids = [a for p in extra for a in ("--id", p.id)]
     out = tmp_path / "out"
-    for _ in range(3):  # the crash was a race: a few runs
+    for _ in range(5):  # a race: a few runs
         assert (
             main(["download", *ids, "--whole", "--concurrency", "4", "--out", str(out), *FAST]) == 0
         )
