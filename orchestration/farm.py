@@ -19,6 +19,7 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from orchestration.processes import spawn_viewer, stop
 from orchestration.train import eval_main, train_main
@@ -72,6 +73,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="afterwards, serve the viewer over the results on 127.0.0.1:PORT (8000) until Ctrl-C",
     )
+    _slurm_parser(sub)
     keys = sub.add_parser(
         "keys",
         help="make the CURVE key pairs for a farm on an untrusted network",
@@ -79,6 +81,122 @@ def _parser() -> argparse.ArgumentParser:
     )
     keys.add_argument("folder", type=Path, help="where to write them")
     return p
+
+
+def _slurm_parser(sub: Any) -> None:
+    from orchestration.slurm import SlurmJob
+
+    d = SlurmJob(out=Path("/"))
+    sl = sub.add_parser(
+        "slurm",
+        help="write (and with --submit, submit) the farm as one SLURM batch job",
+        description="Write OUT/farm.sbatch: one SLURM job of --nodes nodes whose steps are "
+        "--generators generator tasks (a CPU each, no GPU), a trainer on every node (torchrun "
+        "across them) for each --kind in turn, then hinted-eval of every checkpoint. Before the "
+        "time limit (--signal-lead) the trainer saves and the job resubmits itself with "
+        "--dependency=afterany, and the next job resumes. orchestration/slurm.py says how.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sl.add_argument("--out", type=Path, required=True, help="run folder, on a shared filesystem")
+    sl.add_argument(
+        "--kind", action="append", default=None, help="model kind, repeatable (default: "
+        "hinted_residual and posenet2, as hinted-farm up)",
+    )  # fmt: skip
+    sl.add_argument("--steps", type=int, default=d.steps, help="training steps per kind")
+    sl.add_argument("--generators", type=int, default=d.generators, help="generator tasks")
+    sl.add_argument("--nodes", type=int, default=d.nodes, help="nodes of the allocation")
+    sl.add_argument("--gpus-per-node", type=int, default=d.gpus_per_node, help="0: a CPU trainer")
+    sl.add_argument(
+        "--procs-per-node", type=int, default=None, help="trainer processes a node (default: "
+        "one per GPU, or 1)",
+    )  # fmt: skip
+    sl.add_argument("--trainer-cpus", type=int, default=d.trainer_cpus, help="a node's trainer")
+    sl.add_argument("--generator-cpus", type=int, default=d.generator_cpus, help="per generator")
+    sl.add_argument(
+        "--mem-per-cpu", default=None, help="e.g. 4G; needed where the site tracks memory, so "
+        "that the job's steps can run side by side",
+    )  # fmt: skip
+    sl.add_argument("--time", default=d.time, help="the job's time limit")
+    sl.add_argument(
+        "--signal-lead", type=int, default=d.signal_lead_s, help="seconds before the limit "
+        "that SIGTERM reaches the job (the trainer saves, the job resubmits)",
+    )  # fmt: skip
+    sl.add_argument("--partition", default=None)
+    sl.add_argument("--account", default=None)
+    sl.add_argument("--qos", default=None)
+    sl.add_argument(
+        "--container", default=None, help="an image for sites with pyxis/enroot (srun "
+        "--container-image; not tested here); the run folder is mounted at its own path",
+    )  # fmt: skip
+    sl.add_argument(
+        "--python", default=None, help="the interpreter on the nodes (default: this one; inside "
+        "--container: python)",
+    )  # fmt: skip
+    sl.add_argument(
+        "--curve", choices=["auto", "on", "off"], default=d.curve,
+        help="CURVE keys (made in OUT/keys): auto uses them when the job spans nodes",
+    )  # fmt: skip
+    sl.add_argument("--resubmits", type=int, default=d.resubmits, help="most resubmissions")
+    sl.add_argument("--port", type=int, default=None, help="first port (default: from job id)")
+    for name, what in (
+        ("train", "hinted-train"), ("generator", "hinted-generator run"), ("eval", "hinted-eval")
+    ):  # fmt: skip
+        sl.add_argument(
+            f"--{name}-arg", action="append", default=[], metavar="ARG",
+            help=f"passed to {what} (repeatable; --{name}-arg=--flag=value)",
+        )  # fmt: skip
+    sl.add_argument("--sbatch", action="append", default=[], help="another #SBATCH line")
+    sl.add_argument("--submit", action="store_true", help="submit it with sbatch")
+
+
+def _slurm(args: argparse.Namespace, argv: list[str]) -> int:
+    import shutil
+    import subprocess
+
+    from orchestration.slurm import SlurmJob, batch_script
+
+    out = args.out.resolve()
+    python = args.python or ("python" if args.container else sys.executable)
+    job = SlurmJob(
+        out=out, kinds=tuple(args.kind or MODELS), steps=args.steps, generators=args.generators,
+        nodes=args.nodes, gpus_per_node=args.gpus_per_node, procs_per_node=args.procs_per_node,
+        trainer_cpus=args.trainer_cpus, generator_cpus=args.generator_cpus,
+        mem_per_cpu=args.mem_per_cpu, time=args.time, signal_lead_s=args.signal_lead,
+        partition=args.partition, account=args.account, qos=args.qos, container=args.container,
+        python=python, curve=args.curve, resubmits=args.resubmits, port=args.port,
+        train_args=tuple(args.train_arg), generator_args=tuple(args.generator_arg),
+        eval_args=tuple(args.eval_arg), extra_sbatch=tuple(args.sbatch),
+    )  # fmt: skip
+    try:
+        text = batch_script(job, ["hinted-farm", *argv])
+    except ValueError as e:
+        print(f"hinted-farm slurm: {e}", file=sys.stderr)
+        return 2
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    tmp = job.script_path.with_name(job.script_path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(job.script_path)
+    print(f"hinted-farm slurm: wrote {job.script_path}", file=sys.stderr)
+    if not args.submit:
+        print(f"submit it with: sbatch {job.script_path}", file=sys.stderr)
+        return 0
+    if shutil.which("sbatch") is None:
+        print("hinted-farm slurm: no sbatch here; run it on a SLURM login node", file=sys.stderr)
+        return 1
+    r = subprocess.run(
+        ["sbatch", "--parsable", str(job.script_path)], capture_output=True, text=True
+    )
+    if r.returncode != 0:
+        print(f"hinted-farm slurm: sbatch refused it: {r.stderr.strip()}", file=sys.stderr)
+        return 1
+    job_id = r.stdout.strip().split(";")[0]
+    print(job_id)
+    print(
+        f"hinted-farm slurm: submitted job {job_id}; its log: {out}/logs/slurm-{job_id}.out, "
+        f"the tasks' beside it",
+        file=sys.stderr,
+    )
+    return 0
 
 
 def _quiet_terminal() -> None:
@@ -97,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "keys":
         return _keys(args.folder)
+    if args.command == "slurm":
+        return _slurm(args, list(sys.argv[1:] if argv is None else argv))
     _quiet_terminal()
     gen_args = [
         f"--width={args.size}",
