@@ -83,6 +83,19 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Defaults(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help where there is one to show (not None, not a flag's False, not
+    where the help already says it)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default is None or action.default is False or action.default == []:
+            return text
+        if "default:" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def _slurm_parser(sub: Any) -> None:
     from orchestration.slurm import SlurmJob
 
@@ -95,7 +108,7 @@ def _slurm_parser(sub: Any) -> None:
         "across them) for each --kind in turn, then hinted-eval of every checkpoint. Before the "
         "time limit (--signal-lead) the trainer saves and the job resubmits itself with "
         "--dependency=afterany, and the next job resumes. orchestration/slurm.py says how.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_Defaults,
     )
     sl.add_argument("--out", type=Path, required=True, help="run folder, on a shared filesystem")
     sl.add_argument(
@@ -121,9 +134,9 @@ def _slurm_parser(sub: Any) -> None:
         "--signal-lead", type=int, default=d.signal_lead_s, help="seconds before the limit "
         "that SIGTERM reaches the job (the trainer saves, the job resubmits)",
     )  # fmt: skip
-    sl.add_argument("--partition", default=None)
-    sl.add_argument("--account", default=None)
-    sl.add_argument("--qos", default=None)
+    sl.add_argument("--partition", default=None, help="#SBATCH --partition (default: the site's)")
+    sl.add_argument("--account", default=None, help="#SBATCH --account (default: the site's)")
+    sl.add_argument("--qos", default=None, help="#SBATCH --qos (default: the site's)")
     sl.add_argument(
         "--container", default=None, help="an image for sites with pyxis/enroot (srun "
         "--container-image; not tested here); the run folder is mounted at its own path",
@@ -147,17 +160,18 @@ def _slurm_parser(sub: Any) -> None:
         )  # fmt: skip
     sl.add_argument("--sbatch", action="append", default=[], help="another #SBATCH line")
     sl.add_argument("--submit", action="store_true", help="submit it with sbatch")
+    sl.add_argument(
+        "--print", action="store_true", help="print the script instead of writing OUT/farm.sbatch"
+    )
 
 
-def _slurm(args: argparse.Namespace, argv: list[str]) -> int:
-    import shutil
-    import subprocess
-
-    from orchestration.slurm import SlurmJob, batch_script
+def slurm_job(args: argparse.Namespace) -> Any:
+    """The ``SlurmJob`` that ``hinted-farm slurm``'s parsed flags describe."""
+    from orchestration.slurm import SlurmJob
 
     out = args.out.resolve()
     python = args.python or ("python" if args.container else sys.executable)
-    job = SlurmJob(
+    return SlurmJob(
         out=out, kinds=tuple(args.kind or MODELS), steps=args.steps, generators=args.generators,
         nodes=args.nodes, gpus_per_node=args.gpus_per_node, procs_per_node=args.procs_per_node,
         trainer_cpus=args.trainer_cpus, generator_cpus=args.generator_cpus,
@@ -167,11 +181,25 @@ def _slurm(args: argparse.Namespace, argv: list[str]) -> int:
         train_args=tuple(args.train_arg), generator_args=tuple(args.generator_arg),
         eval_args=tuple(args.eval_arg), extra_sbatch=tuple(args.sbatch),
     )  # fmt: skip
+
+
+def _slurm(args: argparse.Namespace, argv: list[str]) -> int:
+    import shutil
+    import subprocess
+
+    from orchestration.slurm import batch_script
+
+    job = slurm_job(args)
+    out = job.out
+    command = ["hinted-farm", *(a for a in argv if a not in ("--print", "--submit"))]
     try:
-        text = batch_script(job, ["hinted-farm", *argv])
+        text = batch_script(job, command)
     except ValueError as e:
         print(f"hinted-farm slurm: {e}", file=sys.stderr)
         return 2
+    if args.print:
+        print(text, end="")
+        return 0
     (out / "logs").mkdir(parents=True, exist_ok=True)
     tmp = job.script_path.with_name(job.script_path.name + ".tmp")
     tmp.write_text(text)
