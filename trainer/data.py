@@ -542,7 +542,11 @@ class LocalSource:
 
 
 def collect_poses(source: BatchSource, n: int) -> np.ndarray:
-    """At least ``n`` training poses from the source, for fitting the whitening."""
+    """At least ``n`` training poses from the source, for fitting the whitening; a finite
+    set's own poses where the source has them (``poses()``: every one, no batch read)."""
+    own = getattr(source, "poses", None)
+    if callable(own):
+        return np.asarray(own())
     got: list[np.ndarray] = []
     count = 0
     while count < n:

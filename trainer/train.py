@@ -245,9 +245,9 @@ class Trainer:
             state = None
             log.info("fitting the whitening on %d training poses", cfg.whitening_poses)
             try:
-                whitening = Whitening.fit(
-                    collect_poses(source, cfg.whitening_poses), cfg.whitening_poses
-                )
+                # a finite set (posed images) gives all its poses, however few
+                poses = collect_poses(source, cfg.whitening_poses)
+                whitening = Whitening.fit(poses, min(cfg.whitening_poses, len(poses)))
             except ValueError as e:
                 raise TrainerError(f"cannot fit the whitening: {e}") from None
         self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)

@@ -1,0 +1,369 @@
+"""Posed image folders (trainer/posed.py): the three layouts parsed exactly, every bad input a
+one-line error naming its file and line, epochs that resume exactly mid-epoch, and a short
+training on aerial frames rendered from the fake tile that beats the mean pose."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from protocols import Split
+from trainer.posed import (
+    DatasetError,
+    PosedSource,
+    Preprocess,
+    canonical_quaternion,
+    load_eval_set,
+    matrix_to_quaternion,
+    quaternion_angle_deg,
+    read_dataset,
+)
+
+
+def rotation(q: np.ndarray) -> np.ndarray:
+    """The 3 x 3 matrix of a unit quaternion (w, x, y, z), written out here independently."""
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def image(path: Path, value: int = 100, size: tuple[int, int] = (40, 30)) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = np.full((size[1], size[0], 3), value, np.uint8)
+    img[: size[1] // 2, :, 0] = 255 - value  # BGR: blue on the top half
+    assert cv2.imwrite(str(path), img)
+
+
+# -- poses ------------------------------------------------------------------------------------
+
+H = math.sqrt(0.5)
+
+
+@pytest.mark.parametrize(
+    ("matrix", "quaternion"),
+    [
+        (np.eye(3), (1, 0, 0, 0)),
+        (np.diag([1.0, -1.0, -1.0]), (0, 1, 0, 0)),  # 180 degrees about x: w = 0
+        (np.diag([-1.0, 1.0, -1.0]), (0, 0, 1, 0)),  # 180 degrees about y
+        (np.diag([-1.0, -1.0, 1.0]), (0, 0, 0, 1)),  # 180 degrees about z
+        (np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]]), (0, H, H, 0)),  # 180 about (1, 1, 0)
+        (np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]), (H, 0, 0, H)),  # 90 about z
+        (np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]]), (H, 0, 0, -H)),  # -90 about z
+        (np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]), (H, H, 0, 0)),  # 90 about x
+    ],
+)
+def test_rotations_give_the_hand_computed_quaternions(
+    matrix: np.ndarray, quaternion: tuple[float, ...]
+) -> None:
+    assert matrix_to_quaternion(matrix) == pytest.approx(quaternion, abs=1e-12)
+
+
+def test_the_sign_rule_makes_the_first_non_zero_component_positive() -> None:
+    assert canonical_quaternion([-0.5, 0.5, 0.5, 0.5]) == pytest.approx([0.5, -0.5, -0.5, -0.5])
+    assert canonical_quaternion([0, -2.0, 0, 0]) == pytest.approx([0, 1, 0, 0])
+    assert canonical_quaternion([0, 0, -3.0, 4.0]) == pytest.approx([0, 0, 0.6, -0.8])
+    assert canonical_quaternion([1e-12, -1.0, 0, 0]) == pytest.approx([0, 1, 0, 0])  # noise is 0
+    for bad in ([0, 0, 0, 0], [1, math.nan, 0, 0], [1, 0, 0]):
+        with pytest.raises(ValueError):
+            canonical_quaternion(bad)
+
+
+def test_matrices_and_quaternions_round_trip_and_the_angle_is_the_rotations() -> None:
+    rng = np.random.default_rng(3)
+    for q in rng.normal(size=(200, 4)):
+        q = canonical_quaternion(q)
+        assert matrix_to_quaternion(rotation(q)) == pytest.approx(q, abs=1e-9)
+        assert quaternion_angle_deg(q, -q) == pytest.approx(0.0, abs=1e-5)
+    turn = canonical_quaternion([math.cos(math.radians(15)), 0, math.sin(math.radians(15)), 0])
+    assert quaternion_angle_deg([1, 0, 0, 0], turn) == pytest.approx(30.0)
+    with pytest.raises(ValueError, match="no rotation"):
+        matrix_to_quaternion(np.diag([1.0, 1.0, -1.0]))  # a reflection
+    with pytest.raises(ValueError, match="no rotation"):
+        matrix_to_quaternion(2 * np.eye(3))
+
+
+# -- layouts ----------------------------------------------------------------------------------
+
+
+def cambridge(root: Path, lines: list[str] | None = None) -> Path:
+    image(root / "seq1" / "frame00001.png")
+    image(root / "seq1" / "frame00002.png", 150)
+    lines = lines or [
+        "seq1/frame00001.png 1.5 -2.25 3.0 0.5 0.5 0.5 0.5",
+        "seq1/frame00002.png 10 20 30 -2 0 0 0",  # w < 0 and not unit: normalised, flipped
+    ]
+    header = ["Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z], Camera "
+              "Orientation [W P Q R]", ""]  # fmt: skip
+    (root / "dataset_train.txt").write_text("\n".join(header + lines) + "\n")
+    (root / "dataset_test.txt").write_text("\n".join(header + lines[:1]) + "\n")
+    return root
+
+
+def test_cambridge_lines_parse_to_exact_poses(tmp_path: Path) -> None:
+    root = cambridge(tmp_path / "KingsCollege")
+    train = read_dataset(f"cambridge:{root}", Split.train)
+    assert train.kind == "6dof" and len(train) == 2 and train.scene == "KingsCollege"
+    assert train.poses.tolist() == [[1.5, -2.25, 3.0, 0.5, 0.5, 0.5, 0.5], [10, 20, 30, 1, 0, 0, 0]]
+    assert train.paths[1] == (root / "seq1" / "frame00002.png").resolve()
+    assert len(read_dataset(f"cambridge:{root}", Split.test)) == 1
+
+
+def sevenscenes(root: Path, matrix: np.ndarray | None = None) -> Path:
+    m = np.eye(4)
+    m[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]) if matrix is None else matrix
+    m[:3, 3] = [0.25, -1.5, 2.0]
+    for seq, frames in ((1, 2), (2, 1)):
+        for f in range(frames):
+            base = root / f"seq-{seq:02d}" / f"frame-{f:06d}"
+            image(base.with_name(base.name + ".color.png"), 60 + 40 * f, (64, 48))
+            rows = m if f == 0 else np.diag([1.0, -1.0, -1.0, 1.0])  # the second: 180 about x
+            text = "\n".join("\t".join(f"{v:.7e}" for v in r) + "\t" for r in rows)
+            base.with_name(base.name + ".pose.txt").write_text(text + "\n")
+    (root / "TrainSplit.txt").write_text("sequence1\n")
+    (root / "TestSplit.txt").write_text("sequence2\n\n")
+    return root
+
+
+def test_sevenscenes_matrices_become_positions_and_quaternions(tmp_path: Path) -> None:
+    root = sevenscenes(tmp_path / "chess")
+    train = read_dataset(f"sevenscenes:{root}", Split.train)
+    assert train.kind == "6dof" and len(train) == 2
+    assert train.poses[0] == pytest.approx([0.25, -1.5, 2.0, H, 0, 0, H], abs=1e-7)
+    assert train.poses[1] == pytest.approx([0, 0, 0, 0, 1, 0, 0], abs=1e-12)
+    assert [p.name for p in train.paths] == ["frame-000000.color.png", "frame-000001.color.png"]
+    test = read_dataset(f"sevenscenes:{root}", Split.test)
+    assert len(test) == 1 and test.paths[0].parent.name == "seq-02"
+
+
+def test_a_folder_csv_gives_aerial_poses_in_radians_or_6dof_poses(tmp_path: Path) -> None:
+    root = tmp_path / "survey"
+    image(root / "img" / "a.jpg")
+    image(root / "img" / "b.png")
+    (root / "train.csv").write_text(
+        "path,x,y,altitude,yaw_deg\nimg/a.jpg,500000.5,4800000,350,90\nimg/b.png,1,2,3,-190\n"
+    )
+    (root / "test.csv").write_text("path,x,y,altitude,yaw\nimg/b.png,1,2,3,0.5\n")
+    (root / "crs.txt").write_text("EPSG:32632\n")
+    train = read_dataset(f"folder:{root}", Split.train)
+    assert train.kind == "aerial" and train.crs == "EPSG:32632"
+    assert train.poses[0] == pytest.approx([500000.5, 4800000, 350, math.pi / 2])
+    assert train.poses[1, 3] == pytest.approx(math.radians(170))  # wrapped to [-pi, pi]
+    assert read_dataset(f"folder:{root}", Split.test).poses.tolist() == [[1, 2, 3, 0.5]]
+    six = tmp_path / "six.csv"
+    six.write_text("path,x,y,z,qw,qx,qy,qz\nsurvey/img/a.jpg,1,2,3,0,0,-1,0\n")
+    one = read_dataset(f"folder:{six}", Split.test)
+    assert one.kind == "6dof" and one.poses.tolist() == [[1, 2, 3, 0, 0, 1, 0]] and one.crs is None
+
+
+def _bad_cases() -> dict[str, tuple[str, str]]:
+    """name: (what to write, the message's distinctive part)."""
+    return {
+        "fields": ("seq1/frame00001.png 1 2 3 1 0 0", "line 4: 7 fields"),
+        "number": ("seq1/frame00001.png 1 two 3 1 0 0 0", "line 4: Y is 'two', not a number"),
+        "nan": ("seq1/frame00001.png 1 2 nan 1 0 0 0", "line 4: Z is nan; poses must be finite"),
+        "inf": ("seq1/frame00001.png 1 2 3 inf 0 0 0", "line 4: W is inf"),
+        "zero-q": ("seq1/frame00001.png 1 2 3 0 0 0 0", "line 4: the quaternion has norm zero"),
+        "missing": ("seq1/frame09999.png 1 2 3 1 0 0 0", "line 4: the image seq1/frame09999.png"),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_bad_cases()))
+def test_every_bad_cambridge_line_is_one_line_naming_file_and_line(
+    tmp_path: Path, case: str
+) -> None:
+    line, message = _bad_cases()[case]
+    root = cambridge(tmp_path / "Shop", ["seq1/frame00002.png 0 0 0 1 0 0 0", line])
+    with pytest.raises(DatasetError) as e:
+        read_dataset(f"cambridge:{root}", Split.train)
+    text = str(e.value).replace(", line 5", ", line 4")  # the good line first
+    assert message in text and "dataset_train.txt" in text and "\n" not in text, text
+
+
+def test_bad_sevenscenes_and_folder_inputs_are_one_line_errors(tmp_path: Path) -> None:
+    cases: list[tuple[str, str]] = []
+    bad = sevenscenes(tmp_path / "a", np.diag([1.0, 1.0, -1.0]))  # a reflection
+    cases.append((f"sevenscenes:{bad}", "frame-000000.pose.txt: the 3 x 3 block is no rotation"))
+    short = sevenscenes(tmp_path / "b")
+    (short / "seq-01" / "frame-000001.pose.txt").write_text("1 0 0 0\n0 1 0 0\n")
+    cases.append((f"sevenscenes:{short}", "frame-000001.pose.txt: a pose file holds 4 rows"))
+    gone = sevenscenes(tmp_path / "c")
+    (gone / "seq-01" / "frame-000001.pose.txt").unlink()
+    cases.append((f"sevenscenes:{gone}", "the pose of frame-000001 is missing"))
+    named = sevenscenes(tmp_path / "d")
+    (named / "TrainSplit.txt").write_text("sequence1\nseq 2\n")
+    cases.append((f"sevenscenes:{named}", "TrainSplit.txt, line 2: 'seq 2' is not 'sequenceN'"))
+    seven = sevenscenes(tmp_path / "d2")
+    (seven / "TrainSplit.txt").write_text("sequence7\n")
+    cases.append((f"sevenscenes:{seven}", "line 1: names seq-07, which is missing"))
+    nan = sevenscenes(tmp_path / "e")
+    (nan / "seq-01" / "frame-000000.pose.txt").write_text("1 0 0 nan\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    cases.append((f"sevenscenes:{nan}", "frame-000000.pose.txt, line 1: column 4 is nan"))
+    folder = tmp_path / "f"
+    image(folder / "a.png")
+    for csv_text, message in (
+        ("path,x,y,alt,yaw\na.png,1,2,3,0\n", "line 1: the columns are path,x,y,alt,yaw; use"),
+        ("path,x,y,altitude,yaw\na.png,1,2,0,0\n", "line 2: altitude 0; it must be above ground"),
+        ("path,x,y,altitude,yaw\na.png,1,2,3\n", "line 2: 4 fields, the header names 5"),
+        ("path,x,y,altitude,yaw\n\na.png,1,2,3,nan\n", "line 3: yaw is nan"),
+        ("path,x,y,z,qw,qx,qy,qz\na.png,1,2,3,0,0,0,0\n", "line 2: the quaternion has norm zero"),
+        ("", "empty; the first line names the columns"),
+    ):
+        (folder / "train.csv").write_text(csv_text)
+        cases.append((f"folder:{folder}", message))
+        with pytest.raises(DatasetError) as e:
+            read_dataset(f"folder:{folder}", Split.train)
+        assert message in str(e.value) and "train.csv" in str(e.value), str(e.value)
+    (folder / "train.csv").write_bytes(b"path,x\n\xff\xfe\n")
+    for spec, message in [
+        *cases[:6],
+        (f"folder:{folder}", "train.csv: not a readable CSV"),
+        (f"folder:{tmp_path / 'nowhere'}", "does not exist"),
+        (f"cambridge:{folder}", "dataset_train.txt is missing; a cambridge set holds"),
+        (f"tum:{folder}", "give KIND:PATH with KIND one of cambridge, sevenscenes, folder"),
+        (str(folder), "give KIND:PATH"),
+    ]:
+        with pytest.raises(DatasetError) as e:
+            read_dataset(spec, Split.train)
+        assert message in str(e.value) and "\n" not in str(e.value), (spec, str(e.value))
+
+
+# -- the source -------------------------------------------------------------------------------
+
+
+def numbered(root: Path, n: int) -> Path:
+    """``n`` images whose pixels carry their index (value i, 64 x 48), poses x = i."""
+    lines = ["path,x,y,z,qw,qx,qy,qz"]
+    for i in range(n):
+        img = np.full((48, 64, 3), i, np.uint8)
+        cv2.imwrite(str(root / f"{i:03d}.png"), img)
+        lines.append(f"{i:03d}.png,{i},0,0,1,0,0,0")
+    (root / "train.csv").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_preprocessing_resizes_the_shorter_side_and_crops_random_or_centred(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    image(root / "a.png", 100, (80, 40))  # 2:1, blue top half
+    (root / "train.csv").write_text("path,x,y,z,qw,qx,qy,qz\na.png,0,0,0,1,0,0,0\n")
+    data = read_dataset(f"folder:{root}", Split.train)
+    images, _ = load_eval_set(data, Preprocess(resize=20, crop=16), workers=0)
+    assert images.shape == (1, 16, 16, 3) and images.dtype == torch.uint8
+    img = images[0].numpy()
+    assert img[0, 0].tolist() == [100, 100, 155] and img[-1, 0].tolist() == [100, 100, 100]  # RGB
+    src = PosedSource(data, 1, Preprocess(resize=20, crop=16, random_crop=True), workers=0)
+    tops = {tuple(src.next().images[0, :, 0, 2].tolist()) for _ in range(12)}
+    assert len(tops) > 1  # the crop moves (the 40 x 20 resize leaves 4 rows and 24 columns)
+    with pytest.raises(DatasetError, match="the crop must be 8 px or more and no larger"):
+        Preprocess(resize=16, crop=20)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_epochs_are_seeded_permutations_and_resume_exactly_mid_epoch(
+    tmp_path: Path, workers: int
+) -> None:
+    data = read_dataset(f"folder:{numbered(tmp_path, 20)}", Split.train)
+    pre = Preprocess(resize=48, crop=32, random_crop=True)
+
+    def source() -> PosedSource:
+        return PosedSource(data, batch_size=6, pre=pre, seed=5, workers=workers)
+
+    straight = source()
+    batches = [straight.next() for _ in range(8)]  # 3 batches an epoch: into the third epoch
+    for b in batches:  # each image is the pose it was listed with
+        assert b.images[:, 0, 0, 0].tolist() == b.poses[:, 0].int().tolist()
+    for epoch in range(2):
+        seen = [int(x) for b in batches[3 * epoch : 3 * epoch + 3] for x in b.poses[:, 0]]
+        assert len(set(seen)) == 18  # 20 images, 3 full batches: 2 dropped, none twice
+    assert batches[0].poses.tolist() != batches[3].poses.tolist()  # a new order each epoch
+    first = source()
+    for _ in range(4):
+        first.next()
+    state = first.state_dict()
+    assert state == {"epoch": 1, "batch": 1}
+    first.close()
+    resumed = source()
+    resumed.load_state_dict(state)
+    for want in batches[4:]:
+        got = resumed.next()
+        assert torch.equal(got.images, want.images) and torch.equal(got.poses, want.poses)
+    other = PosedSource(data, batch_size=6, pre=pre, seed=6, workers=0)
+    assert other.next().poses.tolist() != batches[0].poses.tolist()
+    for s in (straight, resumed, other):
+        s.close()
+
+
+def test_a_corrupt_image_is_a_one_line_error_naming_it(tmp_path: Path) -> None:
+    root = numbered(tmp_path, 8)
+    (root / "003.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    data = read_dataset(f"folder:{root}", Split.train)
+    with pytest.raises(DatasetError) as e:
+        src = PosedSource(data, batch_size=8, pre=Preprocess(48, 32), workers=1)
+        src.next()
+    assert "003.png: not an image OpenCV can decode" in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(DatasetError, match="8 images, fewer than one batch of 9"):
+        PosedSource(data, batch_size=9)
+
+
+# -- training on aerial frames ----------------------------------------------------------------
+
+
+def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
+    fake_tile: Path, tmp_path: Path
+) -> None:
+    """Frames rendered from the fake tile (its colours are gradients: position can be read off
+    a frame), written as a folder with a CSV, trained on through PosedSource."""
+    from generator.batches import BatchMaker, batch_seeds
+    from generator.cache import SceneCache
+    from generator.regions import build_region
+    from generator.render import RenderContext
+    from generator.scenes import SceneSource
+    from protocols import Camera
+    from trainer.config import ModelConfig
+    from trainer.evaluate import mean_target, trivial_baseline
+    from trainer.train import TrainConfig, Trainer
+
+    region = build_region(
+        "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
+    )
+    maker = BatchMaker(
+        region, RenderContext(Camera(width=32, height=32), (120.0, 200.0)), split=None
+    )
+    root = tmp_path / "frames"
+    root.mkdir()
+    for split, n, seed in (("train", 320, 0), ("test", 64, 1)):
+        buf = np.empty((n, 32, 32, 3), np.uint8)
+        _, poses = maker.batch(batch_seeds(seed, "frames", 0, n), buf, replica="r", sequence=0)
+        lines = ["path,x,y,altitude,yaw"]
+        for i, (img, p) in enumerate(zip(buf, poses, strict=True)):
+            cv2.imwrite(str(root / f"{split}-{i:03d}.png"), img[..., ::-1])
+            lines.append(
+                f"{split}-{i:03d}.png,{float(p[0])!r},{float(p[1])!r},{float(p[2])!r},{float(p[3])!r}"
+            )
+        (root / f"{split}.csv").write_text("\n".join(lines) + "\n")
+    train = read_dataset(f"folder:{root}", Split.train)
+    test = read_dataset(f"folder:{root}", Split.test)
+    pre = Preprocess(resize=32, crop=32)
+    source = PosedSource(train, batch_size=16, pre=pre, seed=0, workers=1)
+    cfg = TrainConfig(
+        model=ModelConfig(kind="posenet2", backbone="small", hidden=(64,)), steps=300, lr=1e-3,
+        whitening_poses=2000, eval_every=0, log_every=50, checkpoint_every=1000,
+        precision="float32",
+    )  # fmt: skip
+    trainer = Trainer(cfg, source, tmp_path / "run", eval_set=load_eval_set(test, pre, 0))
+    trainer.train()
+    source.close()
+    result = trainer.run_eval()
+    assert result is not None
+    base = trivial_baseline(mean_target(train.poses), test.poses)
+    # measured here: 21 m and 6 degrees against the mean pose's 180 m and 95 degrees
+    for key in ("lateral_m", "heading_deg"):
+        assert result.median[key] < 0.5 * base.median[key], (result.median, base.median)
+    assert source.state_dict() == {"epoch": 14, "batch": 20}  # 20 batches an epoch
