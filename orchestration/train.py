@@ -20,7 +20,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -120,6 +120,47 @@ def eval_set(
     return torch.from_numpy(np.array(b.images)), np.array(b.poses), scenes, b.header.camera
 
 
+def posed_train(s: TrainerSettings, rank: int, world: int) -> tuple[Any, Any]:
+    """The ``--dataset``'s training source for this rank, and its evaluation set (the test
+    split, ``--eval-count`` of it drawn with ``--eval-seed``) or None."""
+    from protocols import Split
+    from trainer.errors import TrainerError
+    from trainer.posed import PosedSource, has_test_split, preprocess_for, read_dataset
+
+    assert s.dataset is not None
+    train = read_dataset(s.dataset, Split.train)
+    if train.kind != "aerial":
+        raise TrainerError(
+            f"{train.name} holds 6-DoF poses (position and quaternion); the models train on "
+            "aerial poses (x, y, altitude, yaw) only so far: a 6-DoF head is not built yet"
+        )
+    source = PosedSource(
+        train, s.batch_size, preprocess_for(train, s.image_size, s.resize, train=True),
+        seed=s.seed, workers=s.dataset_workers, rank=rank, world=world,
+    )  # fmt: skip
+    evals = None
+    if s.eval_count > 0 and rank == 0:
+        if has_test_split(s.dataset):
+            images, poses, _ = posed_eval(s)
+            evals = (images, poses)
+        else:
+            log.warning("%s has no test split: no evaluation during or after training", s.dataset)
+    return source, evals
+
+
+def posed_eval(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+    """The ``--dataset``'s test split (``--eval-count`` of it, drawn with ``--eval-seed``):
+    images centre-cropped, poses, scene ids."""
+    from protocols import Split
+    from trainer.posed import load_eval_set, preprocess_for, read_dataset
+
+    assert s.dataset is not None
+    test = read_dataset(s.dataset, Split.test).sample(s.eval_count, s.eval_seed)
+    pre = preprocess_for(test, s.image_size, s.resize, train=False)
+    images, poses = load_eval_set(test, pre, s.dataset_workers)
+    return images, poses, [test.scene] * len(test)
+
+
 def footprints(
     s: TrainerSettings, out: Path, results: list[Any], scenes: list[str], camera: Camera
 ) -> None:
@@ -157,7 +198,6 @@ def _train(s: TrainerSettings) -> int:
 
     from trainer.data import StreamSource, offset_port
     from trainer.errors import Interrupted, TrainerError
-    from trainer.evaluate import fmt
     from trainer.train import CHECKPOINT, Trainer
 
     if s.threads is not None:
@@ -190,6 +230,14 @@ def _train(s: TrainerSettings) -> int:
                     device = device or f"cuda:{local}"
                 dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
                 stream_address = offset_port(stream_address, rank)
+            if s.dataset:  # posed images: no stream, no generators
+                source, evals = posed_train(s, rank, world)
+                trainer = Trainer(
+                    cfg, source, s.out, eval_set=evals, device=device, weights_file=s.weights,
+                    allow_changes=s.change, init=s.init,
+                    tensorboard=s.out / "tensorboard" if s.tensorboard else None,
+                )  # fmt: skip
+                return _run(trainer, cfg, got, {})
             source = StreamSource(
                 stream_address,
                 timeout_s=s.timeout,
@@ -220,32 +268,10 @@ def _train(s: TrainerSettings) -> int:
                 weights_file=s.weights,
                 allow_changes=s.change,
                 tensorboard=s.out / "tensorboard" if s.tensorboard else None,
+                init=s.init,
             )
             source.accept_first_camera()  # no camera named (and none resumed): the first batch's
-            t = time.perf_counter()
-            trainer.train()
-            summary: dict[str, Any] = {
-                "steps": trainer.step,
-                "wall_s": time.perf_counter() - t,
-                "rejected_frames": dict(source.rejected),
-                "skipped_batches": dict(trainer.skipped),
-            }
-            if got:  # stopped by a signal: the checkpoint is written, the children stopped
-                print(
-                    f"hinted-train: stopped by signal {got[0]} at step {trainer.step}; the "
-                    f"checkpoint is saved, rerun the same command to resume",
-                    file=sys.stderr,
-                )
-                (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
-                return 128 + got[0]
-            result = trainer.run_eval()
-            if result is not None:
-                summary["median"] = result.median
-                print(
-                    f"{cfg.model.kind}: {fmt(result.median)} after {result.mean_iterations:.1f} iterations"
-                )
-            (s.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
-            return 0
+            return _run(trainer, cfg, got, source.rejected)
     except Interrupted as e:
         print(f"hinted-train: {e}; stopped", file=sys.stderr)
         return 128 + (got[0] if got else 2)
@@ -258,6 +284,37 @@ def _train(s: TrainerSettings) -> int:
             source.close()
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def _run(trainer: Any, cfg: Any, got: list[int], rejected: Mapping[str, int]) -> int:
+    """Train, then evaluate; OUT/train_summary.json either way. 128 + the signal when one
+    stopped it (the checkpoint is saved)."""
+    from trainer.evaluate import fmt
+
+    t = time.perf_counter()
+    trainer.train()
+    summary: dict[str, Any] = {
+        "steps": trainer.step,
+        "wall_s": time.perf_counter() - t,
+        "rejected_frames": dict(rejected),
+        "skipped_batches": dict(trainer.skipped),
+    }
+    if got:  # stopped by a signal: the checkpoint is written, the children stopped
+        print(
+            f"hinted-train: stopped by signal {got[0]} at step {trainer.step}; the "
+            f"checkpoint is saved, rerun the same command to resume",
+            file=sys.stderr,
+        )
+        (trainer.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+        return 128 + got[0]
+    result = trainer.run_eval()
+    if result is not None:
+        summary["median"] = result.median
+        print(
+            f"{cfg.model.kind}: {fmt(result.median)} after {result.mean_iterations:.1f} iterations"
+        )
+    (trainer.out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+    return 0
 
 
 EVAL_DOC = """Evaluate checkpoints on the test scenes: the paper's table (median lateral,
@@ -312,7 +369,11 @@ def _evaluate(
     if s.threads is not None:
         torch.set_num_threads(s.threads)
     try:
-        images, poses, scenes, camera = eval_set(s, procs)
+        camera = None  # posed images: no render server, no overview to draw footprints on
+        if s.dataset:
+            images, poses, scenes = posed_eval(s)
+        else:
+            images, poses, scenes, camera = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
         refine = s.refine_config()
         results = []
@@ -345,7 +406,8 @@ def _evaluate(
             ]
             write_predictions(out / "predictions.csv", rows)
             write_trajectories(out / TRAJECTORIES, results)
-            footprints(s, out, results, scenes, camera)
+            if camera is not None:
+                footprints(s, out, results, scenes, camera)
             plot(results, out)
         return 0
     except TrainerError as e:

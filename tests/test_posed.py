@@ -315,27 +315,22 @@ def test_a_corrupt_image_is_a_one_line_error_naming_it(tmp_path: Path) -> None:
 # -- training on aerial frames ----------------------------------------------------------------
 
 
-def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
-    fake_tile: Path, tmp_path: Path
-) -> None:
-    """Frames rendered from the fake tile (its colours are gradients: position can be read off
-    a frame), written as a folder with a CSV, trained on through PosedSource."""
+@pytest.fixture
+def aerial_frames(fake_tile: Path, tmp_path: Path) -> Path:
+    """A folder of frames rendered from the fake tile (its colours are gradients: position can
+    be read off a frame) with train.csv (320 frames) and test.csv (64)."""
     from generator.batches import BatchMaker, batch_seeds
     from generator.cache import SceneCache
     from generator.regions import build_region
     from generator.render import RenderContext
     from generator.scenes import SceneSource
     from protocols import Camera
-    from trainer.config import ModelConfig
-    from trainer.evaluate import mean_target, trivial_baseline
-    from trainer.train import TrainConfig, Trainer
 
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
-    maker = BatchMaker(
-        region, RenderContext(Camera(width=32, height=32), (120.0, 200.0)), split=None
-    )
+    context = RenderContext(Camera(width=32, height=32), (120.0, 200.0))
+    maker = BatchMaker(region, context, split=None)
     root = tmp_path / "frames"
     root.mkdir()
     for split, n, seed in (("train", 320, 0), ("test", 64, 1)):
@@ -344,12 +339,21 @@ def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
         lines = ["path,x,y,altitude,yaw"]
         for i, (img, p) in enumerate(zip(buf, poses, strict=True)):
             cv2.imwrite(str(root / f"{split}-{i:03d}.png"), img[..., ::-1])
-            lines.append(
-                f"{split}-{i:03d}.png,{float(p[0])!r},{float(p[1])!r},{float(p[2])!r},{float(p[3])!r}"
-            )
+            lines.append(f"{split}-{i:03d}.png," + ",".join(repr(float(v)) for v in p))
         (root / f"{split}.csv").write_text("\n".join(lines) + "\n")
-    train = read_dataset(f"folder:{root}", Split.train)
-    test = read_dataset(f"folder:{root}", Split.test)
+    return root
+
+
+def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
+    aerial_frames: Path, tmp_path: Path
+) -> None:
+    """Trained on through PosedSource, evaluated on the held-out frames."""
+    from trainer.config import ModelConfig
+    from trainer.evaluate import mean_target, trivial_baseline
+    from trainer.train import TrainConfig, Trainer
+
+    train = read_dataset(f"folder:{aerial_frames}", Split.train)
+    test = read_dataset(f"folder:{aerial_frames}", Split.test)
     pre = Preprocess(resize=32, crop=32)
     source = PosedSource(train, batch_size=16, pre=pre, seed=0, workers=1)
     cfg = TrainConfig(
@@ -367,3 +371,69 @@ def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
     for key in ("lateral_m", "heading_deg"):
         assert result.median[key] < 0.5 * base.median[key], (result.median, base.median)
     assert source.state_dict() == {"epoch": 14, "batch": 20}  # 20 batches an epoch
+
+
+SMALL = ["--kind", "posenet2", "--backbone", "small", "--lr", "1e-3",
+         "--precision", "float32", "--image-size", "32", "--batch-size", "16",
+         "--dataset-workers", "1", "--log-every", "50", "--eval-every", "0", "--threads", "1"]  # fmt: skip
+
+
+def test_hinted_train_and_eval_on_a_folder_and_fine_tuning_from_a_checkpoint(
+    aerial_frames: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from orchestration.train import eval_main, train_main
+    from trainer.train import load_checkpoint
+
+    data = f"folder:{aerial_frames}"
+    run = tmp_path / "run"
+    assert train_main(["--dataset", data, "--out", str(run), "--steps", "200", *SMALL]) == 0
+    assert "posenet2: " in capsys.readouterr().out  # evaluated on the test split at the end
+    first = load_checkpoint(run / "checkpoint.pt")
+    assert first["step"] == 200 and first["source"] == {"epoch": 9, "batch": 20}
+    assert first["config"]["data"]["dataset"] == data
+    out = tmp_path / "eval"
+    eval_flags = ["--dataset", data, "--image-size", "32", "--dataset-workers", "0"]
+    assert eval_main([str(run / "checkpoint.pt"), *eval_flags, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "mean pose (trivial)" in text and "posenet2 (run, step 200)" in text
+    assert (out / "results.json").is_file() and (out / "predictions.csv").is_file()
+    # fine-tuning: the first run's weights and whitening, a new step count, on the test frames
+    (aerial_frames / "tune").mkdir()
+    (aerial_frames / "tune" / "train.csv").write_text(
+        (aerial_frames / "test.csv").read_text().replace("\ntest-", "\n../test-")
+    )
+    tune = tmp_path / "tune"
+    argv = ["--dataset", f"folder:{aerial_frames / 'tune'}", "--out", str(tune), "--steps", "20",
+            "--init", str(run / "checkpoint.pt"), *SMALL]  # fmt: skip
+    assert train_main(argv) == 0
+    assert "starting from" in (tune / "train.log").read_text()
+    tuned = load_checkpoint(tune / "checkpoint.pt")
+    assert tuned["step"] == 20
+    for name in ("whitening.mean", "whitening.w"):
+        assert torch.equal(tuned["model"][name], first["model"][name])
+    other = ["--kind", "hinted_residual", *SMALL[2:]]
+    argv = [
+        "--dataset",
+        data,
+        "--out",
+        str(tmp_path / "x"),
+        "--init",
+        str(run / "checkpoint.pt"),
+        *other,
+    ]
+    assert train_main(argv) == 1
+    assert "holds a" in capsys.readouterr().err
+
+
+def test_6dof_sets_are_refused_by_the_trainer_until_its_head_exists(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from orchestration.train import train_main
+
+    root = cambridge(tmp_path / "Kings")
+    argv = ["--dataset", f"cambridge:{root}", "--out", str(tmp_path / "r"), "--batch-size", "1"]
+    assert train_main([*argv, "--backbone", "small"]) == 1
+    err = capsys.readouterr().err
+    assert "holds 6-DoF poses" in err and "\n" not in err.strip()
+    assert train_main(["--dataset", "nope:/x", "--out", str(tmp_path / "r2")]) == 1
+    assert "give KIND:PATH" in capsys.readouterr().err

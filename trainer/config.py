@@ -199,6 +199,24 @@ class DataSource(Frozen):
         "--generator-arg=--curve-keys=DIR/generator",
     )
 
+    dataset: str | None = Field(
+        None,
+        description="posed images instead of the stream (trainer/posed.py): cambridge:PATH, "
+        "sevenscenes:PATH or folder:PATH (train.csv, test.csv); the train split trains, the "
+        "test split is the evaluation set. Aerial poses (x, y, altitude, yaw) train today; "
+        "6-DoF poses are read but refused until the 6-DoF models exist",
+    )
+    batch_size: int = Field(64, ge=1, description="images a step from --dataset")
+    image_size: int = Field(224, ge=8, description="the square crop of a --dataset image, px")
+    resize: int | None = Field(
+        None,
+        ge=8,
+        description="a --dataset image's shorter side before the crop, px; unset: the crop's "
+        "size for aerial frames (whose pose is the centre's), 8/7 of it for 6-DoF (PoseNet's "
+        "256 for 224, cropped at random when training)",
+    )
+    dataset_workers: int = Field(2, ge=0, description="processes decoding --dataset images")
+
     @field_validator("generator_arg", mode="before")
     @classmethod
     def _lists(cls, v: Any) -> Any:

@@ -81,6 +81,16 @@ class PosedSet:
     def __len__(self) -> int:
         return len(self.paths)
 
+    def sample(self, count: int, seed: int) -> PosedSet:
+        """``count`` of its images drawn with ``seed`` (in their listed order), or all of them."""
+        if count >= len(self):
+            return self
+        keep = np.sort(np.random.default_rng(seed).choice(len(self), count, replace=False))
+        return PosedSet(
+            self.name, tuple(self.paths[i] for i in keep), self.poses[keep], self.kind, self.crs,
+            self.scene,
+        )  # fmt: skip
+
 
 # -- poses ------------------------------------------------------------------------------------
 
@@ -320,6 +330,14 @@ def _posed(
     )  # fmt: skip
 
 
+def has_test_split(spec: str) -> bool:
+    """Whether ``spec`` has a test split of its own (a single CSV file has none)."""
+    kind, _, rest = spec.partition(":")
+    root = Path(rest).expanduser()
+    name = {"cambridge": "dataset_test.txt", "sevenscenes": "TestSplit.txt", "folder": "test.csv"}
+    return kind in name and root.is_dir() and (root / name[kind]).is_file()
+
+
 def read_dataset(spec: str, split: Split) -> PosedSet:
     """``KIND:PATH`` (cambridge, sevenscenes or folder), one split of it."""
     kind, sep, rest = spec.partition(":")
@@ -414,13 +432,17 @@ class PosedSource:
 
     Every batch holds ``batch_size`` images (the last incomplete one of an epoch is dropped,
     as a shuffled set's would be); ``state_dict`` is (epoch, batch), the position after the
-    batches ``next`` has returned (not those the workers have prefetched)."""
+    batches ``next`` has returned (not those the workers have prefetched). Under torchrun,
+    rank r of ``world`` serves the epoch's batches r, r + world, ...: every rank the same
+    order, no image twice in an epoch."""
 
     data: PosedSet
     batch_size: int
     pre: Preprocess = field(default_factory=Preprocess)
     seed: int = 0
     workers: int = 2
+    rank: int = 0
+    world: int = 1
     epoch: int = 0
     batch: int = 0
     _it: Iterator[tuple[Any, list[int]]] | None = field(default=None, repr=False)
@@ -429,15 +451,17 @@ class PosedSource:
     def __post_init__(self) -> None:
         if self.batch_size < 1:
             raise DatasetError(f"batch size {self.batch_size}: give 1 or more")
-        if len(self.data) < self.batch_size:
+        if len(self.data) < self.batch_size * self.world:
+            ranks = f" for each of {self.world} ranks" if self.world > 1 else ""
             raise DatasetError(
                 f"{self.data.name}: {len(self.data)} images, fewer than one batch of "
-                f"{self.batch_size}; use a smaller batch size"
+                f"{self.batch_size}{ranks}; use a smaller batch size"
             )
 
     @property
     def batches_per_epoch(self) -> int:
-        return len(self.data) // self.batch_size
+        """This rank's batches an epoch."""
+        return len(self.data) // self.batch_size // self.world
 
     def order(self, epoch: int) -> npt.NDArray[np.int64]:
         """The images of ``epoch``, in the order they are served."""
@@ -451,8 +475,8 @@ class PosedSource:
         order = self.order(self.epoch)
         b = self.batch_size
         batches = [
-            [(self.epoch, int(i)) for i in order[k * b : (k + 1) * b]]
-            for k in range(self.batch, self.batches_per_epoch)
+            [(self.epoch, int(i)) for i in order[g * b : (g + 1) * b]]
+            for g in (k * self.world + self.rank for k in range(self.batch, self.batches_per_epoch))
         ]
         self._loader = DataLoader(
             _Images(self.data, self.pre, self.seed),
@@ -486,6 +510,9 @@ class PosedSource:
         while True:
             yield self.next()
 
+    def interrupt(self) -> None:
+        """Nothing waits long here (the images are local): a stop takes the next step."""
+
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "batch": self.batch}
 
@@ -499,6 +526,16 @@ class PosedSource:
 
     def close(self) -> None:
         self._stop()
+
+
+def preprocess_for(data: PosedSet, image_size: int, resize: int | None, train: bool) -> Preprocess:
+    """The preprocessing of ``data``: aerial frames resized to the crop and centred (their pose
+    is the centre's); 6-DoF ones to 8/7 of it (PoseNet's 256 for 224), cropped at random
+    when training."""
+    six = data.kind == "6dof"
+    if resize is None:
+        resize = round(image_size * 8 / 7) if six else image_size
+    return Preprocess(resize, image_size, random_crop=six and train)
 
 
 def load_eval_set(

@@ -55,6 +55,12 @@ class TrainerSettings(
     # the run
     out: Path | None = Field(None, description="run folder: checkpoint, log, results")
     weights: Path | None = Field(None, description="backbone state_dict file")
+    init: Path | None = Field(
+        None,
+        description="start from this checkpoint's weights, whitening and s values (fine-tuning: "
+        "an aerial run's checkpoint, then --dataset folder:PATH); its model settings must be "
+        "this run's; the step and optimizer start afresh. Ignored when OUT holds a checkpoint",
+    )
     tensorboard: bool = Field(
         False,
         description="also log to OUT/tensorboard: losses, s values, rates, evaluation medians "
@@ -89,14 +95,15 @@ class TrainerSettings(
 
 # what each command reads
 RUN_FIELDS = (
-    "out", "kind", "backbone", "pretrained", "weights", "steps", "max_minutes", "lr", "seed",
+    "out", "kind", "backbone", "pretrained", "weights", "init", "steps", "max_minutes", "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "augment",
     "precision", "threads", "eval_every", "checkpoint_every", "tensorboard",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
 DATA_FIELDS = (
     "stream_address", "eval_address", "eval_count", "eval_seed", "generators", "generator_arg",
-    "timeout", "max_frame_mib", "curve_keys",
+    "timeout", "max_frame_mib", "curve_keys", "dataset", "batch_size", "image_size", "resize",
+    "dataset_workers",
 )  # fmt: skip
 REFINE_FIELDS = (
     "start", "tol", "max_iter", "hints", "choose", "uniform_bounds", "uniform_altitude",

@@ -199,12 +199,15 @@ class Trainer:
         weights_file: Path | None = None,
         allow_changes: tuple[str, ...] = (),
         tensorboard: Path | None = None,
+        init: Path | None = None,
     ) -> None:
         """``eval_set`` is evaluated every ``cfg.eval_every`` steps into the log's ``eval_*``
         columns; each of ``more_evals`` (for example held-out poses of the training scenes)
         beside it, into ``eval_NAME_*`` columns. A checkpoint in ``out_dir`` is resumed only
         with the config it was written with, but for ``RESUMABLE`` settings and those named
-        in ``allow_changes``, which are applied (the optimizer's learning rate included)."""
+        in ``allow_changes``, which are applied (the optimizer's learning rate included).
+        Without one, ``init`` (a checkpoint of the same model) gives the starting weights,
+        whitening, s values, camera and CRS: fine-tuning; the step and optimizer start afresh."""
         self.cfg = cfg
         self.source = source
         self.out = out_dir
@@ -226,6 +229,7 @@ class Trainer:
         self._saved_step = -1
         self._stop = threading.Event()
         self._changed: dict[str, tuple[Any, Any]] = {}
+        start: dict[str, Any] | None = None  # the --init checkpoint
         if self.ckpt_path.exists():
             state = load_checkpoint(self.ckpt_path)
             # through from_dict: a setting added since the checkpoint was written compares at
@@ -241,6 +245,16 @@ class Trainer:
             self._changed = _changes(old, new, allow_changes, self.ckpt_path)
             whitening = Whitening()
             self._saved_step = int(state["step"])
+        elif init is not None:
+            state = None
+            start = load_checkpoint(init)
+            before = from_dict(start["config"], f"{init}'s config")
+            if before.model != cfg.model:
+                raise CheckpointError(
+                    f"--init {init} holds a {dict(before.model)} model, not {dict(cfg.model)}; "
+                    "give this run the same model settings"
+                )
+            whitening = Whitening()  # the checkpoint's, with its weights below
         else:
             state = None
             log.info("fitting the whitening on %d training poses", cfg.whitening_poses)
@@ -258,6 +272,16 @@ class Trainer:
         self.opt = make_optimizer([*self.model.parameters(), *self.loss.parameters()], cfg.lr)
         self.objective = Objective(self.model, self.loss)
         self.net: nn.Module = self.objective
+        if start is not None:
+            self.model.load_state_dict(start["model"])
+            self.loss.load_state_dict(start["loss"])
+            self.crs = start.get("crs") or None
+            if start.get("camera"):
+                self.camera = Camera.model_validate(start["camera"])
+            log.info(
+                "starting from %s (its step %d): weights, whitening and s values; the step "
+                "and the optimizer start afresh", init, int(start["step"]),
+            )  # fmt: skip
         if _distributed():
             # parameters and buffers (whitening, s-values) are broadcast from rank 0 here
             ids = [self.device.index] if self.device.type == "cuda" else None
