@@ -124,16 +124,11 @@ def posed_train(s: TrainerSettings, rank: int, world: int) -> tuple[Any, Any]:
     """The ``--dataset``'s training source for this rank, and its evaluation set (the test
     split, ``--eval-count`` of it drawn with ``--eval-seed``) or None."""
     from protocols import Split
-    from trainer.errors import TrainerError
     from trainer.posed import PosedSource, has_test_split, preprocess_for, read_dataset
 
     assert s.dataset is not None
     train = read_dataset(s.dataset, Split.train)
-    if train.kind != "aerial":
-        raise TrainerError(
-            f"{train.name} holds 6-DoF poses (position and quaternion); the models train on "
-            "aerial poses (x, y, altitude, yaw) only so far: a 6-DoF head is not built yet"
-        )
+    _check_start(s, train.kind)
     source = PosedSource(
         train, s.batch_size, preprocess_for(train, s.image_size, s.resize, train=True),
         seed=s.seed, workers=s.dataset_workers, rank=rank, world=world,
@@ -148,6 +143,16 @@ def posed_train(s: TrainerSettings, rank: int, world: int) -> tuple[Any, Any]:
     return source, evals
 
 
+def _check_start(s: TrainerSettings, kind: str) -> None:
+    from trainer.errors import TrainerError
+
+    if kind == "6dof" and s.start not in ("normal", "mean"):
+        raise TrainerError(
+            f"--start {s.start} draws first hints from aerial poses; a 6-DoF set ({s.dataset}) "
+            "starts from normal (the paper's) or mean"
+        )
+
+
 def posed_eval(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]:
     """The ``--dataset``'s test split (``--eval-count`` of it, drawn with ``--eval-seed``):
     images centre-cropped, poses, scene ids."""
@@ -156,6 +161,7 @@ def posed_eval(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]
 
     assert s.dataset is not None
     test = read_dataset(s.dataset, Split.test).sample(s.eval_count, s.eval_seed)
+    _check_start(s, test.kind)
     pre = preprocess_for(test, s.image_size, s.resize, train=False)
     images, poses = load_eval_set(test, pre, s.dataset_workers)
     return images, poses, [test.scene] * len(test)
@@ -232,6 +238,9 @@ def _train(s: TrainerSettings) -> int:
                 stream_address = offset_port(stream_address, rank)
             if s.dataset:  # posed images: no stream, no generators
                 source, evals = posed_train(s, rank, world)
+                # the model predicts the data's kind of pose: aerial, or 6-DoF
+                model = cfg.model.model_copy(update={"pose": source.data.kind})
+                cfg = cfg.model_copy(update={"model": model})
                 trainer = Trainer(
                     cfg, source, s.out, eval_set=evals, device=device, weights_file=s.weights,
                     allow_changes=s.change, init=s.init,
@@ -402,10 +411,14 @@ def _evaluate(
             rows = [
                 row
                 for r in results
+                if "lateral_m" in r.median
                 for row in prediction_rows(r, seed=s.eval_seed, start=s.start, scenes=scenes)
             ]
-            write_predictions(out / "predictions.csv", rows)
-            write_trajectories(out / TRAJECTORIES, results)
+            if "lateral_m" in results[0].median:  # the predictions schema is aerial
+                write_predictions(out / "predictions.csv", rows)
+                write_trajectories(out / TRAJECTORIES, results)
+            else:
+                log.info("6-DoF results: results.json and the plots (no predictions.csv yet)")
             if camera is not None:
                 footprints(s, out, results, scenes, camera)
             plot(results, out)

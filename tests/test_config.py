@@ -133,7 +133,7 @@ def test_every_run_field_is_a_trainer_setting_of_the_same_name() -> None:
     names = set(RunFields.model_fields)
     for group in GROUPS.values():
         names |= set(group.model_fields)
-    names -= {"hidden"}  # the head's layers are for tests and the paper's
+    names -= {"hidden", "pose"}  # the head's layers: tests and the paper's; pose: the data's
     assert {"stream_address", "timeout", "curve_keys"} <= names  # the data source too
     assert names <= set(TrainerSettings.model_fields), names - set(TrainerSettings.model_fields)
     for name in names:  # one default and one description: the config's

@@ -307,7 +307,7 @@ def test_a_corrupt_image_is_a_one_line_error_naming_it(tmp_path: Path) -> None:
     with pytest.raises(DatasetError) as e:
         src = PosedSource(data, batch_size=8, pre=Preprocess(48, 32), workers=1)
         src.next()
-    assert "003.png: not an image OpenCV can decode" in str(e.value) and "\n" not in str(e.value)
+    assert "003.png: not an image that decodes" in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(DatasetError, match="8 images, fewer than one batch of 9"):
         PosedSource(data, batch_size=9)
 
@@ -425,15 +425,110 @@ def test_hinted_train_and_eval_on_a_folder_and_fine_tuning_from_a_checkpoint(
     assert "holds a" in capsys.readouterr().err
 
 
-def test_6dof_sets_are_refused_by_the_trainer_until_its_head_exists(
+def plane_scene(root: Path, n_train: int = 320, n_test: int = 64) -> Path:
+    """A Cambridge-layout set of one generated scene: a textured plane z = 0 (40 x 40 m, its
+    colours gradients and a sinusoid, so where the camera is can be read off a frame) seen
+    by a 32 x 32 px pinhole camera 8 to 12 m from it (z from -12 to -8, looking along +z),
+    turned up to 60 degrees about its axis and tilted up to 10 degrees. Each image is the
+    plane projected through the camera's pose (camera-to-world rotation, its quaternion
+    written as W P Q R). The rotations stay within 70 degrees of the identity, so w > 0 and
+    the sign rule never flips a quaternion (near w = 0 it would, as for any set whose
+    rotations straddle 180 degrees)."""
+    n = 400  # texture pixels a side, 0.1 m each
+    r, c = np.mgrid[0:n, 0:n].astype(np.float64)
+    tex = np.stack([40 + 180 * c / n, 40 + 180 * r / n,
+                    128 + 90 * np.sin(2 * np.pi * (r + c) / 80)], axis=2).astype(np.uint8)  # fmt: skip
+    k = np.array([[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]])
+    metres = np.diag([0.1, 0.1, 1.0])  # texture pixel to plane metres
+    rng = np.random.default_rng(7)
+    root.mkdir(parents=True)
+    header = [
+        "Generated plane",
+        "ImageFile, Camera Position [X Y Z], Camera Orientation [W P Q R]",
+        "",
+    ]
+    for split, count in (("train", n_train), ("test", n_test)):
+        lines = list(header)
+        for i in range(count):
+            yaw, tx, ty = np.radians(rng.uniform([-60, -10, -10], [60, 10, 10]))
+            cz, sz = np.cos(yaw), np.sin(yaw)
+            rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+            rx = np.array([[1, 0, 0], [0, np.cos(tx), -np.sin(tx)], [0, np.sin(tx), np.cos(tx)]])
+            ry = np.array([[np.cos(ty), 0, np.sin(ty)], [0, 1, 0], [-np.sin(ty), 0, np.cos(ty)]])
+            rot = rz @ rx @ ry  # camera to world
+            centre = np.array([*rng.uniform(12, 28, 2), -rng.uniform(8, 12)])
+            h = k @ np.column_stack([rot.T[:, 0], rot.T[:, 1], -rot.T @ centre]) @ metres
+            img = cv2.warpPerspective(tex, h, (32, 32), flags=cv2.INTER_AREA)
+            name = f"{split}/frame{i:04d}.png"
+            (root / split).mkdir(exist_ok=True)
+            cv2.imwrite(str(root / name), img)
+            q = matrix_to_quaternion(rot)
+            lines.append(name + " " + " ".join(repr(float(v)) for v in (*centre, *q)))
+        (root / f"dataset_{split}.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_terms(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from orchestration.train import eval_main, train_main
+    from trainer.train import load_checkpoint
+
+    root = plane_scene(tmp_path / "Plane")
+    data = f"cambridge:{root}"
+    run, hinted = tmp_path / "posenet2", tmp_path / "hinted"
+    assert train_main(["--dataset", data, "--out", str(run), "--steps", "300", *SMALL]) == 0
+    # a hinted model trains on 7-D hints (0.3 on every whitened axis, the paper's setting);
+    # 30 steps: too few for its refinement to converge, enough for the pipeline
+    argv = ["--dataset", data, "--out", str(hinted), "--steps", "30", "--kind", "hinted_residual",
+            "--hint-sigma", "0.3", "0.3", "0.3", "0.3", "0.3", *SMALL[2:]]  # fmt: skip
+    assert train_main(argv) == 0
+    for folder in (run, hinted):
+        state = load_checkpoint(folder / "checkpoint.pt")
+        assert state["config"]["model"]["pose"] == "6dof"
+        assert state["model"]["whitening.mean"].shape == (7,)
+        last = max((k for k in state["model"] if k.startswith("head.") and k.endswith(".weight")),
+                   key=lambda k: int(k.split(".")[1]))  # fmt: skip
+        assert state["model"][last].shape[0] == 7  # the head's output: x, y, z, quaternion
+    out = tmp_path / "eval"
+    argv = [str(run / "checkpoint.pt"), str(hinted / "checkpoint.pt"), "--dataset", data,
+            "--image-size", "32", "--dataset-workers", "0", "--max-iter", "5", "--out", str(out)]  # fmt: skip
+    assert eval_main(argv) == 0
+    text = capsys.readouterr().out
+    assert "position" in text and "orientation" in text and "mean pose (trivial)" in text
+    doc = json.loads((out / "results.json").read_text())
+    base, model = doc[0]["median"], doc[1]["median"]
+    assert doc[2]["name"].startswith("hinted_residual")
+    # measured here: 2.2 m and 10 degrees against the mean pose's 6.6 m and 105 degrees
+    for key in ("position_m", "orientation_deg"):
+        assert model[key] < 0.5 * base[key], (model, base)
+    assert (out / "error_distributions.png").is_file()
+    from trainer.errors import CheckpointError
+    from trainer.locate import Locator
+
+    with pytest.raises(CheckpointError, match=r"a 6dof model .* localizes no aerial frame"):
+        Locator(run / "checkpoint.pt")
+    assert not (out / "predictions.csv").exists()  # the predictions schema is aerial
+
+
+def test_a_bad_dataset_spec_or_a_model_of_the_other_pose_kind_is_refused(
+    aerial_frames: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from orchestration.train import train_main
 
-    root = cambridge(tmp_path / "Kings")
-    argv = ["--dataset", f"cambridge:{root}", "--out", str(tmp_path / "r"), "--batch-size", "1"]
-    assert train_main([*argv, "--backbone", "small"]) == 1
-    err = capsys.readouterr().err
-    assert "holds 6-DoF poses" in err and "\n" not in err.strip()
     assert train_main(["--dataset", "nope:/x", "--out", str(tmp_path / "r2")]) == 1
     assert "give KIND:PATH" in capsys.readouterr().err
+    run = tmp_path / "run"
+    assert train_main(["--dataset", f"folder:{aerial_frames}", "--out", str(run), "--steps", "2",
+                       *SMALL]) == 0  # fmt: skip
+    capsys.readouterr()
+    six = plane_scene(tmp_path / "Plane", 20, 4)  # an aerial checkpoint, resumed on 6-DoF data
+    argv = ["--dataset", f"cambridge:{six}", "--out", str(run), "--steps", "4", *SMALL]
+    assert train_main(argv) == 1
+    err = capsys.readouterr().err
+    assert "holds a" in err and "'pose': 'aerial'" in err
+    argv = ["--dataset", f"cambridge:{six}", "--out", str(tmp_path / "s"), "--start", "informed"]
+    assert train_main([*argv, *SMALL]) == 1
+    assert "draws first hints from aerial poses" in capsys.readouterr().err

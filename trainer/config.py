@@ -63,6 +63,11 @@ class ModelConfig(Kind, Architecture):
     hidden: tuple[int, ...] | None = Field(
         None, description="the head's hidden layers; unset: the paper's for the kind"
     )
+    pose: Literal["aerial", "6dof"] = Field(
+        "aerial",
+        description="what the model predicts: aerial poses (x, y, altitude, heading as cos, "
+        "sin) or 6-DoF ones (x, y, z and a unit quaternion); set from the data (--dataset)",
+    )
 
     @property
     def hinted(self) -> bool:
@@ -203,8 +208,8 @@ class DataSource(Frozen):
         None,
         description="posed images instead of the stream (trainer/posed.py): cambridge:PATH, "
         "sevenscenes:PATH or folder:PATH (train.csv, test.csv); the train split trains, the "
-        "test split is the evaluation set. Aerial poses (x, y, altitude, yaw) train today; "
-        "6-DoF poses are read but refused until the 6-DoF models exist",
+        "test split is the evaluation set. Aerial poses (x, y, altitude, yaw) or 6-DoF ones "
+        "(position and quaternion): the model predicts the data's kind",
     )
     batch_size: int = Field(64, ge=1, description="images a step from --dataset")
     image_size: int = Field(224, ge=8, description="the square crop of a --dataset image, px")

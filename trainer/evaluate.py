@@ -24,8 +24,20 @@ from trainer.models import PoseNet
 F64 = npt.NDArray[np.float64]
 
 
+KEYS_6DOF = ("position_m", "orientation_deg")
+
+
 def errors(pred_t: F64, poses: F64) -> dict[str, F64]:
-    """Per-sample errors of (N, 5) metric targets against (N, 4) true poses."""
+    """Per-sample errors of (N, 5) metric targets against (N, 4) true poses; of (N, 7) 6-DoF
+    targets against (N, 7) poses, the position's in 3-D and the rotation angle between the
+    quaternions (the predicted one normalised)."""
+    if np.shape(pred_t)[-1] == 7:
+        q = pred_t[:, 3:] / np.maximum(np.linalg.norm(pred_t[:, 3:], axis=1, keepdims=True), 1e-12)
+        dot = np.abs(np.sum(q * poses[:, 3:], axis=1))
+        return {
+            "position_m": np.linalg.norm(pred_t[:, :3] - poses[:, :3], axis=1),
+            "orientation_deg": np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0))),
+        }
     pred = from_targets(pred_t)
     lateral = np.hypot(pred[:, 0] - poses[:, 0], pred[:, 1] - poses[:, 1])
     altitude = np.abs(pred[:, 2] - poses[:, 2])
@@ -123,12 +135,14 @@ def evaluate(
     all_iters = torch.cat(iters)
     if not choosing:
         e = errors(final, all_poses)
-        kept = traj[:, :TRAJECTORIES]
-        paths = from_targets(wc.dewhiten64(kept.reshape(-1, kept.shape[-1])).numpy())
+        paths = None  # the refinement paths of the first rows, aerial poses (the viewer's)
+        if w.kind == "aerial":
+            kept = traj[:, :TRAJECTORIES]
+            flat = from_targets(wc.dewhiten64(kept.reshape(-1, kept.shape[-1])).numpy())
+            paths = flat.reshape(kept.shape[0], kept.shape[1], 4)
         return EvalResult(
             name, medians(e), per_iter, float(all_iters.float().mean()), wall, final,
-            all_poses, e, all_iters.numpy().astype(np.int64), first,
-            trajectories=paths.reshape(kept.shape[0], kept.shape[1], 4),
+            all_poses, e, all_iters.numpy().astype(np.int64), first, trajectories=paths,
         )  # fmt: skip
     final = wc.dewhiten64(torch.cat(chosen)).numpy()
     e = errors(final, poses)
@@ -161,18 +175,36 @@ def trivial_baseline(mean_t: F64, poses: F64) -> EvalResult:
 
 def mean_target(poses: F64) -> F64:
     """The (5,) metric target of (N, 4) poses' mean: position, altitude and the mean heading
-    vector (a mean heading, its length ignored: ``from_targets`` reads its angle)."""
-    return np.asarray(to_targets(np.asarray(poses, np.float64)).mean(axis=0), np.float64)
+    vector (a mean heading, its length ignored: ``from_targets`` reads its angle). 6-DoF:
+    the (7,) mean (its quaternion's length is ignored by the errors)."""
+    p = np.asarray(poses, np.float64)
+    if p.shape[-1] == 7:
+        return np.asarray(p.mean(axis=0), np.float64)
+    return np.asarray(to_targets(p).mean(axis=0), np.float64)
 
 
 def fmt(m: dict[str, float]) -> str:
-    """The paper's format: '640 m, 1.44°, 12 m' (lateral, heading, altitude)."""
+    """The paper's format: '640 m, 1.44°, 12 m' (lateral, heading, altitude); 6-DoF:
+    '0.13 m, 5.96°' (position, orientation)."""
+    if "position_m" in m:
+        return f"{m['position_m']:.2f} m, {m['orientation_deg']:.2f}°"
     return f"{m['lateral_m']:.0f} m, {m['heading_deg']:.2f}°, {m['altitude_m']:.0f} m"
 
 
 def table(results: list[EvalResult]) -> str:
     """The paper's columns, aligned whatever the names' lengths."""
     name_w = max([len("model"), *(len(r.name) for r in results)])
+    if results and "position_m" in results[0].median:  # 6-DoF: the terrestrial table's
+        rows = [
+            f"{'model':<{name_w}}  {'position':>10} {'orientation':>11} {'iters':>6} {'wall s':>7}"
+        ]
+        for r in results:
+            m = r.median
+            rows.append(
+                f"{r.name:<{name_w}}  {m['position_m']:>8.3f} m {m['orientation_deg']:>10.2f}° "
+                f"{r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
+            )
+        return "\n".join(rows)
     rows = [
         f"{'model':<{name_w}}  {'lateral':>10} {'heading':>9} {'altitude':>10} {'iters':>6} "
         f"{'wall s':>7}"
@@ -201,8 +233,9 @@ def plot(results: list[EvalResult], out_dir: Path) -> list[Path]:
     def figure(
         name: str, draw: Callable[[Any, str, EvalResult], None], xlabel: str, log_x: bool
     ) -> Path:
-        fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-        for key, ax in zip(KEYS, axes, strict=True):
+        keys = tuple(results[0].errors) if results and results[0].errors else KEYS
+        fig, axes = plt.subplots(1, len(keys), figsize=(4.4 * len(keys), 3.6))
+        for key, ax in zip(keys, axes, strict=True):
             for r in results:
                 draw(ax, key, r)
             ax.set_xlabel(xlabel.format(key=key))

@@ -32,12 +32,23 @@ from trainer.models import PoseNet
 from trainer.whitening import POSE_DIM, Whitening, targets
 
 
+def hint_sigma(noise: HintNoise, dim: int) -> tuple[float, ...]:
+    """The noise of each whitened axis: ``hint_sigma`` as given (x y z cos sin) for aerial
+    poses; for 6-DoF ones (x y z qw qx qy qz) the position takes the first three and each
+    quaternion axis the mean of the last two (0.3 everywhere, the paper's terrestrial
+    setting, is ``--hint-sigma 0.3 0.3 0.3 0.3 0.3``)."""
+    s = tuple(noise.hint_sigma)
+    if dim == POSE_DIM:
+        return s
+    return (*s[:3], *([(s[3] + s[4]) / 2] * (dim - 3)))
+
+
 def noisy_hints(noise: HintNoise, target_w: Tensor, gen: torch.Generator) -> Tensor:
     """Training hints: ``target_w`` (B, 5), whitened, plus the noise (a scale drawn per
     sample from ``hint_mixture`` where it is set)."""
-    b = target_w.shape[0]
-    sigma = torch.tensor(noise.hint_sigma, dtype=target_w.dtype, device=target_w.device)
-    draw = torch.randn(b, POSE_DIM, generator=gen, dtype=target_w.dtype).to(target_w.device)
+    b, dim = target_w.shape
+    sigma = torch.tensor(hint_sigma(noise, dim), dtype=target_w.dtype, device=target_w.device)
+    draw = torch.randn(b, dim, generator=gen, dtype=target_w.dtype).to(target_w.device)
     draw = draw * sigma
     if noise.hint_mixture:
         scales = torch.tensor(noise.hint_mixture, dtype=target_w.dtype)
@@ -74,7 +85,7 @@ def plan_self_hints(
         return None
     start = first_hints(refine_cfg, whitening, m, gen, poses.cpu()[mask]).float()
     steps = torch.randint(0, cfg.hint_self_steps + 1, (m,), generator=gen)
-    zeros = torch.zeros(m, POSE_DIM, dtype=torch.float32)
+    zeros = torch.zeros(m, whitening.dim, dtype=torch.float32)
     return SelfHintPlan(mask, start, steps, noisy_hints(noise, zeros, gen))
 
 
@@ -111,9 +122,14 @@ def first_hints(
 ) -> Tensor:
     """(n, 5) whitened first hints."""
     if cfg.start == "normal":
-        return torch.randn(n, POSE_DIM, generator=gen, dtype=torch.float64)
+        return torch.randn(n, whitening.dim, generator=gen, dtype=torch.float64)
     if cfg.start == "mean":
-        return torch.zeros(n, POSE_DIM, dtype=torch.float64)
+        return torch.zeros(n, whitening.dim, dtype=torch.float64)
+    if whitening.kind != "aerial":
+        raise ValueError(
+            f"a {cfg.start} first hint is drawn from aerial poses; 6-DoF models start from "
+            "normal or mean"
+        )
     if cfg.start == "uniform":
         if cfg.uniform_bounds is None or cfg.uniform_altitude is None:
             raise ValueError("a uniform first hint needs the region's bounds and altitude range")

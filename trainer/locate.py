@@ -194,10 +194,17 @@ class Locator:
         if hints < 1:
             raise ValueError(f"hints must be at least 1, got {hints}")
         state = load_checkpoint(checkpoint)
+        pose = (state.get("config") or {}).get("model", {}).get("pose", "aerial")
+        if pose != "aerial":
+            raise CheckpointError(
+                f"{checkpoint}: a {pose} model (position and quaternion, trained on posed "
+                "images) localizes no aerial frame; evaluate it with hinted-eval --dataset"
+            )
         if not state.get("camera"):
             raise CheckpointError(
                 f"{checkpoint}: this checkpoint does not record its training camera (it was "
-                "written before checkpoints did); train again, or resume it for a step"
+                "written before checkpoints did, or trained on posed images with no camera: "
+                "--init it from a run on generated crops); train again, or resume it for a step"
             )
         self.camera = Camera.model_validate(state["camera"])
         self.crs: str | None = state.get("crs")

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from trainer.config import BACKBONES, ModelConfig
 from trainer.errors import BackboneUnavailableError, WeightsError
-from trainer.whitening import POSE_DIM, Whitening
+from trainer.whitening import Whitening
 
 
 class SmallCNN(nn.Module):
@@ -142,9 +142,15 @@ class PoseNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.backbone, self.emb_dim = make_backbone(cfg.backbone, cfg.pretrained, weights_file)
-        in_dim = self.emb_dim + (POSE_DIM if cfg.hinted else 0)
-        self.head = mlp([in_dim, *cfg.head_hidden(), POSE_DIM])
-        self.whitening = whitening or Whitening()
+        self.whitening = whitening or Whitening(cfg.pose)
+        if self.whitening.kind != cfg.pose:
+            raise ValueError(
+                f"a {cfg.pose} model with a whitening of {self.whitening.kind} poses: fit the "
+                "whitening on the poses the model is to predict"
+            )
+        dim = self.whitening.dim  # 5 aerial (x, y, z, cos, sin), 7 for 6-DoF
+        in_dim = self.emb_dim + (dim if cfg.hinted else 0)
+        self.head = mlp([in_dim, *cfg.head_hidden(), dim])
 
     @staticmethod
     def normalize(images: Tensor) -> Tensor:

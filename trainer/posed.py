@@ -33,6 +33,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import multiprocessing
 import re
 import time
 from collections.abc import Iterator, Sequence
@@ -40,10 +41,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 import torch
+from PIL import Image
 from torch.utils.data import DataLoader, Dataset
 
 from protocols import Split
@@ -376,22 +377,27 @@ class Preprocess:
 def load_image(
     path: Path, pre: Preprocess, rng: np.random.Generator | None
 ) -> npt.NDArray[np.uint8]:
-    """(crop, crop, 3) RGB uint8 of ``path``; ``rng`` draws the random crop's corner."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: not an image OpenCV can decode (corrupt or truncated?)")
-    h, w = img.shape[:2]
-    scale = pre.resize / min(h, w)
+    """(crop, crop, 3) RGB uint8 of ``path``; ``rng`` draws the random crop's corner. Pillow
+    decodes (a JPEG at a reduced size where that still covers ``resize``: its draft mode),
+    then a box filter shrinks (the exact area average) or a bilinear one enlarges."""
+    with Image.open(path) as f:
+        w, h = f.size
+        if min(w, h) < 1:
+            raise DatasetError(f"{path}: an image of {w} x {h} pixels")
+        scale = pre.resize / min(w, h)
+        f.draft("RGB", (max(1, round(w * scale)), max(1, round(h * scale))))
+        img = f.convert("RGB")
+    w, h = img.size
+    scale = pre.resize / min(w, h)
     size = (max(pre.resize, round(w * scale)), max(pre.resize, round(h * scale)))
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    img = cv2.resize(img, size, interpolation=interp)
-    h, w = img.shape[:2]
+    box = Image.Resampling.BOX if scale < 1 else Image.Resampling.BILINEAR
+    a = np.array(img.resize(size, box) if size != (w, h) else img, dtype=np.uint8)  # writable
+    h, w = a.shape[:2]
     if rng is not None and pre.random_crop:
         top, left = int(rng.integers(0, h - pre.crop + 1)), int(rng.integers(0, w - pre.crop + 1))
     else:
         top, left = (h - pre.crop) // 2, (w - pre.crop) // 2
-    out = img[top : top + pre.crop, left : left + pre.crop, ::-1]  # BGR to RGB
-    return np.ascontiguousarray(out)
+    return np.ascontiguousarray(a[top : top + pre.crop, left : left + pre.crop])
 
 
 class _Images(Dataset[tuple[Any, Any]]):
@@ -410,8 +416,9 @@ class _Images(Dataset[tuple[Any, Any]]):
             return torch.from_numpy(load_image(self.data.paths[i], self.pre, rng)), i
         except DatasetError as e:
             return str(e), i  # raised in the main process, as one line
-        except (cv2.error, OSError, ValueError) as e:  # the decoder's own, on one file
-            return f"{self.data.paths[i]}: cannot be decoded ({type(e).__name__}: {e})", i
+        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+            # Pillow's own, on one file: unknown format, truncated, corrupt, too many pixels
+            return f"{self.data.paths[i]}: not an image that decodes ({type(e).__name__}: {e})", i
 
 
 def _collate(items: list[tuple[Any, Any]]) -> tuple[Any, list[int]]:
@@ -422,8 +429,46 @@ def _collate(items: list[tuple[Any, Any]]) -> tuple[Any, list[int]]:
 
 
 def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)
     torch.set_num_threads(1)
+
+
+WORKER_START = "forkserver"
+"""How decoding workers start: from a fork server, not a fork of the trainer. A trainer holds
+threads (torch's OpenMP pool, the stream's receiver, logging) whose locks a forked child
+inherits mid-use: a worker forked after training began hung for good here, in a lock, on
+its first torch call."""
+
+
+def _loader_options(workers: int) -> dict[str, Any]:
+    if not workers:
+        return {"num_workers": 0}
+    ctx = multiprocessing.get_context(WORKER_START)
+    # the server imports this module (torch, Pillow) once; each worker forks from it ready
+    ctx.set_forkserver_preload([__name__])
+    return {
+        "num_workers": workers, "worker_init_fn": _worker_init, "multiprocessing_context": ctx,
+        "prefetch_factor": 2, "persistent_workers": True,
+    }  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Batches:
+    """The batch sampler: this rank's batches from (epoch, batch) on, epoch after epoch (one
+    loader, and its workers, for the whole run)."""
+
+    source: PosedSource
+    epoch: int
+    batch: int
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        src, b = self.source, self.source.batch_size
+        epoch, first = self.epoch, self.batch
+        while True:
+            order = src.order(epoch)
+            for k in range(first, src.batches_per_epoch):
+                g = k * src.world + src.rank
+                yield [(epoch, int(i)) for i in order[g * b : (g + 1) * b]]
+            epoch, first = epoch + 1, 0
 
 
 @dataclass
@@ -472,28 +517,18 @@ class PosedSource:
         return self.data.poses
 
     def _start(self) -> None:
-        order = self.order(self.epoch)
-        b = self.batch_size
-        batches = [
-            [(self.epoch, int(i)) for i in order[g * b : (g + 1) * b]]
-            for g in (k * self.world + self.rank for k in range(self.batch, self.batches_per_epoch))
-        ]
         self._loader = DataLoader(
             _Images(self.data, self.pre, self.seed),
-            batch_sampler=batches,
-            num_workers=self.workers,
+            batch_sampler=_Batches(self, self.epoch, self.batch),
             collate_fn=_collate,
-            worker_init_fn=_worker_init if self.workers else None,
-            prefetch_factor=2 if self.workers else None,
-            persistent_workers=False,
+            **_loader_options(self.workers),
         )
         self._it = iter(self._loader)
 
     def next(self) -> TrainBatch:
         t = time.perf_counter()
-        if self.batch >= self.batches_per_epoch:
+        if self.batch >= self.batches_per_epoch:  # the loader goes on into the next epoch
             self.epoch, self.batch = self.epoch + 1, 0
-            self._stop()
         if self._it is None:
             self._start()
         assert self._it is not None
@@ -547,8 +582,7 @@ def load_eval_set(
         _Images(data, centre, 0),
         batch_sampler=[[(0, i) for i in range(k, min(k + 64, len(data)))]
                        for k in range(0, len(data), 64)],
-        num_workers=workers, collate_fn=_collate,
-        worker_init_fn=_worker_init if workers else None,
+        collate_fn=_collate, **_loader_options(workers),
     )  # fmt: skip
     parts = []
     for images, _ in loader:

@@ -34,7 +34,7 @@ from trainer.board import log_crops, log_row, open_board
 from trainer.config import DataSource, RefineConfig, TrainConfig, upgrade
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
-from trainer.evaluate import KEYS, EvalResult, evaluate
+from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
 from trainer.hints import SelfHintPlan, noisy_hints, plan_self_hints, self_hints
 from trainer.loss import PoseLoss
 from trainer.models import PoseNet
@@ -243,7 +243,7 @@ class Trainer:
             # compared by each setting's one name, as --change names them
             old, new = before.flat(), cfg.flat()
             self._changed = _changes(old, new, allow_changes, self.ckpt_path)
-            whitening = Whitening()
+            whitening = Whitening(cfg.model.pose)
             self._saved_step = int(state["step"])
         elif init is not None:
             state = None
@@ -254,7 +254,7 @@ class Trainer:
                     f"--init {init} holds a {dict(before.model)} model, not {dict(cfg.model)}; "
                     "give this run the same model settings"
                 )
-            whitening = Whitening()  # the checkpoint's, with its weights below
+            whitening = Whitening(cfg.model.pose)  # the checkpoint's, with its weights below
         else:
             state = None
             log.info("fitting the whitening on %d training poses", cfg.whitening_poses)
@@ -264,6 +264,11 @@ class Trainer:
                 whitening = Whitening.fit(poses, min(cfg.whitening_poses, len(poses)))
             except ValueError as e:
                 raise TrainerError(f"cannot fit the whitening: {e}") from None
+            if whitening.kind != cfg.model.pose:
+                raise TrainerError(
+                    f"the training poses are {whitening.kind} poses and the model predicts "
+                    f"{cfg.model.pose} ones; give the model the data's pose kind"
+                )
         self.model = PoseNet(cfg.model, whitening, weights_file).to(self.device)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
@@ -482,7 +487,10 @@ class Trainer:
         board = open_board(self.tensorboard) if main and self.tensorboard else None
         fields = ["step", "loss", "l_x", "l_z", "l_q", "s_x", "s_z", "s_q", "images_per_s", "wait_fraction",
                   "eval_lateral_m", "eval_heading_deg", "eval_altitude_m"]  # fmt: skip
-        fields += [f"eval_{name}_{k}" for name in self.more_evals for k in KEYS]
+        keys = KEYS_6DOF if self.cfg.model.pose == "6dof" else KEYS
+        if keys is KEYS_6DOF:  # the terrestrial medians (position, orientation)
+            fields[-3:] = [f"eval_{k}" for k in keys]
+        fields += [f"eval_{name}_{k}" for name in self.more_evals for k in keys]
         log_path = self.out / "train_log.csv"
         fh = log_path.open("a", newline="") if main else open(os.devnull, "w")  # noqa: SIM115
         writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
@@ -625,6 +633,6 @@ def model_from_checkpoint(
     """The model of a checkpoint (``state``: the checkpoint already loaded, not read again)."""
     state = load_checkpoint(path) if state is None else state
     cfg = from_dict(state["config"], f"{path}'s config")
-    model = PoseNet(cfg.model, Whitening())
+    model = PoseNet(cfg.model, Whitening(cfg.model.pose))
     model.load_state_dict(state["model"])
     return model.to(device).eval(), cfg, int(state["step"])
