@@ -501,7 +501,7 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
     doc = json.loads((out / "results.json").read_text())
     base, model = doc[0]["median"], doc[1]["median"]
     assert doc[2]["name"].startswith("hinted_residual")
-    # measured here: 2.2 m and 10 degrees against the mean pose's 6.6 m and 105 degrees
+    # measured here: 2.0 m and 10 degrees against the mean pose's 6.6 m and 29 degrees
     for key in ("position_m", "orientation_deg"):
         assert model[key] < 0.5 * base[key], (model, base)
     assert (out / "error_distributions.png").is_file()
