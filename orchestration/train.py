@@ -369,10 +369,15 @@ def _evaluate(
 ) -> int:
     import torch
 
-    from protocols.predictions import TRAJECTORIES
+    from protocols.predictions import NAME_6DOF, TRAJECTORIES
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, plot, table, trivial_baseline
-    from trainer.predictions import prediction_rows, write_predictions, write_trajectories
+    from trainer.predictions import (
+        prediction_rows,
+        prediction_rows_6dof,
+        write_predictions,
+        write_trajectories,
+    )
     from trainer.train import model_from_checkpoint
 
     if s.threads is not None:
@@ -414,11 +419,18 @@ def _evaluate(
                 if "lateral_m" in r.median
                 for row in prediction_rows(r, seed=s.eval_seed, start=s.start, scenes=scenes)
             ]
-            if "lateral_m" in results[0].median:  # the predictions schema is aerial
+            if "lateral_m" in results[0].median:
                 write_predictions(out / "predictions.csv", rows)
                 write_trajectories(out / TRAJECTORIES, results)
-            else:
-                log.info("6-DoF results: results.json and the plots (no predictions.csv yet)")
+            else:  # 6-DoF: their own columns and file (the viewer reads aerial rows only)
+                rows = [
+                    row
+                    for r in results
+                    for row in prediction_rows_6dof(
+                        r, seed=s.eval_seed, start=s.start, scenes=scenes
+                    )
+                ]
+                write_predictions(out / NAME_6DOF, rows)
             if camera is not None:
                 footprints(s, out, results, scenes, camera)
             plot(results, out)

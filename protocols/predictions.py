@@ -25,6 +25,12 @@ FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw
 # each "x y altitude heading_deg support"
 OPTIONAL = ["hypotheses", "top"]
 NAME = "predictions.csv"
+# 6-DoF results (posed images: position and unit quaternion, trainer/posed.py) have their own
+# file and columns, so that every reader of predictions.csv keeps reading aerial rows only
+FIELDS_6DOF = ["seed", "model", "start", "index", "scene", "x", "y", "z", "qw", "qx", "qy", "qz",
+               "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",
+               "position_m", "orientation_deg", "iterations"]  # fmt: skip
+NAME_6DOF = "predictions_6dof.csv"
 # beside it (hinted-eval --out): the refinement paths of the first rows of each model,
 # {"models": {MODEL: {INDEX: [[x, y, altitude, yaw], ...]}}}, iteration 0 the first hint,
 # a converged path ending where it converged

@@ -4,6 +4,7 @@ training on aerial frames rendered from the fake tile that beats the mean pose."
 
 from __future__ import annotations
 
+import csv
 import math
 from pathlib import Path
 
@@ -510,7 +511,20 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
 
     with pytest.raises(CheckpointError, match=r"a 6dof model .* localizes no aerial frame"):
         Locator(run / "checkpoint.pt")
-    assert not (out / "predictions.csv").exists()  # the predictions schema is aerial
+    assert not (out / "predictions.csv").exists()  # the viewer's file holds aerial rows only
+    from protocols.predictions import FIELDS_6DOF, NAME_6DOF
+
+    with (out / NAME_6DOF).open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == FIELDS_6DOF and len(rows) == 3 * 64  # the mean pose, two models
+    mine = [r for r in rows if r["model"] == doc[1]["name"]]
+    assert float(np.median([float(r["position_m"]) for r in mine])) == pytest.approx(
+        model["position_m"]
+    )
+    q = np.array([[float(r[f"pred_q{c}"]) for c in "wxyz"] for r in mine])
+    truth = np.array([[float(r[f"q{c}"]) for c in "wxyz"] for r in mine])
+    angle = quaternion_angle_deg(q / np.linalg.norm(q, axis=1, keepdims=True), truth)
+    assert angle == pytest.approx([float(r["orientation_deg"]) for r in mine], abs=1e-6)
 
 
 def test_a_bad_dataset_spec_or_a_model_of_the_other_pose_kind_is_refused(

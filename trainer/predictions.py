@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocols.predictions import FIELDS, OPTIONAL, read_rows
+from protocols.predictions import FIELDS, FIELDS_6DOF, OPTIONAL, read_rows
 from trainer.errors import TrainerError
 from trainer.evaluate import EvalResult
 
@@ -59,14 +59,34 @@ def prediction_rows(
     return out
 
 
+def prediction_rows_6dof(r: EvalResult, *, seed: int, start: str, scenes: list[str]) -> list[Row]:
+    """The rows of one 6-DoF evaluation (``protocols.predictions.FIELDS_6DOF``): the true
+    pose, the prediction as the network gave it (its quaternion not normalised), the errors."""
+    out: list[Row] = []
+    names = ("x", "y", "z", "qw", "qx", "qy", "qz")
+    for i in range(len(r.truth)):
+        t, p = r.truth[i], r.predictions[i]
+        row: Row = {"seed": seed, "model": r.name, "start": start, "index": i,
+                    "scene": scenes[i % len(scenes)] if scenes else ""}  # fmt: skip
+        row.update(zip(names, t.tolist(), strict=True))
+        row.update(zip((f"pred_{n}" for n in names), p.tolist(), strict=True))
+        row["position_m"] = r.errors["position_m"][i]
+        row["orientation_deg"] = r.errors["orientation_deg"][i]
+        row["iterations"] = int(r.iterations[i]) if len(r.iterations) > i else 0
+        out.append(row)
+    return out
+
+
 def write_predictions(path: Path, rows: list[Row]) -> None:
-    """The rows, gzipped when ``path`` ends in ``.gz``; atomically (a temporary file renamed)."""
+    """The rows, gzipped when ``path`` ends in ``.gz``; atomically (a temporary file renamed).
+    6-DoF rows (``prediction_rows_6dof``) get their own columns."""
     tmp = path.with_name(path.name + ".tmp")
     opener = gzip.open if path.suffix == ".gz" else open
     with opener(tmp, "wt", newline="") as fh:
         # the optional columns only where a row has them: plain files keep the plain schema
         extra = [f for f in OPTIONAL if any(f in r for r in rows)]
-        w = csv.DictWriter(fh, fieldnames=FIELDS + extra, restval="")
+        fields = FIELDS_6DOF if rows and "qw" in rows[0] else FIELDS + extra
+        w = csv.DictWriter(fh, fieldnames=fields, restval="")
         w.writeheader()
         for r in rows:
             w.writerow(
