@@ -374,6 +374,44 @@ def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
     assert source.state_dict() == {"epoch": 14, "batch": 20}  # 20 batches an epoch
 
 
+def test_a_run_on_posed_images_resumed_mid_epoch_ends_as_a_straight_one(
+    aerial_frames: Path, tmp_path: Path
+) -> None:
+    """Stopped at step 25 of a 20-batch epoch (5 into the second), resumed from the
+    checkpoint: the same batches follow, so the weights end identical to an unbroken run's
+    (random crops and hints included: a 6-DoF set would crop at random; this aerial one is
+    trained with hints)."""
+    from trainer.config import ModelConfig
+    from trainer.train import TrainConfig, Trainer
+
+    train = read_dataset(f"folder:{aerial_frames}", Split.train)
+
+    def cfg(steps: int) -> TrainConfig:
+        return TrainConfig(
+            model=ModelConfig(kind="hinted_residual", backbone="small", hidden=(32,)),
+            steps=steps, lr=1e-3, eval_every=0, log_every=10, checkpoint_every=25,
+            precision="float32",
+        )  # fmt: skip
+
+    def source() -> PosedSource:
+        return PosedSource(train, batch_size=16, pre=Preprocess(32, 32), seed=3, workers=1)
+
+    straight = Trainer(cfg(40), source(), tmp_path / "a")
+    straight.train()
+    first = Trainer(cfg(25), source(), tmp_path / "b")
+    first.train()  # "killed" after step 25: only the checkpoint survives
+    assert first.source.state_dict() == {"epoch": 1, "batch": 5}
+    resumed = Trainer(cfg(40), source(), tmp_path / "b")
+    assert resumed.step == 25 and resumed.source.state_dict() == {"epoch": 1, "batch": 5}
+    resumed.train()
+    for (k, a), (_, b) in zip(
+        straight.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    for t in (straight, first, resumed):
+        t.source.close()
+
+
 SMALL = ["--kind", "posenet2", "--backbone", "small", "--lr", "1e-3",
          "--precision", "float32", "--image-size", "32", "--batch-size", "16",
          "--dataset-workers", "1", "--log-every", "50", "--eval-every", "0", "--threads", "1"]  # fmt: skip
