@@ -129,6 +129,8 @@ def posed_train(s: TrainerSettings, rank: int, world: int) -> tuple[Any, Any]:
     assert s.dataset is not None
     train = read_dataset(s.dataset, Split.train)
     _check_start(s, train.kind)
+    if s.generators:
+        log.warning("--generators %d is ignored: --dataset %s is the data", s.generators, s.dataset)
     source = PosedSource(
         train, s.batch_size, preprocess_for(train, s.image_size, s.resize, train=True),
         seed=s.seed, workers=s.dataset_workers, rank=rank, world=world,
