@@ -191,30 +191,24 @@ def fmt(m: dict[str, float]) -> str:
     return f"{m['lateral_m']:.0f} m, {m['heading_deg']:.2f}°, {m['altitude_m']:.0f} m"
 
 
+# the table's columns: (title, median key, precision, unit); the paper's aerial ones, and the
+# terrestrial (6-DoF) table's
+COLUMNS = (("lateral", "lateral_m", 0, " m"), ("heading", "heading_deg", 2, "°"),
+           ("altitude", "altitude_m", 0, " m"))  # fmt: skip
+COLUMNS_6DOF = (("position", "position_m", 3, " m"), ("orientation", "orientation_deg", 2, "°"))
+
+
 def table(results: list[EvalResult]) -> str:
     """The paper's columns, aligned whatever the names' lengths."""
     name_w = max([len("model"), *(len(r.name) for r in results)])
-    if results and "position_m" in results[0].median:  # 6-DoF: the terrestrial table's
-        rows = [
-            f"{'model':<{name_w}}  {'position':>10} {'orientation':>11} {'iters':>6} {'wall s':>7}"
-        ]
-        for r in results:
-            m = r.median
-            rows.append(
-                f"{r.name:<{name_w}}  {m['position_m']:>8.3f} m {m['orientation_deg']:>10.2f}° "
-                f"{r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
-            )
-        return "\n".join(rows)
-    rows = [
-        f"{'model':<{name_w}}  {'lateral':>10} {'heading':>9} {'altitude':>10} {'iters':>6} "
-        f"{'wall s':>7}"
-    ]
+    six = bool(results) and "position_m" in results[0].median
+    cols = [(t, k, d, u, max(8, len(t) - len(u)) + len(u)) for t, k, d, u in
+            (COLUMNS_6DOF if six else COLUMNS)]  # fmt: skip
+    head = " ".join(f"{t:>{w}}" for t, _, _, _, w in cols)
+    rows = [f"{'model':<{name_w}}  {head} {'iters':>6} {'wall s':>7}"]
     for r in results:
-        m = r.median
-        rows.append(
-            f"{r.name:<{name_w}}  {m['lateral_m']:>8.0f} m {m['heading_deg']:>8.2f}° "
-            f"{m['altitude_m']:>8.0f} m {r.mean_iterations:>6.1f} {r.wall_s:>7.1f}"
-        )
+        cells = " ".join(f"{r.median[k]:>{w - len(u)}.{d}f}{u}" for _, k, d, u, w in cols)
+        rows.append(f"{r.name:<{name_w}}  {cells} {r.mean_iterations:>6.1f} {r.wall_s:>7.1f}")
     return "\n".join(rows)
 
 
