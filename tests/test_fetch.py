@@ -756,10 +756,16 @@ def test_sigint_stops_the_transfers_at_once_and_keeps_them_resumable(
     proc = subprocess.Popen(
         cmd, env=env, stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1]
     )
+
+    def band_parts() -> list[Path]:
+        # a band's transfer under way: the manifest and the metadata come first and, a few KB
+        # each, are done (and renamed) within a poll or two, so their .part says nothing
+        return [f for f in tmp_path.rglob("*.part") if ".jp2" in f.name]
+
     deadline = time.monotonic() + 60
-    while not list(tmp_path.rglob("*.part")) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert list(tmp_path.rglob("*.part")), "no transfer started"
+    while not band_parts() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert band_parts(), "no band's transfer started"
     proc.send_signal(signal.SIGINT)
     t = time.monotonic()
     _, err = proc.communicate(timeout=30)
