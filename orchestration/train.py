@@ -415,23 +415,13 @@ def _evaluate(
                 for r in results
             ]
             (out / "results.json").write_text(json.dumps(doc, indent=1))
-            rows = [
-                row
-                for r in results
-                if "lateral_m" in r.median
-                for row in prediction_rows(r, seed=s.eval_seed, start=s.start, scenes=scenes)
-            ]
+            common: dict[str, Any] = {"seed": s.eval_seed, "start": s.start, "scenes": scenes}
             if "lateral_m" in results[0].median:
+                rows = [row for r in results for row in prediction_rows(r, **common)]
                 write_predictions(out / "predictions.csv", rows)
                 write_trajectories(out / TRAJECTORIES, results)
             else:  # 6-DoF: their own columns and file (the viewer reads aerial rows only)
-                rows = [
-                    row
-                    for r in results
-                    for row in prediction_rows_6dof(
-                        r, seed=s.eval_seed, start=s.start, scenes=scenes
-                    )
-                ]
+                rows = [row for r in results for row in prediction_rows_6dof(r, **common)]
                 write_predictions(out / NAME_6DOF, rows)
             if camera is not None:
                 footprints(s, out, results, scenes, camera)

@@ -55,6 +55,11 @@ log = logging.getLogger("hinted.posed")
 
 PoseKind = Literal["aerial", "6dof"]
 LAYOUTS = ("cambridge", "sevenscenes", "folder")
+SPLIT_FILES: dict[str, dict[Split, str]] = {
+    "cambridge": {Split.train: "dataset_train.txt", Split.test: "dataset_test.txt"},
+    "sevenscenes": {Split.train: "TrainSplit.txt", Split.test: "TestSplit.txt"},
+    "folder": {Split.train: "train.csv", Split.test: "test.csv"},
+}
 AERIAL_COLUMNS = ("path", "x", "y", "altitude")
 SIXDOF_COLUMNS = ("path", "x", "y", "z", "qw", "qx", "qy", "qz")
 ZERO = 1e-9
@@ -181,7 +186,8 @@ def _six_dof(values: Sequence[float], where: str) -> list[float]:
     return [*values[:3], *q.tolist()]
 
 
-def _split_file(root: Path, names: dict[Split, str], split: Split, layout: str) -> Path:
+def _split_file(root: Path, split: Split, layout: str) -> Path:
+    names = SPLIT_FILES[layout]
     path = root / names[split]
     if not path.is_file():
         raise DatasetError(
@@ -193,10 +199,7 @@ def _split_file(root: Path, names: dict[Split, str], split: Split, layout: str) 
 
 def read_cambridge(root: Path, split: Split) -> PosedSet:
     """A Cambridge Landmarks scene: ``dataset_train.txt`` or ``dataset_test.txt``."""
-    path = _split_file(
-        root, {Split.train: "dataset_train.txt", Split.test: "dataset_test.txt"}, split,
-        "cambridge",
-    )  # fmt: skip
+    path = _split_file(root, split, "cambridge")
     paths, poses = [], []
     names = ("X", "Y", "Z", "W", "P", "Q", "R")
     for n, line in enumerate(_lines(path), 1):
@@ -216,10 +219,7 @@ def read_cambridge(root: Path, split: Split) -> PosedSet:
 
 def read_sevenscenes(root: Path, split: Split) -> PosedSet:
     """A 7-Scenes scene: the sequences ``TrainSplit.txt`` or ``TestSplit.txt`` names."""
-    path = _split_file(
-        root, {Split.train: "TrainSplit.txt", Split.test: "TestSplit.txt"}, split,
-        "sevenscenes",
-    )  # fmt: skip
+    path = _split_file(root, split, "sevenscenes")
     paths, poses = [], []
     for n, line in enumerate(_lines(path), 1):
         if not line.strip():
@@ -268,9 +268,7 @@ def read_folder(root: Path, split: Split) -> PosedSet:
         if not path.is_file():
             raise DatasetError(f"folder:{root}: the file is missing")
     else:
-        path = _split_file(
-            root, {Split.train: "train.csv", Split.test: "test.csv"}, split, "folder"
-        )
+        path = _split_file(root, split, "folder")
         base = root
     crs_file = base / "crs.txt"
     crs = crs_file.read_text().strip() or None if crs_file.is_file() else None
@@ -335,8 +333,8 @@ def has_test_split(spec: str) -> bool:
     """Whether ``spec`` has a test split of its own (a single CSV file has none)."""
     kind, _, rest = spec.partition(":")
     root = Path(rest).expanduser()
-    name = {"cambridge": "dataset_test.txt", "sevenscenes": "TestSplit.txt", "folder": "test.csv"}
-    return kind in name and root.is_dir() and (root / name[kind]).is_file()
+    names = SPLIT_FILES.get(kind)
+    return names is not None and root.is_dir() and (root / names[Split.test]).is_file()
 
 
 def read_dataset(spec: str, split: Split) -> PosedSet:
@@ -491,7 +489,6 @@ class PosedSource:
     epoch: int = 0
     batch: int = 0
     _it: Iterator[tuple[Any, list[int]]] | None = field(default=None, repr=False)
-    _loader: DataLoader[Any] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -517,13 +514,13 @@ class PosedSource:
         return self.data.poses
 
     def _start(self) -> None:
-        self._loader = DataLoader(
+        loader = DataLoader(
             _Images(self.data, self.pre, self.seed),
             batch_sampler=_Batches(self, self.epoch, self.batch),
             collate_fn=_collate,
             **_loader_options(self.workers),
         )
-        self._it = iter(self._loader)
+        self._it = iter(loader)  # the iterator holds the loader and its workers
 
     def next(self) -> TrainBatch:
         t = time.perf_counter()
@@ -557,7 +554,6 @@ class PosedSource:
 
     def _stop(self) -> None:
         self._it = None  # its workers are shut down when the iterator goes
-        self._loader = None
 
     def close(self) -> None:
         self._stop()
