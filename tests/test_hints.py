@@ -167,6 +167,28 @@ def test_every_rule_but_the_mean_finds_a_true_hill_on_the_trained_toy() -> None:
     assert len(tops) == 2 and tops[0][1] >= tops[1][1] and sum(t[1] for t in tops) == 1.0
 
 
+
+def test_eight_first_hints_recall_both_hills_of_the_trained_toy() -> None:
+    """Issue 26's mode recall on the toy whose truth is two-valued by construction: views
+    right over a landmark have both hills as modes; refined from K = 8 unit-normal first
+    hints, the answers reach both within 0.3 (a tenth of the hills' spacing) for more
+    than 90 % of the modes, and the best of the eight is on a hill for every view."""
+    from trainer.modes import recall_and_best
+
+    model, w = hills_model()
+    _, finals = refined_from_random_starts(model, w, n=200, k=8, seed=5, max_iter=50)
+    metres = w.dewhiten64(finals.reshape(-1, finals.shape[-1])).reshape(8, 200, -1)
+    answers = metres[..., :2].numpy()
+    modes = [[(HILLS[0], 0.0), (HILLS[1], 0.0)]] * 200
+    truth = np.tile([HILLS[0], 0.0], (200, 1))
+    scores = recall_and_best(answers, truth, modes, radius=0.3)
+    assert float(scores["recall"].mean()) > 0.9
+    assert float(scores["best_of_k_m"].max()) < 0.3
+    # one hint an image recalls at most half of the two modes: the K hints are what recall
+    one = recall_and_best(answers[:1], truth, modes, radius=0.3)
+    assert float(one["recall"].max()) <= 0.5
+
+
 BASIN = 2.0
 
 
