@@ -6,13 +6,16 @@ Run on demand (``make bench``), never in the tests. It
    Sentinel-2 tile's three 10 m bands; content mirrored from the synthetic
    region) into the work folder, once;
 2. prepares it through the scene cache (8-bit conversion and pyramids), once;
-3. in one process pinned to one core with ``taskset`` and
-   ``cv2.setNumThreads(1)``, renders the same 224 x 224 poses at 2-3 km with the
-   renderer and with the naive pipeline (rasterio windowed read of the
-   footprint's bounding box, conversion to 8 bits, cv2 rotation, INTER_AREA
-   resize), in alternating rounds so both see the same machine load, and
-   prints the rates and their ratio;
-4. starts two processes that render from the one cached scene and reads each
+3. builds the ladder filter's rungs for the default camera and altitudes, once, and
+   reports their build time and size beside the cache entry's;
+4. in one process pinned to one core with ``taskset`` and
+   ``cv2.setNumThreads(1)``, renders the same poses with each filter (fast, exact,
+   ladder) and with the naive pipeline (rasterio windowed read of the footprint's
+   bounding box, conversion to 8 bits, cv2 rotation, INTER_AREA resize), in
+   alternating rounds so all see the same machine load, and prints the rates and
+   their ratios: 224 x 224 crops at 2-3 km (the default camera), then 64 x 64 at
+   300-600 m (the experiments' setting);
+5. starts two processes that render from the one cached scene and reads each
    one's proportional set size (PSS) from ``/proc/PID/smaps_rollup``.
 
 Timings on a shared machine are noisy: each rate is the best and the median of
@@ -39,13 +42,16 @@ sys.path.insert(0, str(ROOT))
 
 from generator.cache import PreparedScene, SceneCache  # noqa: E402
 from generator.camera import PoseSampler, half_extent  # noqa: E402
+from generator.ladder import LADDER_STEPS, LADDER_VERSION, rungs_for  # noqa: E402
 from generator.regions import load_scene  # noqa: E402
-from generator.render import Renderer, warp_matrix  # noqa: E402
+from generator.render import RenderContext, Renderer, prepare_rungs, warp_matrix  # noqa: E402
 from generator.scenes import SceneSource  # noqa: E402
 from protocols import Camera, Pose  # noqa: E402
 
 CAMERA = Camera()  # 224 x 224, 100 degrees
 ALTITUDES = (2000.0, 3000.0)
+# the experiments' crops: 64 x 64 at 300-600 m (experiments/synthetic.yaml and the others)
+SETTINGS = {"224": (CAMERA, ALTITUDES), "64": (Camera(width=64, height=64), (300.0, 600.0))}
 
 
 def make_source(path: Path, size: int) -> None:
@@ -86,13 +92,15 @@ def make_source(path: Path, size: int) -> None:
     os.replace(tmp, path)
 
 
-def naive_render(ds, scene: PreparedScene, pose: Pose, quant: float, offset: float) -> np.ndarray:  # type: ignore[no-untyped-def]
+def naive_render(  # type: ignore[no-untyped-def]
+    ds, scene: PreparedScene, pose: Pose, quant: float, offset: float, camera: Camera = CAMERA
+) -> np.ndarray:
     """The straightforward pipeline: read the bounding box, convert, rotate, crop, resize."""
     from rasterio.windows import Window
 
     d = scene.descriptor
     p = d.pixel_size
-    ex, ey = half_extent(CAMERA, pose.altitude, pose.yaw)
+    ex, ey = half_extent(camera, pose.altitude, pose.yaw)
     col0 = math.floor((pose.x - ex - d.bounds.left) / p)
     row0 = math.floor((d.bounds.top - pose.y - ey) / p)
     col1 = math.ceil((pose.x + ex - d.bounds.left) / p)
@@ -105,69 +113,100 @@ def naive_render(ds, scene: PreparedScene, pose: Pose, quant: float, offset: flo
     cy = (d.bounds.top - pose.y) / p - row0 - 0.5
     rot = cv2.getRotationMatrix2D((cx, cy), math.degrees(pose.yaw), 1.0)
     rotated = cv2.warpAffine(rgb, rot, (rgb.shape[1], rgb.shape[0]), flags=cv2.INTER_LINEAR)
-    fw, fh = (v / p for v in CAMERA.footprint(pose.altitude))
+    fw, fh = (v / p for v in camera.footprint(pose.altitude))
     x0, y0 = round(cx + 0.5 - fw / 2), round(cy + 0.5 - fh / 2)
     crop = rotated[y0 : y0 + round(fh), x0 : x0 + round(fw)]
-    return np.asarray(cv2.resize(crop, (CAMERA.width, CAMERA.height), interpolation=cv2.INTER_AREA))
+    return np.asarray(cv2.resize(crop, (camera.width, camera.height), interpolation=cv2.INTER_AREA))
 
 
 def child_speed(args: argparse.Namespace) -> None:
     import rasterio
 
     cv2.setNumThreads(1)
+    camera, altitudes = SETTINGS[args.setting]
     scene = load_scene(SceneSource(Path(args.source)), cache=SceneCache(args.cache))
-    sampler = PoseSampler(CAMERA, scene.grid, scene.validity, ALTITUDES)
+    sampler = PoseSampler(camera, scene.grid, scene.validity, altitudes)
     t = time.perf_counter()
     poses = sampler.sample_many(0, args.crops)
     sample_rate = args.crops / (time.perf_counter() - t)
-    renderer = Renderer(scene, CAMERA, "fast")
-    exact_renderer = Renderer(scene, CAMERA, "exact")
+    renderers = {f: Renderer(scene, camera, f) for f in ("fast", "exact", "ladder")}
+    prepare_rungs(scene, RenderContext(camera, altitudes, filter="ladder"))
     conv = scene.descriptor.conversion
     assert conv is not None
     naive_poses = poses[: args.naive_crops]
-    fast, checked, exact, naive = [], [], [], []
-    batch = np.empty((64, CAMERA.height, CAMERA.width, 3), np.uint8)  # one frame's buffer, reused
+    rates: dict[str, list[float]] = {k: [] for k in ("fast", "checked", "exact", "ladder", "naive")}
+    batch = np.empty((64, camera.height, camera.width, 3), np.uint8)  # one frame's buffer, reused
 
-    def timed(max_invalid: float | None, r: Renderer = renderer, n: int = len(poses)) -> float:
+    def timed(r: Renderer, max_invalid: float | None = None, n: int = len(poses)) -> float:
         t = time.perf_counter()
         for i in range(0, n - 63, 64):
             r.render_batch(poses[i : i + 64], max_invalid=max_invalid, out=batch)
         return (n // 64 * 64) / (time.perf_counter() - t)
 
+    def naive(p: Pose) -> np.ndarray:
+        return naive_render(ds, scene, p, conv.quantification, conv.offset, camera)
+
     with rasterio.open(args.source) as ds:
-        renderer.render_batch(
-            poses, max_invalid=None
-        )  # map the pages once, as a running service has
+        for r in renderers.values():  # map the pages once, as a running service has
+            r.render_batch(poses, max_invalid=None)
         diffs = [
-            float(
-                np.abs(
-                    renderer.render(p).astype(int)
-                    - naive_render(ds, scene, p, conv.quantification, conv.offset)
-                ).mean()
-            )
+            float(np.abs(renderers["fast"].render(p).astype(int) - naive(p)).mean())
             for p in naive_poses[:20]
         ]
         for _ in range(args.rounds):
             t = time.perf_counter()
             for p in naive_poses:
-                naive_render(ds, scene, p, conv.quantification, conv.offset)
-            naive.append(len(naive_poses) / (time.perf_counter() - t))
-            fast.append(timed(None))
-            checked.append(timed(0.0))
+                naive(p)
+            rates["naive"].append(len(naive_poses) / (time.perf_counter() - t))
+            rates["fast"].append(timed(renderers["fast"]))
+            rates["checked"].append(timed(renderers["fast"], 0.0))
+            rates["ladder"].append(timed(renderers["ladder"]))
             # the exact filter is the slower one: a quarter of the crops keeps rounds short
-            exact.append(timed(None, exact_renderer, max(64, len(poses) // 4)))
+            rates["exact"].append(timed(renderers["exact"], None, max(64, len(poses) // 4)))
     print(
         json.dumps(
             {
-                "fast": fast,
-                "checked": checked,
-                "exact": exact,
-                "naive": naive,
+                **rates,
                 "sample_rate": sample_rate,
                 "mean_abs_diff_vs_naive": statistics.mean(diffs),
                 "affinity": sorted(os.sched_getaffinity(0)),
             }
         )
+    )
+
+
+def report_speed(r: dict[str, list[float]], setting: str, size: int) -> None:
+    camera, (lo, hi) = SETTINGS[setting]
+    print(
+        f"\none core (cpu {r['affinity']}), cv2 threads 1, {camera.width} x {camera.height} crops "
+        f"at {lo:.0f}-{hi:.0f} m from a {size}^2 scene"
+    )
+    print(f"{'pipeline':<34}{'best crops/s':>14}{'median':>10}")
+    names = {
+        "exact": "exact filter (pre-checked)",
+        "ladder": "ladder filter (pre-checked)",
+        "fast": "fast filter (pre-checked)",
+        "checked": "fast filter (checks no-data)",
+        "naive": "naive (read, convert, rotate)",
+    }
+    for key, name in names.items():
+        print(f"{name:<34}{max(r[key]):>14.1f}{statistics.median(r[key]):>10.1f}")
+    for name in ("exact", "ladder", "fast"):
+        rs = [f / n for f, n in zip(r[name], r["naive"], strict=True)]
+        print(
+            f"speed-up ({name} / naive): best against best {max(r[name]) / max(r['naive']):.0f}x; "
+            f"per round, side by side: median {statistics.median(rs):.0f}x "
+            f"(min {min(rs):.0f}x, max {max(rs):.0f}x)"
+        )
+    for name in ("ladder", "exact"):
+        rs = [f / n for f, n in zip(r[name], r["fast"], strict=True)]
+        print(
+            f"{name} / fast, per round, side by side: median {statistics.median(rs):.2f} "
+            f"(min {min(rs):.2f}, max {max(rs):.2f})"
+        )
+    print(f"pose sampling (valid footprints): {r['sample_rate']:.0f} poses/s")
+    print(
+        f"mean |fast - naive| over 20 crops: {r['mean_abs_diff_vs_naive']:.1f} grey levels (same poses, same pixels)"
     )
 
 
@@ -194,12 +233,13 @@ def aliasing() -> None:
 
     scenes = patterns_above_nyquist()
     print("\ngrey sd at 3 km, yaw 0 / 37 degrees (a correct render is nearly uniform):")
-    print(f"{'pattern':<12}{'exact':>14}{'fast':>14}{'reference':>14}{'nearest':>14}")
+    filters = ("exact", "ladder", "fast")
+    print(f"{'pattern':<12}" + "".join(f"{f:>14}" for f in (*filters, "reference", "nearest")))
     for name, scene in scenes.items():
-        cols: dict[str, list[float]] = {"exact": [], "fast": [], "reference": [], "nearest": []}
+        cols: dict[str, list[float]] = {f: [] for f in (*filters, "reference", "nearest")}
         for yaw in (0.0, 37.0):
             pose = centre_pose(3000.0, yaw)
-            for f in ("exact", "fast"):
+            for f in filters:
                 cols[f].append(float(Renderer(scene, CAMERA, f).render(pose).std()))  # type: ignore[arg-type]
             cols["reference"].append(float(reference(scene, pose, CAMERA).std()))
             m = warp_matrix(pose, CAMERA, scene.grid, 0)
@@ -235,6 +275,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--core", type=int, default=0)
     ap.add_argument("--child", choices=["speed", "pss"], help=argparse.SUPPRESS)
+    ap.add_argument("--setting", choices=sorted(SETTINGS), default="224", help=argparse.SUPPRESS)
     ap.add_argument("--source", help=argparse.SUPPRESS)
     ap.add_argument("--cache", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -255,47 +296,33 @@ def main() -> None:
     t = time.perf_counter()
     scene = load_scene(SceneSource(source), cache=SceneCache(cache))
     prep = time.perf_counter() - t
-    entry_mib = sum(f.stat().st_size for f in scene.path.iterdir()) / 2**20  # type: ignore[union-attr]
+    assert scene.path is not None
+    entry_mib = sum(f.stat().st_size for f in scene.path.iterdir()) / 2**20
     print(
         f"scene {scene.descriptor.width} x {scene.descriptor.height}: cache entry {entry_mib:.0f} MiB, ready in {prep:.1f} s"
     )
 
+    # the ladder's rungs for the default camera and altitudes (the stream builds them ahead)
+    js = rungs_for(CAMERA, ALTITUDES, scene.grid.pixel_size, LADDER_STEPS)
+    t = time.perf_counter()
+    prepare_rungs(scene, RenderContext(CAMERA, ALTITUDES, filter="ladder"))
+    rung_s = time.perf_counter() - t
+    names = {f"{scene.path.name}-{LADDER_STEPS}-{j}-v{LADDER_VERSION}" for j in js}
+    rung_bytes = sum(f.stat().st_size for n in names for f in (cache / "rungs" / n).iterdir())
+    rungs_mib = rung_bytes / 2**20
+    print(
+        f"ladder rungs {js[0]}-{js[-1]} of {LADDER_STEPS} an octave for 224 px at "
+        f"{ALTITUDES[0]:.0f}-{ALTITUDES[1]:.0f} m: {rungs_mib:.0f} MiB, ready in {rung_s:.1f} s "
+        f"(0 s once cached); entry with rungs {(entry_mib + rungs_mib) / entry_mib:.2f}x the entry"
+    )
+
     base = [sys.executable, __file__, "--source", str(source), "--cache", str(cache)]
-    cmd = ["taskset", "-c", str(args.core), *base, "--child", "speed", "--crops", str(args.crops)]
-    cmd += ["--naive-crops", str(args.naive_crops), "--rounds", str(args.rounds)]
-    r = json.loads(
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
-        .stdout.strip()
-        .splitlines()[-1]
-    )
-    fast_best, naive_best, exact_best = max(r["fast"]), max(r["naive"]), max(r["exact"])
-    ratios = [f / n for f, n in zip(r["fast"], r["naive"], strict=True)]
-    exact_ratios = [f / n for f, n in zip(r["exact"], r["naive"], strict=True)]
-    print(
-        f"\none core (cpu {r['affinity']}), cv2 threads 1, 224 x 224 crops at 2-3 km from a {args.size}^2 scene"
-    )
-    print(f"{'pipeline':<34}{'best crops/s':>14}{'median':>10}")
-    print(
-        f"{'exact filter (pre-checked)':<34}{exact_best:>14.0f}{statistics.median(r['exact']):>10.0f}"
-    )
-    print(
-        f"{'fast filter (pre-checked)':<34}{fast_best:>14.0f}{statistics.median(r['fast']):>10.0f}"
-    )
-    print(
-        f"{'fast filter (checks no-data)':<34}{max(r['checked']):>14.0f}{statistics.median(r['checked']):>10.0f}"
-    )
-    print(
-        f"{'naive (read, convert, rotate)':<34}{naive_best:>14.1f}{statistics.median(r['naive']):>10.1f}"
-    )
-    for name, best, rs in (("exact", exact_best, exact_ratios), ("fast", fast_best, ratios)):
-        print(
-            f"speed-up ({name} / naive): best against best {best / naive_best:.0f}x; per round, side "
-            f"by side: median {statistics.median(rs):.0f}x (min {min(rs):.0f}x, max {max(rs):.0f}x)"
-        )
-    print(f"pose sampling (valid footprints): {r['sample_rate']:.0f} poses/s")
-    print(
-        f"mean |fast - naive| over 20 crops: {r['mean_abs_diff_vs_naive']:.1f} grey levels (same poses, same pixels)"
-    )
+    for setting in SETTINGS:
+        cmd = ["taskset", "-c", str(args.core), *base, "--child", "speed", "--setting", setting]
+        cmd += ["--crops", str(args.crops), "--naive-crops", str(args.naive_crops)]
+        cmd += ["--rounds", str(args.rounds)]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        report_speed(json.loads(out.strip().splitlines()[-1]), setting, args.size)
     aliasing()
 
     procs = [

@@ -23,7 +23,7 @@ from generator.cache import PreparedScene
 from generator.camera import PoseSampler
 from generator.errors import RegionError
 from generator.regions import Region
-from generator.render import RenderContext, Renderer
+from generator.render import RenderContext, Renderer, prepare_rungs
 from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, modes_of, poses_array
 
 
@@ -91,6 +91,8 @@ class BatchMaker:
             name=region.name,
         )
         self.renderers = {s.id: Renderer(s, camera, render.filter) for s in region.scenes}
+        for s in self.scenes:  # the ladder filter's rungs for these altitudes, ahead of the stream
+            prepare_rungs(s, render)
 
     def sample(self, seed: int, scene_index: int | None = None) -> Sample:
         """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""

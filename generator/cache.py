@@ -22,14 +22,16 @@ import re
 import shutil
 import socket
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
+from generator.ladder import LADDER_VERSION, Rung, build_rung
 from generator.pyramid import Validity, image_pyramid, validity_pyramid
 from generator.scenes import Grid
 from protocols import SceneDescriptor
@@ -68,6 +70,8 @@ class PreparedScene:
     valid: npt.NDArray[np.bool_]  # (H, W)
     validity: Validity
     path: Path | None = None  # the cache entry, when cached
+    # the ladder filter's rungs (generator/ladder.py), built on first use and kept
+    rungs: Rungs = field(default_factory=lambda: Rungs(), compare=False, repr=False)
 
     @property
     def id(self) -> str:
@@ -76,6 +80,78 @@ class PreparedScene:
     @property
     def grid(self) -> Grid:
         return Grid.of(self.descriptor)
+
+    def rung(self, j: int, steps: int) -> Rung:
+        """Rung ``j`` of a ladder of ``steps`` rungs an octave: held, else from the cache
+        beside this scene's entry, else built (and cached, when the scene is)."""
+        return self.rungs.get(self, j, steps)
+
+
+class Rungs:
+    """A scene's rungs, shared by every renderer of it across threads: each is built or
+    opened once (``PreparedScene.rung``)."""
+
+    def __init__(self) -> None:
+        self._held: dict[tuple[int, int], Rung] = {}
+        self._lock = threading.Lock()
+
+    def get(self, scene: PreparedScene, j: int, steps: int) -> Rung:
+        hit = self._held.get((j, steps))
+        if hit is None:
+            with self._lock:
+                hit = self._held.get((j, steps))
+                if hit is None:
+                    hit = _rung(scene, j, steps)
+                    self._held[(j, steps)] = hit
+        return hit
+
+    def held(self) -> list[Rung]:
+        return list(self._held.values())
+
+
+def _rung(scene: PreparedScene, j: int, steps: int) -> Rung:
+    valid = None if scene.validity.all_valid else np.asarray(scene.valid)
+    if scene.path is None:
+        return build_rung(np.asarray(scene.levels[0]), valid, j, steps)
+    # beside the scene's entry, keyed by it and by the rung: the rungs an altitude range
+    # asks for are built once, whichever run asks first
+    root = scene.path.parent.parent
+    folder = root / "rungs" / f"{scene.path.name}-{steps}-{j}-v{LADDER_VERSION}"
+    hit = _load_rung(folder)
+    if hit is not None:
+        return hit
+    with _locked(root, folder.name):
+        hit = _load_rung(folder)
+        if hit is not None:
+            return hit
+        t = time.monotonic()
+        rung = build_rung(np.asarray(scene.levels[0]), valid, j, steps)
+        meta = {"j": j, "steps": steps, "sx": rung.sx, "sy": rung.sy, "version": LADDER_VERSION}
+        SceneCache._publish(folder, {"pixels": rung.pixels}, meta, "rung.json")
+        log.info(
+            "prepared rung %d/%d of scene %s (%d x %d px) in %.1f s",
+            j, steps, scene.id, rung.pixels.shape[1], rung.pixels.shape[0],
+            time.monotonic() - t,
+        )  # fmt: skip
+    loaded = _load_rung(folder)
+    assert loaded is not None
+    return loaded
+
+
+def _load_rung(folder: Path) -> Rung | None:
+    meta_file = folder / "rung.json"
+    if not meta_file.is_file():
+        return None
+    try:
+        meta = json.loads(meta_file.read_text())
+        pixels = np.load(folder / "pixels.npy", mmap_mode="r")
+        return Rung(
+            int(meta["j"]), int(meta["steps"]), pixels, float(meta["sx"]), float(meta["sy"])
+        )
+    except (OSError, ValueError, KeyError, EOFError):
+        # damaged after it was written (a truncated file): rebuild it, as scenes are
+        shutil.rmtree(folder, ignore_errors=True)
+        return None
 
 
 def _save_arrays(folder: Path, arrays: dict[str, npt.NDArray[np.generic]]) -> None:
@@ -136,7 +212,7 @@ class SceneCache:
         """Remove the temporary folders of builds that died mid-write: those of a process of
         this host that no longer runs, and any older than ``STALE_S`` (another host's)."""
         removed = []
-        for kind in ("scenes", "regions"):
+        for kind in ("scenes", "regions", "rungs"):
             folder = self.root / kind
             if not folder.is_dir():
                 continue
@@ -215,21 +291,8 @@ class SceneCache:
             shutil.rmtree(folder, ignore_errors=True)
             return self.validity(key, build)
 
-    @contextlib.contextmanager
-    def _lock(self, key: str) -> Iterator[None]:
-        """An exclusive lock on building ``key``, across processes that share the cache
-        (replicas of a farm, the preview): the first builds, the others block here."""
-        locks = self.root / "locks"
-        locks.mkdir(parents=True, exist_ok=True)
-        with (locks / f"{key}.lock").open("a") as fh:
-            t = time.monotonic()
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            if time.monotonic() - t > 1.0:
-                log.info("waited %.0f s for another process to build %s", time.monotonic() - t, key)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+    def _lock(self, key: str) -> contextlib.AbstractContextManager[None]:
+        return _locked(self.root, key)
 
     def _build_validity(self, folder: Path, build: Callable[[], npt.NDArray[np.bool_]]) -> None:
         v = validity_pyramid(build())
@@ -264,6 +327,23 @@ class SceneCache:
                     raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _locked(root: Path, key: str) -> Iterator[None]:
+    """An exclusive lock on building ``key``, across processes that share the cache
+    (replicas of a farm, the preview): the first builds, the others block here."""
+    locks = root / "locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    with (locks / f"{key}.lock").open("a") as fh:
+        t = time.monotonic()
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        if time.monotonic() - t > 1.0:
+            log.info("waited %.0f s for another process to build %s", time.monotonic() - t, key)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 STALE_S = 24 * 3600.0

@@ -21,8 +21,22 @@ frequency inside an octave shows as moire (a 20 m checker at 3 km keeps a grey s
 deviation of 40 where a correct render is nearly uniform). It is several times faster;
 use it where throughput matters more than those frequencies.
 
-Both read only pixels within one source pixel of the footprint, so the no-data check of
-the footprint (``check_valid``) stays exact for either.
+``ladder`` is one bilinear tap per output pixel from a rung of prefiltered copies of the
+scene between the octaves (``generator/ladder.py``: 8 rungs an octave, each a box two of
+its pixels wide, sharpened to take the tap's blur back out, the rung whose pitch is at
+most 0.55 of an output pixel). It nearly matches the exact filter (correlation 0.997
+with the reference on the real areas; moire within 1.3x the reference's on every
+pattern of tests/test_antialias.py but the 2 px checker at 2.5 km and 37 degrees,
+1.43x). It costs one warp a crop, as the fast filter does, but from a rung about twice
+as fine as the fast filter's octave, so each crop reads about twice the source: about
+half the fast filter's rate at 224 x 224 and 2-3 km, nine tenths at 64 x 64 and 300-600
+m, several times the exact filter's (benchmarks/README.md). Its rungs take about 2.3x
+the cache entry's memory for the default altitudes; they are built on first use, or
+ahead for a stream's altitude range, and cached beside the scene.
+
+The exact and fast filters read only pixels within one source pixel of the footprint, so
+the no-data check of the footprint (``check_valid``) stays exact for either; the ladder's
+rungs average valid pixels only, so a footprint that passes the check blends no no-data.
 """
 
 from __future__ import annotations
@@ -38,12 +52,13 @@ import numpy.typing as npt
 
 from generator.cache import PreparedScene
 from generator.camera import check_inside, check_valid
+from generator.ladder import LADDER_STEPS, rung_index, rungs_for
 from generator.scenes import Grid
 from protocols import Camera, Pose
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 
-Filter = Literal["exact", "fast"]
+Filter = Literal["exact", "fast", "ladder"]
 FILTERS: tuple[str, ...] = get_args(Filter)
 # The exact filter's taps per side of an output pixel, at most: at the level it samples,
 # an output pixel spans 2 to 4 of that level's pixels (below 2x: level 0), so 4 x 4 taps
@@ -143,12 +158,15 @@ class Renderer:
             check_inside(pose, cam, self.grid, scene.id)
         else:
             check_valid(pose, cam, self.grid, scene.validity, max_invalid, scene.id)
+        if out is None:
+            out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
+        if self.filter == "ladder":
+            self._ladder(pose, out)
+            return out
         if self.filter == "exact":
             level, k = exact_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
         else:
             level, k = fast_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels)), 1
-        if out is None:
-            out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         if k == 1:
             self._warp(pose, cam, level, out)
             return out
@@ -165,10 +183,30 @@ class Renderer:
         cv2.resize(fine, (cam.width, cam.height), dst=out, interpolation=cv2.INTER_AREA)
         return out
 
+    def _ladder(self, pose: Pose, out: npt.NDArray[np.uint8]) -> None:
+        """One bilinear tap per output pixel from the rung for this altitude."""
+        j = rung_index(self.camera.gsd(pose.altitude) / self.grid.pixel_size, LADDER_STEPS)
+        if j is None:  # no coarser than level 0: a bilinear tap of it cannot alias
+            self._warp(pose, self.camera, 0, out)
+            return
+        rung = self.scene.rung(j, LADDER_STEPS)
+        m = rung.matrix(warp_matrix(pose, self.camera, self.grid, 0))
+        # a tap near the scene's edge reads one rung pixel past it: the edge, replicated
+        self._warp_from(rung.pixels, m, self.camera, out, cv2.BORDER_REPLICATE)
+
     def _warp(self, pose: Pose, cam: Camera, level: int, out: npt.NDArray[np.uint8]) -> None:
         """One bilinear warp of ``level`` into ``out`` (the camera ``cam``'s pixels)."""
         m = warp_matrix(pose, cam, self.grid, level)
-        src = self._levels[level]
+        self._warp_from(self._levels[level], m, cam, out, cv2.BORDER_CONSTANT)
+
+    def _warp_from(
+        self,
+        src: npt.NDArray[np.uint8],
+        m: npt.NDArray[np.float64],
+        cam: Camera,
+        out: npt.NDArray[np.uint8],
+        border: int,
+    ) -> None:
         # Copy the footprint's bounding box out of the big level first: the rotated walk
         # through a few hundred KB stays in cache, where walking the whole level's rows
         # misses on nearly every pixel (about 2x faster on a 10980^2 scene).
@@ -191,7 +229,7 @@ class Renderer:
             (cam.width, cam.height),
             dst=out,
             flags=_FLAGS,
-            borderMode=cv2.BORDER_CONSTANT,
+            borderMode=border,
             borderValue=(0, 0, 0),
         )
 
@@ -215,6 +253,18 @@ class Renderer:
         for i, p in enumerate(poses):
             self.render(p, out=out[i], max_invalid=max_invalid)
         return out
+
+
+def prepare_rungs(scene: PreparedScene, render: RenderContext) -> int:
+    """Build (or open) ahead every rung the ladder filter renders ``render``'s altitudes
+    from, so no crop of a stream waits for one; the number of rungs (none for the other
+    filters)."""
+    if render.filter != "ladder":
+        return 0
+    js = rungs_for(render.camera, render.altitude_range, scene.grid.pixel_size, LADDER_STEPS)
+    for j in js:
+        scene.rung(j, LADDER_STEPS)
+    return len(js)
 
 
 def overview(scene: PreparedScene, max_side: int) -> npt.NDArray[np.uint8]:

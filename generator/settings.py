@@ -79,8 +79,10 @@ class GeneratorSettings(BaseSettings):
     )
     filter: Filter = Field(
         "exact",
-        description="render prefilter: exact (a box over each pixel's footprint, no moire) or "
-        "fast (one bilinear warp per octave, several times faster, aliases within an octave)",
+        description="render prefilter: exact (a box over each pixel's footprint, no moire), "
+        "ladder (one tap from prefiltered rungs between the octaves: nearly exact, between the "
+        "two in speed, its rungs cached beside the scene) or fast (one bilinear warp per "
+        "octave, aliases within an octave)",
     )
     # which scenes train and test (the paper's setups)
     train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None

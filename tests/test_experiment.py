@@ -171,10 +171,9 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         if path.stem != "synthetic-selfhint":
             kinds.add("posenet2")
         # the many-valued experiment (issue 26) sets PoseNet2 against Hinted Residual rows
-        if (
-            not path.stem.endswith(("-long", "-selfhint", "-precision"))
-            and not path.stem.startswith("lookalikes")
-        ):
+        if not path.stem.endswith(
+            ("-long", "-selfhint", "-precision")
+        ) and not path.stem.startswith("lookalikes"):
             kinds.add("hinted_embedding")
         assert {m.kind for m in cfg.models} >= kinds, path.name
     paper = load_config(ROOT / "experiments" / "paper.yaml")

@@ -1,0 +1,159 @@
+"""Rungs: prefiltered copies of a scene between the pyramid's octaves, for the ``ladder``
+render filter (one bilinear tap per output pixel; issue 25).
+
+Rung ``j`` of a ladder with ``steps`` rungs an octave has pixels ``s = 2^(j/steps)`` level-0
+pixels wide. It is made in two exact steps:
+
+1. an area resample of level 0 to that pitch (``cv2.INTER_AREA``: each pixel the mean of
+   the source over its s x s square, partial pixels weighted by their overlap);
+2. the mean of each 2 x 2 group of neighbours, lightly sharpened: the separable kernel
+   ``[-a, 1 + a, 1 + a, -a] / 2`` on the step-1 pixels (``a = SHARPEN``), so that a rung
+   pixel is a box two of its own pixels wide (zero response at its own Nyquist frequency,
+   which the pitch would otherwise fold back as moire) with the blur of the later bilinear
+   tap taken back out (the tap adds s^2/6 to the kernel's variance; the sharpening
+   subtracts s^2/6).
+
+A rung pixel ``i`` is centred on level-0 edge coordinate ``(i + 1) * sx`` (between step-1
+pixels ``i`` and ``i + 1``), with ``sx = W / W_j`` exactly (``W_j = round(W / s)``), so the
+geometry stays exact at every rung (``Rung.matrix``).
+
+No-data is never blended in: where the scene has invalid pixels both steps are normalised
+by the valid weight they saw (the mean of the valid pixels under the kernel), so a rung
+pixel that touches no-data holds valid ground only; a footprint that passes the no-data
+check reads rung pixels whose kernels all overlap it.
+
+Which rung renders an altitude (``rung_index``): the one whose pitch is at most
+``PITCH`` of an output pixel, the largest such. Measured against the tests' 4 x 4
+supersampled reference (tests/test_antialias.py's patterns, markers and the shared real
+areas; benchmarks/README.md): 8 rungs an octave at 0.55 keep every pattern's grey within
+1.3x the reference's but one (the 2 px checker at 2.5 km, yaw 37 degrees: 1.43x) and
+correlate 0.997 with it on real areas; 4 rungs an octave 1.66x and 0.997; 2 rungs 1.7x
+and 0.993; without the sharpening (8 rungs) 0.994.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from protocols import Camera
+
+LADDER_STEPS = 8
+"""Rungs an octave (measured, see the module docstring)."""
+PITCH = 0.55
+"""A rung renders output pixels at least 1 / PITCH of its pixels wide."""
+SHARPEN = 1.0 / 12.0
+"""The sharpening that takes the bilinear tap's blur (variance s^2 / 6) back out."""
+LADDER_VERSION = 1
+"""Bump when a rung's content changes: it is part of a cached rung's key."""
+_STRIP = 1024  # rows of the second step at a time: bounds its float32 scratch
+
+
+def rung_scale(j: float, steps: int = LADDER_STEPS) -> float:
+    """Level-0 pixels per rung pixel (before the exact rounding of the rung's size)."""
+    return 2.0 ** (j / steps)
+
+
+def rung_index(ratio: float, steps: int = LADDER_STEPS) -> int | None:
+    """The rung that renders output pixels ``ratio`` level-0 pixels wide; None where the
+    output is no coarser than level 0 (one bilinear tap of level 0 cannot alias)."""
+    if ratio <= 1.0:
+        return None
+    return max(0, math.floor(steps * math.log2(max(PITCH * ratio, 1.0)) + 1e-9))
+
+
+def rungs_for(
+    camera: Camera, altitudes: tuple[float, float], pixel_size: float, steps: int = LADDER_STEPS
+) -> list[int]:
+    """Every rung a camera can ask for over an altitude range (ground sampling grows with
+    altitude, so the ends bound it)."""
+    lo, hi = (rung_index(camera.gsd(a) / pixel_size, steps) for a in altitudes)
+    if hi is None:
+        return []
+    return list(range(0 if lo is None else lo, hi + 1))
+
+
+@dataclass(frozen=True)
+class Rung:
+    """One rung: its (H_j - 1, W_j - 1, 3) pixels and level-0 pixels per rung pixel."""
+
+    j: int
+    steps: int
+    pixels: npt.NDArray[np.uint8]
+    sx: float
+    sy: float
+
+    def matrix(self, level0: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """A 2 x 3 map from output pixels to level-0 pixel centres, as a map to this rung's
+        pixel centres (OpenCV's convention: pixel p centred at p)."""
+        m = level0.copy()
+        m[0] /= self.sx
+        m[1] /= self.sy
+        m[0, 2] += 0.5 / self.sx - 1.0
+        m[1, 2] += 0.5 / self.sy - 1.0
+        return m
+
+
+def _sizes(height: int, width: int, j: int, steps: int) -> tuple[int, int]:
+    s = rung_scale(j, steps)
+    return max(2, round(height / s)), max(2, round(width / s))
+
+
+def _second_step(
+    img: npt.NDArray[np.generic],
+) -> Iterator[tuple[slice, npt.NDArray[np.float32]]]:
+    """The 2 x 2 mean with the sharpening, of an (h, w[, c]) array, a strip of rows at a
+    time: (rows, float32 block) of the (h - 1, w - 1[, c]) result, pixel i between input
+    pixels i and i + 1 (the scene's edge replicated)."""
+    a = SHARPEN
+    k = np.array([-a, 1 + a, 1 + a, -a], np.float32) / 2
+    h, w = img.shape[:2]
+    cols = np.clip(np.arange(-1, w + 1), 0, w - 1)
+    for r0 in range(0, h - 1, _STRIP):
+        r1 = min(r0 + _STRIP, h - 1)
+        # output rows r0 .. r1 - 1 take input rows r0 - 1 .. r1 + 1, clamped to the scene
+        block = np.asarray(img[np.clip(np.arange(r0 - 1, r1 + 2), 0, h - 1)][:, cols], np.float32)
+        # anchor 0: output p is sum_t k[t] * block[p + t], wholly inside the block
+        f = np.asarray(cv2.sepFilter2D(block, cv2.CV_32F, k, k, anchor=(0, 0)), np.float32)
+        yield slice(r0, r1), f[: r1 - r0, : w - 1]
+
+
+def build_rung(
+    level0: npt.NDArray[np.uint8],
+    valid: npt.NDArray[np.bool_] | None,
+    j: int,
+    steps: int = LADDER_STEPS,
+) -> Rung:
+    """Rung ``j`` of a scene (``valid`` None: every pixel is valid)."""
+    height, width = level0.shape[:2]
+    hj, wj = _sizes(height, width, j, steps)
+    sx, sy = width / wj, height / hj
+    src = np.asarray(level0)
+    pixels = np.empty((hj - 1, wj - 1, 3), np.uint8)
+    # uint16 keeps the area means exact to 1/256 of a grey level (uint8 would round them
+    # once here and again at the end: up to a grey level off)
+    num = src.astype(np.uint16)
+    num *= np.uint16(256)
+    if valid is None:
+        if (hj, wj) != (height, width):
+            num = np.asarray(cv2.resize(num, (wj, hj), interpolation=cv2.INTER_AREA), np.uint16)
+        for rows, block in _second_step(num):
+            pixels[rows] = np.clip(np.rint(block / np.float32(256.0)), 0, 255)
+        return Rung(j, steps, pixels, sx, sy)
+    # normalised by the valid weight each step saw (its weights exact to 1/65535)
+    mask = np.asarray(valid, np.uint16)
+    num *= mask[..., None]
+    den = np.asarray(mask * np.uint16(65535), np.uint16)
+    if (hj, wj) != (height, width):
+        num = np.asarray(cv2.resize(num, (wj, hj), interpolation=cv2.INTER_AREA), np.uint16)
+        den = np.asarray(cv2.resize(den, (wj, hj), interpolation=cv2.INTER_AREA), np.uint16)
+    for (rows, n), (_, d) in zip(_second_step(num), _second_step(den), strict=True):
+        w = d[..., None] / np.float32(65535.0)
+        mean = np.where(w > 1e-3, n / np.float32(256.0) / np.maximum(w, 1e-3), 0.0)
+        pixels[rows] = np.clip(np.rint(mean), 0, 255)
+    return Rung(j, steps, pixels, sx, sy)

@@ -1,0 +1,266 @@
+"""The ladder filter (issue 25): rungs between the octaves, one bilinear tap per output
+pixel, held to the same 4 x 4 supersampled reference as the exact filter
+(tests/test_antialias.py), with the tolerances it measures at."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from generator.cache import PreparedScene, SceneCache
+from generator.camera import PoseSampler
+from generator.ladder import LADDER_STEPS, PITCH, build_rung, rung_index, rung_scale, rungs_for
+from generator.regions import build_region, load_scene
+from generator.render import RenderContext, Renderer, prepare_rungs, warp_matrix
+from generator.scenes import SceneSource
+from protocols import Camera, Pose
+from tests.test_antialias import (
+    ALTITUDES,
+    CAM,
+    LEFT,
+    OSCD,
+    TOP,
+    YAWS,
+    N,
+    centre_pose,
+    patterns_above_nyquist,
+    reference,
+    scene_of,
+)
+
+
+@pytest.fixture(scope="module")
+def patterns() -> dict[str, PreparedScene]:
+    return patterns_above_nyquist()
+
+
+def test_a_rung_keeps_the_geometry_exact_at_every_pitch() -> None:
+    """A box and a symmetric sharpening keep a linear ramp linear, so each rung pixel holds
+    the level-0 coordinate of its own centre: ``Rung.matrix`` maps there exactly."""
+    cols = np.arange(250, dtype=np.float64)
+    ramp = np.repeat(np.repeat(cols[None, :, None], 240, axis=0), 3, axis=2).astype(np.uint8)
+    for j in range(0, 2 * LADDER_STEPS + 1):
+        rung = build_rung(ramp, None, j)
+        h, w = rung.pixels.shape[:2]
+        assert rung.sx == pytest.approx(rung_scale(j), rel=0.02)
+        # pixel i is centred on edge coordinate (i + 1) sx: level-0 centre (i + 1) sx - 0.5
+        centres = (np.arange(w) + 1) * rung.sx - 0.5
+        inner = slice(3, w - 3)  # the replicated edge bends the ramp there
+        assert np.abs(rung.pixels[h // 2, inner, 0] - centres[inner]).max() <= 0.51
+        m = rung.matrix(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+        x = (m[0, 0] * 100.0 + m[0, 2] + 1.0) * rung.sx - 0.5  # rung coordinate back to level 0
+        assert x == pytest.approx(100.0)
+
+
+def test_the_rungs_asked_for_cover_the_range_and_no_more() -> None:
+    js = rungs_for(CAM, (2000.0, 3000.0), 10.0)
+    assert js == list(range(js[0], js[-1] + 1)) and len(js) <= LADDER_STEPS
+    for altitude in np.linspace(2000.0, 3000.0, 50):
+        ratio = CAM.gsd(float(altitude)) / 10.0
+        j = rung_index(ratio)
+        assert j in js
+        # the largest rung whose pitch is at most PITCH of an output pixel
+        assert rung_scale(j) <= PITCH * ratio * (1 + 1e-9) < rung_scale(j + 1)
+    assert rungs_for(CAM, (100.0, 200.0), 10.0) == []  # finer than level 0: no rung
+
+
+@pytest.mark.parametrize("pattern", ["checker1", "checker2", "sine40m"])
+def test_patterns_above_nyquist_render_nearly_as_grey_as_the_reference(
+    patterns: dict[str, PreparedScene], pattern: str
+) -> None:
+    """Measured worst: 1.2x (1 px checker), 1.43x (2 px checker at 2.5 km, 37 degrees,
+    where the reference's rotated box cancels more than the rungs' axis-aligned one) and
+    1.07x (40 m sinusoid); the exact filter is held to 1.3x."""
+    scene = patterns[pattern]
+    renderer = Renderer(scene, CAM, "ladder")
+    fast = Renderer(scene, CAM, "fast")
+    for altitude in ALTITUDES:
+        for yaw in YAWS:
+            pose = centre_pose(altitude, yaw)
+            ref = reference(scene, pose, CAM).std()
+            got = renderer.render(pose).astype(float).std()
+            assert got <= 1.5 * ref + 0.5, (
+                f"{pattern} at {altitude:.0f} m, yaw {yaw}: grey sd {got:.1f}, reference {ref:.1f}"
+            )
+    # and the test can fail: the fast filter, the same cost a crop, does
+    pose = centre_pose(3000.0, 0.0)
+    if pattern == "checker2":
+        assert fast.render(pose).astype(float).std() > 1.5 * reference(scene, pose, CAM).std()
+
+
+def _marker_error(filter: str, altitude: float, yaw_deg: float) -> float:
+    grey = np.full((N, N), 100, np.uint8)
+    rows, cols = (610, 700, 820), (640, 760, 700)
+    for r, c in zip(rows, cols, strict=True):
+        grey[r - 1 : r + 2, c - 1 : c + 2] = 250
+    scene = scene_of(grey)
+    pose = centre_pose(altitude, yaw_deg)
+    crop = Renderer(scene, CAM, filter).render(pose)[..., 0].astype(float) - 100.0  # type: ignore[arg-type]
+    to_output = np.linalg.inv(np.vstack([warp_matrix(pose, CAM, scene.grid, 0), [0, 0, 1]]))
+    worst = 0.0
+    for r, c in zip(rows, cols, strict=True):
+        u, v, _ = to_output @ np.array([c, r, 1.0])
+        iu, iv, half = round(u), round(v), 6
+        if not (half <= iu < CAM.width - half and half <= iv < CAM.height - half):
+            continue
+        win = crop[iv - half : iv + half + 1, iu - half : iu + half + 1].clip(0, None)
+        vv, uu = np.mgrid[iv - half : iv + half + 1, iu - half : iu + half + 1]
+        got = ((win * uu).sum() / win.sum(), (win * vv).sum() / win.sum())
+        worst = max(worst, abs(got[0] - u), abs(got[1] - v))
+    return worst
+
+
+def _between_and_at_the_ends(lo: float, hi: float) -> list[float]:
+    """Altitudes at both ends of a range, in the middle, and halfway between two rungs
+    and just either side of a rung's switch."""
+    ratio = lambda a: CAM.gsd(a) / 10.0  # noqa: E731
+    altitude = lambda r: lo * r / ratio(lo)  # noqa: E731  ground sampling is linear in altitude
+    j = rung_index(ratio((lo + hi) / 2))
+    assert j is not None
+    switch = altitude(rung_scale(j + 1) / PITCH)  # where rung j + 1 takes over
+    mid_rung = altitude(rung_scale(j + 0.5) / PITCH)
+    return [lo, (lo + hi) / 2, mid_rung, switch * 0.999, switch * 1.001, hi]
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 37.0, -121.0])
+def test_markers_land_where_the_geometry_says_between_and_at_the_rungs(yaw_deg: float) -> None:
+    """Within 0.3 px, as the exact filter: at the tests' altitudes, and across the default
+    range at its ends, in its middle, halfway between two rungs and either side of a
+    rung's switch."""
+    for altitude in (*ALTITUDES, *_between_and_at_the_ends(2000.0, 3000.0)):
+        assert _marker_error("ladder", altitude, yaw_deg) <= 0.3, (altitude, yaw_deg)
+
+
+def test_the_ladder_blends_no_no_data_into_a_footprint_that_passes_the_check() -> None:
+    from affine import Affine
+
+    from generator.cache import prepare_in_memory
+    from generator.regions import descriptor_for
+    from generator.scenes import Grid
+
+    grey = np.full((N, N), 200, np.uint8)
+    valid = np.ones((N, N), bool)
+    valid[:, :300] = False
+    grey[~valid] = 0
+    g = Grid("EPSG:32632", Affine(10.0, 0.0, LEFT, 0.0, -10.0, TOP), N, N)
+    scene = prepare_in_memory(descriptor_for("hole", g), np.repeat(grey[..., None], 3, 2), valid)
+    sampler = PoseSampler(CAM, scene.grid, scene.validity, (1000.0, 3700.0))
+    renderer = Renderer(scene, CAM, "ladder")
+    hugging = 0
+    for pose in sampler.sample_many(11, 60):
+        west = Pose(x=pose.x - 2000.0, y=pose.y, altitude=pose.altitude, yaw=pose.yaw)
+        for p in (pose, west):
+            try:
+                crop = renderer.render(p, max_invalid=0.0)
+            except Exception:
+                continue
+            hugging += p is west
+            assert crop.min() == 200 and crop.max() == 200, f"{p}: no-data blended in"
+    assert hugging > 0
+
+
+@pytest.mark.skipif(not OSCD.is_dir(), reason=f"{OSCD} is absent (a clone outside the workspace)")
+def test_real_areas_at_2_to_3_km_match_the_reference(tmp_path: Path) -> None:
+    """The exact filter's test, for the ladder: correlation at least 0.995 in every crop
+    (measured worst 0.997; the fast filter 0.973), at random altitudes of the default range
+    and at its ends, its middle, halfway between two rungs and either side of a switch
+    (where a rung's prefilter is at its weakest and its strongest)."""
+    hfov = 2 * math.degrees(math.atan(math.tan(math.radians(CAM.hfov_deg / 2)) * 96 / CAM.width))
+    cam = Camera(width=96, height=96, hfov_deg=hfov)
+    worst = 1.0
+    for area in ("pisa", "lasvegas", "mumbai", "dubai"):
+        region = build_region(
+            area,
+            [SceneSource(OSCD / area / "imgs_1"), SceneSource(OSCD / area / "imgs_2")],
+            cache=SceneCache(tmp_path),
+        )
+        poses = PoseSampler(cam, region.grid, region.validity, (2000.0, 3000.0)).sample_many(5, 8)
+        for i, altitude in enumerate(_between_and_at_the_ends(2000.0, 3000.0)):
+            sampler = PoseSampler(cam, region.grid, region.validity, (altitude, altitude))
+            poses += sampler.sample_many(10 + i, 1)
+        for scene in region.scenes:
+            renderer = Renderer(scene, cam, "ladder")
+            for pose in poses:
+                got = renderer.render(pose).astype(float).ravel()
+                ref = reference(scene, pose, cam).ravel()
+                worst = min(worst, float(np.corrcoef(got, ref)[0, 1]))
+    assert worst >= 0.995
+
+
+def test_rungs_are_cached_beside_the_scene_built_once_and_rebuilt_when_damaged(
+    fake_tile: Path, cache: SceneCache, caplog: pytest.LogCaptureFixture
+) -> None:
+    cam = Camera(width=16, height=16, hfov_deg=60.0)
+    render = RenderContext(cam, (400.0, 700.0), filter="ladder")
+    scene = load_scene(SceneSource(fake_tile), cache=cache)
+    with caplog.at_level("INFO", logger="hinted.cache"):
+        n = prepare_rungs(scene, render)
+    js = rungs_for(cam, render.altitude_range, scene.grid.pixel_size)
+    assert n == len(js) > 1 and caplog.text.count("prepared rung") == n
+    folders = sorted((cache.root / "rungs").iterdir())
+    assert len(folders) == n and all(f.name.startswith(scene.path.name) for f in folders)  # type: ignore[union-attr]
+    # another process (a new scene object on the same cache) opens them, builds nothing
+    caplog.clear()
+    again = load_scene(SceneSource(fake_tile), cache=SceneCache(cache.root))
+    with caplog.at_level("INFO", logger="hinted.cache"):
+        prepare_rungs(again, render)
+    assert "prepared rung" not in caplog.text
+    held = again.rungs.held()
+    assert all(isinstance(r.pixels, np.memmap) for r in held)
+    pose = PoseSampler(cam, scene.grid, scene.validity, (550.0, 550.0)).sample_many(1, 1)[0]
+    crop = Renderer(again, cam, "ladder").render(pose)
+    assert np.array_equal(crop, Renderer(scene, cam, "ladder").render(pose))
+    # a truncated rung file is rebuilt, not read
+    (folders[0] / "pixels.npy").write_bytes(b"\x93NUMPY")
+    third = load_scene(SceneSource(fake_tile), cache=SceneCache(cache.root))
+    with caplog.at_level("INFO", logger="hinted.cache"):
+        prepare_rungs(third, render)
+    assert caplog.text.count("prepared rung") == 1
+    # the other filters build none
+    assert prepare_rungs(third, RenderContext(cam, (400.0, 700.0), filter="exact")) == 0
+
+
+def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
+    fake_tile: Path, tmp_path: Path
+) -> None:
+    """``filter: ladder`` reaches every part that renders: the stream's batches (rungs
+    built ahead for its altitudes), the REST preview (any altitude, rungs on first use)
+    and hinted-crops; each crop is the ladder renderer's, not another filter's."""
+    from fastapi.testclient import TestClient
+
+    from generator.api import create_app
+    from generator.batches import BatchMaker
+    from generator.crops import main as crops_main
+
+    cam = Camera(width=32, height=32)
+    region = build_region(
+        "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
+    )
+    render = RenderContext(cam, (150.0, 200.0), filter="ladder")
+    scene = region.scene("fake")
+    maker = BatchMaker(region, render, split=None)
+    assert len(scene.rungs.held()) == len(rungs_for(cam, (150.0, 200.0), 10.0)) > 0
+    sample = maker.sample(3)
+    frame = maker.renderers[sample.scene_id].render(sample.pose)
+    assert np.array_equal(frame, Renderer(scene, cam, "ladder").render(sample.pose))
+    assert not np.array_equal(frame, Renderer(scene, cam, "exact").render(sample.pose))
+
+    client = TestClient(create_app(region, render, max_size=256))
+    pose = Pose(x=600500.0, y=4999500.0, altitude=260.0, yaw=0.5)  # above the stream's range
+    r = client.get(
+        "/preview",
+        params={"scene": "fake", "x": pose.x, "y": pose.y, "altitude": 260, "yaw": 0.5},
+    )
+    assert r.status_code == 200, r.text
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert np.array_equal(img, Renderer(scene, cam, "ladder").render(pose))
+
+    out = tmp_path / "crops"
+    args = ["--out", str(out), "--count", "1", "--source", str(fake_tile)]
+    args += ["--cache", str(tmp_path / "c2"), "--width", "32", "--height", "32"]
+    assert crops_main([*args, "--altitude", "150", "200", "--filter", "ladder"]) == 0
+    assert any((tmp_path / "c2" / "rungs").iterdir())  # its own cache: it built them
