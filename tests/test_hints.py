@@ -167,7 +167,6 @@ def test_every_rule_but_the_mean_finds_a_true_hill_on_the_trained_toy() -> None:
     assert len(tops) == 2 and tops[0][1] >= tops[1][1] and sum(t[1] for t in tops) == 1.0
 
 
-
 def test_eight_first_hints_recall_both_hills_of_the_trained_toy() -> None:
     """Issue 26's mode recall on the toy whose truth is two-valued by construction: views
     right over a landmark have both hills as modes; refined from K = 8 unit-normal first

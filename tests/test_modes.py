@@ -205,6 +205,21 @@ def test_an_experiment_on_a_many_valued_region_tables_its_modes(
     ]
     assert not line.endswith("|  |  |")
     assert main(["table", str(out), "--check"]) == 0
+    assert (out / "modes.jpg").stat().st_size > 10_000  # the figure of one ambiguous sample
+
+
+def test_the_figure_shows_the_ambiguous_sample_with_the_most_hypotheses() -> None:
+    from orchestration.experiment.plots import pick_ambiguous
+
+    def row(i: int, top: str = "", start: str = "uninformed") -> dict[str, object]:
+        return {"start": start, "index": i, "top": top}
+
+    two = "1 2 300 0 0.5; 9 9 300 0 0.5"
+    modes = [[[0.0, 0.0]], [[0.0, 0.0], [5.0, 5.0]], [[1.0, 1.0], [6.0, 6.0]]]
+    assert pick_ambiguous([row(0, two), row(1), row(2)], modes) == 1  # one-valued 0 skipped
+    assert pick_ambiguous([row(1, "1 2 300 0 1"), row(2, two)], modes) == 2
+    assert pick_ambiguous([row(2, two, start="informed")], modes) is None
+    assert pick_ambiguous([row(0, two)], modes) is None
 
 
 def _repeat_tiles(root: Path, fake_dn: np.ndarray, extra: str) -> Path:

@@ -1,5 +1,6 @@
-"""The experiment's plots: convergence against training steps, the hint-scale sweep, and
-footprints on a test scene (over the overview a render server sent)."""
+"""The experiment's plots: convergence against training steps, the hint-scale sweep,
+footprints on a test scene (over the overview a render server sent), and on a many-valued
+region one ambiguous sample's modes and answers."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 from orchestration.experiment.config import TRIVIAL, ModelSpec
 from protocols import Camera, Overview, footprint_corners, from_targets, poses_from_array
 from trainer.evaluate import KEYS, EvalResult
+from trainer.modes import top_positions
 
 
 def _plt() -> Any:
@@ -126,4 +128,80 @@ def draw_footprints(
         ax.set_xlim(extent[0], extent[1])
         ax.set_ylim(extent[2], extent[3])
         ax.tick_params(labelsize=6)
+    return _save(fig, path)
+
+
+def pick_ambiguous(rows: list[dict[str, Any]], modes: list[list[list[float]]]) -> int | None:
+    """The test sample the many-valued figure shows: among the uninformed test rows of
+    samples with several modes (in the overview's scene), the one whose multi-hint row
+    ends with the most hypotheses (ties: the lowest index); None where there is none."""
+    best: tuple[int, int] | None = None
+    for r in rows:
+        if r["start"] != "uninformed":
+            continue
+        i = int(r["index"])
+        if i >= len(modes) or len(modes[i]) < 2:
+            continue
+        n = len(top_positions(str(r["top"]))) if r.get("top") else 0
+        if best is None or (n, -i) > (best[0], -best[1]):
+            best = (n, i)
+    return None if best is None else best[1]
+
+
+def draw_modes(
+    overview: Overview,
+    camera: Camera,
+    rows: list[dict[str, Any]],
+    image: np.ndarray,
+    index: int,
+    modes: list[list[float]],
+    path: Path,
+    seed: str,
+) -> Path:
+    """One ambiguous test sample: its crop, and on the overview its modes (every place
+    that gives this image, the true one marked), the modes' centroid (where plain
+    regression's average lands), each single-answer row's prediction and each multi-hint
+    row's hypotheses (their support in the legend)."""
+    d = overview.header.scene
+    extent = (d.bounds.left, d.bounds.right, d.bounds.bottom, d.bounds.top)
+    mine = [
+        r
+        for r in rows
+        if r["start"] == "uninformed" and int(r["index"]) == index and str(r["seed"]) == seed
+    ]
+    plt = _plt()
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(14.0, 5.0), width_ratios=[1, 2.4])
+    ax0.imshow(image)
+    ax0.set_title(f"test sample {index}: the crop ({len(modes)} places give it)", fontsize=8)
+    ax0.axis("off")
+    ax1.imshow(overview.image, extent=extent)
+    truth = mine[0]
+    pose = poses_from_array(np.array([[float(truth[k]) for k in ("x", "y", "altitude", "yaw")]]))
+    for k, (x, y) in enumerate(modes):
+        at = pose[0].model_copy(update={"x": x, "y": y})
+        ring = footprint_corners(at, camera)
+        ring = np.vstack([ring, ring[:1]])
+        true = abs(x - pose[0].x) < 1e-6 and abs(y - pose[0].y) < 1e-6
+        ax1.plot(ring[:, 0], ring[:, 1], color="lime", lw=2.2 if true else 1.0,
+                 label=("modes (thick: the true one)" if k == 0 else None))  # fmt: skip
+    cx, cy = np.mean(np.asarray(modes), axis=0)
+    ax1.plot(cx, cy, marker="*", ms=14, color="white", mec="black", ls="", label="modes' centroid")
+    colors = iter(["red", "orange", "deepskyblue", "magenta", "yellow", "cyan"])
+    for r in mine:
+        if r["model"] == TRIVIAL or r["model"].startswith("the position fix"):
+            continue
+        c = next(colors, "white")
+        if r.get("top"):
+            hyp = top_positions(str(r["top"]))
+            support = [p.split()[4] for p in str(r["top"]).split(";") if p.strip()]
+            ax1.plot(hyp[:, 0], hyp[:, 1], marker="o", ms=9, mfc="none", mew=2, color=c, ls="",
+                     label=f"{r['model']}: hypotheses (support {', '.join(support)})")  # fmt: skip
+        else:
+            ax1.plot(float(r["pred_x"]), float(r["pred_y"]), marker="X", ms=10, color=c,
+                     mec="black", ls="", label=f"{r['model']}: answer")  # fmt: skip
+    ax1.set_xlim(extent[0], extent[1])
+    ax1.set_ylim(extent[2], extent[3])
+    ax1.tick_params(labelsize=6)
+    ax1.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    ax1.set_title(f"uninformed first hint, seed {seed}", fontsize=8)
     return _save(fig, path)

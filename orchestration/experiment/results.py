@@ -12,7 +12,13 @@ from typing import Any
 import numpy as np
 
 from orchestration.experiment.config import FIX, TRIVIAL, ExperimentConfig, slug, sweep_specs
-from orchestration.experiment.plots import draw_footprints, plot_convergence, plot_sweep
+from orchestration.experiment.plots import (
+    draw_footprints,
+    draw_modes,
+    pick_ambiguous,
+    plot_convergence,
+    plot_sweep,
+)
 from orchestration.experiment.tables import recompute, summarize
 from protocols import Camera, Overview, OverviewHeader
 from trainer.errors import TrainerError
@@ -226,6 +232,34 @@ def results_from_rows(
     return results, scenes, seed
 
 
+def draw_ambiguous(
+    out: Path, overview: Overview, camera: Camera, rows: list[dict[str, Any]], seed: str
+) -> Path | None:
+    """``modes.jpg``: one ambiguous test sample (``pick_ambiguous``) of the overview's
+    scene, where the evaluation set (kept beside the results, not committed) records
+    modes; None where it is absent or one-valued."""
+    path = out / "eval_set.npz"
+    if not path.is_file():
+        return None
+    with np.load(path) as z:
+        if "modes" not in z:
+            return None
+        modes = json.loads(str(z["modes"]))
+        scenes = [str(s) for s in z["scenes"]]
+        images = z["images"]
+        shown = [
+            r
+            for r in rows
+            if str(r["seed"]) == seed and r["scene"] == overview.header.scene.id
+            and int(r["index"]) < len(scenes)
+        ]  # fmt: skip
+        index = pick_ambiguous(shown, modes)
+        if index is None:
+            return None
+        image = np.array(images[index])
+    return draw_modes(overview, camera, rows, image, index, modes[index], out / "modes.jpg", seed)
+
+
 def draw_plots(
     out: Path, cfg: ExperimentConfig, rows: list[dict[str, Any]], runs: dict[str, Any]
 ) -> None:
@@ -244,5 +278,6 @@ def draw_plots(
             draw_footprints(
                 overview, camera, results, scenes, out / "footprints.jpg", title=f"seed {seed}"
             )
+            draw_ambiguous(out, overview, camera, rows, seed)
     except Exception as e:  # a plot must not lose the results written above
         log.warning("a plot was skipped: %s: %s", type(e).__name__, e)
