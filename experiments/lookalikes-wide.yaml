@@ -4,7 +4,7 @@
 # view keeps a low crop's footprint (0.7-1.5 km wide) inside a copy for many samples and a
 # high one's (2.2-3.6 km) mostly not, so the truth is many-valued most often low down,
 # where the paper reports hints help most. PoseNet2 against the Hinted Residual at the
-# hint noise that did best on experiments/lookalikes.yaml, at equal steps (10,000 a row,
+# hint noise that did best on experiments/lookalikes.yaml (0.5 of 0.2, 0.5 and 1), at equal steps (10,000 a row,
 # one seed), in resumable pieces:
 #   hinted-experiment run experiments/lookalikes-wide.yaml --out results/lookalikes-wide --max-minutes 60
 name: lookalikes-wide
@@ -33,4 +33,4 @@ multi_hints: 16
 multi_choose: [consensus]
 models:
   - {label: PoseNet2, kind: posenet2}
-  - {label: Hinted Residual (hint noise 0.2), kind: hinted_residual, hint_sigma: [0.2, 0.2, 0.2, 0.2, 0.2]}
+  - {label: Hinted Residual (hint noise 0.5), kind: hinted_residual, hint_sigma: [0.5, 0.5, 0.5, 0.5, 0.5]}

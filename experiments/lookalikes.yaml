@@ -4,8 +4,8 @@
 # a copy, so their truth has three modes (trainer/modes.py; the tables' "Many-valued truth"
 # part). (A first try at 20 km, 2048 px, with 8 km copies: PoseNet2's median test error was
 # still 6.9 km at step 1,000, so the region was made smaller to be learnable in this budget.)
-# PoseNet2 against the Hinted Residual at the paper's hint noise (0.2, below the copies'
-# spacing) and at 0.5, 3,000 steps a row, one seed; the informed starts are fixes a quarter
+# PoseNet2 against the Hinted Residual at the paper's hint noise (0.2) and at 0.5 and 1, all
+# below the copies' spacing (a short sweep), 3,000 steps a row, one seed; the informed starts are fixes a quarter
 # and a half of the spacing off (1.28 and 2.56 km); every hinted row also from 16 first hints (consensus).
 #   hinted-experiment run experiments/lookalikes.yaml --out results/lookalikes
 name: lookalikes
@@ -36,3 +36,4 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Residual (hint noise 0.2), kind: hinted_residual, hint_sigma: [0.2, 0.2, 0.2, 0.2, 0.2]}
   - {label: Hinted Residual (hint noise 0.5), kind: hinted_residual, hint_sigma: [0.5, 0.5, 0.5, 0.5, 0.5]}
+  - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1.0, 1.0, 1.0, 1.0, 1.0]}

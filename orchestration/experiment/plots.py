@@ -186,11 +186,11 @@ def draw_modes(
                  label=("modes (thick: the true one)" if k == 0 else None))  # fmt: skip
     cx, cy = np.mean(np.asarray(modes), axis=0)
     ax1.plot(cx, cy, marker="*", ms=14, color="white", mec="black", ls="", label="modes' centroid")
-    colors = iter(["red", "orange", "deepskyblue", "magenta", "yellow", "cyan"])
+    colors = iter(["red", "orange", "deepskyblue", "magenta", "yellow", "cyan", "white", "violet"])
     for r in mine:
         if r["model"] == TRIVIAL or r["model"].startswith("the position fix"):
             continue
-        c = next(colors, "white")
+        c = next(colors, "black")
         if r.get("top"):
             hyp = top_positions(str(r["top"]))
             support = [p.split()[4] for p in str(r["top"]).split(";") if p.strip()]

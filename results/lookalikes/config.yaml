@@ -75,6 +75,19 @@ models:
   kind: hinted_residual
   lr: null
   precision: null
+- hint_self: 0.0
+  hint_self_steps: 3
+  hint_sigma:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  hint_mixture: null
+  label: Hinted Residual (hint noise 1)
+  kind: hinted_residual
+  lr: null
+  precision: null
 sweep_kind: hinted_residual
 sweep_scales:
 - 0.05
