@@ -201,7 +201,7 @@ def test_an_experiment_on_a_many_valued_region_tables_its_modes(
     (line, *_) = [  # the many-valued table's row: its recall and best hypothesis given
         x
         for x in table.splitlines()
-        if x.startswith("| Hinted Residual, 4 hints") and x.count("|") == 7
+        if x.startswith("| Hinted Residual, 4 hints") and x.count("|") == 8
     ]
     assert not line.endswith("|  |  |")
     assert main(["table", str(out), "--check"]) == 0

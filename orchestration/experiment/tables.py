@@ -64,8 +64,10 @@ MODE_KEYS = ("lateral_m", "nearest_mode_m", "centroid_m", "mode_recall", "best_h
 def summarize_modes(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per (start, model), over the samples with more than one mode (``modes`` > 1): each
     seed's median lateral error to the true pose, to the nearest mode and from the modes'
-    centroid, its mean mode recall and median best-hypothesis error (where a choice rule's
-    rows have them), then the mean over seeds; {} where no row has modes."""
+    centroid, the fraction of answers on the right copy (their nearest mode the true one:
+    the error to it is the error to the truth), its mean mode recall and median
+    best-hypothesis error (where a choice rule's rows have them), then the mean over
+    seeds; {} where no row has modes."""
     groups: dict[tuple[str, str, str], dict[str, list[float]]] = defaultdict(
         lambda: defaultdict(list)
     )
@@ -77,19 +79,21 @@ def summarize_modes(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         for k in MODE_KEYS:
             if str(r.get(k, "")) != "":
                 g[k].append(float(r[k]))
+        # the true pose is one of the modes: the nearest is it exactly when no other is nearer
+        g["right_copy"].append(float(float(r["lateral_m"]) <= float(r["nearest_mode_m"]) + 1e-6))
     out: dict[str, dict[str, Any]] = {}
     for (start, model, seed), g in groups.items():
         s = out.setdefault(f"{start}|{model}", {"seeds": {}})
         s["samples"] = len(g["modes"])
         s["modes"] = sorted({int(m) for m in g["modes"]})
         s["seeds"][seed] = {
-            k: float(np.mean(g[k]) if k == "mode_recall" else np.median(g[k]))
-            for k in MODE_KEYS
+            k: float(np.mean(g[k]) if k in ("mode_recall", "right_copy") else np.median(g[k]))
+            for k in (*MODE_KEYS, "right_copy")
             if g[k]
         }
     for s in out.values():
         per = list(s["seeds"].values())
-        for k in MODE_KEYS:
+        for k in (*MODE_KEYS, "right_copy"):
             if all(k in p for p in per):
                 s[k] = float(np.mean([p[k] for p in per]))
     return out
@@ -106,18 +110,20 @@ def _mode_lines(start: str, order: list[str], modes: dict[str, dict[str, Any]]) 
         f"Many-valued truth: the {n} samples whose footprint lies in a look-alike patch ({counts} "
         "modes). Mean over seeds of each seed's median error to the true pose, to the nearest "
         "mode and from the modes' centroid (mode averaging is near it and far from both "
-        "others); for a choice rule's rows, the mean fraction of the modes that one of its "
+        "others); the fraction of answers on the right copy (nearer the true pose than any "
+        "other mode); for a choice rule's rows, the mean fraction of the modes that one of its "
         "hypotheses (up to three) reaches within 500 m, and the median best-hypothesis error.",
         "",
-        "| model | true pose (m) | nearest mode (m) | modes' centroid (m) | mode recall | best hypothesis (m) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| model | true pose (m) | nearest mode (m) | modes' centroid (m) | right copy "
+        "| mode recall | best hypothesis (m) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for model, s in here:
         recall = f"{s['mode_recall']:.2f}" if "mode_recall" in s else ""
         best = f"{s['best_hypothesis_m']:,.0f}" if "best_hypothesis_m" in s else ""
         lines.append(
             f"| {model} | {s['lateral_m']:,.0f} | {s['nearest_mode_m']:,.0f} "
-            f"| {s['centroid_m']:,.0f} | {recall} | {best} |"
+            f"| {s['centroid_m']:,.0f} | {s['right_copy']:.2f} | {recall} | {best} |"
         )
     return lines
 
