@@ -7,6 +7,7 @@ reference's; markers must stay where the geometry says; real imagery must match 
 """
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -99,14 +100,15 @@ def test_the_fast_filter_aliases_where_the_exact_one_does_not(
     assert fast > 3 * ref and exact <= 1.3 * ref + 0.5
 
 
-@pytest.mark.parametrize(("filter", "tolerance"), [("exact", 0.3), ("fast", 0.5)])
+@pytest.mark.parametrize(("filter", "tolerance"), [("exact", 0.3), ("fast", 0.5), ("ladder", 0.3)])
 @pytest.mark.parametrize("altitude", ALTITUDES)
 @pytest.mark.parametrize("yaw_deg", [0.0, 37.0, -121.0])
 def test_markers_land_where_the_geometry_says(
     filter: str, tolerance: float, altitude: float, yaw_deg: float
 ) -> None:
     """A bright 3 x 3 block on grey: its centroid in the crop lands where the geometry says,
-    within 0.3 px for the exact filter (the fast one's single bilinear tap, 0.5 px)."""
+    within 0.3 px for the exact filter and the ladder (the fast one's single bilinear tap,
+    0.5 px)."""
     grey = np.full((N, N), 100, np.uint8)
     rows, cols = (610, 700, 820), (640, 760, 700)
     for r, c in zip(rows, cols, strict=True):
@@ -128,8 +130,10 @@ def test_markers_land_where_the_geometry_says(
         assert got == pytest.approx((u, v), abs=tolerance), (filter, altitude, yaw_deg, (r, c))
 
 
-def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears() -> None:
-    """Poses that pass the no-data check never blend a no-data pixel in, at any altitude."""
+@pytest.mark.parametrize("filter", ["exact", "ladder"])
+def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears(filter: str) -> None:
+    """Poses that pass the no-data check never blend a no-data pixel in, at any altitude
+    (the ladder filter too: its rungs average valid pixels only, generator/ladder.py)."""
     grey = np.full((N, N), 200, np.uint8)
     valid = np.ones((N, N), bool)
     valid[:, :300] = False  # no-data is black in the levels, as a real tile's fill
@@ -139,7 +143,7 @@ def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears() ->
     g = Grid("EPSG:32632", Affine(10.0, 0.0, LEFT, 0.0, -10.0, TOP), N, N)
     scene = prepare_in_memory(descriptor_for("hole", g), np.repeat(grey[..., None], 3, 2), valid)
     sampler = PoseSampler(CAM, scene.grid, scene.validity, (1000.0, 3700.0))
-    renderer = Renderer(scene, CAM, "exact")
+    renderer = Renderer(scene, CAM, filter)  # type: ignore[arg-type]
     hugging = 0
     for pose in sampler.sample_many(11, 60):
         # push the footprint west until it meets the hole, then check that crop
@@ -157,10 +161,10 @@ def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears() ->
 OSCD = SHARED_DATA / "sentinel2-oscd"
 
 
-@pytest.mark.skipif(not OSCD.is_dir(), reason=f"{OSCD} is absent (a clone outside the workspace)")
-def test_real_areas_at_2_to_3_km_match_the_reference_in_every_crop(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """The shared areas are 5 to 9 km wide: a 96 px camera with the default camera's ground
-    sampling (the default camera at 2 to 3 km) fits where 224 px would not."""
+def worst_real_correlation(tmp_path: Path, filter: str, altitudes: tuple[float, ...] = ()) -> float:
+    """The lowest correlation with the reference over crops of the shared areas at random
+    altitudes of 2 to 3 km (and one crop at each of ``altitudes``), a 96 px camera with the
+    default camera's ground sampling (the areas are 5 to 9 km wide: 224 px would not fit)."""
     hfov = 2 * math.degrees(math.atan(math.tan(math.radians(CAM.hfov_deg / 2)) * 96 / CAM.width))
     cam = Camera(width=96, height=96, hfov_deg=hfov)
     assert cam.gsd(2500.0) == pytest.approx(CAM.gsd(2500.0))
@@ -172,13 +176,21 @@ def test_real_areas_at_2_to_3_km_match_the_reference_in_every_crop(tmp_path) -> 
             cache=SceneCache(tmp_path),
         )
         poses = PoseSampler(cam, region.grid, region.validity, (2000.0, 3000.0)).sample_many(5, 8)
+        for i, altitude in enumerate(altitudes):
+            sampler = PoseSampler(cam, region.grid, region.validity, (altitude, altitude))
+            poses += sampler.sample_many(10 + i, 1)
         for scene in region.scenes:
-            renderer = Renderer(scene, cam, "exact")
+            renderer = Renderer(scene, cam, filter)  # type: ignore[arg-type]
             for pose in poses:
                 got = renderer.render(pose).astype(float).ravel()
                 ref = reference(scene, pose, cam).ravel()
                 worst = min(worst, float(np.corrcoef(got, ref)[0, 1]))
-    assert worst >= 0.995
+    return worst
+
+
+@pytest.mark.skipif(not OSCD.is_dir(), reason=f"{OSCD} is absent (a clone outside the workspace)")
+def test_real_areas_at_2_to_3_km_match_the_reference_in_every_crop(tmp_path: Path) -> None:
+    assert worst_real_correlation(tmp_path, "exact") >= 0.995
 
 
 def test_exact_plan_keeps_the_taps_bounded() -> None:

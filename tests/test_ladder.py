@@ -4,7 +4,6 @@ pixel, held to the same 4 x 4 supersampled reference as the exact filter
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import cv2
@@ -15,21 +14,19 @@ from generator.cache import PreparedScene, SceneCache
 from generator.camera import PoseSampler
 from generator.ladder import LADDER_STEPS, PITCH, build_rung, rung_index, rung_scale, rungs_for
 from generator.regions import build_region, load_scene
-from generator.render import RenderContext, Renderer, prepare_rungs, warp_matrix
+from generator.render import RenderContext, Renderer, prepare_rungs
 from generator.scenes import SceneSource
 from protocols import Camera, Pose
+from tests import test_antialias as antialias
 from tests.test_antialias import (
     ALTITUDES,
     CAM,
-    LEFT,
     OSCD,
-    TOP,
     YAWS,
-    N,
     centre_pose,
     patterns_above_nyquist,
     reference,
-    scene_of,
+    worst_real_correlation,
 )
 
 
@@ -92,28 +89,6 @@ def test_patterns_above_nyquist_render_nearly_as_grey_as_the_reference(
         assert fast.render(pose).astype(float).std() > 1.5 * reference(scene, pose, CAM).std()
 
 
-def _marker_error(filter: str, altitude: float, yaw_deg: float) -> float:
-    grey = np.full((N, N), 100, np.uint8)
-    rows, cols = (610, 700, 820), (640, 760, 700)
-    for r, c in zip(rows, cols, strict=True):
-        grey[r - 1 : r + 2, c - 1 : c + 2] = 250
-    scene = scene_of(grey)
-    pose = centre_pose(altitude, yaw_deg)
-    crop = Renderer(scene, CAM, filter).render(pose)[..., 0].astype(float) - 100.0  # type: ignore[arg-type]
-    to_output = np.linalg.inv(np.vstack([warp_matrix(pose, CAM, scene.grid, 0), [0, 0, 1]]))
-    worst = 0.0
-    for r, c in zip(rows, cols, strict=True):
-        u, v, _ = to_output @ np.array([c, r, 1.0])
-        iu, iv, half = round(u), round(v), 6
-        if not (half <= iu < CAM.width - half and half <= iv < CAM.height - half):
-            continue
-        win = crop[iv - half : iv + half + 1, iu - half : iu + half + 1].clip(0, None)
-        vv, uu = np.mgrid[iv - half : iv + half + 1, iu - half : iu + half + 1]
-        got = ((win * uu).sum() / win.sum(), (win * vv).sum() / win.sum())
-        worst = max(worst, abs(got[0] - u), abs(got[1] - v))
-    return worst
-
-
 def _between_and_at_the_ends(lo: float, hi: float) -> list[float]:
     """Altitudes at both ends of a range, in the middle, and halfway between two rungs
     and just either side of a rung's switch."""
@@ -128,39 +103,14 @@ def _between_and_at_the_ends(lo: float, hi: float) -> list[float]:
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 37.0, -121.0])
 def test_markers_land_where_the_geometry_says_between_and_at_the_rungs(yaw_deg: float) -> None:
-    """Within 0.3 px, as the exact filter: at the tests' altitudes, and across the default
-    range at its ends, in its middle, halfway between two rungs and either side of a
-    rung's switch."""
-    for altitude in (*ALTITUDES, *_between_and_at_the_ends(2000.0, 3000.0)):
-        assert _marker_error("ladder", altitude, yaw_deg) <= 0.3, (altitude, yaw_deg)
+    """Within 0.3 px, as the exact filter (tests/test_antialias.py holds the ladder to it at
+    its altitudes): across the default range at its ends, in its middle, halfway between
+    two rungs and either side of a rung's switch."""
+    for altitude in _between_and_at_the_ends(2000.0, 3000.0):
+        antialias.test_markers_land_where_the_geometry_says("ladder", 0.3, altitude, yaw_deg)
 
 
-def test_the_ladder_blends_no_no_data_into_a_footprint_that_passes_the_check() -> None:
-    from affine import Affine
-
-    from generator.cache import prepare_in_memory
-    from generator.regions import descriptor_for
-    from generator.scenes import Grid
-
-    grey = np.full((N, N), 200, np.uint8)
-    valid = np.ones((N, N), bool)
-    valid[:, :300] = False
-    grey[~valid] = 0
-    g = Grid("EPSG:32632", Affine(10.0, 0.0, LEFT, 0.0, -10.0, TOP), N, N)
-    scene = prepare_in_memory(descriptor_for("hole", g), np.repeat(grey[..., None], 3, 2), valid)
-    sampler = PoseSampler(CAM, scene.grid, scene.validity, (1000.0, 3700.0))
-    renderer = Renderer(scene, CAM, "ladder")
-    hugging = 0
-    for pose in sampler.sample_many(11, 60):
-        west = Pose(x=pose.x - 2000.0, y=pose.y, altitude=pose.altitude, yaw=pose.yaw)
-        for p in (pose, west):
-            try:
-                crop = renderer.render(p, max_invalid=0.0)
-            except Exception:
-                continue
-            hugging += p is west
-            assert crop.min() == 200 and crop.max() == 200, f"{p}: no-data blended in"
-    assert hugging > 0
+# No no-data blended: tests/test_antialias.py's no-data test runs for the ladder too.
 
 
 @pytest.mark.skipif(not OSCD.is_dir(), reason=f"{OSCD} is absent (a clone outside the workspace)")
@@ -169,26 +119,8 @@ def test_real_areas_at_2_to_3_km_match_the_reference(tmp_path: Path) -> None:
     (measured worst 0.997; the fast filter 0.973), at random altitudes of the default range
     and at its ends, its middle, halfway between two rungs and either side of a switch
     (where a rung's prefilter is at its weakest and its strongest)."""
-    hfov = 2 * math.degrees(math.atan(math.tan(math.radians(CAM.hfov_deg / 2)) * 96 / CAM.width))
-    cam = Camera(width=96, height=96, hfov_deg=hfov)
-    worst = 1.0
-    for area in ("pisa", "lasvegas", "mumbai", "dubai"):
-        region = build_region(
-            area,
-            [SceneSource(OSCD / area / "imgs_1"), SceneSource(OSCD / area / "imgs_2")],
-            cache=SceneCache(tmp_path),
-        )
-        poses = PoseSampler(cam, region.grid, region.validity, (2000.0, 3000.0)).sample_many(5, 8)
-        for i, altitude in enumerate(_between_and_at_the_ends(2000.0, 3000.0)):
-            sampler = PoseSampler(cam, region.grid, region.validity, (altitude, altitude))
-            poses += sampler.sample_many(10 + i, 1)
-        for scene in region.scenes:
-            renderer = Renderer(scene, cam, "ladder")
-            for pose in poses:
-                got = renderer.render(pose).astype(float).ravel()
-                ref = reference(scene, pose, cam).ravel()
-                worst = min(worst, float(np.corrcoef(got, ref)[0, 1]))
-    assert worst >= 0.995
+    ends = tuple(_between_and_at_the_ends(2000.0, 3000.0))
+    assert worst_real_correlation(tmp_path, "ladder", ends) >= 0.995
 
 
 def test_rungs_are_cached_beside_the_scene_built_once_and_rebuilt_when_damaged(
