@@ -108,6 +108,13 @@ class Rungs:
     def held(self) -> list[Rung]:
         return list(self._held.values())
 
+    # a scene sent to another process (pickled) takes none along: it opens them again there
+    def __getstate__(self) -> dict[str, object]:
+        return {}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__init__()  # type: ignore[misc]
+
 
 def _rung(scene: PreparedScene, j: int, steps: int) -> Rung:
     valid = None if scene.validity.all_valid else np.asarray(scene.valid)
