@@ -29,7 +29,8 @@ with the reference on the real areas; moire within 1.3x the reference's on every
 pattern of tests/test_antialias.py but the 2 px checker at 2.5 km and 37 degrees,
 1.43x). It costs one warp a crop, as the fast filter does, but from a rung about twice
 as fine as the fast filter's octave, so each crop reads about twice the source: about
-half the fast filter's rate at 224 x 224 and 2-3 km, nine tenths at 64 x 64 and 300-600
+two thirds of the fast filter's rate at 224 x 224 and 2-3 km (0.66, measured), 0.84
+of it at 64 x 64 and 300-600
 m, several times the exact filter's (benchmarks/README.md). Its rungs take about 2.3x
 the cache entry's memory for the default altitudes; they are built on first use, or
 ahead for a stream's altitude range, and cached beside the scene.
