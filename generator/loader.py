@@ -13,23 +13,37 @@ from generator.cache import SceneCache
 from generator.errors import RegionError
 from generator.regions import Region
 from generator.settings import GeneratorSettings
-from generator.synthetic import SyntheticConfig, synthetic_region
+from generator.synthetic import SyntheticConfig, lookalike_corners, synthetic_region
 from generator.tiles import region_from_tiles, synthetic_setup
 
 
 def synthetic_config(settings: GeneratorSettings) -> SyntheticConfig:
     """The synthetic region the settings describe (before the setup picks its dates): its
-    size, and the number and size of its look-alike patches (the defaults: the region every
-    earlier run used, one cache entry)."""
+    size, and the number, size and places of its look-alike patches (the defaults: the region
+    every earlier run used, one cache entry)."""
     cfg = SyntheticConfig.of_size(settings.synthetic_size)
     px = settings.synthetic_lookalike_px or cfg.lookalike_px
-    if (settings.synthetic_lookalikes, px) != (cfg.n_lookalikes, cfg.lookalike_px):
+    at = settings.synthetic_lookalike_at
+    n = settings.synthetic_lookalikes
+    if at is not None:
+        if "synthetic_lookalikes" in settings.model_fields_set and n != len(at):
+            raise RegionError(
+                f"synthetic_lookalikes {n} but synthetic_lookalike_at places {len(at)} patches: "
+                "give one of the two, or the same number"
+            )
+        n = len(at)
+    if (n, px, at) != (cfg.n_lookalikes, cfg.lookalike_px, cfg.lookalike_at):
         if 2 * px > cfg.size:
             raise RegionError(
                 f"synthetic_lookalike_px {px}: a patch must be at most half the region's side "
                 f"({cfg.size // 2} px at synthetic_size {cfg.size})"
             )
-        cfg = dataclasses.replace(cfg, n_lookalikes=settings.synthetic_lookalikes, lookalike_px=px)
+        cfg = dataclasses.replace(cfg, n_lookalikes=n, lookalike_px=px, lookalike_at=at)
+        if at is not None:
+            try:
+                lookalike_corners(cfg)
+            except ValueError as e:
+                raise RegionError(f"synthetic_lookalike_at: {e}") from None
     return cfg
 
 

@@ -61,6 +61,12 @@ class GeneratorSettings(BaseSettings):
         description="synthetic region: each look-alike patch's side, pixels (unset: "
         "768 at the default size, scaled with it)",
     )
+    synthetic_lookalike_at: Annotated[tuple[tuple[float, float], ...] | None, NoDecode] = Field(
+        None,
+        description="synthetic region: where the look-alike patches lie, each centre as "
+        "east,south fractions of the side from the top-left corner, the first the source "
+        "(e.g. '0.25,0.25 0.75,0.25'; unset: random cells, synthetic_lookalikes of them)",
+    )
     # 16 to 8 bits
     stretch: Literal["range", "percentile"] = "range"
     reflectance_low: float = 0.0
@@ -160,6 +166,23 @@ class GeneratorSettings(BaseSettings):
     def _lists(cls, v: Any) -> Any:
         return listish(v)
 
+    @field_validator("synthetic_lookalike_at", mode="before")
+    @classmethod
+    def _places(cls, v: Any) -> Any:
+        # 'x,y x,y' (or ';' between the pairs) from the environment; JSON and lists pass
+        if isinstance(v, str) and not v.strip().startswith("["):
+            v = v.replace(";", " ").split()
+        v = listish(v)
+        if not isinstance(v, list | tuple):
+            return v
+        pairs = [listish(pair) for pair in v]  # flags give one 'x,y' (or '[x, y]') a pair
+        for given, pair in zip(v, pairs, strict=True):
+            if not isinstance(pair, list | tuple) or len(pair) != 2:
+                raise ValueError(
+                    f"each place is two numbers, east,south (e.g. 0.25,0.75), got {given!r}"
+                )
+        return pairs
+
     @field_validator("altitude")
     @classmethod
     def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
@@ -206,7 +229,7 @@ class GeneratorSettings(BaseSettings):
 # Which settings each command reads (its --help lists these only).
 SOURCE_FIELDS = (
     "tiles", "region", "cache_dir", "synthetic_size", "synthetic_lookalikes",
-    "synthetic_lookalike_px", "stretch", "reflectance_low",
+    "synthetic_lookalike_px", "synthetic_lookalike_at", "stretch", "reflectance_low",
     "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
     "max_cloud_cover", "split_seed",
 )  # fmt: skip

@@ -79,6 +79,9 @@ class SyntheticConfig:
     field_size_px: tuple[int, int] = (40, 56)
     lookalike_px: int = 768
     n_lookalikes: int = 3  # the source patch and its copies
+    # each patch's centre as (east, south) fractions of the side from the top-left corner,
+    # the first the source; None: random cells of a coarse grid (n_lookalikes of them)
+    lookalike_at: tuple[tuple[float, float], ...] | None = None
     n_towns: int = 6
     name: str = "synthetic"
 
@@ -88,7 +91,10 @@ class SyntheticConfig:
         return Grid(self.crs, t, self.size, self.size)
 
     def key(self) -> dict[str, object]:
-        return {"synthetic": SYNTHETIC_VERSION, **asdict(self)}
+        key = {"synthetic": SYNTHETIC_VERSION, **asdict(self)}
+        if self.lookalike_at is None:  # the key every earlier region had: its cache entries
+            del key["lookalike_at"]
+        return key
 
     @classmethod
     def of_size(cls, size: int) -> SyntheticConfig:
@@ -202,19 +208,50 @@ def _town(
     sub[((rr % block) < street) | ((cc % block) < street)] = STREET
 
 
-def _copy_lookalikes(rng: np.random.Generator, cfg: SyntheticConfig, layers: _Layers) -> None:
-    """Copy one patch, terrain and all, to places spread over the area."""
+def lookalike_corners(cfg: SyntheticConfig) -> list[tuple[int, int]]:
+    """(row, col) top-left corners of the placed look-alike patches (``lookalike_at``).
+
+    Raises ValueError naming the patch when one would leave the region or overlap another.
+    """
+    assert cfg.lookalike_at is not None
     n, p = cfg.size, cfg.lookalike_px
-    if cfg.n_lookalikes < 2 or p * 2 > n:
-        return
-    # Corners on a coarse grid of cells, so patches never overlap.
-    cells = max(2, n // (p + p // 4))
-    picks = rng.choice(cells * cells, size=min(cfg.n_lookalikes, cells * cells), replace=False)
-    step = n // cells
-    corners = [
-        (int(k // cells) * step + (step - p) // 2, int(k % cells) * step + (step - p) // 2)
-        for k in picks
-    ]
+    corners: list[tuple[int, int]] = []
+    for i, (fx, fy) in enumerate(cfg.lookalike_at):
+        r, c = round(fy * n - p / 2), round(fx * n - p / 2)
+        if not (0 <= r <= n - p and 0 <= c <= n - p):
+            lo, hi = p / 2 / n, 1 - p / 2 / n
+            raise ValueError(
+                f"look-alike patch {i} at ({fx:g}, {fy:g}) leaves the region: a {p} px patch's "
+                f"centre must lie within {lo:.3f}..{hi:.3f} of the {n} px side on both axes"
+            )
+        for k, (r2, c2) in enumerate(corners):
+            if abs(r - r2) < p and abs(c - c2) < p:
+                raise ValueError(
+                    f"look-alike patches {k} and {i} overlap: centres at least {p / n:.3f} of "
+                    f"the side apart on one axis ({p} px patches on a {n} px side)"
+                )
+        corners.append((r, c))
+    return corners
+
+
+def _copy_lookalikes(rng: np.random.Generator, cfg: SyntheticConfig, layers: _Layers) -> None:
+    """Copy one patch, terrain and all, to the places set, or to places spread over the area."""
+    n, p = cfg.size, cfg.lookalike_px
+    if cfg.lookalike_at is not None:
+        if len(cfg.lookalike_at) < 2:
+            return
+        corners = lookalike_corners(cfg)
+    else:
+        if cfg.n_lookalikes < 2 or p * 2 > n:
+            return
+        # Corners on a coarse grid of cells, so patches never overlap.
+        cells = max(2, n // (p + p // 4))
+        picks = rng.choice(cells * cells, size=min(cfg.n_lookalikes, cells * cells), replace=False)
+        step = n // cells
+        corners = [
+            (int(k // cells) * step + (step - p) // 2, int(k % cells) * step + (step - p) // 2)
+            for k in picks
+        ]
     (sr, sc), rest = corners[0], corners[1:]
     for name in ("height", "cls", "crop", "shift", "tint", "conifer", "texture", "mid"):
         a = getattr(layers, name)
@@ -382,6 +419,8 @@ def synthetic_scene(
         if len(centres) > 1:
             side = cfg.lookalike_px * cfg.pixel_size
             how = f"one {side:.0f} m patch of the synthetic region copied, terrain and all"
+            if cfg.lookalike_at is not None:
+                how += ", to the places set (synthetic_lookalike_at)"
             group = Lookalikes(width=side, height=side, centres=tuple(centres), how=how)
             desc = desc.model_copy(update={"lookalikes": (group,)})
         return desc, rgb, valid

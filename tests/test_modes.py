@@ -95,6 +95,66 @@ def test_the_look_alike_settings_reach_the_region_and_a_patch_too_large_is_refus
         synthetic_config(GeneratorSettings(synthetic_size=1024, synthetic_lookalike_px=600))
 
 
+def test_placed_patches_lie_where_the_setting_says_and_their_modes_render_alike(
+    tmp_path: Path,
+) -> None:
+    from generator.errors import RegionError
+    from generator.loader import synthetic_config
+    from generator.settings import load_settings
+
+    at = "0.2,0.2 0.8,0.3;0.35,0.8"  # the environment's form; ';' between pairs works too
+    settings = load_settings(
+        synthetic_size=1024,
+        synthetic_lookalikes=3,
+        synthetic_lookalike_px=256,
+        synthetic_lookalike_at=at,
+    )
+    cfg = replace(synthetic_config(settings), n_towns=1, dates=DEFAULT_DATES[2:3])
+    assert cfg.n_lookalikes == 3 and cfg.lookalike_at == ((0.2, 0.2), (0.8, 0.3), (0.35, 0.8))
+    left, top = cfg.origin
+    side = cfg.size * cfg.pixel_size
+    # each centre where its fractions put it, to the pixel the patch's corner rounds to
+    want = [(left + fx * side, top - fy * side) for fx, fy in cfg.lookalike_at]
+    assert np.abs(np.subtract(lookalike_centres(cfg), want)).max() <= cfg.pixel_size / 2
+    # the key of every earlier region is as it was (their cache entries stay theirs)
+    assert "lookalike_at" not in SyntheticConfig().key() and "lookalike_at" in cfg.key()
+    region = synthetic_region(cfg, cache=SceneCache(tmp_path / "cache"))
+    (group,) = region.scenes[0].descriptor.lookalikes
+    assert "places set" in group.how and list(group.centres) == lookalike_centres(cfg)
+    maker = BatchMaker(region, RenderContext(CAM, (500.0, 500.0)))
+    many = [s for s in (maker.sample(seed) for seed in range(600)) if s.modes][:4]
+    assert many
+    renderer = Renderer(region.scenes[0], CAM)
+    for s in many:
+        images = [
+            renderer.render(s.pose.model_copy(update={"x": x, "y": y})).astype(int)
+            for x, y in s.modes
+        ]
+        assert max(np.abs(images[0] - im).mean() for im in images[1:]) < 1.0
+    # places that cannot be: each refused, naming the setting and what to change
+    bad = {
+        "0.2,0.2 0.99,0.5": "patch 1 at \\(0.99, 0.5\\) leaves the region",
+        "0.3,0.3 0.4,0.35": "patches 0 and 1 overlap",
+    }
+    for places, message in bad.items():
+        with pytest.raises(RegionError, match=f"synthetic_lookalike_at: look-alike {message}"):
+            synthetic_config(
+                load_settings(
+                    synthetic_size=1024, synthetic_lookalike_px=256, synthetic_lookalike_at=places
+                )
+            )
+    with pytest.raises(
+        RegionError, match="synthetic_lookalikes 5 but synthetic_lookalike_at places 2"
+    ):
+        synthetic_config(
+            load_settings(
+                synthetic_size=1024,
+                synthetic_lookalikes=5,
+                synthetic_lookalike_at="0.2,0.2 0.8,0.8",
+            )
+        )
+
+
 def test_a_sample_s_modes_travel_in_the_header_and_a_one_valued_one_stays_as_it_was() -> None:
     import json
 
