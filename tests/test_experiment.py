@@ -107,7 +107,11 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     assert main(["table", str(out), "--check"]) == 0
     (out / "table.md").write_text(table.replace("| PoseNet2 |", "| PoseNet-2 |"))
     assert main(["table", str(out), "--check"]) == 1
-    (out / "table.md").write_text(table)
+    # --write puts the recomputed table back and draws the plots again from the results
+    (out / "convergence.png").unlink()
+    assert main(["table", str(out), "--write"]) == 0
+    assert (out / "table.md").read_text() == table
+    assert (out / "convergence.png").stat().st_size > 1000
     check_merge(tmp_path, out, table, rows)
 
 

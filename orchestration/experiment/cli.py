@@ -82,6 +82,23 @@ def merge(out: Path, sources: list[Path]) -> str:
     return write_results(out, cfg, rows, runs)
 
 
+def rewrite(out: Path, text: str) -> None:
+    """``table --write``: table.md (``text``, recomputed) and every plot, from the folder's
+    written results alone."""
+    from orchestration.experiment.config import read_config
+    from orchestration.experiment.results import draw_plots, read_runs, with_curves
+    from trainer.errors import TrainerError
+    from trainer.predictions import predictions_in, read_predictions
+
+    if not (out / "config.yaml").is_file():
+        raise TrainerError(f"{out}: no config.yaml; the plots need the config the runs used")
+    tmp = out / "table.md.tmp"
+    tmp.write_text(text)
+    tmp.replace(out / "table.md")
+    rows = read_predictions(predictions_in(out))
+    draw_plots(out, read_config(out / "config.yaml"), rows, with_curves(out, read_runs(out)))
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hinted-experiment",
@@ -125,7 +142,14 @@ def _parser() -> argparse.ArgumentParser:
         "tables of an --out folder from predictions.csv and runs.json alone.",
     )  # fmt: skip
     t.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
-    t.add_argument("--check", action="store_true", help="fail unless table.md matches")
+    mode = t.add_mutually_exclusive_group()
+    mode.add_argument("--check", action="store_true", help="fail unless table.md matches")
+    mode.add_argument(
+        "--write",
+        action="store_true",
+        help="write table.md and redraw the plots from the predictions (after a change to "
+        "how the tables or plots are made)",
+    )
     m = sub.add_parser(
         "merge", help="join runs made in separate folders into one table",
         description="Join runs made apart (same config but for seeds and models, same "
@@ -171,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                     "hinted-experiment: table.md differs from the recomputed table", file=sys.stderr
                 )
                 return 1
+            if args.write:
+                rewrite(args.folder, text)
             return 0
         if args.command == "merge":
             merge(args.folder, args.sources)
