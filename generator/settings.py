@@ -33,6 +33,10 @@ ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
 ENV_PREFIX = "HINTED_"
 
 
+# a place on the region's side, 0 (the top or left edge) to 1
+Fraction = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+
+
 class GeneratorSettings(BaseSettings):
     # empty variables count as unset, so docker-compose.yml can list every one as ${HINTED_X:-}
     model_config = SettingsConfigDict(
@@ -61,11 +65,13 @@ class GeneratorSettings(BaseSettings):
         description="synthetic region: each look-alike patch's side, pixels (unset: "
         "768 at the default size, scaled with it)",
     )
-    synthetic_lookalike_at: Annotated[tuple[tuple[float, float], ...] | None, NoDecode] = Field(
-        None,
-        description="synthetic region: where the look-alike patches lie, each centre as "
-        "east,south fractions of the side from the top-left corner, the first the source "
-        "(e.g. '0.25,0.25 0.75,0.25'; unset: random cells, synthetic_lookalikes of them)",
+    synthetic_lookalike_at: Annotated[tuple[tuple[Fraction, Fraction], ...] | None, NoDecode] = (
+        Field(
+            None,
+            description="synthetic region: where the look-alike patches lie, each centre as "
+            "east,south fractions of the side from the top-left corner, the first the source "
+            "(e.g. '0.25,0.25 0.75,0.25'; unset: random cells, synthetic_lookalikes of them)",
+        )
     )
     # 16 to 8 bits
     stretch: Literal["range", "percentile"] = "range"

@@ -217,7 +217,8 @@ def lookalike_corners(cfg: SyntheticConfig) -> list[tuple[int, int]]:
     n, p = cfg.size, cfg.lookalike_px
     corners: list[tuple[int, int]] = []
     for i, (fx, fy) in enumerate(cfg.lookalike_at):
-        r, c = round(fy * n - p / 2), round(fx * n - p / 2)
+        inside = 0.0 <= fx <= 1.0 and 0.0 <= fy <= 1.0  # False for NaN too
+        r, c = (round(fy * n - p / 2), round(fx * n - p / 2)) if inside else (-1, -1)
         if not (0 <= r <= n - p and 0 <= c <= n - p):
             lo, hi = p / 2 / n, 1 - p / 2 / n
             raise ValueError(

@@ -4,6 +4,7 @@ the errors against them (trainer/modes.py)."""
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,7 +14,13 @@ import pytest
 from generator.batches import BatchMaker
 from generator.cache import SceneCache
 from generator.render import RenderContext, Renderer
-from generator.synthetic import DEFAULT_DATES, SyntheticConfig, lookalike_centres, synthetic_region
+from generator.synthetic import (
+    DEFAULT_DATES,
+    SyntheticConfig,
+    lookalike_centres,
+    lookalike_corners,
+    synthetic_region,
+)
 from protocols import Camera, Lookalikes, Pose, modes_of
 from trainer.modes import mode_errors, recall_and_best
 
@@ -143,6 +150,9 @@ def test_placed_patches_lie_where_the_setting_says_and_their_modes_render_alike(
                     synthetic_size=1024, synthetic_lookalike_px=256, synthetic_lookalike_at=places
                 )
             )
+    nan = replace(cfg, lookalike_at=((0.2, 0.2), (float("nan"), 0.5)))
+    with pytest.raises(ValueError, match=re.escape("patch 1 at (nan, 0.5) leaves the region")):
+        lookalike_corners(nan)
     with pytest.raises(
         RegionError, match="synthetic_lookalikes 5 but synthetic_lookalike_at places 2"
     ):
