@@ -308,6 +308,30 @@ def test_hinted_rows_are_also_evaluated_from_several_hints_by_each_rule(
         load_config(bad)
 
 
+def test_errors_by_altitude_band_are_medians_of_the_samples_in_each_band() -> None:
+    from orchestration.experiment.tables import by_altitude
+
+    def row(seed: int, model: str, index: int, altitude: float, err: float, modes: int) -> dict:
+        return {"seed": seed, "model": model, "start": "uninformed", "index": index,
+                "altitude": altitude, "lateral_m": err, "modes": modes}  # fmt: skip
+
+    rows = []
+    for seed in (0, 1):
+        for i, (alt, modes) in enumerate([(1100, 3), (1500, 1), (1900, 1), (3000, 1), (6000, 1)]):
+            rows.append(row(seed, "PoseNet2", i, alt, 100.0 * (i + 1) + seed * 10, modes))
+    runs = {"models": ["PoseNet2"], "seeds": {"0": {}, "1": {}}}
+    text = by_altitude(rows, runs, [1000, 2000, 5000])
+    lines = text.splitlines()
+    assert "| model | 1,000-2,000 m | 2,000-5,000 m |" in lines
+    # per band: three samples (one of them many-valued), then one; 6 km lies outside both
+    assert "| samples | 3 (1 many-valued) | 1 (0 many-valued) |" in lines
+    # seed 0: medians 200 and 400; seed 1: 210 and 410; their means
+    assert "| PoseNet2 | 205 | 405 |" in lines
+    for bad in ([1000], [2000, 1000]):
+        with pytest.raises(TrainerError, match=r"--by-altitude .*ascending altitudes"):
+            by_altitude(rows, runs, bad)
+
+
 def test_models_takes_labels_that_hold_commas() -> None:
     """--models is comma-separated, and a label such as "Hinted Residual (hint noise 1, self P
     0.5 K 3)" holds a comma itself: the longest known label wins; an unknown name stays as

@@ -99,6 +99,15 @@ def rewrite(out: Path, text: str) -> None:
     draw_plots(out, read_config(out / "config.yaml"), rows, with_curves(out, read_runs(out)))
 
 
+def altitude_bands(out: Path, edges: list[float]) -> str:
+    """``table --by-altitude``: the median errors by altitude band, from the predictions."""
+    from orchestration.experiment.results import read_runs
+    from orchestration.experiment.tables import by_altitude
+    from trainer.predictions import predictions_in, read_predictions
+
+    return by_altitude(read_predictions(predictions_in(out)), read_runs(out), edges)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hinted-experiment",
@@ -142,6 +151,15 @@ def _parser() -> argparse.ArgumentParser:
         "tables of an --out folder from predictions.csv and runs.json alone.",
     )  # fmt: skip
     t.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
+    t.add_argument(
+        "--by-altitude",
+        type=float,
+        nargs="+",
+        metavar="M",
+        default=None,
+        help="also print each row set's median lateral error in altitude bands between these "
+        "altitudes (metres, ascending; e.g. 1000 2000 3000 5000)",
+    )
     mode = t.add_mutually_exclusive_group()
     mode.add_argument("--check", action="store_true", help="fail unless table.md matches")
     mode.add_argument(
@@ -197,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             if args.write:
                 rewrite(args.folder, text)
+            if args.by_altitude is not None:
+                print(altitude_bands(args.folder, args.by_altitude))
             return 0
         if args.command == "merge":
             merge(args.folder, args.sources)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -235,3 +237,63 @@ def recompute(out: Path) -> str:
     reference = cfg.reference if cfg is not None else []
     posed = cfg is not None and cfg.dataset is not None
     return render_tables(summarize(rows, runs), runs, reference, posed, summarize_modes(rows))
+
+
+def by_altitude(rows: list[dict[str, Any]], runs: dict[str, Any], edges: Sequence[float]) -> str:
+    """``table --by-altitude``: each row set's median lateral error per model in altitude
+    bands (``edges`` in metres, ascending: bands [edges[i], edges[i + 1])), the mean over
+    seeds of each seed's median, with each band's sample count and, where samples have
+    modes, how many are many-valued. From the predictions alone; not part of table.md."""
+    if len(edges) < 2 or any(b <= a for a, b in itertools.pairwise(edges)):
+        raise TrainerError(
+            f"--by-altitude {list(edges)}: give at least two ascending altitudes, metres"
+        )
+    if rows and "altitude" not in rows[0]:
+        raise TrainerError("--by-altitude: these predictions have no altitude (posed images)")
+    bands = list(itertools.pairwise(edges))
+    # (start, model, band) -> seed -> lateral errors; (start, band) -> sample indices
+    errors: dict[tuple[str, str, int], dict[str, list[float]]] = defaultdict(
+        lambda: defaultdict(list)
+    )
+    samples: dict[tuple[str, int], set[tuple[str, str]]] = defaultdict(set)
+    many: dict[tuple[str, int], set[tuple[str, str]]] = defaultdict(set)
+    for r in rows:
+        altitude = float(r["altitude"])
+        band = next((i for i, (lo, hi) in enumerate(bands) if lo <= altitude < hi), None)
+        if band is None:
+            continue
+        start = str(r["start"])
+        errors[(start, str(r["model"]), band)][str(r["seed"])].append(float(r["lateral_m"]))
+        sample = (str(r["seed"]), str(r["index"]))
+        samples[(start, band)].add(sample)
+        if str(r.get("modes") or "1") not in ("", "1"):
+            many[(start, band)].add(sample)
+    order = [TRIVIAL, FIX, *runs["models"]]
+    starts = [s for s in (*STARTS, *sorted({k[0] for k in errors} - set(STARTS))) if any(
+        k[0] == s for k in errors
+    )]  # fmt: skip
+    heads = [f"{lo:,.0f}-{hi:,.0f} m" for lo, hi in bands]
+    lines = [
+        "Median lateral error (m) by the sample's true altitude: the mean over seeds of each "
+        "seed's median in each band.",
+    ]
+    for start in starts:
+        seeds = {seed for (s, _m, _b), per in errors.items() if s == start for seed in per}
+        counts = [len(samples[(start, b)]) // max(1, len(seeds)) for b in range(len(bands))]
+        where = [
+            f"{n} ({len(many[(start, b)]) // max(1, len(seeds))} many-valued)"
+            if any(many.values())
+            else str(n)
+            for b, n in enumerate(counts)
+        ]
+        lines += ["", f"Row set: {start}", "", "| model | " + " | ".join(heads) + " |"]
+        lines.append("|---|" + "---:|" * len(bands))
+        lines.append("| samples | " + " | ".join(where) + " |")
+        for model in order:
+            cells = []
+            for b in range(len(bands)):
+                per = errors.get((start, model, b))
+                cells.append(f"{np.mean([np.median(v) for v in per.values()]):,.0f}" if per else "")
+            if any(cells):
+                lines.append(f"| {model} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
