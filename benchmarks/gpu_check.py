@@ -134,10 +134,34 @@ def main(argv: list[str] | None = None) -> int:
     tmp = args.out or args.tmp
     tmp.mkdir(parents=True, exist_ok=True)
     cache = tmp / "cache"
-    os.environ["HINTED_CACHE_DIR"] = str(cache)  # the generators' region, built once
-    os.environ["HINTED_SYNTHETIC_SIZE"] = "512" if smoke else "4096"
-    if smoke:
-        os.environ["HINTED_ALTITUDE"] = "300,400"  # a footprint that fits the small region
+    # for the generators it starts (they read the environment); put back on return, so a
+    # caller in the same process (the test suite) does not inherit them
+    env = {
+        "HINTED_CACHE_DIR": str(cache),  # the generators' region, built once
+        "HINTED_SYNTHETIC_SIZE": "512" if smoke else "4096",
+        **({"HINTED_ALTITUDE": "300,400"} if smoke else {}),  # fits the small region
+    }
+    before = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        return _check(args, smoke, tmp, backbone, size, batch, n_gen)
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _check(
+    args: argparse.Namespace,
+    smoke: bool,
+    tmp: Path,
+    backbone: str,
+    size: int,
+    batch: int,
+    n_gen: int,
+) -> int:
     gen_args: list[str] = []
     rows: list[tuple[str, str]] = []
     t0 = time.perf_counter()
