@@ -9,9 +9,9 @@ pixels wide. It is made in two exact steps:
 2. the mean of each 2 x 2 group of neighbours, lightly sharpened: the separable kernel
    ``[-a, 1 + a, 1 + a, -a] / 2`` on the step-1 pixels (``a = SHARPEN``), so that a rung
    pixel is a box two of its own pixels wide (zero response at its own Nyquist frequency,
-   which the pitch would otherwise fold back as moire) with the blur of the later bilinear
-   tap taken back out (the tap adds s^2/6 to the kernel's variance; the sharpening
-   subtracts s^2/6).
+   which the pitch would otherwise fold back as moire) with part of the blur of the later
+   bilinear tap taken back out (the tap adds s^2/6 to the kernel's variance; a = 1/12
+   would subtract all of it, a = 1/24 half).
 
 A rung pixel ``i`` is centred on level-0 edge coordinate ``(i + 1) * sx`` (between step-1
 pixels ``i`` and ``i + 1``), with ``sx = W / W_j`` exactly (``W_j = round(W / s)``), so the
@@ -25,10 +25,13 @@ check reads rung pixels whose kernels all overlap it.
 Which rung renders an altitude (``rung_index``): the one whose pitch is at most
 ``PITCH`` of an output pixel, the largest such. Measured against the tests' 4 x 4
 supersampled reference (tests/test_antialias.py's patterns, markers and the shared real
-areas; benchmarks/README.md): 8 rungs an octave at 0.55 keep every pattern's grey within
-1.3x the reference's but one (the 2 px checker at 2.5 km, yaw 37 degrees: 1.43x) and
-correlate 0.997 with it on real areas; 4 rungs an octave 1.66x and 0.997; 2 rungs 1.7x
-and 0.993; without the sharpening (8 rungs) 0.994.
+areas; benchmarks/README.md): 8 rungs an octave at 0.55 with a = 1/24 keep every pattern's
+grey within 1.13x the reference's (the tests allow the exact filter 1.3x) and correlate
+0.996 with it on real areas. Measured alternatives: a = 1/12 (all the tap's blur taken
+out) correlates 0.997 but leaves the 2 px checker at 2.5 km, yaw 37 degrees, at 1.43x;
+a = 1/16 1.27x and 0.9967; no sharpening 0.91x but 0.994; 4 rungs an octave 1.66x (the
+2 px checker at 2 km, whatever a); 2 rungs 1.66x (and 0.993 at a = 1/12); a pitch of 0.5 aliases
+(1 px checker 12x at 3.7 km).
 """
 
 from __future__ import annotations
@@ -47,9 +50,9 @@ LADDER_STEPS = 8
 """Rungs an octave (measured, see the module docstring)."""
 PITCH = 0.55
 """A rung renders output pixels at least 1 / PITCH of its pixels wide."""
-SHARPEN = 1.0 / 12.0
-"""The sharpening that takes the bilinear tap's blur (variance s^2 / 6) back out."""
-LADDER_VERSION = 1
+SHARPEN = 1.0 / 24.0
+"""The sharpening: half the bilinear tap's blur (variance s^2 / 6) taken back out."""
+LADDER_VERSION = 2  # 2: SHARPEN 1/24 (was 1/12)
 """Bump when a rung's content changes: it is part of a cached rung's key."""
 _STRIP = 1024  # rows of the second step at a time: bounds its float32 scratch
 

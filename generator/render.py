@@ -23,11 +23,12 @@ use it where throughput matters more than those frequencies.
 
 ``ladder`` is one bilinear tap per output pixel from a rung of prefiltered copies of the
 scene between the octaves (``generator/ladder.py``: 8 rungs an octave, each a box two of
-its pixels wide, sharpened to take the tap's blur back out, the rung whose pitch is at
-most 0.55 of an output pixel). It nearly matches the exact filter (correlation 0.997
-with the reference on the real areas; moire within 1.3x the reference's on every
-pattern of tests/test_antialias.py but the 2 px checker at 2.5 km and 37 degrees,
-1.43x). It costs one warp a crop, as the fast filter does, but from a rung about twice
+its pixels wide, sharpened to take half the tap's blur back out, the rung whose pitch
+is at most 0.55 of an output pixel). It nearly matches the exact filter (correlation
+0.996 with the reference on the real areas; moire within 1.3x the reference's on every
+pattern, altitude and yaw of tests/test_antialias.py, though a few grey levels above
+it at some altitudes between those, where the reference's rotated box cancels a
+checker that the rungs' axis-aligned one does not). It costs one warp a crop, as the fast filter does, but from a rung about twice
 as fine as the fast filter's octave, so each crop reads about twice the source: about
 two thirds of the fast filter's rate at 224 x 224 and 2-3 km (0.66, measured), 0.84
 of it at 64 x 64 and 300-600

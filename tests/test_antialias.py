@@ -16,7 +16,7 @@ import pytest
 from generator.cache import PreparedScene, SceneCache, prepare_in_memory
 from generator.camera import PoseSampler
 from generator.regions import build_region, descriptor_for
-from generator.render import Renderer, exact_plan, warp_matrix
+from generator.render import Filter, Renderer, exact_plan, warp_matrix
 from generator.scenes import Grid, SceneSource
 from protocols import Camera, Pose
 from tests.conftest import FAKE_ORIGIN, SHARED_DATA
@@ -68,12 +68,13 @@ def centre_pose(altitude: float, yaw_deg: float) -> Pose:
     return Pose(x=LEFT + N * 5.0, y=TOP - N * 5.0, altitude=altitude, yaw=math.radians(yaw_deg))
 
 
+@pytest.mark.parametrize("filter", ["exact", "ladder"])
 @pytest.mark.parametrize("pattern", ["checker1", "checker2", "sine40m"])
 def test_patterns_above_nyquist_render_as_grey_as_the_reference(
-    patterns: dict[str, PreparedScene], pattern: str
+    patterns: dict[str, PreparedScene], pattern: str, filter: Filter
 ) -> None:
     scene = patterns[pattern]
-    renderer = Renderer(scene, CAM, "exact")
+    renderer = Renderer(scene, CAM, filter)
     worst = []
     for altitude in ALTITUDES:
         for yaw in YAWS:

@@ -19,7 +19,6 @@ from generator.scenes import SceneSource
 from protocols import Camera, Pose
 from tests import test_antialias as antialias
 from tests.test_antialias import (
-    ALTITUDES,
     CAM,
     OSCD,
     YAWS,
@@ -66,27 +65,32 @@ def test_the_rungs_asked_for_cover_the_range_and_no_more() -> None:
 
 
 @pytest.mark.parametrize("pattern", ["checker1", "checker2", "sine40m"])
-def test_patterns_above_nyquist_render_nearly_as_grey_as_the_reference(
+def test_patterns_stay_as_grey_as_the_reference_between_and_at_the_rungs(
     patterns: dict[str, PreparedScene], pattern: str
 ) -> None:
-    """Measured worst: 1.2x (1 px checker), 1.43x (2 px checker at 2.5 km, 37 degrees,
-    where the reference's rotated box cancels more than the rungs' axis-aligned one) and
-    1.07x (40 m sinusoid); the exact filter is held to 1.3x."""
+    """tests/test_antialias.py holds the ladder to the exact filter's 1.3x at its altitudes
+    (measured worst 1.13x: the 2 px checker at 2.5 km, 37 degrees). Across the default
+    range (its ends, middle, halfway between two rungs and either side of a rung's switch)
+    the reference's rotated box nearly cancels the checkers at some altitudes (grey sd
+    1.3 to 3 at 2.6 to 2.75 km, 37 degrees) where the rungs' axis-aligned one leaves a few
+    grey levels: there the bound is 6 grey levels above the reference (measured worst 5.5:
+    the 2 px checker at 2,633 m, 7.5 against 2.0, on a 240-level contrast); the fast
+    filter leaves 34 above it at 3 km."""
     scene = patterns[pattern]
     renderer = Renderer(scene, CAM, "ladder")
     fast = Renderer(scene, CAM, "fast")
-    for altitude in ALTITUDES:
+    for altitude in _between_and_at_the_ends(2000.0, 3000.0):
         for yaw in YAWS:
             pose = centre_pose(altitude, yaw)
             ref = reference(scene, pose, CAM).std()
             got = renderer.render(pose).astype(float).std()
-            assert got <= 1.5 * ref + 0.5, (
+            assert got <= 1.3 * ref + 0.5 or got <= ref + 6.0, (
                 f"{pattern} at {altitude:.0f} m, yaw {yaw}: grey sd {got:.1f}, reference {ref:.1f}"
             )
     # and the test can fail: the fast filter, the same cost a crop, does
     pose = centre_pose(3000.0, 0.0)
     if pattern == "checker2":
-        assert fast.render(pose).astype(float).std() > 1.5 * reference(scene, pose, CAM).std()
+        assert fast.render(pose).astype(float).std() > reference(scene, pose, CAM).std() + 30.0
 
 
 def _between_and_at_the_ends(lo: float, hi: float) -> list[float]:
