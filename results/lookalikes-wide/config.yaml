@@ -1,0 +1,77 @@
+name: lookalikes-wide
+description: synthetic region 10 km with three 4 km look-alike copies, 1-5 km, 40
+  degrees, small CNN at 64 x 64
+generator:
+  synthetic_size: 1024
+  synthetic_lookalike_px: 400
+  width: 64
+  height: 64
+  hfov_deg: 40
+  batch_size: 64
+  altitude:
+  - 1000
+  - 5000
+generators: 2
+dataset: null
+reference: []
+backbone: small
+pretrained: false
+precision: auto
+steps: 10000
+lr: 0.0003
+seeds:
+- 0
+eval_count: 500
+eval_seed: 12345
+eval_every: 2500
+max_iter: 30
+tol: 0.001
+informed_sigma: 1280.0
+informed_heading: 30.0
+informed_more:
+- 2560.0
+device: null
+timeout: 600.0
+whitening_poses: 10000
+multi_hints: 16
+multi_choose:
+- consensus
+models:
+- hint_self: 0.0
+  hint_self_steps: 3
+  hint_sigma:
+  - 0.2
+  - 0.2
+  - 0.2
+  - 0.5
+  - 0.5
+  hint_mixture: null
+  label: PoseNet2
+  kind: posenet2
+  lr: null
+  precision: null
+- hint_self: 0.0
+  hint_self_steps: 3
+  hint_sigma:
+  - 0.5
+  - 0.5
+  - 0.5
+  - 0.5
+  - 0.5
+  hint_mixture: null
+  label: Hinted Residual (hint noise 0.5)
+  kind: hinted_residual
+  lr: null
+  precision: null
+sweep_kind: hinted_residual
+sweep_scales:
+- 0.05
+- 0.1
+- 0.2
+- 0.5
+- 1.0
+sweep_mixture:
+- 0.05
+- 0.2
+- 1.0
+sweep_steps: null
