@@ -28,6 +28,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+from unittest import mock
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -141,16 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         "HINTED_SYNTHETIC_SIZE": "512" if smoke else "4096",
         **({"HINTED_ALTITUDE": "300,400"} if smoke else {}),  # fits the small region
     }
-    before = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
+    with mock.patch.dict(os.environ, env):  # restores the environment as it was
         return _check(args, smoke, tmp, backbone, size, batch, n_gen)
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _check(

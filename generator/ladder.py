@@ -30,8 +30,8 @@ grey within 1.13x the reference's (the tests allow the exact filter 1.3x) and co
 0.996 with it on real areas. Measured alternatives: a = 1/12 (all the tap's blur taken
 out) correlates 0.997 but leaves the 2 px checker at 2.5 km, yaw 37 degrees, at 1.43x;
 a = 1/16 1.27x and 0.9967; no sharpening 0.91x but 0.994; 4 rungs an octave 1.66x (the
-2 px checker at 2 km, whatever a); 2 rungs 1.66x (and 0.993 at a = 1/12); a pitch of 0.5 aliases
-(1 px checker 12x at 3.7 km).
+2 px checker at 2 km, whatever a); 2 rungs 1.66x (and 0.993 at a = 1/12); a pitch of 0.5
+aliases (1 px checker 12x at 3.7 km).
 """
 
 from __future__ import annotations

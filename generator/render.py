@@ -28,11 +28,11 @@ is at most 0.55 of an output pixel). It nearly matches the exact filter (correla
 0.996 with the reference on the real areas; moire within 1.3x the reference's on every
 pattern, altitude and yaw of tests/test_antialias.py, though a few grey levels above
 it at some altitudes between those, where the reference's rotated box cancels a
-checker that the rungs' axis-aligned one does not). It costs one warp a crop, as the fast filter does, but from a rung about twice
-as fine as the fast filter's octave, so each crop reads about twice the source: about
-two thirds of the fast filter's rate at 224 x 224 and 2-3 km (0.66, measured), 0.84
-of it at 64 x 64 and 300-600
-m, several times the exact filter's (benchmarks/README.md). Its rungs take about 2.3x
+checker that the rungs' axis-aligned one does not). It costs one warp a crop, as the
+fast filter does, but from a rung about twice as fine as the fast filter's octave, so
+each crop reads about twice the source: about two thirds of the fast filter's rate at
+224 x 224 and 2-3 km (0.66, measured), 0.84 of it at 64 x 64 and 300-600 m, several
+times the exact filter's (benchmarks/README.md). Its rungs take about 2.3x
 the cache entry's memory for the default altitudes; they are built on first use, or
 ahead for a stream's altitude range, and cached beside the scene.
 
