@@ -32,7 +32,7 @@ from generator.errors import (
     UnknownSceneError,
 )
 from generator.regions import Region
-from generator.render import RenderContext, Renderer
+from generator.render import RenderContext, Renderer, limit_rungs
 from generator.render import overview as overview_image
 from generator.serving import RequestLimits, ServerLimits
 from generator.viewer import add_viewer
@@ -276,6 +276,8 @@ def create_app(
         version="2",
     )
     scenes = {s.id: s for s in region.scenes}
+    for s in region.scenes:  # the ladder's rungs: the stream's altitudes' only, built on first use
+        limit_rungs(s, render)
     app.add_middleware(RequestLimits, limits=limits or ServerLimits())
 
     add_error_handlers(app)

@@ -23,7 +23,7 @@ from generator.cache import PreparedScene
 from generator.camera import PoseSampler
 from generator.errors import RegionError
 from generator.regions import Region
-from generator.render import RenderContext, Renderer, prepare_rungs
+from generator.render import RenderContext, Renderer, limit_rungs, prepare_rungs
 from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, modes_of, poses_array
 
 
@@ -91,7 +91,9 @@ class BatchMaker:
             name=region.name,
         )
         self.renderers = {s.id: Renderer(s, camera, render.filter) for s in region.scenes}
-        for s in self.scenes:  # the ladder filter's rungs for these altitudes, ahead of the stream
+        for s in region.scenes:  # the ladder filter's rungs: these altitudes' only
+            limit_rungs(s, render)
+        for s in self.scenes:  # and built ahead of the stream
             prepare_rungs(s, render)
 
     def sample(self, seed: int, scene_index: int | None = None) -> Sample:

@@ -24,7 +24,7 @@ import socket
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,9 +91,19 @@ class Rungs:
     """A scene's rungs, shared by every renderer of it across threads: each is built or
     opened once (``PreparedScene.rung``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, allowed: frozenset[tuple[int, int]] | None = None) -> None:
         self._held: dict[tuple[int, int], Rung] = {}
         self._lock = threading.Lock()
+        # (j, steps) the renderers may build (generator.render.limit_rungs); None: any
+        self._allowed = allowed
+
+    def allow(self, js: Iterable[int], steps: int) -> None:
+        """Add rungs to those renderers may build, which from the first call are only those."""
+        with self._lock:
+            self._allowed = (self._allowed or frozenset()) | {(j, steps) for j in js}
+
+    def allowed(self, j: int, steps: int) -> bool:
+        return self._allowed is None or (j, steps) in self._allowed
 
     def get(self, scene: PreparedScene, j: int, steps: int) -> Rung:
         hit = self._held.get((j, steps))
@@ -108,12 +118,13 @@ class Rungs:
     def held(self) -> list[Rung]:
         return list(self._held.values())
 
-    # a scene sent to another process (pickled) takes none along: it opens them again there
+    # a scene sent to another process (pickled) takes no rung along, only which it may
+    # build: it opens them again there
     def __getstate__(self) -> dict[str, object]:
-        return {}
+        return {"allowed": self._allowed}
 
     def __setstate__(self, state: dict[str, object]) -> None:
-        self.__init__()  # type: ignore[misc]
+        self.__init__(state.get("allowed"))  # type: ignore[misc]
 
 
 def _rung(scene: PreparedScene, j: int, steps: int) -> Rung:
@@ -143,6 +154,9 @@ def _rung(scene: PreparedScene, j: int, steps: int) -> Rung:
     loaded = _load_rung(folder)
     assert loaded is not None
     return loaded
+
+
+_RUNG_VERSION = re.compile(r"^[^.].*-v(\d+)$")  # a published rung's folder (_rung)
 
 
 def _load_rung(folder: Path) -> Rung | None:
@@ -229,7 +243,18 @@ class SceneCache:
                     removed.append(tmp)
         if removed:
             log.info("removed %d unfinished cache entries of dead builds", len(removed))
-        return removed
+        # rungs an earlier LADDER_VERSION built: no key asks for them again
+        rungs = self.root / "rungs"
+        old = [
+            d
+            for d in (rungs.iterdir() if rungs.is_dir() else ())
+            if (m := _RUNG_VERSION.search(d.name)) and int(m[1]) < LADDER_VERSION
+        ]
+        for d in old:
+            shutil.rmtree(d, ignore_errors=True)
+        if old:
+            log.info("removed %d ladder rungs of earlier versions from %s", len(old), rungs)
+        return removed + old
 
     def entry(self, key: str) -> Path:
         return self.root / "scenes" / key

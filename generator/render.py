@@ -30,11 +30,13 @@ pattern, altitude and yaw of tests/test_antialias.py, though a few grey levels a
 it at some altitudes between those, where the reference's rotated box cancels a
 checker that the rungs' axis-aligned one does not). It costs one warp a crop, as the
 fast filter does, but from a rung about twice as fine as the fast filter's octave, so
-each crop reads about twice the source: about two thirds of the fast filter's rate at
-224 x 224 and 2-3 km (0.66, measured), 0.84 of it at 64 x 64 and 300-600 m, several
-times the exact filter's (benchmarks/README.md). Its rungs take about 2.3x
-the cache entry's memory for the default altitudes; they are built on first use, or
-ahead for a stream's altitude range, and cached beside the scene.
+each crop copies out about twice the source: 0.85 to 0.90 of the fast filter's rate
+at 224 x 224 and 2-3 km, 0.87 to 0.88 at 64 x 64 and 300-600 m, about 11x the exact
+filter's at 224 px (benchmarks/README.md). Its rungs take about 1.3x the cache
+entry's memory for the default altitudes (the entry with them 2.3x); only the rungs a
+service's camera and altitudes ask for are built (``limit_rungs``: ahead for a stream,
+on first use for a preview), and cached beside the scene; a crop at another altitude
+or lens is drawn with the exact filter.
 
 The exact and fast filters read only pixels within one source pixel of the footprint, so
 the no-data check of the footprint (``check_valid``) stays exact for either; the ladder's
@@ -164,14 +166,20 @@ class Renderer:
             out = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
         if self.filter == "ladder":
             self._ladder(pose, out)
-            return out
-        if self.filter == "exact":
+        else:
+            self._octaves(pose, out, self.filter)
+        return out
+
+    def _octaves(self, pose: Pose, out: npt.NDArray[np.uint8], filter: Filter) -> None:
+        """The exact or the fast filter: warps from the pyramid's octaves."""
+        cam = self.camera
+        if filter == "exact":
             level, k = exact_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels))
         else:
             level, k = fast_plan(cam, pose.altitude, self.grid.pixel_size, len(self._levels)), 1
         if k == 1:
             self._warp(pose, cam, level, out)
-            return out
+            return
         fine_cam = self._fine_cams.get(k)
         if fine_cam is None:
             fine_cam = Camera(width=cam.width * k, height=cam.height * k, hfov_deg=cam.hfov_deg)
@@ -183,13 +191,17 @@ class Renderer:
         self._warp(pose, fine_cam, level, fine)
         # an integer factor: INTER_AREA is the exact k x k box average
         cv2.resize(fine, (cam.width, cam.height), dst=out, interpolation=cv2.INTER_AREA)
-        return out
 
     def _ladder(self, pose: Pose, out: npt.NDArray[np.uint8]) -> None:
         """One bilinear tap per output pixel from the rung for this altitude."""
         j = rung_index(self.camera.gsd(pose.altitude) / self.grid.pixel_size, LADDER_STEPS)
         if j is None:  # no coarser than level 0: a bilinear tap of it cannot alias
             self._warp(pose, self.camera, 0, out)
+            return
+        if not self.scene.rungs.allowed(j, LADDER_STEPS):
+            # not a rung the service's camera and altitudes ask for (a preview or a render
+            # request at another altitude or lens): the exact filter, which builds nothing
+            self._octaves(pose, out, "exact")
             return
         rung = self.scene.rung(j, LADDER_STEPS)
         m = rung.matrix(warp_matrix(pose, self.camera, self.grid, 0))
@@ -257,13 +269,24 @@ class Renderer:
         return out
 
 
-def prepare_rungs(scene: PreparedScene, render: RenderContext) -> int:
-    """Build (or open) ahead every rung the ladder filter renders ``render``'s altitudes
-    from, so no crop of a stream waits for one; the number of rungs (none for the other
-    filters)."""
+def limit_rungs(scene: PreparedScene, render: RenderContext) -> list[int]:
+    """Let the ladder filter build, of ``scene``'s rungs, only those ``render``'s camera and
+    altitudes ask for (with those of any context limited before): its renderers draw any
+    other altitude or lens with the exact filter, so a client asking many altitudes of a
+    preview or a render server makes it build nothing. The rungs (none for the other
+    filters). A scene no context limits builds any rung on first use."""
     if render.filter != "ladder":
-        return 0
+        return []
     js = rungs_for(render.camera, render.altitude_range, scene.grid.pixel_size, LADDER_STEPS)
+    scene.rungs.allow(js, LADDER_STEPS)
+    return js
+
+
+def prepare_rungs(scene: PreparedScene, render: RenderContext) -> int:
+    """Limit ``scene``'s rungs to ``render``'s (``limit_rungs``) and build (or open) them
+    ahead, so no crop of a stream waits for one; the number of rungs (none for the other
+    filters)."""
+    js = limit_rungs(scene, render)
     for j in js:
         scene.rung(j, LADDER_STEPS)
     return len(js)

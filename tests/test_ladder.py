@@ -4,6 +4,7 @@ pixel, held to the same 4 x 4 supersampled reference as the exact filter
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,15 @@ import pytest
 
 from generator.cache import PreparedScene, SceneCache
 from generator.camera import PoseSampler
-from generator.ladder import LADDER_STEPS, PITCH, build_rung, rung_index, rung_scale, rungs_for
+from generator.ladder import (
+    LADDER_STEPS,
+    LADDER_VERSION,
+    PITCH,
+    build_rung,
+    rung_index,
+    rung_scale,
+    rungs_for,
+)
 from generator.regions import build_region, load_scene
 from generator.render import RenderContext, Renderer, prepare_rungs
 from generator.scenes import SceneSource
@@ -164,8 +173,10 @@ def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
     fake_tile: Path, tmp_path: Path
 ) -> None:
     """``filter: ladder`` reaches every part that renders: the stream's batches (rungs
-    built ahead for its altitudes), the REST preview (any altitude, rungs on first use)
-    and hinted-crops; each crop is the ladder renderer's, not another filter's."""
+    built ahead for its altitudes), the REST preview and hinted-crops; each crop is the
+    ladder renderer's, not another filter's. Outside the stream's altitudes the preview
+    draws with the exact filter and builds no rung (a client asking many altitudes costs
+    the server no disk)."""
     from fastapi.testclient import TestClient
 
     from generator.api import create_app
@@ -186,17 +197,58 @@ def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
     assert not np.array_equal(frame, Renderer(scene, cam, "exact").render(sample.pose))
 
     client = TestClient(create_app(region, render, max_size=256))
-    pose = Pose(x=600500.0, y=4999500.0, altitude=260.0, yaw=0.5)  # above the stream's range
-    r = client.get(
-        "/preview",
-        params={"scene": "fake", "x": pose.x, "y": pose.y, "altitude": 260, "yaw": 0.5},
+    folders = sorted((tmp_path / "c" / "rungs").iterdir())
+
+    def preview(pose: Pose, side: int = 32) -> np.ndarray:
+        r = client.get(
+            "/preview",
+            params={"scene": "fake", "x": pose.x, "y": pose.y, "altitude": pose.altitude}
+            | {"yaw": pose.yaw, "width": side, "height": side},
+        )
+        assert r.status_code == 200, r.text
+        return cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+    inside = Pose(x=600500.0, y=4999500.0, altitude=180.0, yaw=0.5)
+    ladder = Renderer(scene, cam, "ladder").render(inside)
+    assert np.array_equal(preview(inside), ladder)
+    assert not np.array_equal(ladder, Renderer(scene, cam, "exact").render(inside))
+    # another lens (coarser pixels at the same altitude) asks for a rung the stream's
+    # does not: the exact filter's crop, and no rung built
+    lens = Camera(width=20, height=20)
+    assert rung_index(lens.gsd(180.0) / 10.0) not in rungs_for(cam, (150.0, 200.0), 10.0)
+    assert np.array_equal(preview(inside, 20), Renderer(scene, lens, "exact").render(inside))
+    assert not np.array_equal(
+        Renderer(scene, lens, "exact").render(inside), Renderer(scene, lens, "fast").render(inside)
     )
-    assert r.status_code == 200, r.text
-    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
-    assert np.array_equal(img, Renderer(scene, cam, "ladder").render(pose))
+    assert sorted((tmp_path / "c" / "rungs").iterdir()) == folders
+    assert len(scene.rungs.held()) == len(folders)
+    # a scene sent to another process keeps the limit (and opens its rungs again there)
+    sent = pickle.loads(pickle.dumps(scene.rungs))
+    assert sent.held() == [] and sent.allowed(0, LADDER_STEPS) and not sent.allowed(1, LADDER_STEPS)
 
     out = tmp_path / "crops"
     args = ["--out", str(out), "--count", "1", "--source", str(fake_tile)]
     args += ["--cache", str(tmp_path / "c2"), "--width", "32", "--height", "32"]
     assert crops_main([*args, "--altitude", "150", "200", "--filter", "ladder"]) == 0
     assert any((tmp_path / "c2" / "rungs").iterdir())  # its own cache: it built them
+
+
+def test_rungs_of_an_earlier_version_are_swept(fake_tile: Path, tmp_path: Path) -> None:
+    """A cache opened after a rung's content changed (LADDER_VERSION) drops the rungs no
+    key asks for any more, and keeps the current ones and builds in progress."""
+    cache = SceneCache(tmp_path / "c")
+    scene = load_scene(SceneSource(fake_tile), cache=cache)
+    prepare_rungs(
+        scene, RenderContext(Camera(width=16, height=16), (400.0, 700.0), filter="ladder")
+    )
+    current = sorted((cache.root / "rungs").iterdir())
+    assert current and all(f.name.endswith(f"-v{LADDER_VERSION}") for f in current)
+    stale = [cache.root / "rungs" / f"{scene.path.name}-8-{j}-v{v}" for j, v in ((3, 1), (4, 0))]  # type: ignore[union-attr]
+    for f in stale:
+        f.mkdir()
+        (f / "pixels.npy").write_bytes(b"old")
+    building = cache.root / "rungs" / f".{scene.path.name}-8-5-v1.tmp-live"  # type: ignore[union-attr]
+    building.mkdir()
+    removed = cache.sweep()  # as a cache opened now does
+    assert sorted(removed) == sorted(stale)
+    assert sorted(p for p in (cache.root / "rungs").iterdir() if p != building) == current
