@@ -252,3 +252,39 @@ def test_rungs_of_an_earlier_version_are_swept(fake_tile: Path, tmp_path: Path) 
     removed = cache.sweep()  # as a cache opened now does
     assert sorted(removed) == sorted(stale)
     assert sorted(p for p in (cache.root / "rungs").iterdir() if p != building) == current
+
+
+def test_a_rung_built_in_strips_equals_one_built_whole(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Strips and bands of a few rows (so that a small image spans many of each) give the
+    rung that OpenCV's area resample of the whole image and the same sharpened 2 x 2
+    mean over it give, with and without a mask: nothing lost or doubled at a strip's or
+    a band's edge."""
+    from generator import ladder
+
+    monkeypatch.setattr(ladder, "_STRIP", 16)
+    monkeypatch.setattr(ladder, "_BAND", 5)
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (203, 187, 3), dtype=np.uint8)
+    valid = rng.random(img.shape[:2]) > 0.05
+    valid[:40, :50] = False
+    a = ladder.SHARPEN
+    k = np.array([-a, 1 + a, 1 + a, -a], np.float32) / 2
+
+    def second(x: np.ndarray) -> np.ndarray:
+        padded = cv2.copyMakeBorder(x, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+        h, w = x.shape[:2]
+        return cv2.sepFilter2D(padded, cv2.CV_32F, k, k, anchor=(0, 0))[: h - 1, : w - 1]
+
+    for j in (1, 5, 11, 20):
+        hj, wj = ladder._sizes(*img.shape[:2], j, LADDER_STEPS)
+
+        def area(x: np.ndarray, size: tuple[int, int] = (wj, hj)) -> np.ndarray:
+            return cv2.resize(x.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+
+        whole = second(area(img))
+        n, d = second(area(img * valid[..., None])), second(area(valid))[..., None]
+        masked = np.where(d > 1e-3, n / np.maximum(d, 1e-3), 0.0)
+        for v, want in ((None, whole), (valid, masked)):
+            got = build_rung(img, v, j).pixels.astype(int)
+            diff = np.abs(got - np.clip(np.rint(want), 0, 255))
+            assert got.shape == want.shape and diff.max() <= 1 and (diff > 0).mean() < 1e-3
