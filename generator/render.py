@@ -26,9 +26,10 @@ scene between the octaves (``generator/ladder.py``: 8 rungs an octave, each a bo
 its pixels wide, sharpened to take half the tap's blur back out, the rung whose pitch
 is at most 0.55 of an output pixel). It nearly matches the exact filter (correlation
 0.996 with the reference on the real areas; moire within 1.3x the reference's on every
-pattern, altitude and yaw of tests/test_antialias.py, though a few grey levels above
-it at some altitudes between those, where the reference's rotated box cancels a
-checker that the rungs' axis-aligned one does not). It costs one warp a crop, as the
+pattern, altitude and yaw of tests/test_antialias.py, though above that at 19 of 366
+patterns, altitudes and yaws scanned every 50 m from 1 to 4 km: a few grey levels where
+the reference's rotated box cancels a checker that the rungs' axis-aligned one does
+not, at most 11 more on a 20 m checker at 1.85 km, 1.36x the reference's). It costs one warp a crop, as the
 fast filter does, but from a rung about twice as fine as the fast filter's octave, so
 each crop copies out about twice the source: 0.85 to 0.90 of the fast filter's rate
 at 224 x 224 and 2-3 km, 0.87 to 0.88 at 64 x 64 and 300-600 m, about 11x the exact
