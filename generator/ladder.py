@@ -185,7 +185,8 @@ def build_rung(
     holds about a hundred MiB: building the 2 km rung of a 10980^2 scene peaked at
     852 MiB resident (level 0's mapped pages and the rung 635 of them), 1,287 with a
     mask, where the first versions, step 1 over the whole level in uint16, peaked at
-    1,734 and 2,671 (and took 8.5 s against 5.9 without a mask, 14.5 and 14.4 with)."""
+    1,734 and 2,671. Side by side it took 5.9 s without a mask where they took 8.5,
+    and 14.4 with one where they took 14.5."""
     height, width = level0.shape[:2]
     hj, wj = _sizes(height, width, j, steps)
     sx, sy = width / wj, height / hj
