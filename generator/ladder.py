@@ -113,7 +113,9 @@ def _sizes(height: int, width: int, j: int, steps: int) -> tuple[int, int]:
 def area_taps(n: int, m: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.float32]]:
     """An exact area resample of ``n`` pixels to ``m`` as taps: (m, T) source indices and
     weights, output ``i`` the mean of the source over ``[i n/m, (i + 1) n/m)``, partial
-    pixels weighted by their overlap (what ``cv2.INTER_AREA`` computes)."""
+    pixels weighted by their overlap (what ``cv2.INTER_AREA`` computes; written out
+    because ``cv2.resize`` of a strip of rows would place the strip's own grid, not the
+    whole scene's, so a rung built a strip at a time needs the taps themselves)."""
     f = n / m
     lo = np.arange(m) * f
     hi = np.minimum(lo + f, n)

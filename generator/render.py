@@ -33,11 +33,11 @@ not, at most 11 more on a 20 m checker at 1.85 km, 1.36x the reference's). It co
 one warp a crop, as the fast filter does, but from a rung about twice as fine as the
 fast filter's octave, so each crop copies out about twice the source: 0.84 to 0.90 of
 the fast filter's rate at 224 x 224 and 2-3 km, 0.87 to 0.90 at 64 x 64 and 300-600 m,
-about 11x the exact filter's at 224 px (benchmarks/README.md). Its rungs take about 1.3x the cache
-entry's memory for the default altitudes (the entry with them 2.3x); only the rungs a
-service's camera and altitudes ask for are built (``limit_rungs``: ahead for a stream,
-on first use for a preview), and cached beside the scene; a crop at another altitude
-or lens is drawn with the exact filter.
+about 11x the exact filter's at 224 px (benchmarks/README.md). Its rungs take about
+1.3x the cache entry's memory for the default altitudes (the entry with them 2.3x);
+only the rungs a service's camera and altitudes ask for are built (``limit_rungs``:
+ahead for a stream, on first use for a preview), and cached beside the scene; a crop
+at another altitude or lens is drawn with the exact filter.
 
 The exact and fast filters read only pixels within one source pixel of the footprint, so
 the no-data check of the footprint (``check_valid``) stays exact for either; the ladder's
