@@ -334,6 +334,11 @@ class FakeCdse:
         self.listing_401 = 0  # listings still to refuse with 401, whatever the token
         # ids the catalogue lists as online that the download service calls offline (422)
         self.offline_on_download: set[str] = set()
+        # ids whose Nodes listing the download service answers with 422 offline, as it does
+        # for an archived product
+        self.offline_on_listing: set[str] = set()
+        # id -> the catalogue's Checksum list in place of the true one (a damaged record)
+        self.checksums: dict[str, list[dict[str, str]]] = {}
         outer = self
 
         class Catalogue(FakeServer):
@@ -439,14 +444,21 @@ class FakeCdse:
             "Online": p.online,
             "EvictionDate": "9999-12-31T23:59:59.999Z" if p.online else "2023-07-01T00:00:00.000Z",
             "S3Path": f"/eodata/Sentinel-2/MSI/{p.level}/2023/06/15/{p.name}.SAFE",
-            "Checksum": [
-                {
-                    "Value": hashlib.md5(p.zip_bytes).hexdigest(),
-                    "Algorithm": "MD5",
-                    "ChecksumDate": "2023-06-15T12:51:10.000Z",
-                },
-                {"Value": blake, "Algorithm": "BLAKE3", "ChecksumDate": "2023-06-15T12:51:10.000Z"},
-            ],
+            "Checksum": self.checksums.get(
+                p.id,
+                [
+                    {
+                        "Value": hashlib.md5(p.zip_bytes).hexdigest(),
+                        "Algorithm": "MD5",
+                        "ChecksumDate": "2023-06-15T12:51:10.000Z",
+                    },
+                    {
+                        "Value": blake,
+                        "Algorithm": "BLAKE3",
+                        "ChecksumDate": "2023-06-15T12:51:10.000Z",
+                    },
+                ],
+            ),
             "ContentDate": {
                 "Start": p.date.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z",
                 "End": p.date.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z",
@@ -584,6 +596,9 @@ class FakeCdse:
         if path.endswith("/Nodes") and s.faults.take(s.faults.errors, "/Nodes"):
             s.json(h, 503, {"detail": "Service Unavailable"})  # the download host alone
             return
+        if path.endswith("/Nodes") and p.id in self.offline_on_listing:
+            s.json(h, 422, {"detail": "Product is offline"})
+            return
         if path.endswith("/Nodes") and self.listing_401 > 0:
             self.listing_401 -= 1  # a token that died before its announced expiry
             s.json(h, 401, {"detail": "Expired signature!"})
@@ -643,6 +658,10 @@ class FakeDhus(FakeServer):
 
     def __init__(self, products: list[FakeProduct]) -> None:
         self.products = {p.id: p for p in products}
+        # id -> the OData Name (sentinelsat's product_root_dir is Name + .SAFE) in place of
+        # the product's, and the zip's Content-Disposition file name in place of NAME.zip
+        self.odata_names: dict[str, str] = {}
+        self.dispositions: dict[str, str] = {}
         super().__init__()
 
     @property
@@ -707,7 +726,7 @@ class FakeDhus(FakeServer):
                     "edit_media": base + "/$value",
                 },
                 "Id": p.id,
-                "Name": p.name,
+                "Name": self.odata_names.get(p.id, p.name),
                 "ContentType": "application/octet-stream",
                 "ContentLength": str(len(p.zip_bytes)),
                 "ChildrenNumber": "1",
@@ -814,8 +833,9 @@ class FakeDhus(FakeServer):
                     h, 202, b"", "text/plain", {"cause-message": "The product has been requested"}
                 )
                 return
+            zip_name = self.dispositions.get(p.id, f"{p.name}.zip")
             self.file(
-                h, path, p.zip_bytes, {"Content-Disposition": f'inline; filename="{p.name}.zip"'}
+                h, path, p.zip_bytes, {"Content-Disposition": f'inline; filename="{zip_name}"'}
             )
         else:
             nodes = re.findall(r"/Nodes\('([^']*)'\)", rest)

@@ -37,6 +37,7 @@ from generator.fetch.products import (
     PRODUCT_TYPES,
     Product,
     Query,
+    check_product_name,
     order_products,
     product_name,
     within,
@@ -337,6 +338,12 @@ class CdseHub:
             raise FetchError("listing its files failed: no attempt left")
         if r.status_code == 401:
             raise FetchError("the hub refused a fresh access token for the file listing")
+        if r.status_code == 422 and "offline" in r.text.lower():
+            # the download service's word, as for a file or the whole zip (transfer._fetch)
+            raise OfflineError(
+                f"{product.name}: the download service says the product is offline (HTTP 422: "
+                f"{r.text[:200].strip()}); it is archived: rerun once it is restored"
+            )
         if r.status_code in (400, 403, 404, 405, 501):
             raise NoNodesError(f"no Nodes listing (HTTP {r.status_code})")
         if r.status_code >= 400:
@@ -373,6 +380,7 @@ class CdseHub:
         )
 
     def download(self, product: Product, dest: Path, *, partial: bool) -> Path:
+        check_product_name(product.name, f"the catalogue at {self.catalogue}")
         if product.online is False:
             raise OfflineError(
                 f"{product.name} is archived (Online: false) and cannot be downloaded now; the "

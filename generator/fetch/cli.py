@@ -50,6 +50,8 @@ from generator.fetch.products import (
     geojson_wkt,
     human_size,
     parse_date,
+    shown,
+    split_unsafe,
     table,
 )
 from generator.fetch.transfer import BYTES, CANCEL, Cancelled, Retry
@@ -244,19 +246,30 @@ def make_hub(args: argparse.Namespace, creds: Credentials | None) -> Hub:
     )
 
 
-def _search(hub: Hub, query: Query, args: argparse.Namespace) -> list[Product]:
-    products = hub.search(query)
+def _search(hub: Hub, query: Query, args: argparse.Namespace) -> tuple[list[Product], int]:
+    """The matches whose names are product names, printed, and the number skipped: a name
+    that is not one (a path, say) is never printed in the table nor downloaded."""
+    products, unsafe = split_unsafe(hub.search(query))
+    for p in unsafe:
+        print(
+            f"skipped: {shown(p.name)} (id {shown(p.id, 60)}) is not a Sentinel-2 product name; "
+            "the catalogue is damaged or hostile",
+            file=sys.stderr,
+        )
     if not products:
         print("no products match; widen the dates, the cloud cover or the area", file=sys.stderr)
     else:
         print(table(products))
         total = sum(p.size or 0 for p in products)
-        print(f"{len(products)} product(s), {human_size(total)} as whole zips")
+        print(
+            f"{len(products)} product(s), {human_size(total)} as whole zips"
+            + (f"; {len(unsafe)} skipped (names that are not product names)" if unsafe else "")
+        )
     if args.footprints:
         tmp = args.footprints.with_name(args.footprints.name + ".tmp")
         tmp.write_text(footprints_geojson(products))
         tmp.replace(args.footprints)
-    return products
+    return products, len(unsafe)
 
 
 def _check_download_flags(args: argparse.Namespace) -> None:
@@ -319,7 +332,7 @@ class _Progress:
         self._stop.set()
 
 
-def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> int:
+def _download(hub: Hub, products: list[Product], args: argparse.Namespace, skipped: int = 0) -> int:
     # a wrong password fails once, here, not once per product (which may trip a lockout)
     check = getattr(hub, "check_credentials", None)
     if check is not None:
@@ -383,6 +396,7 @@ def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> in
     left = len(products) - len(done) - len(offline) - len(failed)
     print(
         f"{len(done)} downloaded, {len(offline)} offline, {len(failed)} failed"
+        + (f", {skipped} skipped (not product names)" if skipped else "")
         + (f", {left} not started or stopped" if left else "")
         + f" into {args.out}",
         file=sys.stderr,
@@ -398,7 +412,7 @@ def _download(hub: Hub, products: list[Product], args: argparse.Namespace) -> in
         print(
             f"next: sentinel-fetch prepare {args.out} --tiles tiles --region NAME", file=sys.stderr
         )
-    if failed:
+    if failed or skipped:
         return EXIT_FAILED
     return EXIT_OFFLINE if offline else EXIT_OK
 
@@ -437,10 +451,12 @@ def main(argv: list[str] | None = None) -> int:
         query = _query(args)  # a bad query fails before credentials are asked for
         creds = _credentials(args, required=args.command == "download")
         hub = make_hub(args, creds)
-        products = _search(hub, query, args)
-        if args.command == "search" or not products:
+        products, skipped = _search(hub, query, args)
+        if args.command == "search":
             return 0
-        return _download(hub, products, args)
+        if not products:
+            return EXIT_FAILED if skipped else EXIT_OK
+        return _download(hub, products, args, skipped)
     except UsageError as e:
         print(f"sentinel-fetch: {e}", file=sys.stderr)
         return EXIT_USAGE

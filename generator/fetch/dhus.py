@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import concurrent.futures
 import datetime as dt
+import functools
 import logging
 import os
 import re
@@ -33,13 +34,22 @@ from urllib.parse import quote, urlsplit
 import httpx
 
 from generator.fetch.credentials import Credentials
-from generator.fetch.errors import AuthError, ChecksumError, FetchError, OfflineError
+from generator.fetch.errors import (
+    AuthError,
+    ChecksumError,
+    FetchError,
+    OfflineError,
+    UnsafeNameError,
+)
 from generator.fetch.products import (
     PRODUCT_TYPES,
     Product,
     Query,
+    check_product_name,
+    is_product_name,
     order_products,
     product_name,
+    shown,
     within,
 )
 from generator.fetch.safe import MANIFEST, DataObject
@@ -57,6 +67,7 @@ from generator.fetch.transfer import (
     Trust,
     disk_error,
     download,
+    pick_checksum,
     retry_after,
 )
 
@@ -92,6 +103,27 @@ def _bytes(size: Any) -> int | None:
     return int(float(m[1]) * 1024**power)
 
 
+@functools.cache
+def _checked_api() -> type[Any]:
+    """sentinelsat's client with the zip's file name checked: sentinelsat takes it from the
+    hub's ``Content-Disposition`` (or its ``Filename`` attribute) and writes the zip there, so
+    a hostile hub could name any path."""
+    from sentinelsat import SentinelAPI
+
+    class CheckedAPI(SentinelAPI):
+        def _get_filename(self, product_info: dict[str, Any]) -> str:
+            name = str(super()._get_filename(product_info))
+            if not (name.endswith(".zip") and is_product_name(name.removesuffix(".zip"))):
+                raise UnsafeNameError(
+                    f"the hub at {self.api_url} names the zip of {shown(product_info.get('title', '?'))} "
+                    f"{shown(name)}, not NAME.zip for a Sentinel-2 product name; skipped, "
+                    "nothing written"
+                )
+            return name
+
+    return CheckedAPI
+
+
 class _Transient(FetchError):
     """A network or server failure that outlasted its attempts (a caller may retry more)."""
 
@@ -111,14 +143,12 @@ class DhusHub:
         progress: bool = True,
         concurrency: int = 4,
     ) -> None:
-        from sentinelsat import SentinelAPI
-
         check_hub_url(url)
         self.url = url
         self.creds = creds
         self.retry = retry or Retry()
         self.progress = progress
-        self.api = SentinelAPI(
+        self.api = _checked_api()(
             creds.username, creds.password.get_secret_value(), url, show_progressbars=progress
         )
         self.api.concurrent_dl_limit = concurrency
@@ -231,6 +261,7 @@ class DhusHub:
         return order_products(within(products, query), query.order)[: query.limit]
 
     def download(self, product: Product, dest: Path, *, partial: bool) -> Path:
+        check_product_name(product.name, f"the hub at {self.url}")
         try:
             with product_lock(dest, product.name):  # one run at a time per product
                 if partial:
@@ -248,6 +279,7 @@ class DhusHub:
         final = dest / f"{product.name}.zip"
         if final.exists():
             return final
+        pick_checksum(product.checksums, "the hub's", product.name)  # a malformed one, said so
         staging = dest / PARTIAL
         downloader = Downloader(self.api, verify_checksum=True, max_attempts=1)
         downloader.chunk_size = self.chunk_size
@@ -329,6 +361,12 @@ class DhusHub:
             return final
         info = self._call(product.name, lambda: self.api.get_product_odata(product.id))
         root = str(info.get("product_root_dir") or product.safe_name)
+        if not (root.endswith(".SAFE") and is_product_name(root.removesuffix(".SAFE"))):
+            raise UnsafeNameError(
+                f"{product.name}: the hub at {self.url} names the product's folder "
+                f"{shown(root)}, not NAME.SAFE for a Sentinel-2 product name; skipped, nothing "
+                "written"
+            )
         staging = dest / PARTIAL / root
         if not (staging / MANIFEST).exists():  # sentinelsat's check: archived, restore asked
 

@@ -29,3 +29,13 @@ class NoNodesError(FetchError):
 
 class UsageError(FetchError):
     """A bad command line (a flag, date, tile or query): exit status 2."""
+
+
+class UnsafeNameError(FetchError):
+    """A name or path from a hub (a product name, a manifest's href, a zip member) that is not
+    what it must be, or that would lie outside its folder: the product is skipped, nothing
+    is written."""
+
+
+class MalformedChecksumError(FetchError):
+    """A checksum that is not one (wrong length, not hex): the hub's record, not the bytes."""

@@ -16,6 +16,7 @@ import contextlib
 import logging
 import os
 import shutil
+import stat
 import tempfile
 import zipfile
 from dataclasses import dataclass
@@ -24,9 +25,9 @@ from pathlib import Path
 import yaml
 
 from generator.errors import GeneratorError
-from generator.fetch.errors import FetchError
-from generator.fetch.products import REGIONS, product_name
-from generator.fetch.safe import MANIFEST, needed
+from generator.fetch.errors import FetchError, UnsafeNameError
+from generator.fetch.products import REGIONS, product_name, shown
+from generator.fetch.safe import MANIFEST, inner_path, inside, needed
 from generator.scenes import ResolvedSource, SceneSource, resolve
 from generator.tiles import MANIFEST_NAMES, RegionManifest, SceneEntry
 
@@ -63,32 +64,51 @@ def _is_product(p: Path) -> bool:
     return p.suffix.lower() == ".zip" and p.name.startswith("S2")
 
 
-def _inner(name: str) -> str | None:
-    """A zip member's path inside its .SAFE folder, or None outside one."""
-    parts = name.split("/")
-    if len(parts) < 2 or not parts[0].upper().endswith(".SAFE"):
+def _inner(info: zipfile.ZipInfo, where: str) -> str | None:
+    """A zip member's path inside its .SAFE folder, None outside one (skipped), or
+    ``UnsafeNameError`` for a member that names a place outside the product (``..``, an
+    absolute path, a backslash, a NUL) or is a symbolic link."""
+    parts = info.filename.split("/")
+    if len(parts) < 2 or not parts[0].upper().endswith(".SAFE") or info.is_dir():
+        if info.filename.startswith("/") or ".." in parts or "\\" in info.filename:
+            inner_path(info.filename, f"{where}: a zip member")  # raises, naming it
         return None
-    if any(x in ("", "..") for x in parts[1:]) or name.startswith("/"):
-        return None
-    return "/".join(parts[1:])
+    if stat.S_ISLNK(info.external_attr >> 16):
+        raise UnsafeNameError(
+            f"{where}: the zip member {shown(info.filename)} is a symbolic link; the product is "
+            "skipped and nothing of it is written"
+        )
+    return inner_path("/".join(parts[1:]), f"{where}: the zip member {shown(info.filename)}")
 
 
 def _extract(product: Path, into: Path) -> None:
-    """The needed files of ``product`` into the folder ``into`` (which does not exist yet)."""
+    """The needed files of ``product`` into the folder ``into`` (which does not exist yet).
+    Every member's place is checked before the first is written."""
     into.mkdir(parents=True)
     if product.is_dir():
+        top = product.resolve()
+        picked = []
         for f in product.rglob("*"):
             rel = f.relative_to(product).as_posix()
-            if f.is_file() and (needed(rel) or rel == MANIFEST):
-                (into / rel).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(f, into / rel)
+            if not (f.is_file() and (needed(rel) or rel == MANIFEST)):
+                continue
+            if f.is_symlink() or not f.resolve().is_relative_to(top):
+                raise UnsafeNameError(
+                    f"{product}: {rel} is a link (to {shown(os.readlink(f)) if f.is_symlink() else 'outside'}); "
+                    "a product's files must be its own: the product is skipped"
+                )
+            picked.append((f, inside(into, rel, str(product))))
+        for f, target in picked:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, target)
         return
     with zipfile.ZipFile(product) as zf:
+        members = []
         for info in zf.infolist():
-            inner = _inner(info.filename)
-            if inner is None or info.is_dir() or not (needed(inner) or inner == MANIFEST):
-                continue
-            target = into / inner
+            inner = _inner(info, str(product))
+            if inner is not None and (needed(inner) or inner == MANIFEST):
+                members.append((info, inside(into, inner, str(product))))
+        for info, target in members:
             target.parent.mkdir(parents=True, exist_ok=True)
             with zf.open(info) as src, target.open("wb") as dst:
                 shutil.copyfileobj(src, dst, 1 << 20)
@@ -142,6 +162,10 @@ def _prepare(products: list[Path], folder: Path, region: str) -> list[Prepared]:
             try:
                 _extract(product, staging / "x.SAFE")
                 os.replace(staging / "x.SAFE", final)
+            except UnsafeNameError as e:
+                failed.append(str(e))
+                log.error("skipped %s: %s", product, e)
+                continue
             except (OSError, zipfile.BadZipFile) as e:
                 failed.append(f"{product}: extraction failed ({e})")
                 continue

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from generator.fetch.errors import UsageError
+from generator.fetch.errors import UnsafeNameError, UsageError
 
 Level = Literal["L1C", "L2A"]
 PRODUCT_TYPES: dict[str, str] = {"L1C": "S2MSI1C", "L2A": "S2MSI2A"}
@@ -18,6 +18,13 @@ PRODUCT_TYPES: dict[str, str] = {"L1C": "S2MSI1C", "L2A": "S2MSI2A"}
 _NAME = re.compile(
     r"^(?P<mission>S2[ABCD])_MSI(?P<level>L1C|L2A)_(?P<start>\d{8}T\d{6})_N(?P<baseline>\d{4})"
     r"_R(?P<orbit>\d{3})_T(?P<tile>\d{2}[A-Z]{3})_(?P<discriminator>\d{8}T\d{6})"
+)
+# The whole name, anchored at both ends: the compact naming (since December 2016, and the
+# Copernicus Data Space's name for every product) or the older one the first products carried.
+# Either is letters, digits and '_' alone, so a name that passes can name no other folder.
+_FULL_NAME = re.compile(
+    r"S2[ABCD]_MSI(L1C|L2A)_\d{8}T\d{6}_N\d{4}_R\d{3}_T\d{2}[A-Z]{3}_\d{8}T\d{6}"
+    r"|S2[AB]_OPER_PRD_MSI(L1C|L2A)_[A-Z0-9]{4}_\d{8}T\d{6}_R\d{3}_V\d{8}T\d{6}_\d{8}T\d{6}"
 )
 _TILE = re.compile(r"^\d{2}[C-HJ-NP-X][A-HJ-NP-Z]{2}$")  # MGRS: zone, band, 100 km square
 
@@ -94,6 +101,36 @@ def product_name(name: str) -> str:
     for suffix in (".zip", ".SAFE"):
         name = name.removesuffix(suffix)
     return name
+
+
+def shown(text: str, limit: int = 120) -> str:
+    """A name from outside as it may be printed: quoted, control characters escaped, cut."""
+    r = repr(text)
+    return r if len(r) <= limit else r[: limit - 4] + "...'"
+
+
+def is_product_name(name: str) -> bool:
+    """Whether ``name`` (without .SAFE or .zip) is a whole Sentinel-2 product name."""
+    return _FULL_NAME.fullmatch(name) is not None
+
+
+def check_product_name(name: str, where: str) -> str:
+    """``name`` if it is a whole Sentinel-2 product name, else ``UnsafeNameError``: a name
+    from a catalogue becomes a folder under --out, so anything else could name another."""
+    if not is_product_name(name):
+        raise UnsafeNameError(
+            f"{where} gave a product name that is not a Sentinel-2 product name: {shown(name)} "
+            "(expected e.g. S2B_MSIL2A_20210706T153819_N0301_R011_T18TXR_20210706T180322); "
+            "skipped, nothing written. The hub's catalogue is damaged or hostile: report it to "
+            "its operator"
+        )
+    return name
+
+
+def split_unsafe(products: Sequence[Product]) -> tuple[list[Product], list[Product]]:
+    """The products whose names are product names, and those whose names are not."""
+    ok = [p for p in products if is_product_name(p.name)]
+    return ok, [p for p in products if not is_product_name(p.name)]
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,10 @@ from __future__ import annotations
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from pathlib import Path
 
-from generator.fetch.errors import FetchError
+from generator.fetch.errors import FetchError, UnsafeNameError
+from generator.fetch.products import shown
 
 MANIFEST = "manifest.safe"
 _METADATA = re.compile(r"^MTD_MSIL(1C|2A)\.xml$")
@@ -26,6 +28,41 @@ class DataObject:
     path: str  # relative to the .SAFE folder, '/'-separated, no leading './'
     size: int | None
     checksums: dict[str, str]
+
+
+def inner_path(path: str, where: str) -> str:
+    """``path`` as a file's place inside a product folder (``'/'``-separated, relative, no
+    ``'./'``), or ``UnsafeNameError``: an href or a zip member names a path the hub chose, so
+    an absolute one, a ``..``, a backslash, a drive or a NUL could name a file elsewhere."""
+    p = path.removeprefix("./")
+    parts = p.split("/")
+    bad = (
+        not p
+        or p.startswith("/")
+        or "\\" in p
+        or "\0" in p
+        or re.match(r"^[A-Za-z]:", p) is not None
+        or any(x in ("", ".", "..") for x in parts)
+    )
+    if bad:
+        raise UnsafeNameError(
+            f"{where} names a file outside the product: {shown(path)}; the product is skipped "
+            "and nothing of it is written"
+        )
+    return p
+
+
+def inside(folder: Path, path: str, where: str) -> Path:
+    """``folder / path``, checked as ``inner_path`` does and then resolved (links in the
+    folder included): it must lie inside ``folder``."""
+    target = folder / inner_path(path, where)
+    top = folder.resolve()
+    if not target.resolve().is_relative_to(top):
+        raise UnsafeNameError(
+            f"{where}: {shown(path)} resolves outside {folder} (through a link); the product is "
+            "skipped and nothing of it is written"
+        )
+    return target
 
 
 def needed(path: str) -> bool:
@@ -52,10 +89,13 @@ def parse_manifest(data: bytes, where: str) -> list[DataObject]:
             for e in obj.iter()
             if e.tag.rsplit("}", 1)[-1] == "checksum"
         }
-        size = stream.get("size")
-        path = loc.get("href", "").removeprefix("./")
-        if ".." in path.split("/") or path.startswith("/"):
-            raise FetchError(f"{where}: manifest.safe names a file outside the product: {path!r}")
+        size = (stream.get("size") or "").strip()
+        path = inner_path(loc.get("href", ""), f"{where}: {MANIFEST}")
+        if size and not size.isdigit():
+            raise FetchError(
+                f"{where}: {MANIFEST} gives {path} a size of {shown(size, 40)}, not a number of "
+                "bytes"
+            )
         out.append(
             DataObject(path, int(size) if size else None, {k: v for k, v in sums.items() if v})
         )

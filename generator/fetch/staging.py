@@ -15,8 +15,8 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from generator.fetch.errors import FetchError, VerifyError
-from generator.fetch.safe import MANIFEST, DataObject, needed_objects, parse_manifest
+from generator.fetch.errors import FetchError, UnsafeNameError, VerifyError
+from generator.fetch.safe import MANIFEST, DataObject, inside, needed_objects, parse_manifest
 from generator.fetch.transfer import CANCEL, Cancelled, Retry, matches, open_in
 
 log = logging.getLogger("hinted.fetch")
@@ -100,8 +100,9 @@ def stage_partial(
         if failed is not None and text == failed[1]:
             raise failed[0]  # the same manifest again: the file is wrong, not the manifest
         try:
-            for obj in objects:
-                path = staging / obj.path
+            # every place first: a manifest naming one file outside fails before any is fetched
+            paths = [inside(staging, obj.path, f"{name}: {MANIFEST}") for obj in objects]
+            for obj, path in zip(objects, paths, strict=True):
                 if path.exists() and not matches(path, obj.size, obj.checksums):
                     log.info(
                         "%s: the kept %s does not match %s; fetching it again",
@@ -144,6 +145,9 @@ def stage_manifest(
         fetch(path, size)
         try:
             return parse_manifest(path.read_bytes(), name)
+        except UnsafeNameError:
+            path.unlink(missing_ok=True)  # a hostile manifest: not kept, not fetched again
+            raise
         except FetchError as e:
             why = str(e)
             path.unlink(missing_ok=True)  # never kept: the next run fetches it afresh

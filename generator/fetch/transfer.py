@@ -24,6 +24,7 @@ import errno
 import hashlib
 import logging
 import os
+import re
 import shutil
 import threading
 import time
@@ -40,6 +41,7 @@ from generator.fetch.errors import (
     AuthError,
     ChecksumError,
     FetchError,
+    MalformedChecksumError,
     OfflineError,
     VerifyError,
 )
@@ -48,6 +50,7 @@ log = logging.getLogger("hinted.fetch")
 CHUNK = 1 << 20
 # strongest first: the one used when a catalogue publishes several
 ALGORITHMS = ("BLAKE3", "SHA3-256", "MD5")
+HEX_DIGITS = {"BLAKE3": 64, "SHA3-256": 64, "MD5": 32}  # BLAKE3's default 32-byte output
 
 
 class _Hasher(Protocol):
@@ -69,12 +72,25 @@ def hasher(algorithm: str) -> _Hasher:
     raise FetchError(f"unknown checksum algorithm {algorithm!r} (known: {', '.join(ALGORITHMS)})")
 
 
-def pick_checksum(checksums: Mapping[str, str]) -> tuple[str, str] | None:
-    """The strongest known (algorithm, hex digest) of a catalogue's checksums."""
+def pick_checksum(
+    checksums: Mapping[str, str], source: str = "the catalogue's", label: str = "a file"
+) -> tuple[str, str] | None:
+    """The strongest known (algorithm, hex digest) of a catalogue's checksums, or
+    ``MalformedChecksumError`` when that digest is not one (its length or its digits): a
+    record the hub damaged, which a download checked against it would blame on the bytes."""
     norm = {k.upper().replace("_", "-"): v for k, v in checksums.items() if v}
     for a in ALGORITHMS:
         if a in norm:
-            return a, norm[a].lower()
+            digest = norm[a].strip().lower()
+            if not re.fullmatch(rf"[0-9a-f]{{{HEX_DIGITS[a]}}}", digest):
+                from generator.fetch.products import shown
+
+                raise MalformedChecksumError(
+                    f"{label}: {source} {a} checksum {shown(norm[a], 80)} is malformed (an {a} "
+                    f"is {HEX_DIGITS[a]} hex digits), so the file cannot be verified; nothing "
+                    "was downloaded. The hub's record is damaged: try again later or another hub"
+                )
+            return a, digest
     return None
 
 
@@ -86,11 +102,13 @@ def file_digest(path: Path, algorithm: str) -> str:
     return h.hexdigest().lower()
 
 
-def matches(path: Path, size: int | None, checksums: Mapping[str, str]) -> bool:
+def matches(
+    path: Path, size: int | None, checksums: Mapping[str, str], source: str = "the manifest's"
+) -> bool:
     """Whether the file at ``path`` has this size and the strongest of these checksums."""
+    want = pick_checksum(checksums, source, path.name)
     if size is not None and path.stat().st_size != size:
         return False
-    want = pick_checksum(checksums)
     return want is None or file_digest(path, want[0]) == want[1]
 
 
@@ -272,7 +290,7 @@ def download(
     retry = retry or Retry()
     trust = trust or Trust.of([url])
     label = label or dest.name
-    want = pick_checksum(checksums or {})
+    want = pick_checksum(checksums or {}, checksum_source, label)
     part = dest.with_name(dest.name + ".part")
     if dest.exists():
         return dest  # only ever renamed into place once verified
