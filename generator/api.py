@@ -278,10 +278,12 @@ def create_app(
     scenes = {s.id: s for s in region.scenes}
     for s in region.scenes:  # the ladder's rungs: the stream's altitudes' only, built on first use
         limit_rungs(s, render)
-    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
-
     add_error_handlers(app)
     app.middleware("http")(seeded_preview)
+    # added last, so outermost: a request refused or cut (a stalled body's 408 closes the
+    # socket) never reaches seeded_preview, whose BaseHTTPMiddleware raises on a request that
+    # ends without a response
+    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
 
     def scene_info(scene_id: str) -> SceneInfo:
         scene = scenes.get(scene_id)

@@ -10,15 +10,22 @@ long a body may take or how much of it is held. So:
 - ``BoundedH11`` (uvicorn's h11 protocol, with deadlines): request headers must be complete
   within ``header_timeout_s`` of the connection opening or of the first byte after a
   keep-alive pause, a body within ``body_timeout_s`` of its headers (a client that sends a
-  byte now and then does not reset either); past the deadline the client gets 408 and the
-  socket is closed. Idle keep-alive sockets close after ``keep_alive_s`` (uvicorn's own).
+  byte now and then does not reset either), and a body must keep a minimum rate: after
+  ``body_grace_s`` each ``min_body_rate`` bytes buy one more second (Apache mod_reqtimeout's
+  ``body=grace-timeout,MinRate=rate``), so a body that stalls is cut within seconds, not at
+  its deadline; past either the client gets 408 and the socket is closed. Idle keep-alive sockets close after ``keep_alive_s`` (uvicorn's own).
   At ``max_connections`` open sockets, a new one closes the longest-idle socket (one with no
   request in progress) rather than being refused, so idle sockets cannot crowd out anyone.
-- ``RequestLimits`` (ASGI middleware): at most ``max_requests`` requests in progress, and
-  past that 503 with ``Retry-After`` at once; ``/health`` is never counted nor refused, so a
-  supervisor sees a busy server as alive. A body is read to its end before the app sees it,
-  refused with 413 past ``max_body_bytes`` (from ``Content-Length`` before a byte is read,
-  or as it arrives), and bodies held at once are bounded by ``max_body_total_bytes`` (503).
+- ``RequestLimits`` (ASGI middleware): a body is read to its end before its request takes a
+  processing slot, so bodies still arriving hold none (eight stalled uploads once held all
+  of ``hinted-locate serve``'s for a minute, issue 41). At most ``max_requests`` requests
+  are processed at once, and past that 503 with ``Retry-After`` at once; at most
+  ``max_requests_per_client`` requests (arriving or processed) per client address, and past
+  that 429 with ``Retry-After``. ``/health`` is never counted nor refused, so a supervisor
+  sees a busy server as alive. A body is refused with 413 past ``max_body_bytes`` (from
+  ``Content-Length`` before a byte is read, or as it arrives), and bodies held at once are
+  bounded by ``max_body_total_bytes`` (503). Behind a reverse proxy every request has the
+  proxy's address: raise ``max_requests_per_client`` there, and let the proxy limit clients.
 
 Hand-written rather than another server: uvicorn is the server FastAPI documents and the
 project already runs; hypercorn, which has read timeouts, would be one more dependency and
@@ -56,17 +63,26 @@ class ServerLimits:
 
     header_timeout_s: float = 10.0  # connection (or first byte after keep-alive) to headers
     body_timeout_s: float = 30.0  # headers to the body's last byte
+    body_grace_s: float = 5.0  # a body's first seconds, free of the minimum rate
+    min_body_rate: int = 8192  # bytes/s a body must average after its grace (one more s each)
     keep_alive_s: float = 5.0  # idle between requests
     max_connections: int = 256  # open sockets; at the limit the longest-idle one is closed
-    max_requests: int = 16  # requests in progress, /health not counted
+    max_requests: int = 16  # requests processed at once (bodies in), /health not counted
+    max_requests_per_client: int = 8  # requests arriving or processed, per client address
     max_body_bytes: int = 2**20  # one request's body
     max_body_total_bytes: int = 16 * 2**20  # bodies held at once, all requests together
 
     def __post_init__(self) -> None:
-        for name in ("header_timeout_s", "body_timeout_s", "keep_alive_s"):
+        for name in ("header_timeout_s", "body_timeout_s", "body_grace_s", "keep_alive_s"):
             if not 0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be a positive number of seconds")
-        for name in ("max_connections", "max_requests", "max_body_bytes"):
+        for name in (
+            "max_connections",
+            "max_requests",
+            "max_requests_per_client",
+            "max_body_bytes",
+            "min_body_rate",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
         if self.max_body_total_bytes < self.max_body_bytes:
@@ -93,6 +109,8 @@ class BoundedH11(H11Protocol):
         self._deadline: asyncio.TimerHandle | None = None
         self._phase = ""  # "headers", "body" or "" (none armed)
         self._active_since = time.monotonic()
+        self._body_since = 0.0  # when the body phase began
+        self._body_bytes = 0  # bytes received since then
 
     # -- the socket's life ---------------------------------------------------------------
 
@@ -123,8 +141,10 @@ class BoundedH11(H11Protocol):
 
     def data_received(self, data: bytes) -> None:
         self._active_since = time.monotonic()
+        if self._phase == "body":
+            self._body_bytes += len(data)
         super().data_received(data)
-        self._follow()
+        self._follow(len(data))
 
     def on_response_complete(self) -> None:
         self._active_since = time.monotonic()
@@ -143,14 +163,16 @@ class BoundedH11(H11Protocol):
         """No request in progress (between requests, or headers not yet complete)."""
         return self.cycle is None or self.cycle.response_complete
 
-    def _follow(self) -> None:
+    def _follow(self, arrived: int = 0) -> None:
         """The deadline for what the client owes now: headers, a body, or nothing."""
         if self.transport is None or self.transport.is_closing():
             return
         state = self.conn.their_state
         if state is h11.SEND_BODY:
-            if self._phase != "body":
-                self._arm("body", self.limits.body_timeout_s)
+            if self._phase != "body":  # the bytes that completed the headers may hold body too
+                self._body_since, self._body_bytes = time.monotonic(), arrived
+                first = min(self.limits.body_grace_s, self.limits.body_timeout_s)
+                self._arm("body", first)
         elif state is h11.IDLE:
             # bytes of the next request's headers arrived (after the keep-alive timer, which
             # any byte cancels): they must be complete in time, however slowly they come
@@ -173,18 +195,27 @@ class BoundedH11(H11Protocol):
         self._deadline, self._phase = None, ""
         if self.transport is None or self.transport.is_closing():
             return
-        log.info(
-            "closed a connection from %s: its request %s took over %g s", self.client,
-            "headers" if phase == "headers" else "body", seconds,
-        )  # fmt: skip
-        if self.cycle is None or not self.cycle.response_started:
-            self.transport.write(
-                _raw_response(
-                    408,
-                    "Request Timeout",
-                    f"the request's {phase} did not arrive within {seconds:g} s",
+        if phase == "body":
+            lim = self.limits
+            now, since = time.monotonic(), self._body_since
+            earned = since + lim.body_grace_s + self._body_bytes / lim.min_body_rate
+            allowed = min(earned, since + lim.body_timeout_s)
+            if now < allowed:  # the body kept its rate so far: check again when it is due
+                self._phase = "body"
+                self._deadline = self.loop.call_later(allowed - now, self._expire, phase, seconds)
+                return
+            if earned < since + lim.body_timeout_s:
+                why = (
+                    f"the request's body arrived at under {lim.min_body_rate:,} bytes/s "
+                    f"({self._body_bytes:,} bytes in {now - since:.1f} s)"
                 )
-            )
+            else:
+                why = f"the request's body did not arrive within {lim.body_timeout_s:g} s"
+        else:
+            why = f"the request's headers did not arrive within {seconds:g} s"
+        log.info("closed a connection from %s: %s", self.client, why)
+        if self.cycle is None or not self.cycle.response_started:
+            self.transport.write(_raw_response(408, "Request Timeout", why))
         self._close()
 
     def _close(self) -> None:
@@ -201,25 +232,30 @@ def bounded_protocol(limits: ServerLimits) -> type[BoundedH11]:
 
 
 class RequestLimits:
-    """ASGI middleware: requests in progress and the bodies they hold, bounded."""
+    """ASGI middleware: requests per client, requests processed and the bodies they hold,
+    bounded; a body is read whole before its request takes a processing slot."""
 
     def __init__(self, app: ASGIApp, limits: ServerLimits, exempt: frozenset[str] = HEALTH):
         self.app = app
         self.limits = limits
         self.exempt = exempt
-        self.active = 0  # one event loop: plain counters suffice
+        self.active = 0  # requests processed (one event loop: plain counters suffice)
         self.held = 0  # body bytes held, all requests together
+        self.clients: dict[str, int] = {}  # requests arriving or processed, per address
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in self.exempt:
             await self.app(scope, receive, send)
             return
-        if self.active >= self.limits.max_requests:
+        client = (scope.get("client") or ("?", 0))[0]
+        mine = self.clients.get(client, 0)
+        if mine >= self.limits.max_requests_per_client:
             await _refuse(
-                send, 503, f"{self.active} requests in progress, the limit; retry shortly"
-            )
+                send, 429, f"{mine} requests from {client} in progress, the limit per client; "
+                "retry shortly",
+            )  # fmt: skip
             return
-        self.active += 1
+        self.clients[client] = mine + 1
         held = 0
         try:
             chunks: list[bytes] = []
@@ -228,7 +264,7 @@ class RequestLimits:
             if declared is not None and declared > cap:
                 await _refuse(send, 413, _too_large(declared, cap))
                 return
-            while True:  # the whole body first: the app never waits on a slow client
+            while True:  # the whole body first, holding no slot: the app never waits on it
                 message = await receive()
                 if message["type"] == "http.disconnect":
                     return
@@ -247,6 +283,14 @@ class RequestLimits:
                     break
             body = b"".join(chunks)
             chunks.clear()
+            if self.active >= self.limits.max_requests:
+                await _refuse(
+                    send,
+                    503,
+                    f"{self.active} requests in progress, the limit; retry shortly",
+                    body_read=True,
+                )
+                return
             sent = False
 
             async def replay() -> Message:
@@ -256,10 +300,18 @@ class RequestLimits:
                     return {"type": "http.request", "body": body, "more_body": False}
                 return await receive()  # a disconnect, once the response is under way
 
-            await self.app(scope, replay, send)
+            self.active += 1
+            try:
+                await self.app(scope, replay, send)
+            finally:
+                self.active -= 1
         finally:
-            self.active -= 1
             self.held -= held
+            left = self.clients[client] - 1
+            if left:
+                self.clients[client] = left
+            else:
+                del self.clients[client]
 
 
 def _content_length(scope: Scope) -> int | None:
@@ -276,13 +328,13 @@ def _too_large(size: int, cap: int) -> str:
     return f"a request body of {size:,} bytes or more is above the limit of {cap:,} bytes"
 
 
-async def _refuse(send: Send, status: int, detail: str) -> None:
-    kind = {413: "RequestTooLarge", 503: "Busy"}[status]
+async def _refuse(send: Send, status: int, detail: str, *, body_read: bool = False) -> None:
+    kind = {413: "RequestTooLarge", 429: "TooManyRequests", 503: "Busy"}[status]
     body = json.dumps({"detail": detail, "error": kind}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    if status == 503:
+    if status != 413:
         headers.append((b"retry-after", b"1"))
-    else:  # the unread rest of the body: close rather than read it
+    if not body_read:  # the unread rest of the body: close rather than read it
         headers.append((b"connection", b"close"))
     await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})

@@ -150,6 +150,12 @@ class GeneratorSettings(BaseSettings):
     preview_max_requests: int = Field(
         16, ge=1, description="preview requests in progress, at most (503 past it; /health aside)"
     )
+    preview_max_per_client: int = Field(
+        8,
+        ge=1,
+        description="preview requests at once from one client address (429 past it; raise it "
+        "behind a reverse proxy, where every request has the proxy's address)",
+    )
     preview_timeout_s: float = Field(
         10.0,
         gt=0,
@@ -206,6 +212,8 @@ class GeneratorSettings(BaseSettings):
             body_timeout_s=self.preview_timeout_s,
             max_connections=self.preview_max_connections,
             max_requests=self.preview_max_requests,
+            max_requests_per_client=self.preview_max_per_client,
+            body_grace_s=min(5.0, self.preview_timeout_s),
         )
 
     @property
@@ -247,7 +255,7 @@ STREAM_FIELDS = (
 REPLY_FIELDS = ("reply_address", "max_eval_count", "max_reply_mib")
 PREVIEW_FIELDS = (
     "serve_preview", "preview_host", "preview_port", "preview_max_size", "preview_max_connections",
-    "preview_max_requests", "preview_timeout_s", "runs", "localize_url",
+    "preview_max_requests", "preview_max_per_client", "preview_timeout_s", "runs", "localize_url",
 )  # fmt: skip
 # what `hinted-generator run` (and `serve`) read: every part of the service
 RUN_FIELDS = (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS)

@@ -67,6 +67,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda where present)")
     p.add_argument("--host", default="127.0.0.1", help="serve: the address to bind")
     p.add_argument("--port", type=int, default=8001, help="serve: the port")
+    p.add_argument(
+        "--max-per-client",
+        type=int,
+        default=4,
+        help="serve: requests at once from one client address (429 past it; raise it behind a "
+        "reverse proxy, where every request has the proxy's address)",
+    )
     return p
 
 
@@ -79,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give at least one image (or `hinted-locate serve --checkpoint FILE`)")
     if not 1 <= args.hints <= 1024:
         p.error(f"--hints {args.hints}: give 1 to 1024")
+    if not 1 <= args.max_per_client <= 10_000:
+        p.error(f"--max-per-client {args.max_per_client}: give 1 to 10000")
     if args.hfov_deg is not None and not 1.0 <= args.hfov_deg <= 170.0:
         p.error(f"--hfov-deg {args.hfov_deg}: give 1 to 170 degrees")
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
@@ -118,7 +127,7 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
         from generator.serving import server_config
         from orchestration.locate_api import create_app, serve_limits
 
-        limits = serve_limits()
+        limits = serve_limits(args.max_per_client)
         app = create_app(locator, crs, limits)
         print(f"hinted-locate: POST frames to http://{args.host}:{args.port}/localize", flush=True)
         uvicorn.Server(server_config(app, args.host, args.port, limits, log_level="warning")).run()

@@ -20,18 +20,22 @@ from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.locate import Locator, decode_frame
 
 
-def serve_limits() -> ServerLimits:
+def serve_limits(per_client: int = 4) -> ServerLimits:
     """``hinted-locate serve``'s bounds: frames of up to ``MAX_IMAGE_BYTES`` (two held at
-    once), 8 requests in progress (inference runs one frame at a time anyway), a minute
-    for a body (64 MiB at about 1 MiB/s), 10 s for headers."""
+    once), 8 requests processed at once (inference runs one frame at a time anyway) and
+    ``per_client`` per client address, a minute for a body (64 MiB at about 1 MiB/s) which
+    must keep 8 KiB/s after its first 5 s, 10 s for headers."""
     from trainer.locate import MAX_IMAGE_BYTES  # read when called: tests lower it
 
     cap = MAX_IMAGE_BYTES
     return ServerLimits(
         header_timeout_s=10.0,
         body_timeout_s=60.0,
+        body_grace_s=5.0,
+        min_body_rate=8192,
         max_connections=256,
         max_requests=8,
+        max_requests_per_client=per_client,
         max_body_bytes=cap,
         max_body_total_bytes=2 * cap,
     )
