@@ -10,6 +10,7 @@
 name: lookalikes-wide
 description: synthetic region 10 km with three 4 km look-alike copies, 1-5 km, 40 degrees, small CNN at 64 x 64
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   synthetic_size: 1024
   synthetic_lookalike_px: 400
   width: 64

@@ -11,6 +11,7 @@
 name: lookalikes
 description: synthetic region 10 km with three 4 km look-alike copies, 300-600 m, small CNN at 64 x 64
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   synthetic_size: 1024
   synthetic_lookalike_px: 400
   width: 64

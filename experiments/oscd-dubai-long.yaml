@@ -9,6 +9,7 @@
 name: oscd-dubai-long
 description: OSCD dubai, 20,000 steps a row, train on the first date, test on the second, 300-600 m
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   tiles: ../shared/data/sentinel2-oscd
   region: dubai
   width: 64

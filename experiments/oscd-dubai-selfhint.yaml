@@ -13,6 +13,7 @@
 name: oscd-dubai-selfhint
 description: OSCD dubai, train on the first date, test on the second, 300-600 m; inference-matched hints, P and K, 2,000 steps
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   tiles: ../shared/data/sentinel2-oscd
   region: dubai
   width: 64

@@ -7,6 +7,7 @@
 name: oscd-pisa-long
 description: OSCD pisa, 20,000 steps a row, train on the first date, test on the second, 300-600 m
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   tiles: ../shared/data/sentinel2-oscd
   region: pisa
   width: 64

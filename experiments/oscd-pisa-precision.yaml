@@ -8,6 +8,7 @@
 name: oscd-pisa-precision
 description: OSCD pisa, 300-600 m, 2,000 steps, float32 against a bfloat16 autocast
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   tiles: ../shared/data/sentinel2-oscd
   region: pisa
   width: 64

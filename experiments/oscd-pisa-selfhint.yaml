@@ -13,6 +13,7 @@
 name: oscd-pisa-selfhint
 description: OSCD pisa, train on the first date, test on the second, 300-600 m; inference-matched hints, P and K, 2,000 steps
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   tiles: ../shared/data/sentinel2-oscd
   region: pisa
   width: 64

@@ -5,6 +5,7 @@
 name: oscd-pisa
 description: OSCD pisa, train on the first date, test on the second, 300-600 m
 generator:
+  filter: fast  # its committed results were rendered with it (the only render before issue 15)
   tiles: ../shared/data/sentinel2-oscd
   region: pisa
   width: 64

@@ -9,6 +9,7 @@
 name: synthetic-selfhint
 description: built-in synthetic region, 2-3 km; inference-matched hints, P and K, 2,000 steps
 generator:
+  filter: exact  # its committed results were rendered with it (the default before issue 37)
   width: 64
   height: 64
   batch_size: 64

@@ -8,6 +8,7 @@
 name: synthetic
 description: built-in synthetic region, 2-3 km, small CNN at 64 x 64
 generator:
+  filter: fast  # its committed results were rendered with it (the only render before issue 15)
   width: 64
   height: 64
   batch_size: 64

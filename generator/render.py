@@ -1,8 +1,9 @@
 """Pixels: RGB crops of a prepared scene for any pose, rotated by yaw and anti-aliased.
 
-Two filters, chosen by measurement (benchmarks/render_bench.py, tests/test_antialias.py):
+Three filters, chosen by measurement (benchmarks/render_bench.py, tests/test_antialias.py);
+``ladder`` is the default (issue 37), ``exact`` the reference the quality tests compare with.
 
-``exact`` (the default) averages a k x k grid of bilinear taps per output pixel (k = 4
+``exact`` averages a k x k grid of bilinear taps per output pixel (k = 4
 once an output pixel spans 1.5 scene pixels, see ``exact_plan``), at the level where
 the ratio of ground sample distances (output metres per pixel over that level's) lies
 in [2, 4): a box prefilter over the rotated footprint of each output pixel at every
@@ -21,7 +22,7 @@ frequency inside an octave shows as moire (a 20 m checker at 3 km keeps a grey s
 deviation of 40 where a correct render is nearly uniform). It is several times faster;
 use it where throughput matters more than those frequencies.
 
-``ladder`` is one bilinear tap per output pixel from a rung of prefiltered copies of the
+``ladder`` (the default) is one bilinear tap per output pixel from a rung of prefiltered copies of the
 scene between the octaves (``generator/ladder.py``: 8 rungs an octave, each a box two of
 its pixels wide, sharpened to take half the tap's blur back out, the rung whose pitch
 is at most 0.55 of an output pixel). It nearly matches the exact filter (correlation
@@ -36,8 +37,9 @@ the fast filter's rate at 224 x 224 and 2-3 km, 0.87 to 0.90 at 64 x 64 and 300-
 about 11x the exact filter's at 224 px (benchmarks/README.md). Its rungs take about
 1.3x the cache entry's memory for the default altitudes (the entry with them 2.3x);
 only the rungs a service's camera and altitudes ask for are built (``limit_rungs``:
-ahead for a stream, on first use for a preview), and cached beside the scene; a crop
-at another altitude or lens is drawn with the exact filter.
+ahead for a stream, on first use for a preview), and cached beside the scene, built once
+per host under the cache's lock while other processes wait and then open them; a crop at
+another altitude or lens is drawn with the exact filter.
 
 The exact and fast filters read only pixels within one source pixel of the footprint, so
 the no-data check of the footprint (``check_valid``) stays exact for either; the ladder's
@@ -120,7 +122,7 @@ class RenderContext:
     camera: Camera
     altitude_range: tuple[float, float]
     max_invalid: float = 0.0
-    filter: Filter = "exact"
+    filter: Filter = "ladder"
 
 
 def _corners(cam: Camera) -> npt.NDArray[np.float64]:
@@ -136,7 +138,7 @@ class Renderer:
     """
 
     def __init__(
-        self, scene: PreparedScene, camera: Camera | None = None, filter: Filter = "exact"
+        self, scene: PreparedScene, camera: Camera | None = None, filter: Filter = "ladder"
     ) -> None:
         if filter not in FILTERS:
             raise ValueError(

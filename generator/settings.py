@@ -90,11 +90,12 @@ class GeneratorSettings(BaseSettings):
         0.0, ge=0, le=1, description="allowed fraction of no-data pixels per crop"
     )
     filter: Filter = Field(
-        "exact",
-        description="render prefilter: exact (a box over each pixel's footprint, no moire), "
-        "ladder (one tap from prefiltered rungs between the octaves: nearly exact, between the "
-        "two in speed, its rungs cached beside the scene) or fast (one bilinear warp per "
-        "octave, aliases within an octave)",
+        "ladder",
+        description="render prefilter: ladder (the default: one tap from prefiltered rungs "
+        "between the octaves, nearly exact at about 0.85x fast's rate; its rungs cached beside "
+        "the scene, about 1.2 GB of disk and page cache per 10980 px scene at the default "
+        "altitudes), exact (the reference: a box over each pixel's footprint, no moire, about "
+        "a tenth of the rate) or fast (one bilinear warp per octave, aliases within an octave)",
     )
     # which scenes train and test (the paper's setups)
     train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None

@@ -53,6 +53,8 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     # one seed, then another into the same --out: the second adds to the first
     assert main(["run", str(cfg), "--out", str(out), "--seeds", "0"]) == 0
     assert "over 1 seed(s) (0)" in (out / "table.md").read_text()
+    # the folder records the filter its crops were rendered with (the default, named none)
+    assert yaml.safe_load((out / "config.yaml").read_text())["generator"]["filter"] == "ladder"
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(out), "--seeds", "1", "--models", "PoseNet2"]) == 0
     partial = (out / "table.md").read_text()
@@ -174,12 +176,19 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         kinds = {"hinted_residual"}
         if path.stem != "synthetic-selfhint":
             kinds.add("posenet2")
-        # the many-valued experiment (issue 26) sets PoseNet2 against Hinted Residual rows
+        # the many-valued experiment (issue 26) and its diagnosis (issue 36) set PoseNet2
+        # against Hinted Residual rows
         if not path.stem.endswith(
             ("-long", "-selfhint", "-precision")
-        ) and not path.stem.startswith("lookalikes"):
+        ) and not path.stem.startswith(("lookalikes", "diagnosis")):
             kinds.add("hinted_embedding")
         assert {m.kind for m in cfg.models} >= kinds, path.name
+        # a committed results folder's config names the filter its crops were rendered with,
+        # and its experiment the same one: a rerun renders as the results did (issue 37)
+        done = ROOT / "results" / cfg.name / "config.yaml"
+        if done.is_file():
+            recorded = yaml.safe_load(done.read_text())["generator"].get("filter")
+            assert recorded in ("fast", "exact") and cfg.generator.get("filter") == recorded
     paper = load_config(ROOT / "experiments" / "paper.yaml")
     assert (paper.backbone, paper.steps, paper.generator["width"]) == ("googlenet", 500_000, 224)
     bad = tmp_path / "bad.yaml"
@@ -233,8 +242,14 @@ def test_a_run_refuses_an_out_folder_of_other_settings(
     # refused before any generator starts, with the setting named
     assert main(["run", str(cfg), "--out", str(out)]) == 1
     assert "differs from" in capsys.readouterr().err
-    # --steps is part of the settings: another budget is another folder
+    # a folder written before configs recorded a filter was rendered with exact, then the
+    # default: a run under today's default (ladder) is refused, not mixed into its table
     (out / "config.yaml").write_text(yaml.safe_dump(TINY))
+    assert main(["run", str(cfg), "--out", str(out)]) == 1
+    assert "in generator" in capsys.readouterr().err
+    # --steps is part of the settings: another budget is another folder
+    recorded = {**TINY, "generator": {**TINY["generator"], "filter": "ladder"}}
+    (out / "config.yaml").write_text(yaml.safe_dump(recorded))
     assert main(["run", str(cfg), "--out", str(out), "--steps", "7"]) == 1
     assert "in steps" in capsys.readouterr().err
     assert main(["run", str(cfg), "--out", str(out), "--steps", "0"]) == 1

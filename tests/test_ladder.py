@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -288,3 +289,54 @@ def test_a_rung_built_in_strips_equals_one_built_whole(monkeypatch: pytest.Monke
             got = build_rung(img, v, j).pixels.astype(int)
             diff = np.abs(got - np.clip(np.rint(want), 0, 255))
             assert got.shape == want.shape and diff.max() <= 1 and (diff > 0).mean() < 1e-3
+
+
+def _replica(tile: str, root: str, start: Any, out: Any) -> None:
+    """One replica of a farm starting on a shared cache: opens the scene (built by whoever
+    comes first) and prepares its rungs, as BatchMaker does; reports the rungs it built."""
+    import time
+
+    import generator.cache as cache_module
+
+    built: list[int] = []
+    real = cache_module.build_rung
+
+    def counted(*args: Any, **kw: Any) -> Any:
+        built.append(args[2])
+        time.sleep(0.3)  # a build long enough for the others to reach the lock meanwhile
+        return real(*args, **kw)
+
+    cache_module.build_rung = counted  # type: ignore[assignment]
+    render = RenderContext(Camera(width=16, height=16, hfov_deg=60.0), (400.0, 700.0))
+    start.wait(60)
+    scene = load_scene(SceneSource(Path(tile)), cache=SceneCache(Path(root)))
+    prepare_rungs(scene, render)
+    sampler = PoseSampler(render.camera, scene.grid, scene.validity, (550.0, 550.0))
+    crop = Renderer(scene, render.camera).render(sampler.sample_many(1, 1)[0])  # the default
+    out.put((built, crop.tobytes()))
+
+
+def test_replicas_starting_together_build_each_rung_once(fake_tile: Path, tmp_path: Path) -> None:
+    """Four processes on one host's cache, released at once with nothing built: the scene's
+    rungs are built once in all (the first replica to take each rung's lock; the others wait,
+    then open them), and all four render the same crop through them."""
+    import multiprocessing
+
+    n = 4
+    ctx = multiprocessing.get_context("spawn")
+    start, out = ctx.Barrier(n), ctx.Queue()
+    procs = [
+        ctx.Process(target=_replica, args=(str(fake_tile), str(tmp_path / "c"), start, out))
+        for _ in range(n)
+    ]
+    for p in procs:
+        p.start()
+    got = [out.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(30)
+        assert p.exitcode == 0
+    cam = Camera(width=16, height=16, hfov_deg=60.0)
+    js = rungs_for(cam, (400.0, 700.0), 10.0)
+    builds = sorted(j for built, _ in got for j in built)
+    assert len(js) > 1 and builds == sorted(js), (builds, js)
+    assert len({crop for _, crop in got}) == 1

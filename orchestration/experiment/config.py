@@ -314,10 +314,35 @@ def write_config(path: Path, cfg: ExperimentConfig) -> None:
 
 
 def read_config(path: Path) -> ExperimentConfig:
+    """A results folder's config.yaml. One written before runs recorded their filter
+    (issue 37) rendered with ``exact``, the default then: it reads so, and a rerun into it
+    with today's default (``ladder``) is refused rather than mixed into its table."""
     try:
-        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+        cfg = ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
     except (OSError, yaml.YAMLError, ValidationError) as e:
         raise TrainerError(f"{path}: not a readable experiment config ({e})") from e
+    return with_filter(cfg, LEGACY_FILTER)
+
+
+# what a run rendered with before its config recorded a filter: exact, the default from
+# 2026-12-15 (issue 15) to issue 37; the committed folders older than that name fast
+LEGACY_FILTER = "exact"
+
+
+def with_filter(cfg: ExperimentConfig, default: str | None = None) -> ExperimentConfig:
+    """``cfg`` with the render filter its generators use written into ``generator:`` (the
+    generator's default where it names none), so a results folder records it and a rerun
+    under another default is refused (``compatible_configs``). ``default`` None: the
+    generator's own default (nothing is written where the generator is not installed)."""
+    if cfg.dataset is not None or "filter" in cfg.generator:
+        return cfg
+    if default is None:
+        try:
+            from generator.settings import GeneratorSettings
+        except ImportError:
+            return cfg
+        default = str(GeneratorSettings.model_fields["filter"].default)
+    return cfg.model_copy(update={"generator": {**cfg.generator, "filter": default}})
 
 
 def compatible_configs(configs: list[tuple[Path, ExperimentConfig]]) -> ExperimentConfig:

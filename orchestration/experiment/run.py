@@ -32,6 +32,7 @@ from orchestration.experiment.config import (
     read_config,
     slug,
     sweep_specs,
+    with_filter,
     write_config,
 )
 from orchestration.experiment.results import (
@@ -289,7 +290,7 @@ class Runner:
 
     def run(self, specs: list[ModelSpec], seeds: list[int], steps: int) -> dict[str, Any]:
         path = self.out / "config.yaml"
-        cfg = self.cfg
+        cfg = with_filter(self.cfg)  # recorded: results say which filter drew their crops
         if path.is_file():  # results (and checkpoints) of another config must not mix in
             try:
                 cfg = compatible_configs([(path, read_config(path)), (Path("this run"), cfg)])

@@ -11,6 +11,7 @@ generator:
   altitude:
   - 1000
   - 5000
+  filter: exact
 generators: 2
 dataset: null
 reference: []

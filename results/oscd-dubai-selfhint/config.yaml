@@ -10,6 +10,7 @@ generator:
   altitude:
   - 300
   - 600
+  filter: exact
 generators: 2
 backbone: small
 pretrained: false

@@ -9,6 +9,7 @@ generator:
   altitude:
   - 300
   - 600
+  filter: fast
 generators: 2
 backbone: small
 pretrained: false

@@ -6,6 +6,7 @@ generator:
   height: 64
   batch_size: 64
   altitude: default
+  filter: exact
 generators: 2
 backbone: small
 pretrained: false

@@ -5,6 +5,7 @@ generator:
   height: 64
   batch_size: 64
   altitude: default
+  filter: fast
 generators: 2
 backbone: small
 pretrained: false
