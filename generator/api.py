@@ -28,6 +28,7 @@ from generator.errors import (
     GeneratorError,
     NoValidPoseError,
     PoseError,
+    RunDataError,
     UnknownRunError,
     UnknownSceneError,
 )
@@ -43,6 +44,7 @@ log = logging.getLogger("hinted.api")
 DEFAULT_STATUS_CODES: dict[type[Exception], int] = {
     UnknownSceneError: 404,
     UnknownRunError: 404,
+    RunDataError: 409,  # the run's file is damaged: its state, not a server fault
     FootprintOutsideSceneError: 422,
     FootprintTooLargeError: 422,
     NoValidPoseError: 422,

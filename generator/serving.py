@@ -13,7 +13,8 @@ long a body may take or how much of it is held. So:
   byte now and then does not reset either), and a body must keep a minimum rate: after
   ``body_grace_s`` each ``min_body_rate`` bytes buy one more second (Apache mod_reqtimeout's
   ``body=grace-timeout,MinRate=rate``), so a body that stalls is cut within seconds, not at
-  its deadline; past either the client gets 408 and the socket is closed. Idle keep-alive sockets close after ``keep_alive_s`` (uvicorn's own).
+  its deadline; past either the client gets 408 and the socket is closed. Idle keep-alive
+  sockets close after ``keep_alive_s`` (uvicorn's own).
   At ``max_connections`` open sockets, a new one closes the longest-idle socket (one with no
   request in progress) rather than being refused, so idle sockets cannot crowd out anyone.
 - ``RequestLimits`` (ASGI middleware): a body is read to its end before its request takes a
@@ -26,6 +27,9 @@ long a body may take or how much of it is held. So:
   ``Content-Length`` before a byte is read, or as it arrives), and bodies held at once are
   bounded by ``max_body_total_bytes`` (503). Behind a reverse proxy every request has the
   proxy's address: raise ``max_requests_per_client`` there, and let the proxy limit clients.
+
+``limit_responses`` documents these answers in an app's OpenAPI, for every operation but
+``/health``.
 
 Hand-written rather than another server: uvicorn is the server FastAPI documents and the
 project already runs; hypercorn, which has read timeouts, would be one more dependency and
@@ -45,6 +49,7 @@ from typing import Any
 
 import h11
 import uvicorn
+from pydantic import BaseModel, Field
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 log = logging.getLogger("hinted.serving")
@@ -55,6 +60,13 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 HEALTH = frozenset({"/health"})
+
+
+class Refusal(BaseModel):
+    """A request the server's bounds refused (408, 413, 429, 503)."""
+
+    detail: str
+    error: str = Field(description="the refusal's kind, e.g. RequestTooLarge, TooManyRequests")
 
 
 @dataclass(frozen=True)
@@ -353,3 +365,34 @@ def server_config(
         timeout_keep_alive=max(1, math.ceil(limits.keep_alive_s)),
         **kwargs,
     )
+
+
+def limit_responses(limits: ServerLimits) -> dict[int | str, dict[str, Any]]:
+    """The answers ``limits`` give any request but ``/health``'s, for its OpenAPI
+    ``responses`` (FastAPI's form: a model and a description per status)."""
+    retry = {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}
+    return {
+        408: {
+            "model": Refusal,
+            "description": f"headers not in within {limits.header_timeout_s:g} s, or a body "
+            f"below {limits.min_body_rate:,} bytes/s after its first {limits.body_grace_s:g} s "
+            f"or not in within {limits.body_timeout_s:g} s (the connection is closed)",
+        },
+        413: {
+            "model": Refusal,
+            "description": f"a body above {limits.max_body_bytes:,} bytes",
+        },
+        429: {
+            "model": Refusal,
+            "description": f"{limits.max_requests_per_client} requests of this client "
+            "address in progress already",
+            "headers": retry,
+        },
+        503: {
+            "model": Refusal,
+            "description": f"{limits.max_requests} requests in progress already, bodies of "
+            f"{limits.max_body_total_bytes:,} bytes held, or {limits.max_connections} "
+            "connections open",
+            "headers": retry,
+        },
+    }

@@ -8,13 +8,22 @@ endpoints is here: the camera and altitude range (``/viewer/config``), poses dra
 generator draws them (``/poses/random``), and the run folders under ``--runs`` with their
 per-sample predictions (``/runs``, ``/runs/{name}/predictions``), read with the standard
 library: the generator imports nothing of the trainer.
+
+A damaged run file (cut, corrupt, binary, a missing column, refinement paths of another
+shape, or more than ``MAX_RUN_FILE_BYTES`` of text) is the run's state, not a server fault:
+its requests answer 409 with the reason, naming the file relative to ``--runs`` (never a
+server path); ``/runs`` lists the run with that reason and the viewer greys it; the server
+logs one line per damaged file, once (again only when the file changes).
 """
 
 from __future__ import annotations
 
 import csv
 import functools
+import logging
 import math
+import zlib
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,17 +31,31 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import FastAPI, Query
 from fastapi.responses import HTMLResponse
+from pydantic import BaseModel, Field
 
 from generator.batches import eval_seeds
 from generator.camera import PoseSampler
 from generator.errors import RunDataError, UnknownRunError
 from generator.regions import Region
 from protocols import Camera
-from protocols.predictions import predictions_file, read_rows, read_trajectories
+from protocols.predictions import TRAJECTORIES, predictions_file, read_rows, read_trajectories
+
+log = logging.getLogger("hinted.viewer")
 
 MAX_POSES = 512  # footprints per /poses/random request
 MAX_ROWS = 2000  # predictions per /runs/{name}/predictions request
 RUN_DEPTH = 3  # how deep under --runs a run folder may sit
+MAX_RUN_FILE_BYTES = 256 * 2**20  # a run file's text (a .gz file's once decompressed)
+
+
+class RunInfo(BaseModel):
+    """A run folder under ``--runs`` and what is wrong with its files, if anything."""
+
+    name: str = Field(description="its path under --runs, with /")
+    damaged: str | None = Field(
+        None, description="why a file of the run cannot be read (None: both read)"
+    )
+    predictions: bool = Field(description="whether its predictions can be drawn")
 
 
 def run_folders(root: Path | None) -> dict[str, Path]:
@@ -54,6 +77,77 @@ def run_folders(root: Path | None) -> dict[str, Path]:
                 continue
         frontier = nxt
     return found
+
+
+def _relative(text: str, root: Path) -> str:
+    """``text`` with the paths under ``root`` written relative to it: no server path
+    leaves the server."""
+    for prefix in {str(root), str(root.resolve())}:
+        text = text.replace(prefix + "/", "").replace(prefix, "--runs")
+    return text
+
+
+def _text_size(path: Path, cap: int) -> int:
+    """The bytes of text in ``path`` (decompressed, for a .gz), counted up to ``cap + 1``."""
+    if path.suffix != ".gz":
+        return path.stat().st_size
+    z, n = zlib.decompressobj(wbits=31), 0  # gzip; members past the first are not counted
+    with path.open("rb") as fh:
+        while n <= cap and (chunk := fh.read(2**20)):
+            n += len(z.decompress(chunk, cap + 1 - n))
+            while z.unconsumed_tail and n <= cap:
+                n += len(z.decompress(z.unconsumed_tail, cap + 1 - n))
+    return n
+
+
+def _check_size(path: Path) -> None:
+    n = _text_size(path, MAX_RUN_FILE_BYTES)
+    if n > MAX_RUN_FILE_BYTES:
+        raise ValueError(
+            f"{path}: more than {MAX_RUN_FILE_BYTES >> 20} MiB of text, above what the viewer reads"
+        )
+
+
+@dataclass(frozen=True)
+class _Verdict:
+    predictions: str | None  # why the predictions cannot be read
+    trajectories: str | None  # why the refinement paths cannot be read
+
+
+_verdicts: dict[tuple[str, int, int], str | None] = {}  # (file, mtime, size) -> problem
+
+
+def _file_problem(path: Path, read: Any, root: Path) -> str | None:
+    """Why ``read(path)`` fails (relative to ``root``), or None; judged once while the file
+    stays as it is, and a damaged file logged once."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None  # gone or not there: nothing to read, nothing damaged
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    if key not in _verdicts:
+        try:
+            _check_size(path)
+            read(path)
+            problem = None
+        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:
+            name, problem = _relative(str(path), root), _relative(str(e), root)
+            if name not in problem:  # a decompressor's message names no file
+                problem = f"{name}: {problem}"
+            log.warning("a run file is damaged: %s", problem)
+        if len(_verdicts) > 4096:  # files of long-gone runs
+            _verdicts.clear()
+        _verdicts[key] = problem
+    return _verdicts[key]
+
+
+def run_verdict(root: Path, folder: Path) -> _Verdict:
+    """What is wrong with ``folder``'s predictions and refinement paths."""
+    preds = predictions_file(folder)
+    return _Verdict(
+        None if preds is None else _file_problem(preds, predictions_rows, root),
+        _file_problem(folder / TRAJECTORIES, lambda p: read_trajectories(p.parent), root),
+    )
 
 
 @functools.lru_cache(maxsize=4)
@@ -104,13 +198,29 @@ def add_viewer(
     bodies (its 404 and 500), which these endpoints answer with too."""
     errors = errors or {}
     run_errors: dict[int | str, dict[str, Any]] = {
-        code: {**errors[code], "description": what}
-        for code, what in (
-            (404, "no such run under --runs"),
-            (500, "the run's predictions file cannot be read"),
+        code: {**errors[base], "description": what}
+        for code, base, what in (
+            (404, 404, "no such run under --runs"),
+            (409, 500, "the run's file is damaged: the reason, naming it relative to --runs"),
         )
-        if code in errors
+        if base in errors
     }
+    root = runs
+
+    def listing() -> list[RunInfo]:
+        out = []
+        for name, folder in sorted(run_folders(runs).items()):
+            assert root is not None
+            v = run_verdict(root, folder)
+            out.append(
+                RunInfo(
+                    name=name,
+                    damaged=v.predictions or v.trajectories,
+                    predictions=v.predictions is None,
+                )
+            )
+        return out
+
     page = resources.files("generator").joinpath("static/viewer.html").read_text("utf-8")
 
     @app.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
@@ -125,7 +235,7 @@ def add_viewer(
             "region": region.name,
             "camera": camera.model_dump(),
             "altitude": list(altitude_range),
-            "runs": sorted(run_folders(runs)),
+            "runs": [r.model_dump() for r in listing()],
             "localize_url": localize_url,
         }
 
@@ -146,9 +256,10 @@ def add_viewer(
         return out
 
     @app.get("/runs")
-    def get_runs() -> list[str]:
-        """The run folders under ``--runs`` that hold predictions."""
-        return sorted(run_folders(runs))
+    def get_runs() -> list[RunInfo]:
+        """The run folders under ``--runs`` that hold predictions, each with what is wrong
+        with its files (``damaged``; None where both read)."""
+        return listing()
 
     @app.get("/runs/{name:path}/trajectory", responses=run_errors)
     def run_trajectory(
@@ -159,12 +270,17 @@ def add_viewer(
         """One sample's refinement path, ``[[x, y, altitude, yaw], ...]`` from its first hint
         (empty where the run kept none for it: hinted-eval keeps the first rows' paths)."""
         folder = run_folders(runs).get(name)
-        if folder is None:
+        if folder is None or root is None:
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
+        problem = run_verdict(root, folder).trajectories
+        if problem is not None:
+            raise RunDataError(f"{name}: cannot read its refinement paths ({problem})")
         try:
             paths = read_trajectories(folder)
-        except (OSError, ValueError) as e:
-            raise RunDataError(f"{name}: cannot read its refinement paths ({e})") from e
+        except (OSError, ValueError) as e:  # changed since it was judged
+            raise RunDataError(
+                f"{name}: cannot read its refinement paths ({_relative(str(e), root)})"
+            ) from None
         path = paths.get(model, {}).get(str(index), [])
         clean = [step for step in map(_step, path) if step is not None]
         return {"run": name, "model": model, "index": index, "path": clean}
@@ -181,15 +297,18 @@ def add_viewer(
         file holds."""
         folder = run_folders(runs).get(name)
         path = predictions_file(folder) if folder is not None else None
-        if path is None:
+        if path is None or folder is None or root is None:
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
+        again = "write them again with hinted-eval --out or hinted-experiment"
+        problem = run_verdict(root, folder).predictions
+        if problem is not None:
+            raise RunDataError(f"{name}: cannot read its predictions ({problem}); {again}")
         try:
             rows = predictions_rows(path)
-        except (OSError, csv.Error, ValueError) as e:
+        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:  # changed since
             raise RunDataError(
-                f"{name}: cannot read its predictions ({e}); write them again with hinted-eval "
-                "--out or hinted-experiment"
-            ) from e
+                f"{name}: cannot read its predictions ({_relative(str(e), root)}); {again}"
+            ) from None
         models = sorted({r["model"] for r in rows if r["model"]})
         scenes = sorted({r["scene"] for r in rows if r["scene"]})
         out = []

@@ -70,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-per-client",
         type=int,
-        default=4,
+        default=8,
         help="serve: requests at once from one client address (429 past it; raise it behind a "
         "reverse proxy, where every request has the proxy's address)",
     )

@@ -10,17 +10,55 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
 
-from generator.serving import RequestLimits, ServerLimits
+from generator.serving import Refusal, RequestLimits, ServerLimits, limit_responses
 from orchestration.answers import answer
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.locate import Locator, decode_frame
 
 
-def serve_limits(per_client: int = 4) -> ServerLimits:
+class LocatedPose(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    x: float = Field(description="easting, metres, in crs")
+    y: float = Field(description="northing, metres, in crs")
+    altitude: float = Field(description="metres above ground")
+    heading_deg: float = Field(description="degrees clockwise from grid north")
+    crs: str | None
+    lon: float | None = Field(None, description="where the CRS is known")
+    lat: float | None = None
+
+
+class Hypothesis(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    x: float
+    y: float
+    altitude: float
+    heading_deg: float
+    support: float = Field(description="the fraction of the hints that ended here")
+    iterations: float = Field(description="mean refinement iterations of those hints")
+
+
+class Answer(BaseModel):
+    """Where the frame was taken (``orchestration/answers.py``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    image: str
+    input_shape: list[int] = Field(description="the upload's height and width, pixels")
+    pose: LocatedPose
+    hypotheses: list[Hypothesis] = Field(description="a hinted model's; empty for PoseNet2")
+    footprint: dict[str, Any] = Field(description="the ground footprint, a GeoJSON Feature")
+    lonlat: bool = Field(description="whether the footprint is in longitude and latitude")
+
+
+def serve_limits(per_client: int = 8) -> ServerLimits:
     """``hinted-locate serve``'s bounds: frames of up to ``MAX_IMAGE_BYTES`` (two held at
     once), 8 requests processed at once (inference runs one frame at a time anyway) and
     ``per_client`` per client address, a minute for a body (64 MiB at about 1 MiB/s) which
@@ -74,6 +112,19 @@ def create_app(
         CORSMiddleware, allow_origins=["*"], allow_methods=["GET", "POST"], allow_headers=["*"]
     )
     status = {NotAnImageError: 415, ImageTooLargeError: 413, ImageError: 400}
+    cap = limits.max_body_bytes
+    frame = {"type": "string", "format": "binary", "maxLength": cap}
+    responses: dict[int | str, dict[str, Any]] = {
+        200: {"model": Answer, "description": "the pose, the hypotheses and the footprint"},
+        **limit_responses(limits),
+        400: {"model": Refusal, "description": "an image that cannot be localized (ImageError)"},
+        413: {
+            "model": Refusal,
+            "description": f"a body above {cap:,} bytes (RequestTooLarge), or an image above "
+            "the pixels a frame may decode to (ImageTooLargeError)",
+        },
+        415: {"model": Refusal, "description": "not an image OpenCV decodes (NotAnImageError)"},
+    }
 
     @app.get("/health")
     def health() -> dict[str, object]:
@@ -85,12 +136,28 @@ def create_app(
             "crs": crs,
         }
 
-    @app.post("/localize")
+    @app.post(
+        "/localize",
+        response_model=None,
+        responses=responses,
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "description": f"the frame: the image file itself, at most {cap:,} bytes, in "
+                "any format OpenCV decodes (PNG, JPEG, TIFF, WebP, BMP...); the content type "
+                "is not read",
+                "content": {
+                    t: {"schema": frame}
+                    for t in ("application/octet-stream", "image/png", "image/jpeg", "image/tiff")
+                },
+            }
+        },
+    )
     async def localize(
         request: Request,
         hfov_deg: float | None = Query(None, ge=1.0, le=170.0),
         name: str = Query("upload", max_length=200),
-    ) -> dict[str, Any]:
+    ) -> Any:
         body = await request.body()  # read whole, within the limits, by RequestLimits
         try:
             image, shape = await asyncio.get_running_loop().run_in_executor(
@@ -100,7 +167,7 @@ def create_app(
             loc = await run_in_threadpool(locator.locate, image, name, hfov_deg, shape)
         except ImageError as e:
             code = next(c for t, c in status.items() if isinstance(e, t))
-            raise HTTPException(code, str(e)) from e
+            return JSONResponse({"detail": str(e), "error": type(e).__name__}, code)
         return answer(loc, crs)
 
     return app

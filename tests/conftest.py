@@ -130,3 +130,42 @@ def make_bands(tmp_path: Path) -> Callable[..., Path]:
         return folder
 
     return make
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A PoseNet2 of a few steps on the fake tile, 32 x 32 px at 120-200 m: for tests of
+    what serves a model, where what it answers does not matter, only that it answers."""
+    from generator.batches import BatchMaker, batch_seeds
+    from generator.regions import build_region
+    from generator.render import RenderContext
+    from generator.scenes import SceneSource
+    from protocols import Batch, Camera, decode_batch, encode_batch
+    from trainer.data import LocalSource
+    from trainer.models import ModelConfig
+    from trainer.train import TrainConfig, Trainer
+
+    tmp = tmp_path_factory.mktemp("tiny-model")
+    cam = Camera(width=32, height=32)
+    region = build_region(
+        "fake",
+        [SceneSource(write_fake_tile(tmp / "fake.tif"), scene_id="fake")],
+        cache=SceneCache(tmp / "c"),
+    )
+    maker = BatchMaker(region, RenderContext(cam, (120.0, 200.0)), split=None)
+
+    def make(i: int) -> Batch:
+        buf = np.empty((8, cam.height, cam.width, 3), np.uint8)
+        header, poses = maker.batch(batch_seeds(0, "local", i, 8), buf, replica="local", sequence=i)
+        return decode_batch([bytes(p) for p in encode_batch(header, buf, poses)])
+
+    cfg = TrainConfig(
+        model=ModelConfig(kind="posenet2", backbone="small", hidden=(16,)),
+        steps=3,
+        whitening_poses=500,
+        eval_every=0,
+        log_every=10,
+        checkpoint_every=10_000,
+    )
+    Trainer(cfg, LocalSource(make), tmp / "run").train()
+    return tmp / "run" / "checkpoint.pt"

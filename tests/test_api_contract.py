@@ -112,3 +112,74 @@ def test_what_the_document_allows_is_served_and_what_it_cannot_serve_it_states(
     ):
         r = client.get(url)
         assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "altitude", url
+
+
+def _frames() -> st.SearchStrategy[bytes]:
+    """Bodies for /localize: a real image file (PNG, JPEG or TIFF of random pixels, 1 to 96
+    px a side, grey, RGB or RGBA) or random bytes."""
+    import cv2
+    import numpy as np
+
+    @st.composite
+    def image(draw: st.DrawFn) -> bytes:
+        h, w = draw(st.integers(1, 96)), draw(st.integers(1, 96))
+        channels = draw(st.sampled_from([1, 3, 4]))
+        seed = draw(st.integers(0, 2**32 - 1))
+        pixels = np.random.default_rng(seed).integers(0, 256, (h, w, channels), np.uint8)
+        ext = draw(st.sampled_from([".png", ".jpg", ".tif"]))
+        if ext == ".jpg" and channels == 4:
+            pixels = pixels[..., :3]
+        ok, buf = cv2.imencode(ext, pixels)
+        assert ok
+        return bytes(buf.tobytes())
+
+    return st.one_of(image(), st.binary(max_size=2048))
+
+
+def test_every_localize_answer_is_one_its_openapi_document_promises(
+    tiny_checkpoint: Path,
+) -> None:
+    """The same contract for ``hinted-locate serve``'s API: its document declares the body
+    (the content types, the size limit) and every status it answers (issue 41: schemathesis
+    found an undocumented 415, and no request body at all)."""
+    from orchestration.locate_api import create_app as locate_app
+    from orchestration.locate_api import serve_limits
+    from trainer.locate import Locator
+
+    limits = serve_limits()
+    app = locate_app(Locator(tiny_checkpoint, device="cpu"), "EPSG:32632", limits)
+    doc = app.openapi()
+    post = doc["paths"]["/localize"]["post"]
+    body = post["requestBody"]
+    assert body["required"] and {"application/octet-stream", "image/png"} <= set(body["content"])
+    assert body["content"]["image/png"]["schema"]["maxLength"] == limits.max_body_bytes
+    assert {"200", "400", "408", "413", "415", "422", "429", "503"} <= set(post["responses"])
+    for media in body["content"]:
+        schemathesis.openapi.media_type(media, _frames())
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    codes: dict[int, int] = {}
+    calls: dict[str, int] = {}
+
+    def exercise(operation: Any) -> None:
+
+        @settings(
+            max_examples=EXAMPLES,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+        )
+        @given(data=st.data())
+        def run(data: st.DataObject) -> None:
+            case = data.draw(operation.as_strategy())
+            response = case.call_and_validate(checks=CHECKS)
+            codes[response.status_code] = codes.get(response.status_code, 0) + 1
+            calls[case.operation.label] = calls.get(case.operation.label, 0) + 1
+
+        run()
+
+    for result in schema.get_all_operations():
+        exercise(result.ok())
+    assert set(calls) == {"GET /health", "POST /localize"}, calls
+    # the generated frames were localized, refused as not images and refused as bad values
+    assert codes.get(200, 0) > 0 and codes.get(415, 0) > 0, codes
+    print(f"schemathesis on /localize: {sum(calls.values())} requests, statuses {codes}")

@@ -709,15 +709,17 @@ def test_a_part_that_cannot_bind_fails_the_start(part: str, tmp_path: Path) -> N
 def test_frames_over_the_size_limit_are_counted_and_the_timeout_says_why(tmp_path: Path) -> None:
     """Every frame dropped by --max-frame-mib is counted (``too-large``), and a run that gets
     nothing else ends with a message that says how many frames arrived and why they were
-    refused, not that no generator sent anything."""
+    refused, not that no generator sent anything. (Spaced so that each goes out on its own
+    connection, ZeroMQ's reconnect after the drop before it: one queued behind an oversize
+    part on the same connection is lost with it, trainer/data.py says why.)"""
     with _stream(linger_ms=0, timeout_s=6, max_message_mib=0.01) as (_, src, push):
         big = parts(batch(0))  # 24 KiB of images: over 0.01 MiB
-        for _ in range(20):
+        for _ in range(8):
             push.send_multipart(big)
-            time.sleep(0.05)
+            time.sleep(0.5)
         with pytest.raises(NoDataError) as e:
             src.next()
-        assert 15 <= src.rejected["too-large"] <= 20, src.rejected
+        assert src.rejected["too-large"] == 8, src.rejected
         msg = str(e.value)
         assert "frames arrived" in msg and "too-large" in msg and "--max-frame-mib" in msg
         assert src.received == 0
@@ -813,3 +815,43 @@ def test_an_experiment_signalled_while_it_waits_for_its_evaluation_set_stops_at_
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_an_oversize_part_counts_once_after_valid_frames_or_as_the_first(tmp_path: Path) -> None:
+    """A part over --max-frame-mib is ``too-large`` once, whether the connection delivered
+    20 valid frames before it or none; the reconnect that ZeroMQ makes after the drop, which
+    closes with nothing to send, is not counted; a sender that closes after valid frames is
+    not counted either (issue 41: the first case was missed, the second counted twice)."""
+    with _stream(timeout_s=20, max_message_mib=1) as (ctx, src, push):
+        for i in range(20):
+            push.send_multipart(parts(batch(i)))
+        assert len([src.next() for _ in range(20)]) == 20
+        good = parts(batch(1))
+        push.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])  # the 21st: over 1 MiB
+        _wait(lambda: src.rejected["too-large"] == 1, "the drop after 20 frames counted", 10)
+
+        def first_oversize(n: int) -> None:
+            """A new sender whose first (and every) frame is over the limit: n of them, each
+            on its own connection (the reconnect after each drop), then it closes."""
+            over = ctx.socket(zmq.PUSH)
+            over.setsockopt(zmq.LINGER, 2000)
+            over.connect(src.endpoint)
+            for _ in range(n):
+                over.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])
+                time.sleep(0.5)  # the drop, then ZeroMQ's reconnect (100-200 ms), empty
+            over.close()
+
+        first_oversize(1)
+        _wait(lambda: src.rejected["too-large"] == 2, "the first-frame drop counted", 10)
+        first_oversize(2)
+        _wait(lambda: src.rejected["too-large"] == 4, "both first-frame drops counted", 10)
+        # a sender of valid frames that closes, and its connection's end, count nothing
+        fine = ctx.socket(zmq.PUSH)
+        fine.setsockopt(zmq.LINGER, 2000)
+        fine.connect(src.endpoint)
+        fine.send_multipart(parts(batch(30)))
+        assert src.next().poses.shape == (8, 4)
+        fine.close()
+        time.sleep(1.5)  # every connection's end judged, the empty reconnects' included
+        assert src.rejected["too-large"] == 4, src.rejected
+        assert sum(src.rejected.values()) == 4, src.rejected

@@ -30,7 +30,6 @@ import uvicorn
 from fastapi import FastAPI, Request
 
 from generator.api import create_app as preview_app
-from generator.batches import BatchMaker, batch_seeds
 from generator.cache import SceneCache
 from generator.regions import Region, build_region
 from generator.render import RenderContext
@@ -39,11 +38,8 @@ from generator.serving import RequestLimits, ServerLimits, server_config
 from generator.settings import GeneratorSettings
 from orchestration.locate_api import create_app as locate_app
 from orchestration.locate_api import serve_limits
-from protocols import Batch, Camera, decode_batch, encode_batch
-from trainer.data import LocalSource
+from protocols import Camera
 from trainer.locate import Locator
-from trainer.models import ModelConfig
-from trainer.train import TrainConfig, Trainer
 
 CAM = Camera(width=32, height=32)
 ALT = (120.0, 200.0)
@@ -86,32 +82,6 @@ def _png(img: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", img)
     assert ok
     return buf.tobytes()
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A PoseNet2 of a few steps: what it answers does not matter here, only that it answers."""
-    from tests.conftest import write_fake_tile
-
-    tmp = tmp_path_factory.mktemp("slow")
-    region = _region(write_fake_tile(tmp / "fake.tif"), tmp)
-    maker = BatchMaker(region, RenderContext(CAM, ALT), split=None)
-
-    def make(i: int) -> Batch:
-        buf = np.empty((8, CAM.height, CAM.width, 3), np.uint8)
-        header, poses = maker.batch(batch_seeds(0, "local", i, 8), buf, replica="local", sequence=i)
-        return decode_batch([bytes(p) for p in encode_batch(header, buf, poses)])
-
-    cfg = TrainConfig(
-        model=ModelConfig(kind="posenet2", backbone="small", hidden=(16,)),
-        steps=3,
-        whitening_poses=500,
-        eval_every=0,
-        log_every=10,
-        checkpoint_every=10_000,
-    )
-    Trainer(cfg, LocalSource(make), tmp / "run").train()
-    return tmp / "run" / "checkpoint.pt"
 
 
 def _stall(port: int, request_line: str) -> socket.socket:
@@ -208,10 +178,10 @@ def test_the_preview_serves_others_while_one_address_stalls_50_bodies(
 
 
 def test_localize_serves_others_while_one_address_stalls_50_bodies(
-    checkpoint: Path, caplog: pytest.LogCaptureFixture
+    tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     limits = serve_limits()  # hinted-locate serve's own
-    app = locate_app(Locator(checkpoint, device="cpu"), "EPSG:32632", limits)
+    app = locate_app(Locator(tiny_checkpoint, device="cpu"), "EPSG:32632", limits)
     frame = _png(np.full((CAM.height, CAM.width, 3), 120, np.uint8))
     for port in _serve(app, limits):
         got = _hold_and_probe(

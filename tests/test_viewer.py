@@ -11,6 +11,7 @@ saying what to install.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
@@ -96,6 +97,18 @@ def _damage(folder: Path, case: str) -> str:
         lines = preds.read_text().splitlines()
         preds.write_text("\n".join([lines[0], lines[1] + ",9,9,9", *lines[2:]]) + "\n")
         return "predictions.csv"
+    if case == "binary":  # bytes, not text: a missing column, or not UTF-8
+        preds.write_bytes(bytes(range(256)) * 40)
+        return "predictions.csv"
+    if case == "missing column":
+        lines = preds.read_text().splitlines()
+        lines[0] = lines[0].replace("pred_x", "px")
+        preds.write_text("\n".join(lines) + "\n")
+        return "predictions.csv"
+    if case == "gz bomb":  # a small file of more text than the viewer reads (a cap lowered)
+        preds.unlink()
+        (folder / "predictions.csv.gz").write_bytes(gzip.compress(b"0" * (3 * 2**20)))
+        return "predictions.csv.gz"
     if case.startswith("gz"):
         data = gzip.compress(preds.read_bytes())
         preds.unlink()
@@ -123,7 +136,8 @@ def _damage(folder: Path, case: str) -> str:
 
 
 DAMAGE = [
-    "empty scene cells", "extra cells", "gz corrupt", "gz truncated", "trajectories a list",
+    "empty scene cells", "extra cells", "binary", "missing column", "gz bomb", "gz corrupt",
+    "gz truncated", "trajectories a list",
     "trajectories nested", "trajectories huge integer", "trajectories models of lists",
     "trajectories not utf-8",
 ]  # fmt: skip
@@ -131,33 +145,59 @@ DAMAGE = [
 
 @pytest.mark.parametrize("case", DAMAGE)
 def test_a_damaged_run_file_gets_the_documented_error_and_the_rest_still_loads(
-    region: Region, tmp_path: Path, case: str
+    region: Region,
+    tmp_path: Path,
+    case: str,
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    """A damaged file answers 409 (the run's state, documented), naming the file relative
+    to --runs and never a server path; it is logged once, in one line, not a traceback a
+    request; ``/runs`` lists the run with the reason."""
     runs = tmp_path / "runs"
     write_run(runs / "pn")
     damaged = _damage(runs / "pn", case)
-    client = TestClient(
-        create_app(region, RenderContext(CAM, ALT), runs=runs), raise_server_exceptions=False
-    )
+    if case == "gz bomb":
+        monkeypatch.setattr(viewer, "MAX_RUN_FILE_BYTES", 2**20)
+    app = create_app(region, RenderContext(CAM, ALT), runs=runs)
+    client = TestClient(app, raise_server_exceptions=False)
     model = "posenet2 (pn, step 9)"
-    preds = client.get("/runs/pn/predictions")
-    path = client.get("/runs/pn/trajectory", params={"model": model, "index": 2})
+    with caplog.at_level("INFO"):
+        for _ in range(3):  # asked again and again: still one log line
+            preds = client.get("/runs/pn/predictions")
+            path = client.get("/runs/pn/trajectory", params={"model": model, "index": 2})
+            listed = client.get("/runs").json()
     for r in (preds, path):
-        assert r.status_code in (200, 500), (r.status_code, r.text)
-        if r.status_code == 500:  # the documented body, naming the damaged file
+        assert r.status_code in (200, 409), (r.status_code, r.text)
+        if r.status_code == 409:  # the documented body, naming the damaged file
             assert set(r.json()) == {"detail", "error"} and r.json()["error"] == "RunDataError"
-            assert damaged in r.json()["detail"], r.json()
-    if damaged == "predictions.csv":  # the damaged rows are skipped, the others drawn
+            assert f"pn/{damaged}" in r.json()["detail"], r.json()
+            assert str(tmp_path) not in r.text and str(tmp_path.resolve()) not in r.text
+    if case in ("binary", "missing column", "gz bomb"):  # nothing to draw
+        assert preds.status_code == 409 and path.status_code == 200
+    elif damaged == "predictions.csv":  # the damaged rows are skipped, the others drawn
         assert preds.status_code == 200 and 3 <= len(preds.json()["rows"]) <= 6
         assert preds.json()["scenes"] == ["fake"] and path.status_code == 200
     elif damaged == "predictions.csv.gz":
-        assert preds.status_code == 500 and path.status_code == 200
+        assert preds.status_code == 409 and path.status_code == 200
     else:  # the predictions load; the path is an error or, for a bad step, empty
         assert preds.status_code == 200 and len(preds.json()["rows"]) == 6
-        assert path.status_code == 500 or path.json()["path"] == (
+        assert path.status_code == 409 or path.json()["path"] == (
             [[1.0, 2.0, 3.0, 4.0]] if case == "trajectories huge integer" else []
         )
-    assert client.get("/viewer/config").json()["runs"] == ["pn"]
+    bad = preds.status_code == 409 or path.status_code == 409
+    (run,) = listed
+    assert run["name"] == "pn" and run["predictions"] == (preds.status_code == 200)
+    assert (run["damaged"] is not None) == bad and str(tmp_path) not in str(run)
+    if bad:
+        assert damaged in run["damaged"]
+    lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(lines) == (1 if bad else 0), [r.getMessage() for r in lines]
+    assert not any(r.exc_info for r in caplog.records)  # no traceback
+    assert all(str(tmp_path) not in r.getMessage() for r in lines)
+    assert client.get("/viewer/config").json()["runs"] == listed
+    doc = app.openapi()["paths"]
+    assert "409" in doc["/runs/{name}/predictions"]["get"]["responses"]
 
 
 def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
@@ -174,7 +214,10 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     assert "http://" not in page.text.replace('"http://www.w3.org/2000/svg"', "")  # no CDN
     cfg = client.get("/viewer/config").json()
     assert cfg["camera"] == CAM.model_dump() and cfg["altitude"] == list(ALT)
-    assert cfg["runs"] == ["broken", "exp/pn"] and cfg["localize_url"] == "http://x:1"
+    assert [r["name"] for r in cfg["runs"]] == ["broken", "exp/pn"]
+    assert cfg["runs"][0]["damaged"] and not cfg["runs"][0]["predictions"]
+    assert cfg["runs"][1] == {"name": "exp/pn", "damaged": None, "predictions": True}
+    assert cfg["localize_url"] == "http://x:1"
     poses = client.get("/poses/random?seed=4&count=20").json()
     assert len(poses) == 20 and poses == client.get("/poses/random?seed=4&count=20").json()
     for p in poses:  # every one renders: the sampler's valid poses
@@ -196,10 +239,10 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     (runs / "exp" / "pn" / "trajectories.json").write_text("[1, 2")
     assert (
         client.get("/runs/exp/pn/trajectory", params={"model": model, "index": 2}).status_code
-        == 500
+        == 409
     )
     broken = client.get("/runs/broken/predictions")
-    assert broken.status_code == 500 and "no column" in broken.json()["detail"]
+    assert broken.status_code == 409 and "no column" in broken.json()["detail"]
     # a file is parsed once while it stays as it is, and again once it is rewritten
     reads: list[Path] = []
     real = viewer.read_rows
@@ -217,9 +260,9 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
         write_run(runs / "exp" / "pn", n=9)
         assert len(client.get("/runs/exp/pn/predictions").json()["rows"]) == 9
         assert len(reads) == 2
-        for _ in range(2):  # a damaged file is not kept: each request says so
-            assert client.get("/runs/broken/predictions").status_code == 500
-        assert len(reads) == 4
+        for _ in range(2):  # a damaged file is judged once while it stays as it is
+            assert client.get("/runs/broken/predictions").status_code == 409
+        assert len(reads) == 2
     for name in ("empty", "..", "../..", "exp/../../etc", "%2e%2e/%2e%2e"):
         assert client.get(f"/runs/{name}/predictions").status_code == 404, name
     assert TestClient(create_app(region, RenderContext(CAM, ALT))).get("/runs").json() == []
@@ -308,6 +351,8 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     locator = Locator(tmp_path / "hr" / "checkpoint.pt", hints=4)
     localize = served(locate_app(locator, locator.crs))
     rows = write_run(tmp_path / "runs" / "pn")
+    write_run(tmp_path / "runs" / "cut")
+    _damage(tmp_path / "runs" / "cut", "gz truncated")  # listed greyed, with its reason
     preview = served(
         create_app(region, RenderContext(CAM, ALT), runs=tmp_path / "runs", localize_url=localize)
     )
@@ -335,6 +380,12 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
             return img.get_attribute("src") if ok else None
 
         wait.until(lambda d: loaded_crop())
+        cut = driver.find_element(By.CSS_SELECTOR, '#run option[value="cut"]')
+        assert cut.get_attribute("disabled") and "damaged" in (cut.get_attribute("class") or "")
+        assert "cut/predictions.csv.gz" in cut.text and str(tmp_path) not in cut.text
+        assert cut.value_of_css_property("color") != driver.find_element(
+            By.CSS_SELECTOR, '#run option[value="pn"]'
+        ).value_of_css_property("color")
         before = loaded_crop()
         pose_before = driver.find_element(By.ID, "pose").text
         footprint = driver.find_element(By.ID, "footprint")

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
+import socket
 import sys
 import threading
 import time
@@ -156,8 +158,14 @@ class StreamSource:
     batch's camera is the run's.
 
     Nothing a peer sends stops it. A message part larger than ``max_message_mib`` drops its
-    connection before it is allocated (ZeroMQ's MAXMSGSIZE): a connection that closes
-    before it delivered a whole frame is counted as ``too-large``. Every frame that does
+    connection before it is allocated (ZeroMQ's MAXMSGSIZE), and is counted as ``too-large``
+    once, whether it was the connection's first frame or its hundredth. ZeroMQ says only
+    that a connection closed, not why, so the source holds a duplicate of each accepted
+    connection's socket and, when ZeroMQ closes it, looks at which side closed it
+    (``_dropped``): a sender that closed (a generator that stops, the empty reconnect of a
+    sender that then closes) is not counted. The duplicate keeps a dropped connection open
+    until that look, a fraction of a millisecond: frames its sender had queued behind the
+    oversize part go into it and are lost with it (before, they went out on the reconnect). Every frame that does
     not decode, whose camera is not the run's (``camera``), whose images are smaller than
     ``MIN_SIDE`` pixels (``shape``), or that fails in any other way (``internal``), is
     counted in ``rejected`` by reason and logged at a bounded rate; the next one is received
@@ -197,11 +205,9 @@ class StreamSource:
         self.rejected: Counter[str] = Counter()
         self._why: dict[str, str] = {}  # reason -> its last message
         self.refused = 0  # handshakes refused (CURVE)
-        # connection fd -> frames it delivered; a connection that closes having delivered
-        # none was most likely dropped by MAXMSGSIZE mid-frame (its verdict waits until the
-        # frames already queued are read: they may be its)
-        self._delivered: dict[int, int] = {}
-        self._closing: list[int] = []
+        # connection fd -> a duplicate of its socket (None: closed before it could be taken),
+        # to tell when it closes whether its sender closed it or MAXMSGSIZE dropped it
+        self._peers: dict[int, socket.socket | None] = {}
         self.received = 0
         self.connections = 0
         self.last_seen: dict[str, float] = {}  # replica -> monotonic time of its last batch
@@ -283,15 +289,8 @@ class StreamSource:
             self._drain_events()
             self._check_silence()
             if self._sock not in ready:
-                self._judge_closed()  # every queued frame is read: judge the closed ones
                 continue
             frames = self._sock.recv_multipart(copy=False)
-            try:
-                fd = int(frames[0].get(zmq.SRCFD))
-            except (zmq.ZMQError, ValueError, TypeError):  # a libzmq without the property
-                fd = -1
-            if fd in self._delivered:
-                self._delivered[fd] += 1
             try:
                 decoded = decode_batch(frames)
                 self._check_camera(decoded.header)
@@ -305,25 +304,23 @@ class StreamSource:
                 continue
             self._seen(decoded.header.replica)
             self.received += 1
-            while not self._stop.is_set():
+            while not self._stop.is_set():  # back-pressure: the trainer is behind
                 try:
-                    self._queue.put(batch, timeout=0.1)
+                    self._queue.put(batch, timeout=0.01)
                     break
-                except queue.Full:
-                    self._check_silence()
+                except queue.Full:  # the events go on meanwhile: a new connection's socket
+                    self._drain_events()  # is duplicated while it is open, a closed one
+                    self._check_silence()  # judged (and its duplicate let go) at once
 
-    def _judge_closed(self) -> None:
-        """Count the closed connections that delivered no frame as ``too-large``."""
-        for fd in self._closing:
-            if self._delivered.pop(fd, 1) == 0:
-                self._reject(
-                    "too-large",
-                    f"a generator's connection closed before it delivered a frame: a frame part "
-                    f"over --max-frame-mib ({self.max_message_mib:g} MiB) drops its sender "
-                    "before it is allocated; raise --max-frame-mib, or send smaller frames (a "
-                    "generator that stopped mid-frame looks the same)",
-                )
-        self._closing.clear()
+    def _judge_closed(self, fd: int) -> None:
+        """Count the connection ``fd``, now closed, as ``too-large`` if this side dropped it."""
+        if fd in self._peers and _dropped(self._peers.pop(fd)):
+            self._reject(
+                "too-large",
+                f"a generator's connection was dropped mid-frame: a frame part over "
+                f"--max-frame-mib ({self.max_message_mib:g} MiB) drops its sender before it is "
+                "allocated; raise --max-frame-mib, or send smaller frames",
+            )
 
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
@@ -407,9 +404,8 @@ class StreamSource:
         kind = ev["event"]
         if kind == zmq.EVENT_ACCEPTED:
             fd = int(ev["value"])
-            if fd in self._closing:  # the number is reused: judge the old connection first
-                self._judge_closed()
-            self._delivered[fd] = 0
+            self._judge_closed(fd)  # (an earlier connection of the number, not yet judged)
+            self._peers[fd] = _duplicate(fd)
         elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
             self.connections += 1
         elif kind in (
@@ -426,11 +422,13 @@ class StreamSource:
             )
             self.throttle.warn("refused", "refused a generator on %s: %s", self.endpoint, why)
         elif kind == zmq.EVENT_DISCONNECTED:
-            if int(ev["value"]) in self._delivered:
-                self._closing.append(int(ev["value"]))
-            if self._failed_handshakes:  # the refused peer's connection closing
+            if self._failed_handshakes:  # the refused peer's connection closing (not a drop)
                 self._failed_handshakes -= 1
+                peer = self._peers.pop(int(ev["value"]), None)
+                if peer is not None:
+                    peer.close()
             else:
+                self._judge_closed(int(ev["value"]))
                 self.connections = max(0, self.connections - 1)
                 log.warning(
                     "a generator disconnected from %s; %d connection(s) left",
@@ -501,6 +499,10 @@ class StreamSource:
         pass
 
     def _close_sockets(self) -> None:
+        for peer in self._peers.values():
+            if peer is not None:
+                peer.close()
+        self._peers.clear()
         self._sock.disable_monitor()
         self._monitor.close(0)
         self._sock.close(0)
@@ -668,3 +670,38 @@ def concat_batches(parts: list[Batch]) -> Batch:
         samples=samples,
     )
     return Batch(header, images, poses)
+
+
+def _duplicate(fd: int) -> socket.socket | None:
+    """A duplicate of ZeroMQ's accepted connection ``fd``, which keeps the connection
+    readable after ZeroMQ closes it; None where it is closed already."""
+    try:
+        dup = os.dup(fd)
+    except OSError:
+        return None
+    try:
+        return socket.socket(fileno=dup)
+    except OSError:  # the number now names something else than a socket
+        os.close(dup)
+        return None
+
+
+def _dropped(peer: socket.socket | None) -> bool:
+    """Whether a connection that ZeroMQ closed, with ``peer`` its duplicate, was dropped
+    by this side (MAXMSGSIZE) rather than closed by its sender. The sender closed it when
+    the duplicate reads the end of the stream (or a reset); this side dropped it when the
+    sender is still there, with the rest of the oversize part unread or nothing yet. A
+    connection closed before its duplicate could be taken (None) lasted less than the
+    receive loop's answer to its accept: a drop at its first frame's header is that fast;
+    a sender's handshake and close rarely are."""
+    if peer is None:
+        return True
+    try:
+        peer.setblocking(False)
+        return bool(peer.recv(1, socket.MSG_PEEK))
+    except BlockingIOError:  # connected, nothing unread: dropped between two frames' bytes
+        return True
+    except OSError:  # reset by the sender
+        return False
+    finally:
+        peer.close()
