@@ -35,7 +35,7 @@ from generator.errors import (
 from generator.regions import Region
 from generator.render import RenderContext, Renderer, limit_rungs
 from generator.render import overview as overview_image
-from generator.serving import RequestLimits, ServerLimits
+from generator.serving import RequestLimits, ServerLimits, document_limits
 from generator.viewer import add_viewer
 from protocols import Bounds, Camera, Pose, SceneDescriptor, footprint_corners
 
@@ -286,6 +286,7 @@ def create_app(
     # socket) never reaches seeded_preview, whose BaseHTTPMiddleware raises on a request that
     # ends without a response
     app.add_middleware(RequestLimits, limits=limits or ServerLimits())
+    document_limits(app, limits or ServerLimits())  # its 408, 413, 429 and 503, in OpenAPI
 
     def scene_info(scene_id: str) -> SceneInfo:
         scene = scenes.get(scene_id)

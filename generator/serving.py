@@ -28,8 +28,8 @@ long a body may take or how much of it is held. So:
   bounded by ``max_body_total_bytes`` (503). Behind a reverse proxy every request has the
   proxy's address: raise ``max_requests_per_client`` there, and let the proxy limit clients.
 
-``limit_responses`` documents these answers in an app's OpenAPI, for every operation but
-``/health``.
+``limit_responses`` documents these answers for one operation's OpenAPI, and
+``document_limits`` for every operation of an app but ``/health``.
 
 Hand-written rather than another server: uvicorn is the server FastAPI documents and the
 project already runs; hypercorn, which has read timeouts, would be one more dependency and
@@ -396,3 +396,30 @@ def limit_responses(limits: ServerLimits) -> dict[int | str, dict[str, Any]]:
             "headers": retry,
         },
     }
+
+
+def document_limits(app: Any, limits: ServerLimits, exempt: frozenset[str] = HEALTH) -> None:
+    """Add ``limit_responses`` to every operation of ``app``'s OpenAPI document (a FastAPI
+    app) but those of ``exempt`` paths, where the operation does not document the status."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return dict(app.openapi_schema)
+        doc: dict[str, Any] = build()
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        schemas.setdefault("Refusal", Refusal.model_json_schema())
+        body = {"application/json": {"schema": {"$ref": "#/components/schemas/Refusal"}}}
+        for path, operations in doc.get("paths", {}).items():
+            if path in exempt:
+                continue
+            for operation in operations.values():
+                for code, r in limit_responses(limits).items():
+                    entry = {"description": r["description"], "content": body}
+                    if "headers" in r:
+                        entry["headers"] = r["headers"]
+                    operation.setdefault("responses", {}).setdefault(str(code), entry)
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi

@@ -52,6 +52,12 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
         max_size=128,
         runs=tmp_path / "runs",
     )
+    # the serving bounds' answers are documented on every operation but /health (issue 41)
+    for path, operations in app.openapi()["paths"].items():
+        for operation in operations.values():
+            bounds = {"408", "413", "429"} & set(operation["responses"])  # 503 /health's own
+            assert bounds == (set() if path == "/health" else {"408", "413", "429"}), path
+            assert "503" in operation["responses"], path
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     calls: dict[str, int] = {}
 
