@@ -5,7 +5,7 @@ PYTHON ?= python3
 # The machine's local PyTorch build (a CUDA build that runs on the CPU too); set TORCH= to skip.
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 
-.PHONY: setup farm view demo test lint bench clean
+.PHONY: setup farm view demo test lint docs docs-check bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,12 +37,20 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
-test: lint
+test: lint docs-check
 	$(VENV)/bin/pytest
+
+# The documentation site (mkdocs.yml, docs/), served at http://127.0.0.1:8008 as it is edited.
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve -a 127.0.0.1:8008
+
+# The site built as CI builds it: a broken link, a missing page or a bad reference fails.
+docs-check: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 
 # Every benchmark, one after the other (several minutes; nothing else should run meanwhile).
 bench: setup
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) crops .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) crops build/site .pytest_cache .mypy_cache .ruff_cache
