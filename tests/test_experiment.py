@@ -98,6 +98,13 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
         "footprints.jpg",
     ):
         assert (out / plot).stat().st_size > 1000, plot
+    # the diagnosis of the folder: the hinted row's hint following, every row's headings
+    assert main(["diagnose", str(out), "--count", "24"]) == 0
+    diagnosis = (out / "diagnosis.md").read_text()
+    assert "hinted-residual (hinted_residual, step 24)" in diagnosis
+    assert "posenet2 (" not in diagnosis  # no hint to follow
+    assert "d answer / d hint" in diagnosis and "| PoseNet2 |" in diagnosis
+    assert main(["diagnose", str(tmp_path / "nothing")]) == 1
     assert (out / "config.yaml").is_file() and (out / "runs.json").is_file()
     log = (out / "runs" / "seed-1" / "hinted-residual" / "train_log.csv").read_text()
     header = log.splitlines()[0]

@@ -4,6 +4,7 @@
   hinted-experiment sweep experiments/synthetic.yaml --out runs/sweep-synthetic
   hinted-experiment table runs/exp-synthetic            # recompute from the predictions
   hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
+  hinted-experiment diagnose runs/exp-synthetic         # how far the hinted rows follow hints
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
 Residual, the capacity control and any tuned rows) for the same number of steps
@@ -175,6 +176,15 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     m.add_argument("folder", type=Path, help="the folder to write")
     m.add_argument("sources", type=Path, nargs="+", help="the --out folders to join")
+    d = sub.add_parser(
+        "diagnose", help="how far each hinted row follows its hint, per axis, and its headings",
+        description="For each hinted model checkpointed in an --out folder: the answer's "
+        "error and the fraction of the hint's offset it keeps, per axis, d answer / d hint at "
+        "the truth and at a unit-normal hint; for every row, the uninformed heading errors' "
+        "histogram and their median by altitude band. Writes diagnosis.md in the folder.",
+    )  # fmt: skip
+    d.add_argument("folder", type=Path, help="a hinted-experiment --out folder (with runs/)")
+    d.add_argument("--count", type=int, default=500, help="evaluation samples to use")
     return p
 
 
@@ -220,6 +230,15 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "merge":
             merge(args.folder, args.sources)
+            return 0
+        if args.command == "diagnose":
+            from orchestration.experiment.diagnose import diagnose
+
+            if args.count < 1:
+                raise TrainerError(f"--count {args.count}: give at least one sample")
+            text = diagnose(args.folder, args.count)
+            (args.folder / "diagnosis.md").write_text(text)
+            print(text)
             return 0
         from orchestration.experiment.run import Runner  # torch, only for training
 
