@@ -1,45 +1,31 @@
 """Pixels: RGB crops of a prepared scene for any pose, rotated by yaw and anti-aliased.
 
-Three filters, chosen by measurement (benchmarks/render_bench.py, tests/test_antialias.py);
-``ladder`` is the default (issue 37), ``exact`` the reference the quality tests compare with.
+Three filters, chosen by measurement: their rates and memory are benchmarks/render_bench.py's
+(figures in benchmarks/README.md), their aliasing and fidelity tests/test_antialias.py's and
+tests/test_ladder.py's (the tolerances are in the tests). ``ladder`` is the default,
+``exact`` the reference the quality tests compare with.
 
-``exact`` averages a k x k grid of bilinear taps per output pixel (k = 4
-once an output pixel spans 1.5 scene pixels, see ``exact_plan``), at the level where
-the ratio of ground sample distances (output metres per pixel over that level's) lies
-in [2, 4): a box prefilter over the rotated footprint of each output pixel at every
-altitude and yaw. Below 4x (up to 3.76 km at 224 px and 100 degrees) that level is
-level 0 itself. Candidates measured against a 4x supersampled
-level-0 reference on the real OSCD areas (2 to 3 km, 80 crops): this filter correlates
-0.9998 at worst; supersampling from the pyramid's own level (ratio 1 to 2) 0.9906 and
-the plain bilinear warp 0.9915, because the pyramid's 2 x 2 box plus a bilinear tap at
-the level's pitch blurs differently from a footprint box; a Gaussian prefilter on the
-level (sigma 0.45 ratio) passed the aliasing patterns but correlated 0.978. Its cost is
-k^2 taps per pixel: about k^2 times the fast filter's, which is what limits it.
+``exact`` averages a k x k grid of bilinear taps per output pixel (``exact_plan``), at the
+pyramid level where an output pixel spans 2 to 4 level pixels: a box prefilter over the
+rotated footprint of each output pixel at every altitude and yaw. A box over the footprint,
+rather than supersampling the pyramid's own level or a Gaussian on it, because the
+pyramid's 2 x 2 box plus a bilinear tap blurs differently from the footprint; its cost is
+k^2 taps a pixel, which is what limits it.
 
-``fast`` is one bilinear warp at level floor(log2(ratio)), where it shrinks by less
-than 2: no aliasing across octaves, but content just above the output's Nyquist
-frequency inside an octave shows as moire (a 20 m checker at 3 km keeps a grey standard
-deviation of 40 where a correct render is nearly uniform). It is several times faster;
-use it where throughput matters more than those frequencies.
+``fast`` is one bilinear warp at the level where it shrinks by less than 2: no aliasing
+across octaves, but content just above the output's Nyquist frequency inside an octave
+shows as moire. Use it where throughput matters more than those frequencies.
 
-``ladder`` (the default) is one bilinear tap per output pixel from a rung of prefiltered copies of the
-scene between the octaves (``generator/ladder.py``: 8 rungs an octave, each a box two of
-its pixels wide, sharpened to take half the tap's blur back out, the rung whose pitch
-is at most 0.55 of an output pixel). It nearly matches the exact filter (correlation
-0.996 with the reference on the real areas; moire within 1.3x the reference's on every
-pattern, altitude and yaw of tests/test_antialias.py, though above that at 19 of 366
-patterns, altitudes and yaws scanned every 50 m from 1 to 4 km: a few grey levels where
-the reference's rotated box cancels a checker that the rungs' axis-aligned one does
-not, at most 11 more on a 20 m checker at 1.85 km, 1.36x the reference's). It costs
-one warp a crop, as the fast filter does, but from a rung about twice as fine as the
-fast filter's octave, so each crop copies out about twice the source: 0.84 to 0.90 of
-the fast filter's rate at 224 x 224 and 2-3 km, 0.87 to 0.90 at 64 x 64 and 300-600 m,
-about 11x the exact filter's at 224 px (benchmarks/README.md). Its rungs take about
-1.3x the cache entry's memory for the default altitudes (the entry with them 2.3x);
-only the rungs a service's camera and altitudes ask for are built (``limit_rungs``:
-ahead for a stream, on first use for a preview), and cached beside the scene, built once
-per host under the cache's lock while other processes wait and then open them; a crop at
-another altitude or lens is drawn with the exact filter.
+``ladder`` is one bilinear tap per output pixel from a rung of prefiltered copies of the
+scene between the octaves (``generator/ladder.py``: rungs an octave apart by a fraction,
+each a box two of its pixels wide, sharpened to take half the tap's blur back out). It
+nearly matches the reference, at one warp a crop, as the fast filter, from a rung about
+twice as fine as the fast filter's octave; where it departs, the reference's rotated box
+cancels a checker that the rungs' axis-aligned one does not. The rungs are files beside
+the scene's cache entry, memory-mapped and shared by every process on the host; only those
+a service's camera and altitudes ask for are built (``limit_rungs``: ahead for a stream, on
+first use for a preview), once per host under the cache's lock while other processes wait
+and then open them; a crop at another altitude or lens is drawn with the exact filter.
 
 The exact and fast filters read only pixels within one source pixel of the footprint, so
 the no-data check of the footprint (``check_valid``) stays exact for either; the ladder's
