@@ -64,7 +64,7 @@ def test_farm_trains_both_models_and_prints_the_table(
             except httpx.HTTPError:
                 time.sleep(0.3)
         assert cfg is not None, "the viewer did not answer"
-        assert cfg["runs"] == ["eval"] and cfg["camera"]["width"] == 32
+        assert [r["name"] for r in cfg["runs"]] == ["eval"] and cfg["camera"]["width"] == 32
         assert "<svg" in httpx.get(f"http://127.0.0.1:{view_port}/viewer").text
     finally:
         stop([proc])
