@@ -16,7 +16,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from generator.serving import Refusal, RequestLimits, ServerLimits, limit_responses
+from generator.serving import Refusal, RequestLimits, ServerLimits, document_limits
 from orchestration.answers import answer
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.locate import Locator, decode_frame
@@ -106,6 +106,7 @@ def create_app(
     )
     # added first, so inside the CORS layer: a browser reads the 413 and 503 it gets
     app.add_middleware(RequestLimits, limits=limits)
+    document_limits(app, limits)  # its 408, 413, 429 and 503, in OpenAPI (413 refined below)
     # the viewer (the generator's preview, another origin) posts frames here from the browser;
     # the answer is only a pose, so any origin may ask
     app.add_middleware(
@@ -116,7 +117,6 @@ def create_app(
     frame = {"type": "string", "format": "binary", "maxLength": cap}
     responses: dict[int | str, dict[str, Any]] = {
         200: {"model": Answer, "description": "the pose, the hypotheses and the footprint"},
-        **limit_responses(limits),
         400: {"model": Refusal, "description": "an image that cannot be localized (ImageError)"},
         413: {
             "model": Refusal,

@@ -39,6 +39,34 @@ CHECKS = [
 ]
 
 
+def _exercise(schema: Any) -> tuple[dict[str, int], dict[int, int]]:
+    """Every operation of ``schema``, EXAMPLES generated requests each, every answer held to
+    CHECKS; the requests made per operation and the statuses answered."""
+    calls: dict[str, int] = {}
+    codes: dict[int, int] = {}
+
+    def exercise(operation: Any) -> None:
+
+        @settings(
+            max_examples=EXAMPLES,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+        )
+        @given(data=st.data())
+        def run(data: st.DataObject) -> None:
+            case = data.draw(operation.as_strategy())
+            response = case.call_and_validate(checks=CHECKS)
+            codes[response.status_code] = codes.get(response.status_code, 0) + 1
+            calls[case.operation.label] = calls.get(case.operation.label, 0) + 1
+
+        run()
+
+    for result in schema.get_all_operations():
+        exercise(result.ok())
+    return calls, codes
+
+
 def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_path: Path) -> None:
     region = build_region(
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
@@ -59,26 +87,7 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
             assert bounds == (set() if path == "/health" else {"408", "413", "429"}), path
             assert "503" in operation["responses"], path
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
-    calls: dict[str, int] = {}
-
-    def exercise(operation: Any) -> None:
-
-        @settings(
-            max_examples=EXAMPLES,
-            deadline=None,
-            suppress_health_check=list(HealthCheck),
-            database=None,
-        )
-        @given(data=st.data())
-        def run(data: st.DataObject) -> None:
-            case = data.draw(operation.as_strategy())
-            case.call_and_validate(checks=CHECKS)
-            calls[case.operation.label] = calls.get(case.operation.label, 0) + 1
-
-        run()
-
-    for result in schema.get_all_operations():
-        exercise(result.ok())
+    calls, _ = _exercise(schema)
     # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the
     # overview, and the viewer's config, poses, runs, a run's predictions and a sample's path
     assert len(calls) == 11, calls
@@ -163,28 +172,7 @@ def test_every_localize_answer_is_one_its_openapi_document_promises(
     for media in body["content"]:
         schemathesis.openapi.media_type(media, _frames())
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
-    codes: dict[int, int] = {}
-    calls: dict[str, int] = {}
-
-    def exercise(operation: Any) -> None:
-
-        @settings(
-            max_examples=EXAMPLES,
-            deadline=None,
-            suppress_health_check=list(HealthCheck),
-            database=None,
-        )
-        @given(data=st.data())
-        def run(data: st.DataObject) -> None:
-            case = data.draw(operation.as_strategy())
-            response = case.call_and_validate(checks=CHECKS)
-            codes[response.status_code] = codes.get(response.status_code, 0) + 1
-            calls[case.operation.label] = calls.get(case.operation.label, 0) + 1
-
-        run()
-
-    for result in schema.get_all_operations():
-        exercise(result.ok())
+    calls, codes = _exercise(schema)
     assert set(calls) == {"GET /health", "POST /localize"}, calls
     # the generated frames were localized, refused as not images and refused as bad values
     assert codes.get(200, 0) > 0 and codes.get(415, 0) > 0, codes

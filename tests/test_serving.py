@@ -8,6 +8,7 @@ requests than it may run at once; ``/health`` answers throughout.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import select
 import socket
 import threading
@@ -52,25 +53,35 @@ def _app(gate: threading.Event) -> FastAPI:
     return app
 
 
-@pytest.fixture
-def server() -> Iterator[tuple[int, threading.Event]]:
-    gate = threading.Event()
+@contextlib.contextmanager
+def serve(app: Any, limits: ServerLimits) -> Iterator[int]:
+    """``app`` served by uvicorn through ``server_config`` on a free local port, in a
+    thread, stopped after; the port."""
     with socket.socket() as s:  # the OS's free port, bound by the server right after
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    srv = uvicorn.Server(server_config(_app(gate), "127.0.0.1", port, LIMITS, log_level="warning"))
+    srv = uvicorn.Server(server_config(app, "127.0.0.1", port, limits, log_level="warning"))
     t = threading.Thread(target=srv.run, daemon=True)
     t.start()
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 30
     while not srv.started:
         assert time.monotonic() < deadline and t.is_alive(), "the server did not start"
         time.sleep(0.05)
     try:
-        yield port, gate
+        yield port
     finally:
-        gate.set()
         srv.should_exit = True
-        t.join(10)
+        t.join(15)
+
+
+@pytest.fixture
+def server() -> Iterator[tuple[int, threading.Event]]:
+    gate = threading.Event()
+    with serve(_app(gate), LIMITS) as port:
+        try:
+            yield port, gate
+        finally:
+            gate.set()  # the slow handlers return before the server stops
 
 
 def _connect(port: int, data: bytes = b"") -> socket.socket:

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,6 @@ import httpx
 import numpy as np
 import psutil
 import pytest
-import uvicorn
 from fastapi import FastAPI, Request
 
 from generator.api import create_app as preview_app
@@ -34,11 +32,12 @@ from generator.cache import SceneCache
 from generator.regions import Region, build_region
 from generator.render import RenderContext
 from generator.scenes import SceneSource
-from generator.serving import RequestLimits, ServerLimits, server_config
+from generator.serving import RequestLimits, ServerLimits
 from generator.settings import GeneratorSettings
 from orchestration.locate_api import create_app as locate_app
 from orchestration.locate_api import serve_limits
 from protocols import Camera
+from tests.test_serving import serve
 from trainer.locate import Locator
 
 CAM = Camera(width=32, height=32)
@@ -49,24 +48,6 @@ DECLARED = 1_000_000  # bytes each stalled body declares; 3 arrive
 
 def _region(tile: Path, tmp: Path) -> Region:
     return build_region("fake", [SceneSource(tile, scene_id="fake")], cache=SceneCache(tmp / "c"))
-
-
-def _serve(app: FastAPI, limits: ServerLimits) -> Iterator[int]:
-    with socket.socket() as s:  # the OS's free port, bound by the server right after
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = uvicorn.Server(server_config(app, "127.0.0.1", port, limits, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 30
-    while not srv.started:
-        assert time.monotonic() < deadline and t.is_alive(), "the server did not start"
-        time.sleep(0.05)
-    try:
-        yield port
-    finally:
-        srv.should_exit = True
-        t.join(15)
 
 
 def _limits_of(app: FastAPI) -> RequestLimits:
@@ -171,7 +152,7 @@ def test_the_preview_serves_others_while_one_address_stalls_50_bodies(
     app = preview_app(
         _region(fake_tile, tmp_path), RenderContext(CAM, ALT), max_size=128, limits=limits
     )
-    for port in _serve(app, limits):
+    with serve(app, limits) as port:
         got = _hold_and_probe(port, app, "GET /scenes", lambda c: c.get("/scenes"))
     _check(got, limits.body_grace_s)
     _quiet(caplog)
@@ -183,7 +164,7 @@ def test_localize_serves_others_while_one_address_stalls_50_bodies(
     limits = serve_limits()  # hinted-locate serve's own
     app = locate_app(Locator(tiny_checkpoint, device="cpu"), "EPSG:32632", limits)
     frame = _png(np.full((CAM.height, CAM.width, 3), 120, np.uint8))
-    for port in _serve(app, limits):
+    with serve(app, limits) as port:
         got = _hold_and_probe(
             port, app, "POST /localize", lambda c: c.post("/localize", content=frame)
         )
@@ -211,7 +192,7 @@ def test_a_body_below_the_minimum_rate_is_cut_before_its_deadline() -> None:
     async def echo(request: Request) -> dict[str, int]:
         return {"bytes": len(await request.body())}
 
-    for port in _serve(app, limits):
+    with serve(app, limits) as port:
         slow = socket.create_connection(("127.0.0.1", port), timeout=10)
         slow.sendall(b"POST /echo HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n")
         began, status = time.monotonic(), b""
