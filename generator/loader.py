@@ -44,6 +44,8 @@ def synthetic_config(settings: GeneratorSettings) -> SyntheticConfig:
                 lookalike_corners(cfg)
             except ValueError as e:
                 raise RegionError(f"synthetic_lookalike_at: {e}") from None
+    if settings.synthetic_fields != cfg.fields:
+        cfg = dataclasses.replace(cfg, fields=settings.synthetic_fields)
     return cfg
 
 

@@ -73,6 +73,11 @@ class GeneratorSettings(BaseSettings):
             "(e.g. '0.25,0.25 0.75,0.25'; unset: random cells, synthetic_lookalikes of them)",
         )
     )
+    synthetic_fields: Literal["lattice", "voronoi"] = Field(
+        "lattice",
+        description="synthetic region: its fields as a lattice of rectangles (unchanged by a "
+        "half turn) or as irregular Voronoi cells of the same mean size",
+    )
     # 16 to 8 bits
     stretch: Literal["range", "percentile"] = "range"
     reflectance_low: float = 0.0
@@ -244,8 +249,8 @@ class GeneratorSettings(BaseSettings):
 # Which settings each command reads (its --help lists these only).
 SOURCE_FIELDS = (
     "tiles", "region", "cache_dir", "synthetic_size", "synthetic_lookalikes",
-    "synthetic_lookalike_px", "synthetic_lookalike_at", "stretch", "reflectance_low",
-    "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
+    "synthetic_lookalike_px", "synthetic_lookalike_at", "synthetic_fields", "stretch",
+    "reflectance_low", "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
     "max_cloud_cover", "split_seed",
 )  # fmt: skip
 CAMERA_FIELDS = ("width", "height", "hfov_deg", "altitude", "max_invalid", "filter")

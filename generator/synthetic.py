@@ -25,6 +25,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -77,6 +78,10 @@ class SyntheticConfig:
     dates: tuple[SeasonalDate, ...] = DEFAULT_DATES
     relief_m: float = 1000.0
     field_size_px: tuple[int, int] = (40, 56)
+    # "lattice": rows of rectangular fields (unchanged by a half turn, as farmland often is);
+    # "voronoi": irregular fields of about the same size, which no rotation maps onto
+    # themselves (issue 36's test of whether the lattice is why heading goes unlearned)
+    fields: Literal["lattice", "voronoi"] = "lattice"
     lookalike_px: int = 768
     n_lookalikes: int = 3  # the source patch and its copies
     # each patch's centre as (east, south) fractions of the side from the top-left corner,
@@ -94,6 +99,8 @@ class SyntheticConfig:
         key = {"synthetic": SYNTHETIC_VERSION, **asdict(self)}
         if self.lookalike_at is None:  # the key every earlier region had: its cache entries
             del key["lookalike_at"]
+        if self.fields == "lattice":  # likewise
+            del key["fields"]
         return key
 
     @classmethod
@@ -150,7 +157,10 @@ def _layers(cfg: SyntheticConfig) -> _Layers:
         np.float32
     )
 
-    # Field lattice: rows of fields, each row of blocks shifted by its own offset.
+    # Fields, each with its own crop, sowing shift and tint, and hedges between them: rows of
+    # fields, each row of blocks shifted by its own offset. The lattice is drawn either way,
+    # so that the rest of the region (towns, roads, the river) is the same with either field
+    # shape; Voronoi cells draw from a generator of their own.
     fh, fw = cfg.field_size_px
     frow = (rows // fh).astype(np.int64)
     offsets = rng.integers(0, fw, size=n // fh + 2)
@@ -160,10 +170,18 @@ def _layers(cfg: SyntheticConfig) -> _Layers:
     crop_table = rng.integers(0, 4, size=(n_r, n_c)).astype(np.uint8)
     shift_table = rng.uniform(-25, 25, size=(n_r, n_c)).astype(np.float32)
     tint_table = rng.uniform(0.85, 1.15, size=(n_r, n_c)).astype(np.float32)
-    crop = crop_table[frow, fcol]
-    shift = shift_table[frow, fcol]
-    tint = tint_table[frow, fcol]
-    edge = ((rows % fh) < 1) | ((xs % fw) < 1)
+    if cfg.fields == "voronoi":
+        cells = np.random.default_rng([cfg.seed, 1])
+        label, edge = _voronoi_fields(cells, n, cfg.field_size_px)
+        n_fields = int(label.max()) + 1
+        crop = cells.integers(0, 4, size=n_fields).astype(np.uint8)[label]
+        shift = cells.uniform(-25, 25, size=n_fields).astype(np.float32)[label]
+        tint = cells.uniform(0.85, 1.15, size=n_fields).astype(np.float32)[label]
+    else:
+        crop = crop_table[frow, fcol]
+        shift = shift_table[frow, fcol]
+        tint = tint_table[frow, fcol]
+        edge = ((rows % fh) < 1) | ((xs % fw) < 1)
     cls[(cls == FIELD) & edge] = HEDGE
 
     # Lakes in the lowest ground, and a meandering river.
@@ -192,6 +210,26 @@ def _layers(cfg: SyntheticConfig) -> _Layers:
     layers = _Layers(height, cls, crop, shift, tint, conifer, texture, mid)
     _copy_lookalikes(rng, cfg, layers)
     return layers
+
+
+def _voronoi_fields(
+    rng: np.random.Generator, n: int, field_size_px: tuple[int, int]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Irregular fields: the Voronoi cells of one random seed per field's area (as many
+    fields as the lattice has), each pixel labelled with its nearest seed by OpenCV's
+    labelled distance transform; the edge is where a pixel's right or lower neighbour lies
+    in another field."""
+    count = max(1, n * n // (field_size_px[0] * field_size_px[1]))
+    seeds = np.ones((n, n), np.uint8)
+    seeds[rng.integers(0, n, count), rng.integers(0, n, count)] = 0
+    _, label = cv2.distanceTransformWithLabels(
+        seeds, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    label = label.astype(np.int64) - 1  # 1-based
+    edge = np.zeros((n, n), bool)
+    edge[:, :-1] |= label[:, :-1] != label[:, 1:]
+    edge[:-1, :] |= label[:-1, :] != label[1:, :]
+    return label, edge
 
 
 def _town(

@@ -179,9 +179,10 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         check_generator(cfg, path)  # the generator: section, by the generator's own settings
         # the long runs, the precision check and the OSCD self-hint sweeps (issue 13) keep the
         # baseline and the hinted rows that compete with it; the synthetic sweep compares
-        # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's)
+        # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's), and so does the
+        # half-turn diagnosis (its PoseNet2 is diagnosis-low's, at the same steps and seed)
         kinds = {"hinted_residual"}
-        if path.stem != "synthetic-selfhint":
+        if path.stem not in ("synthetic-selfhint", "diagnosis-flip"):
             kinds.add("posenet2")
         # the many-valued experiment (issue 26) and its diagnosis (issue 36) set PoseNet2
         # against Hinted Residual rows

@@ -15,6 +15,7 @@ from trainer.hints import (
     SelfHints,
     choose,
     first_hints,
+    hint_targets,
     hypotheses,
     noisy_hints,
     plan_self_hints,
@@ -304,3 +305,31 @@ def test_a_6dof_answer_is_fed_back_as_a_pose_its_quaternion_of_unit_length() -> 
     _, aerial = hills_model()
     r = refine(Doubling(aerial), torch.zeros(4, 8), torch.ones(4, 5), max_iter=3)  # type: ignore[arg-type]
     assert torch.equal(r.trajectory[-1], torch.full((4, 5), 8.0))
+
+
+def test_flipped_training_hints_turn_the_heading_a_half_turn_and_nothing_else() -> None:
+    gen = torch.Generator().manual_seed(0)
+    heading = torch.rand(4000, dtype=torch.float64) * 6.28
+    truth = torch.column_stack(
+        [torch.rand(4000, 3, dtype=torch.float64) * 1000, heading.cos(), heading.sin()]
+    )
+    out = hint_targets(HintNoise(hint_flip=0.3), truth, gen)
+    flipped = (out[:, 3:] + truth[:, 3:]).abs().sum(dim=1) < 1e-12
+    kept = (out - truth).abs().sum(dim=1) == 0
+    assert bool((flipped | kept).all()) and 0.27 < float(flipped.double().mean()) < 0.33
+    assert torch.equal(out[:, :3], truth[:, :3])
+    # the paper's hints: the truth itself, and no draw from the hint generator
+    before = gen.get_state()
+    assert hint_targets(HintNoise(), truth, gen) is truth
+    assert torch.equal(gen.get_state(), before)
+
+
+def test_flipped_hints_are_refused_for_poses_without_a_heading() -> None:
+    from pydantic import ValidationError
+
+    from trainer.train import TrainConfig
+
+    with pytest.raises(ValidationError, match=r"hint_flip 0\.5: it turns an aerial heading"):
+        TrainConfig(model=ModelConfig(pose="6dof"), hint_noise=HintNoise(hint_flip=0.5))
+    with pytest.raises(ValueError, match="6-DoF poses have none"):
+        hint_targets(HintNoise(hint_flip=0.5), torch.zeros(3, 7), torch.Generator())

@@ -98,3 +98,23 @@ def test_snow_depends_on_terrain_height() -> None:
     # forest canopy and shaded slopes hide some of it, but high ground is mostly white
     assert bright[high].mean() > 0.3 and bright[low].mean() < bright[high].mean() / 5
     assert math.isinf(DEFAULT_DATES[2].snowline_m)  # midsummer: no snow
+
+
+def test_voronoi_fields_are_irregular_cells_of_the_lattices_size_and_keep_old_keys() -> None:
+    from generator.synthetic import FIELD, HEDGE, _Layers, _layers
+
+    lattice = SyntheticConfig(size=512, n_lookalikes=0)
+    voronoi = replace(lattice, fields="voronoi")
+    assert "fields" not in lattice.key() and voronoi.key()["fields"] == "voronoi"
+    a, b = _layers(lattice), _layers(voronoi)
+
+    def hedges(layers: _Layers) -> float:  # hedge pixels per farmland pixel
+        return float((layers.cls == HEDGE).sum() / np.isin(layers.cls, (FIELD, HEDGE)).sum())
+
+    def straight(layers: _Layers) -> float:  # the share of hedge pixels on a long straight row
+        hedge = layers.cls == HEDGE
+        return float(hedge[hedge.mean(axis=1) > 0.5].sum() / max(1, hedge.sum()))
+
+    assert 0.5 < hedges(b) / hedges(a) < 2.0  # fields of about the same size
+    assert straight(a) > 0.2 and straight(b) < 0.02
+    assert np.array_equal(_layers(voronoi).crop, b.crop)  # deterministic from the seed

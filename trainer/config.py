@@ -88,6 +88,14 @@ class HintNoise(Frozen):
     hint_mixture: Annotated[tuple[float, ...] | None, NoDecode] = Field(
         None, description="noise scales to mix (each sample draws one)"
     )
+    hint_flip: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="this fraction of training hints has its heading turned a half turn "
+        "before the noise, so that the hint cannot settle what the image leaves open between "
+        "a heading and its opposite (aerial poses; 0: the paper's hints)",
+    )
 
     @field_validator("hint_sigma", "hint_mixture", mode="before")
     @classmethod
@@ -250,6 +258,15 @@ class TrainConfig(RunFields):
     self_hints: SelfHints = Field(default_factory=SelfHints)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     data: DataSource = Field(default_factory=DataSource)
+
+    @model_validator(mode="after")
+    def _flip_needs_heading(self) -> TrainConfig:
+        if self.hint_noise.hint_flip > 0 and self.model.pose != "aerial":
+            raise ValueError(
+                f"hint_flip {self.hint_noise.hint_flip}: it turns an aerial heading, and "
+                f"{self.model.pose} poses have none; set it to 0"
+            )
+        return self
 
     @classmethod
     def from_flat(cls, values: Mapping[str, Any]) -> TrainConfig:

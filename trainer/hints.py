@@ -57,6 +57,23 @@ def noisy_hints(noise: HintNoise, target_w: Tensor, gen: torch.Generator) -> Ten
     return target_w + draw
 
 
+def hint_targets(noise: HintNoise, truth: Tensor, gen: torch.Generator) -> Tensor:
+    """The (B, 5) poses the training hints are drawn around, unwhitened (x y z cos sin): the
+    truth, with the heading of a ``hint_flip`` fraction turned a half turn. A lattice of
+    fields looks the same turned a half turn, and a network trained on hints near the truth
+    learns to take that choice from the hint (issue 36's diagnosis: uninformed, its headings
+    fall near the truth and near its opposite in equal parts); a flipped hint is wrong by
+    exactly that half turn, so only the image can set it right."""
+    if noise.hint_flip <= 0:
+        return truth
+    if truth.shape[1] != POSE_DIM:
+        raise ValueError("hint_flip turns an aerial heading; 6-DoF poses have none: set it to 0")
+    flip = torch.rand(truth.shape[0], generator=gen) < noise.hint_flip
+    out = truth.clone()
+    out[flip.to(truth.device), 3:] *= -1
+    return out
+
+
 @dataclass(frozen=True)
 class SelfHintPlan:
     """What one step's self-hints need, drawn before the forward pass."""

@@ -35,7 +35,7 @@ from trainer.config import DataSource, RefineConfig, TrainConfig, upgrade
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
-from trainer.hints import SelfHintPlan, noisy_hints, plan_self_hints, self_hints
+from trainer.hints import SelfHintPlan, hint_targets, noisy_hints, plan_self_hints, self_hints
 from trainer.loss import PoseLoss
 from trainer.models import PoseNet
 from trainer.precision import use_bfloat16
@@ -424,7 +424,8 @@ class Trainer:
             self.crs = b.crs
         hint, plan = None, None
         if model.cfg.hinted:
-            target_w = w.whiten(targets(poses.double())).float()  # (B, 5)
+            around = hint_targets(self.cfg.hint_noise, targets(poses.double()), self.hint_gen)
+            target_w = w.whiten(around).float()  # (B, 5)
             hint = noisy_hints(self.cfg.hint_noise, target_w.cpu(), self.hint_gen).to(self.device)
             if self.cfg.self_hints.hint_self > 0:
                 plan = plan_self_hints(
