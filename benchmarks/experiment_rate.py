@@ -41,7 +41,7 @@ def one_run(precision: str, threads: int | None, steps: int, skip: int, tmp: Pat
         f"--tiles={TILES}", "--region=pisa", "--width=64", "--height=64", "--batch-size=64",
         "--altitude", "300", "600",
     )]  # fmt: skip
-    cmd = [sys.executable, "-m", "orchestration.train", "--out", str(out), "--kind", "hinted_residual",
+    cmd = [sys.executable, "-m", "orchestration.train_cli", "--out", str(out), "--kind", "hinted_residual",
            "--backbone", "small", "--steps", str(steps), "--lr", "3e-4", "--precision", precision,
            "--eval-every", "0", "--log-every", "100", "--checkpoint-every", str(steps),
            "--generators", "2", *gen]  # fmt: skip

@@ -33,6 +33,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,12 +41,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from generator.cache import PreparedScene, SceneCache  # noqa: E402
-from generator.camera import PoseSampler, half_extent  # noqa: E402
-from generator.ladder import LADDER_STEPS, LADDER_VERSION, rungs_for  # noqa: E402
-from generator.regions import load_scene  # noqa: E402
-from generator.render import RenderContext, Renderer, prepare_rungs, warp_matrix  # noqa: E402
-from generator.scenes import SceneSource  # noqa: E402
+from benchmarks import record  # noqa: E402
+from benchmarks.record import table  # noqa: E402
+from generator.render.camera import PoseSampler, half_extent  # noqa: E402
+from generator.render.context import RenderContext  # noqa: E402
+from generator.render.ladder import LADDER_STEPS, LADDER_VERSION, rungs_for  # noqa: E402
+from generator.render.renderer import Renderer, warp_matrix  # noqa: E402
+from generator.render.rungs import prepare_rungs  # noqa: E402
+from generator.scenes.cache import PreparedScene, SceneCache  # noqa: E402
+from generator.scenes.regions import load_scene  # noqa: E402
+from generator.scenes.sources import SceneSource  # noqa: E402
 from protocols import Camera, Pose  # noqa: E402
 
 CAMERA = Camera()  # 224 x 224, 100 degrees
@@ -59,7 +64,7 @@ def make_source(path: Path, size: int) -> None:
     import rasterio
     from rasterio.transform import from_origin
 
-    from generator.synthetic import SyntheticConfig, render_date
+    from generator.scenes.synthetic import SyntheticConfig, render_date
 
     cfg = SyntheticConfig()
     dn = render_date(cfg, cfg.dates[2])  # summer
@@ -129,7 +134,9 @@ def child_speed(args: argparse.Namespace) -> None:
     t = time.perf_counter()
     poses = sampler.sample_many(0, args.crops)
     sample_rate = args.crops / (time.perf_counter() - t)
-    renderers = {f: Renderer(scene, camera, f) for f in ("fast", "exact", "ladder")}
+    renderers = {
+        f: Renderer(scene, RenderContext(camera, filter=f)) for f in ("fast", "exact", "ladder")
+    }
     prepare_rungs(scene, RenderContext(camera, altitudes, filter="ladder"))
     conv = scene.descriptor.conversion
     assert conv is not None
@@ -175,8 +182,12 @@ def child_speed(args: argparse.Namespace) -> None:
     )
 
 
-def report_speed(r: dict[str, list[float]], setting: str, size: int) -> None:
+def report_speed(
+    r: dict[str, list[float]], setting: str, size: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Print one setting's rates and ratios; its figures and its table for the record."""
     camera, (lo, hi) = SETTINGS[setting]
+    rows = []
     print(
         f"\none core (cpu {r['affinity']}), cv2 threads 1, {camera.width} x {camera.height} crops "
         f"at {lo:.0f}-{hi:.0f} m from a {size}^2 scene"
@@ -191,8 +202,12 @@ def report_speed(r: dict[str, list[float]], setting: str, size: int) -> None:
     }
     for key, name in names.items():
         print(f"{name:<34}{max(r[key]):>14.1f}{statistics.median(r[key]):>10.1f}")
+        rows.append([name, round(max(r[key]), 1), round(statistics.median(r[key]), 1)])
+    figures: dict[str, Any] = {"rounds": len(r["fast"])}
     for name in ("exact", "ladder", "fast"):
         rs = [f / n for f, n in zip(r[name], r["naive"], strict=True)]
+        figures[f"{name}_over_naive_best"] = round(max(r[name]) / max(r["naive"]), 1)
+        figures[f"{name}_over_naive_per_round"] = _spread(rs, 1)
         print(
             f"speed-up ({name} / naive): best against best {max(r[name]) / max(r['naive']):.0f}x; "
             f"per round, side by side: median {statistics.median(rs):.0f}x "
@@ -200,6 +215,7 @@ def report_speed(r: dict[str, list[float]], setting: str, size: int) -> None:
         )
     for name in ("ladder", "exact"):
         rs = [f / n for f, n in zip(r[name], r["fast"], strict=True)]
+        figures[f"{name}_over_fast_per_round"] = _spread(rs, 2)
         print(
             f"{name} / fast, per round, side by side: median {statistics.median(rs):.2f} "
             f"(min {min(rs):.2f}, max {max(rs):.2f})"
@@ -208,12 +224,24 @@ def report_speed(r: dict[str, list[float]], setting: str, size: int) -> None:
     print(
         f"mean |fast - naive| over 20 crops: {r['mean_abs_diff_vs_naive']:.1f} grey levels (same poses, same pixels)"
     )
+    figures["pose_sampling_per_s"] = round(r["sample_rate"])
+    figures["mean_abs_fast_minus_naive"] = round(r["mean_abs_diff_vs_naive"], 2)
+    title = f"{camera.width} x {camera.height} crops at {lo:.0f}-{hi:.0f} m, one core: crops/s"
+    return figures, table(title, ["pipeline", "best", "median"], rows)
+
+
+def _spread(values: list[float], digits: int) -> dict[str, float]:
+    return {
+        "median": round(statistics.median(values), digits),
+        "min": round(min(values), digits),
+        "max": round(max(values), digits),
+    }
 
 
 def child_pss(args: argparse.Namespace) -> None:
     cv2.setNumThreads(1)
     scene = load_scene(SceneSource(Path(args.source)), cache=SceneCache(args.cache))
-    renderer = Renderer(scene, CAMERA, "exact")
+    renderer = Renderer(scene, RenderContext(CAMERA, filter="exact"))
     # render at every altitude band so every pyramid level is touched, all over the scene
     for lo, hi in ((300.0, 600.0), (600.0, 1200.0), ALTITUDES, (3000.0, 6000.0)):
         poses = PoseSampler(CAMERA, scene.grid, scene.validity, (lo, hi)).sample_many(
@@ -224,7 +252,7 @@ def child_pss(args: argparse.Namespace) -> None:
     sys.stdin.readline()
 
 
-def aliasing() -> None:
+def aliasing() -> dict[str, Any]:
     """The grey standard deviation of patterns above the output's Nyquist frequency at 3 km,
     where a correct render is nearly uniform grey: each filter against the tests' 4x
     supersampled reference, with nearest-neighbour for scale."""
@@ -235,12 +263,14 @@ def aliasing() -> None:
     print("\ngrey sd at 3 km, yaw 0 / 37 degrees (a correct render is nearly uniform):")
     filters = ("exact", "ladder", "fast")
     print(f"{'pattern':<12}" + "".join(f"{f:>14}" for f in (*filters, "reference", "nearest")))
+    rows = []
     for name, scene in scenes.items():
         cols: dict[str, list[float]] = {f: [] for f in (*filters, "reference", "nearest")}
         for yaw in (0.0, 37.0):
             pose = centre_pose(3000.0, yaw)
             for f in filters:
-                cols[f].append(float(Renderer(scene, CAMERA, f).render(pose).std()))  # type: ignore[arg-type]
+                crop = Renderer(scene, RenderContext(CAMERA, filter=f)).render(pose)  # type: ignore[arg-type]
+                cols[f].append(float(crop.std()))
             cols["reference"].append(float(reference(scene, pose, CAMERA).std()))
             m = warp_matrix(pose, CAMERA, scene.grid, 0)
             near = cv2.warpAffine(
@@ -252,6 +282,12 @@ def aliasing() -> None:
             cols["nearest"].append(float(near.std()))
         cells = "".join(f"{f'{v[0]:.1f} / {v[1]:.1f}':>14}" for v in cols.values())
         print(f"{name:<12}{cells}")
+        rows.append([name, *(f"{v[0]:.1f} / {v[1]:.1f}" for v in cols.values())])
+    return table(
+        "aliasing: grey sd at 3 km, yaw 0 / 37 degrees (a correct render is nearly uniform)",
+        ["pattern", *filters, "reference (4x)", "nearest"],
+        rows,
+    )
 
 
 def smaps(pid: int) -> dict[str, int]:
@@ -316,14 +352,26 @@ def main() -> None:
         f"(0 s once cached); entry with rungs {(entry_mib + rungs_mib) / entry_mib:.2f}x the entry"
     )
 
+    figures: dict[str, Any] = {
+        "scene_px": args.size,
+        "cache_entry_mib": round(entry_mib),
+        "scene_ready_s": round(prep, 1),
+        "ladder_rungs": f"{js[0]}-{js[-1]} of {LADDER_STEPS} an octave",
+        "ladder_rungs_mib": round(rungs_mib),
+        "ladder_rungs_ready_s": round(rung_s, 1),
+        "entry_with_rungs_over_entry": round((entry_mib + rungs_mib) / entry_mib, 2),
+    }
+    tables = []
     base = [sys.executable, __file__, "--source", str(source), "--cache", str(cache)]
     for setting in SETTINGS:
         cmd = ["taskset", "-c", str(args.core), *base, "--child", "speed", "--setting", setting]
         cmd += ["--crops", str(args.crops), "--naive-crops", str(args.naive_crops)]
         cmd += ["--rounds", str(args.rounds)]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        report_speed(json.loads(out.strip().splitlines()[-1]), setting, args.size)
-    aliasing()
+        speed, rates = report_speed(json.loads(out.strip().splitlines()[-1]), setting, args.size)
+        figures[f"{setting}px"] = speed
+        tables.append(rates)
+    tables.append(aliasing())
 
     procs = [
         subprocess.Popen(
@@ -338,18 +386,38 @@ def main() -> None:
             if line.strip() != "READY":
                 raise RuntimeError(f"PSS child {p.pid} failed")
         print(f"\ntwo processes rendering from the one cached scene ({entry_mib:.0f} MiB on disk):")
+        rows = []
         for p in procs:
             m = smaps(p.pid)
+            shared = (m["Shared_Clean"] + m["Shared_Dirty"]) / 1024
+            private = (m["Private_Clean"] + m["Private_Dirty"]) / 1024
+            rows.append(
+                [
+                    p.pid,
+                    round(m["Pss"] / 1024),
+                    round(m["Rss"] / 1024),
+                    round(shared),
+                    round(private),
+                ]
+            )
             print(
                 f"  pid {p.pid}: PSS {m['Pss'] / 1024:.0f} MiB, RSS {m['Rss'] / 1024:.0f} MiB "
                 f"(shared {(m['Shared_Clean'] + m['Shared_Dirty']) / 1024:.0f} MiB, "
                 f"private {(m['Private_Clean'] + m['Private_Dirty']) / 1024:.0f} MiB)"
             )
+        tables.append(
+            table(
+                "two processes rendering from the one cached scene (exact filter): MiB",
+                ["pid", "PSS", "RSS", "shared", "private"],
+                rows,
+            )
+        )
     finally:
         for p in procs:
             if p.stdin:
                 p.stdin.close()
             p.wait(timeout=60)
+    record.write("render_bench", figures, tables)
 
 
 if __name__ == "__main__":

@@ -72,7 +72,10 @@ def main() -> int:
             continue
         print(f"\n=== {name} {'(quick)' if args.quick else ''}", flush=True)
         t = time.perf_counter()
-        rc = subprocess.call([sys.executable, str(HERE / name), *(quick if args.quick else full)])
+        # a quick run checks that each runs; it writes no figures (benchmarks/record.py)
+        env = {**os.environ, **({"HINTED_BENCH_NO_RECORD": "1"} if args.quick else {})}
+        cmd = [sys.executable, str(HERE / name), *(quick if args.quick else full)]
+        rc = subprocess.call(cmd, env=env)
         print(f"=== {name}: exit {rc}, {time.perf_counter() - t:.0f} s", flush=True)
         if rc != 0:
             failed.append(name)

@@ -31,11 +31,12 @@ from typing import Any
 import numpy as np
 import zmq
 
-from generator.render import RenderContext
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import record  # noqa: E402
+from benchmarks.record import table  # noqa: E402
+from generator.render.context import RenderContext  # noqa: E402
 from protocols import decode_batch  # noqa: E402
 
 ROUNDS = 3
@@ -45,10 +46,10 @@ CACHE = Path(os.environ.get("HINTED_BENCH_DIR", "/tmp/hinted-bench")) / "cache"
 def child_replica(addr: str, batches: int) -> None:
     import cv2
 
-    from generator.batches import BatchMaker, batch_seeds
-    from generator.cache import SceneCache
-    from generator.stream import SampleStream, SocketOptions
-    from generator.synthetic import synthetic_region
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.synthetic import synthetic_region
+    from generator.serve.batches import BatchMaker, batch_seeds
+    from generator.serve.stream import SampleStream, SocketOptions
     from protocols import Camera, Split
 
     cv2.setNumThreads(1)
@@ -158,11 +159,11 @@ def preview_latency(requests: int) -> dict[str, float]:
     import cv2
     import httpx
 
-    from generator.api import _png
-    from generator.cache import SceneCache
-    from generator.camera import PoseSampler
-    from generator.render import Renderer
-    from generator.synthetic import synthetic_region
+    from generator.render.camera import PoseSampler
+    from generator.render.renderer import Renderer
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.synthetic import synthetic_region
+    from generator.serve.preview import _png
     from protocols import Camera
 
     region = synthetic_region(cache=SceneCache(CACHE))
@@ -221,7 +222,7 @@ def preview_latency(requests: int) -> dict[str, float]:
         server.terminate()
         server.wait(30)
     cv2.setNumThreads(1)
-    renderer = Renderer(scene, cam)
+    renderer = Renderer(scene, RenderContext(cam))
     floor = []
     for p in poses:
         t1 = time.perf_counter()
@@ -246,8 +247,8 @@ def main() -> None:
         kind, addr, n = args.child
         return child_replica(addr, int(n)) if kind == "replica" else child_blaster(addr, int(n))
 
-    from generator.cache import SceneCache
-    from generator.synthetic import synthetic_region
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.synthetic import synthetic_region
 
     os.sched_setaffinity(0, {1})  # the receiver and the client on the other core
     t = time.perf_counter()
@@ -278,6 +279,25 @@ def main() -> None:
     print(f"   p50 {p['p50_ms']:.1f} ms, p99 {p['p99_ms']:.1f} ms, {p['rps']:.0f} requests/s")
     print(
         f"   render + PNG in process (the floor): p50 {p['floor_p50_ms']:.1f} ms; HTTP overhead x{p['p50_ms'] / p['floor_p50_ms']:.1f}"
+    )
+    rows = [
+        ["one replica core, streamed to a decoding receiver", f"{max(st):,.0f} crops/s best, {statistics.median(st):,.0f} median"],
+        ["the same replica, no socket", f"{max(off):,.0f} best, {statistics.median(off):,.0f} median"],
+        ["streamed / no socket, best against best", f"{max(st) / max(off):.2f}"],
+        ["receive, pre-rendered batches, tcp loopback", f"{tcp / 1e9:.2f} GB/s ({tcp / (224 * 224 * 3):,.0f} crops/s)"],
+        ["receive, ipc", f"{ipc / 1e9:.2f} GB/s (tcp / ipc {tcp / ipc:.2f})"],
+        ["preview latency, 224 x 224 PNG", f"p50 {p['p50_ms']:.1f} ms, p99 {p['p99_ms']:.1f} ms, {p['rps']:.0f} requests/s"],
+        ["render + PNG in process", f"p50 {p['floor_p50_ms']:.1f} ms (HTTP costs x{p['p50_ms'] / p['floor_p50_ms']:.1f})"],
+    ]  # fmt: skip
+    figures = {
+        "rounds": ROUNDS, "batches_per_round": args.batches, "requests": args.requests,
+        "streamed_crops_per_s_best": round(max(st)), "offline_crops_per_s_best": round(max(off)),
+        "blocked_s": round(s["blocked_s"], 2), "tcp_gb_per_s": round(tcp / 1e9, 2),
+        "ipc_gb_per_s": round(ipc / 1e9, 2), "preview_p50_ms": round(p["p50_ms"], 1),
+        "preview_p99_ms": round(p["p99_ms"], 1), "floor_p50_ms": round(p["floor_p50_ms"], 1),
+    }  # fmt: skip
+    record.write(
+        "service_bench", figures, [table("the generator service", ["measure", "result"], rows)]
     )
 
 

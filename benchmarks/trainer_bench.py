@@ -20,6 +20,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +28,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import record  # noqa: E402
+from benchmarks.record import table  # noqa: E402
 from protocols import Batch, BatchHeader, Camera, Pose, SampleInfo, poses_array  # noqa: E402
 from trainer.data import LocalSource, StreamSource  # noqa: E402
 from trainer.models import ModelConfig  # noqa: E402
@@ -139,6 +142,8 @@ def main() -> None:
     args = ap.parse_args()
     parts = set(args.parts.split(","))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    figures: dict[str, Any] = {"steps": args.steps, "torch_threads": torch.get_num_threads()}
+    tables: list[dict[str, Any]] = []
     small = math.nan
     if "1" in parts or "2" in parts:  # part 2 reports its rate against part 1's
         small = step_rate("small", 32, args.steps, args.tmp)
@@ -149,8 +154,17 @@ def main() -> None:
         print(
             f"   GoogLeNet, batch 16:  {goog:7.1f} images/s   small / GoogLeNet {small / goog:.1f}x"
         )
+        figures["small_224_images_per_s"] = round(small, 1)
+        figures["googlenet_224_images_per_s"] = round(goog, 1)
+        tables.append(
+            table(
+                "training step, Hinted Residual head, 224 x 224, pre-made batches",
+                ["backbone", "batch", "images/s"],
+                [["small CNN", 32, round(small, 1)], ["GoogLeNet", 16, round(goog, 1)]],
+            )
+        )
     if "1b" in parts:
-        one_b(args)
+        tables.append(one_b(args, figures))
     if "2" in parts:
         frac, rate = stream_wait(args.steps * 3, 32, args.tmp)
         print(
@@ -159,9 +173,13 @@ def main() -> None:
         print(
             f"   {rate:.1f} images/s, {100 * frac:.0f} % of step time waiting for data ({rate / small:.2f} of the no-wait rate)"
         )
+        figures["streamed_images_per_s"] = round(rate, 1)
+        figures["streamed_wait_fraction"] = round(frac, 3)
+        figures["streamed_over_premade"] = round(rate / small, 2)
+    record.write("trainer_bench", figures, tables)
 
 
-def one_b(args: argparse.Namespace) -> None:
+def one_b(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
     rates = before_after(max(2, args.steps // 2), max(5, args.steps * 2), args.tmp)
     print("\n1b. the experiment's setting: Hinted Residual, small CNN, 64 x 64, batch 64")
     names = {
@@ -169,14 +187,26 @@ def one_b(args: argparse.Namespace) -> None:
         "after": "after (fused Adam, figures at log steps)",
         "bf16": "after, --precision bfloat16 (CPU autocast)",
     }
+    rows = []
     for name, label in names.items():
         r = rates[name]
         print(f"   {label:44s} best {max(r):7.1f}, median {statistics.median(r):7.1f} images/s")
+        rows.append([label, round(max(r), 1), round(statistics.median(r), 1)])
     for name in ("after", "bf16"):
         ratios = [a / b for a, b in zip(rates[name], rates["before"], strict=True)]
         print(
             f"   {name} / before, per round side by side: median {statistics.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
         )
+        figures[f"{name}_over_before_per_round"] = {
+            "median": round(statistics.median(ratios), 2),
+            "min": round(min(ratios), 2),
+            "max": round(max(ratios), 2),
+        }
+    return table(
+        "the experiment's setting: Hinted Residual, small CNN, 64 x 64, batch 64: images/s",
+        ["step", "best", "median"],
+        rows,
+    )
 
 
 if __name__ == "__main__":

@@ -4,11 +4,15 @@ drift from what they describe.
 - ``settings.md``: every setting of the generator, the trainer and the experiment config,
   from the pydantic models' fields (name, flag, environment variable, default, description).
 - ``results.md`` and ``benchmarks.md``: RESULTS.md and benchmarks/README.md as they are in
-  the repository (one hand-edited file each; the site renders it, never a copy).
+  the repository (one hand-edited file each; the site renders it, never a copy), with each
+  ``<!-- figures: NAME -->`` marker of the benchmarks page replaced by the figures that
+  benchmark last wrote (``benchmarks/results/NAME.json``, ``benchmarks/record.py``).
 """
 
 from __future__ import annotations
 
+import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -83,6 +87,52 @@ def _repository_page(path: str) -> str:
     return (ROOT / path).read_text()
 
 
+FIGURES = re.compile(r"<!-- figures: ([\w-]+) -->")
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:,.2f}".rstrip("0").rstrip(".") if abs(v) < 100 else f"{v:,.0f}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_cell(x)}" for k, x in v.items())
+    return str(v)
+
+
+def figures_section(name: str) -> str:
+    """A benchmark's last figures as Markdown: when, what ran, on what machine, and its
+    tables and named values (benchmarks/results/NAME.json, as the benchmark wrote it)."""
+    path = ROOT / "benchmarks" / "results" / f"{name}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no figures; run benchmarks/{name}.py to write them")
+    r = json.loads(path.read_text())
+    m = r["machine"]
+    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items())
+    out = [
+        f"Written by `{r['command']}` on {r['date']} "
+        f"(`benchmarks/results/{name}.json`).",
+        "",
+        f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; native bfloat16: "
+        f"{_cell(m['bfloat16'])}; load average {m['load_average_1min']} as it began "
+        f"(the cores' count or more: something else ran meanwhile, and its rates are not "
+        f"comparable); {versions}.",
+    ]
+    for t in r["tables"]:
+        out += ["", f"**{t['title']}**", "", "| " + " | ".join(t["columns"]) + " |"]
+        out.append("|" + "|".join("---" if i == 0 else "---:" for i in range(len(t["columns"]))) + "|")
+        out += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in t["rows"]]
+    if r["figures"]:
+        out += ["", "| figure | value |", "|---|---:|"]
+        out += [f"| `{k}` | {_cell(v)} |" for k, v in r["figures"].items()]
+    return "\n".join(out)
+
+
+def benchmarks_page() -> str:
+    """benchmarks/README.md with each figures marker replaced by that benchmark's figures."""
+    return FIGURES.sub(lambda m: figures_section(m[1]), _repository_page("benchmarks/README.md"))
+
+
 PACKAGES = {
     "protocols": "What the generator and the trainer agree on: poses, cameras, frames, settings.",
     "generator": "Scenes, the cache, the camera, the renderer, the stream, the preview.",
@@ -109,7 +159,7 @@ def on_files(files: Files, config: Any) -> Files:
         *((f"reference/{p}.md", reference_page(p)) for p in PACKAGES),
         ("settings.md", settings_page()),
         ("results.md", _repository_page("RESULTS.md")),
-        ("benchmarks.md", _repository_page("benchmarks/README.md")),
+        ("benchmarks.md", benchmarks_page()),
     ):
         files.append(File.generated(config, uri, content=content))
     return files

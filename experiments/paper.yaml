@@ -1,7 +1,7 @@
 # (c) The paper-scale setting, for a GPU farm: GoogLeNet (ImageNet weights), 224 x 224 crops,
 # batch 64, 500k iterations, 2-3 km, the paper's hint noise, 8 generator processes (one
 # replica core streams about 2,600 224 x 224 crops/s, see benchmarks/README.md; whether 8 keep
-# a GPU busy has not been measured: no GPU was lent). Point generator.tiles/region at a region
+# a GPU busy has not been measured: no GPU was lent). Point generator.scenes.tiles/region at a region
 # from sentinel-fetch.
 #   hinted-experiment run experiments/paper.yaml --out runs/paper
 name: paper

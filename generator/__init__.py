@@ -1,7 +1,9 @@
 """Scenes, the orthographic camera, the renderer, the stream and the HTTP preview.
 
-Data flow: source raster -> ``scenes`` (load, reproject, 8-bit ``convert``) ->
-``cache`` (memory-mapped arrays and pyramid) -> ``regions`` (scenes on one grid,
-their common validity) -> ``camera`` (footprints, pose sampling) -> ``render``
-(pixels). ``synthetic`` makes the built-in region. Never imports torch.
+In rooms by stage, each using only those below it (tests/test_layout.py): ``scenes`` (a
+source raster loaded, reprojected and converted to 8 bits, cached as memory-mapped
+pyramids, gathered into regions; the synthetic region) -> ``render`` (footprints, pose
+sampling, the ladder, pixels) -> ``serve`` (batches, the stream, the preview, the
+viewer); ``fetch`` (sentinel-fetch) beside ``render``; the commands and their settings on
+top. Never imports torch.
 """

@@ -27,11 +27,12 @@ from typing import Any
 import uvicorn
 import zmq
 
-from generator.batches import BatchMaker, new_replica_id
 from generator.errors import GeneratorError
 from generator.loader import open_region
-from generator.regions import Region
-from generator.serving import server_config
+from generator.scenes.regions import Region
+from generator.scenes.tiles import list_regions
+from generator.serve.batches import BatchMaker, new_replica_id
+from generator.serve.stream import RenderServer, SampleStream, SocketOptions, StreamStats
 from generator.settings import (
     CAMERA_FIELDS,
     PREVIEW_FIELDS,
@@ -40,10 +41,9 @@ from generator.settings import (
     GeneratorSettings,
     load_settings,
 )
-from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
-from generator.tiles import list_regions
 from protocols import Split
 from protocols.curve import CurveError, load_keys, start_authenticator
+from protocols.serving import server_config
 from protocols.settings import SettingsError, add_setting_flags, flags_of
 
 log = logging.getLogger("hinted.generator")
@@ -189,7 +189,7 @@ def _preview_server(
     region: Region,
     health: Callable[[], dict[str, object]] | None = None,
 ) -> uvicorn.Server:
-    from generator.api import create_app
+    from generator.serve.preview import create_app
 
     app = create_app(
         region,

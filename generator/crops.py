@@ -21,13 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from generator.cache import SceneCache
-from generator.camera import PoseSampler
 from generator.errors import GeneratorError
 from generator.loader import open_region
-from generator.regions import Region, build_region
-from generator.render import Renderer
-from generator.scenes import SceneSource
+from generator.render.camera import PoseSampler
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region, build_region
+from generator.scenes.sources import SceneSource
 from generator.settings import CAMERA_FIELDS, SOURCE_FIELDS, GeneratorSettings, load_settings
 from protocols.settings import SettingsError, add_setting_flags, flags_of
 
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         rows = []
         for scene in region.scenes:
-            batch = Renderer(scene, camera, settings.filter).render_batch(poses, max_invalid=None)
+            batch = Renderer(scene, settings.render).render_batch(poses, max_invalid=None)
             for i, crop in enumerate(batch):
                 cv2.imwrite(
                     str(args.out / f"{scene.id}_{i:03d}.png"), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 
-from generator.cache import SceneCache
 from generator.errors import RegionError
-from generator.regions import Region
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region
+from generator.scenes.synthetic import SyntheticConfig, lookalike_corners, synthetic_region
+from generator.scenes.tiles import region_from_tiles, synthetic_setup
 from generator.settings import GeneratorSettings
-from generator.synthetic import SyntheticConfig, lookalike_corners, synthetic_region
-from generator.tiles import region_from_tiles, synthetic_setup
 
 
 def synthetic_config(settings: GeneratorSettings) -> SyntheticConfig:

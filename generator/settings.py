@@ -13,15 +13,15 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from generator.convert import Conversion
-from generator.render import Filter, RenderContext
-from generator.tiles import Season, Setup
+from generator.render.context import Filter, RenderContext
+from generator.scenes.convert import Conversion
+from generator.scenes.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
 from protocols.settings import listish, load
 
 if TYPE_CHECKING:
-    from generator.serving import ServerLimits
+    from protocols.serving import ServerLimits
 
 # The paper's altitude ranges, metres.
 ALTITUDE_PRESETS: dict[str, tuple[float, float]] = {
@@ -97,10 +97,10 @@ class GeneratorSettings(BaseSettings):
     filter: Filter = Field(
         "ladder",
         description="render prefilter: ladder (the default: one tap from prefiltered rungs "
-        "between the octaves, nearly exact at about 0.85x fast's rate; its rungs cached beside "
-        "the scene, about 1.2 GB of disk and page cache per 10980 px scene at the default "
-        "altitudes), exact (the reference: a box over each pixel's footprint, no moire, about "
-        "a tenth of the rate) or fast (one bilinear warp per octave, aliases within an octave)",
+        "between the octaves, nearly exact at one warp a crop; its rungs cached beside the "
+        "scene), exact (the reference: a box over each pixel's footprint, no moire, 16 taps a "
+        "pixel) or fast (one bilinear warp per octave, aliases within an octave); rates and "
+        "memory: benchmarks/render_bench.py",
     )
     # which scenes train and test (the paper's setups)
     train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
@@ -210,8 +210,8 @@ class GeneratorSettings(BaseSettings):
 
     @property
     def preview_limits(self) -> ServerLimits:
-        """The preview server's bounds (generator/serving.py)."""
-        from generator.serving import ServerLimits
+        """The preview server's bounds (protocols/serving.py)."""
+        from protocols.serving import ServerLimits
 
         return ServerLimits(
             header_timeout_s=self.preview_timeout_s,
@@ -224,7 +224,7 @@ class GeneratorSettings(BaseSettings):
 
     @property
     def render(self) -> RenderContext:
-        """What every part of the service renders with (one object, generator/render.py)."""
+        """What every part of the service renders with (one object, generator/render/context.py)."""
         return RenderContext(self.camera, self.altitude, self.max_invalid, self.filter)
 
     @property

@@ -45,10 +45,10 @@ def _run(script: str, target: str, extras: tuple[str, ...]) -> Callable[[], int]
 hinted_generator = _run("hinted-generator", "generator.cli:main", ("generator",))
 hinted_crops = _run("hinted-crops", "generator.crops:main", ("generator",))
 sentinel_fetch = _run("sentinel-fetch", "generator.fetch.cli:main", ("fetch", "generator"))
-hinted_train = _run("hinted-train", "orchestration.train:train_main", ("trainer",))
-hinted_eval = _run("hinted-eval", "orchestration.train:eval_main", ("trainer",))
+hinted_train = _run("hinted-train", "orchestration.train_cli:train_main", ("trainer",))
+hinted_eval = _run("hinted-eval", "orchestration.train_cli:eval_main", ("trainer",))
 hinted_farm = _run("hinted-farm", "orchestration.farm:main", ("trainer", "generator"))
 # run and sweep start local generators (and say so when they cannot); table and merge need none
 hinted_experiment = _run("hinted-experiment", "orchestration.experiment.cli:main", ("trainer",))
 # `hinted-locate serve` also needs FastAPI and uvicorn (it says so); lat/lon needs rasterio
-hinted_locate = _run("hinted-locate", "orchestration.locate:main", ("trainer",))
+hinted_locate = _run("hinted-locate", "orchestration.locate_cli:main", ("trainer",))

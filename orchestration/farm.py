@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from orchestration.processes import spawn_viewer, stop
-from orchestration.train import eval_main, train_main
+from orchestration.train_cli import eval_main, train_main
 from protocols.curve import CurveError, create_keys
 from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS, TRIVIAL_NAME
 

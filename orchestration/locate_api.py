@@ -16,8 +16,8 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from generator.serving import Refusal, RequestLimits, ServerLimits, document_limits
 from orchestration.answers import answer
+from protocols.serving import Refusal, RequestLimits, ServerLimits, document_limits
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.locate import Locator, decode_frame
 

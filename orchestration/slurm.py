@@ -54,7 +54,9 @@ from protocols.defaults import MODEL_KINDS
 
 RESUMABLE = 3  # the trainer step's exit status when a signal stopped it with checkpoints
 # hinted-eval by the job's interpreter (a console script may not be beside it in a container)
-EVAL = "import sys; from orchestration.train import eval_main; sys.exit(eval_main(sys.argv[1:]))"
+EVAL = (
+    "import sys; from orchestration.train_cli import eval_main; sys.exit(eval_main(sys.argv[1:]))"
+)
 
 
 @dataclass(frozen=True)
@@ -132,9 +134,22 @@ class SlurmJob:
 
 
 def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
-    """The job's batch script (bash with ``#SBATCH`` lines)."""
+    """The job's batch script (bash with ``#SBATCH`` lines), in its parts: the allocation,
+    the environment, the addresses, the signals, the steps and the ending."""
     job.check()
-    q = shlex.quote
+    parts = (
+        _allocation(job, command),
+        _environment(job),
+        _addresses(job),
+        _SIGNALS,
+        _steps(job),
+        _ending(job),
+    )
+    return "\n".join(line for part in parts for line in part) + "\n"
+
+
+def _allocation(job: SlurmJob, command: Sequence[str]) -> list[str]:
+    """The ``#SBATCH`` lines: nodes, CPUs, time, the signal before the limit, the log."""
     per_node_cpus = job.trainer_cpus + job.generators_per_node * job.generator_cpus
     head = [
         "#!/bin/bash",
@@ -161,6 +176,12 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         if value:
             head.append(f"#SBATCH --{flag}={value}")
     head += [f"#SBATCH {a}" for a in job.extra_sbatch]
+    return head
+
+
+def _environment(job: SlurmJob) -> list[str]:
+    """The job's settings as ``HINTED_SLURM_*`` variables (the tasks read them), and srun."""
+    q = shlex.quote
     container = (
         f"--container-image={q(job.container)} --container-mounts={q(str(job.out))}:"
         f"{q(str(job.out))}"
@@ -182,7 +203,7 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         "HINTED_SLURM_RESUBMITS": str(job.resubmits),
         "HINTED_SLURM_PYTHON": job.python,
     }
-    body = [
+    return [
         "",
         "set -uo pipefail",
         "unset HINTED_SLURM_KEYS  # a resubmitted job inherits its parent's environment",
@@ -191,6 +212,12 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         f"SRUN=(srun --kill-on-bad-exit=0 {container} {mem})".replace("  ", " "),
         'say() { echo "hinted-farm slurm [job $SLURM_JOB_ID $(date +%H:%M:%S)]: $*"; }',
         'mkdir -p "$HINTED_SLURM_OUT/logs"',
+    ]
+
+
+def _addresses(job: SlurmJob) -> list[str]:
+    """The hosts from SLURM's node list, the ports from the job id, CURVE keys if on."""
+    return [
         "",
         "# addresses from SLURM's environment: the allocation's hosts, the ports from the job id",
         'HINTED_SLURM_HOSTS="$(scontrol show hostnames "$SLURM_JOB_NODELIST" | tr "\\n" " ")"',
@@ -203,7 +230,7 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
             f"{40000 // (job.world + 2)}) * {job.world + 2}))"
         ),
         "nodes=$(echo $HINTED_SLURM_HOSTS | wc -w)",
-        f"curve={q(job.curve)}",
+        f"curve={shlex.quote(job.curve)}",
         'if [ "$curve" = on ] || { [ "$curve" = auto ] && [ "$nodes" -gt 1 ]; }; then',
         '    if [ ! -d "$HINTED_SLURM_OUT/keys/trainer" ]; then',
         '        "$PY" -m orchestration.farm keys "$HINTED_SLURM_OUT/keys" >/dev/null || exit 1',
@@ -214,22 +241,33 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         "CURVE ${HINTED_SLURM_KEYS:-off}; resubmission ${HINTED_SLURM_RESUBMIT:-0} of "
         '$HINTED_SLURM_RESUBMITS"',
         "",
-        "# SIGTERM to a step's tasks alone (scancel of a step id sends the signal and nothing",
-        "# else; SIGTERM to srun would end the step after KillWait, saved or not)",
-        "signal_step() {",
-        "    local step",
-        '    step=$(squeue -h -s -j "$SLURM_JOB_ID" -o "%i %j" | awk -v n="$1" \'$2 == n {print $1}\')',
-        '    [ -n "$step" ] && scancel --signal=TERM "$step"',
-        "}",
-        "stopping=0",
-        "on_term() {",
-        "    stopping=1",
-        '    say "SIGTERM (the time limit is near, or scancel): stopping the trainer, which '
-        'saves a checkpoint"',
-        "    signal_step hinted-trainer",
-        "}",
-        "trap on_term TERM INT",
-        "",
+    ]
+
+
+_SIGNALS = [
+    "# SIGTERM to a step's tasks alone (scancel of a step id sends the signal and nothing",
+    "# else; SIGTERM to srun would end the step after KillWait, saved or not)",
+    "signal_step() {",
+    "    local step",
+    '    step=$(squeue -h -s -j "$SLURM_JOB_ID" -o "%i %j" | awk -v n="$1" \'$2 == n {print $1}\')',
+    '    [ -n "$step" ] && scancel --signal=TERM "$step"',
+    "}",
+    "stopping=0",
+    "on_term() {",
+    "    stopping=1",
+    '    say "SIGTERM (the time limit is near, or scancel): stopping the trainer, which '
+    'saves a checkpoint"',
+    "    signal_step hinted-trainer",
+    "}",
+    "trap on_term TERM INT",
+    "",
+]
+"""SIGTERM (the time limit near, or scancel) stops the trainer's step, which saves."""
+
+
+def _steps(job: SlurmJob) -> list[str]:
+    """The generator step and the trainer step, and the wait for the trainer."""
+    return [
         "# the generators: no GPU, one CPU each, in blocks over the nodes (task 0 on the first,",
         "# which also serves the evaluation set); each restarts its generator when it dies",
         f'"${{SRUN[@]}}" --ntasks={job.generators} --ntasks-per-node={job.generators_per_node} '
@@ -249,6 +287,13 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         'while kill -0 "$trainer" 2>/dev/null; do wait "$trainer"; rc=$?; done',
         'say "the trainer step ended with status $rc"',
         "",
+    ]
+
+
+def _ending(job: SlurmJob) -> list[str]:
+    """Evaluate after training, resubmit after a stop with checkpoints, else fail; always
+    stop the generators first."""
+    return [
         "finish() {",
         "    signal_step hinted-generators",
         '    for _ in $(seq 60); do kill -0 "$generators" 2>/dev/null || break; sleep 0.5; done',
@@ -281,7 +326,6 @@ def batch_script(job: SlurmJob, command: Sequence[str] = ()) -> str:
         '$HINTED_SLURM_OUT/logs"',
         "finish 1",
     ]
-    return "\n".join(head + body) + "\n"
 
 
 # -- the tasks -------------------------------------------------------------------------------
@@ -397,14 +441,14 @@ def trainer_command(kind: str, env: dict[str, str], node: str) -> list[str]:
         *shlex.split(env.get("HINTED_SLURM_TRAIN_ARGS", "")),
     ]  # fmt: skip
     if world == 1:
-        return [python, "-m", "orchestration.train", *train]
+        return [python, "-m", "orchestration.train_cli", *train]
     if node not in hosts:
         raise SystemExit(f"orchestration.slurm: this node {node!r} is not in {hosts}")
     return [
         python, "-m", "torch.distributed.run", f"--nnodes={len(hosts)}",
         f"--nproc_per_node={procs}", f"--node_rank={hosts.index(node)}",
         f"--master_addr={hosts[0]}", f"--master_port={port + world}",
-        "-m", "orchestration.train", *train,
+        "-m", "orchestration.train_cli", *train,
     ]  # fmt: skip
 
 

@@ -12,9 +12,9 @@ import rasterio
 import zmq
 from rasterio.transform import from_origin
 
-from generator.cache import SceneCache
-from generator.regions import Region
-from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region
+from generator.scenes.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 
 # every CPU runs the tests alike: precision auto is float32 here (and in the processes the tests
 # start), as on a CPU without bfloat16 units; tests/test_trainer.py simulates both kinds
@@ -136,10 +136,10 @@ def make_bands(tmp_path: Path) -> Callable[..., Path]:
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A PoseNet2 of a few steps on the fake tile, 32 x 32 px at 120-200 m: for tests of
     what serves a model, where what it answers does not matter, only that it answers."""
-    from generator.batches import BatchMaker, batch_seeds
-    from generator.regions import build_region
-    from generator.render import RenderContext
-    from generator.scenes import SceneSource
+    from generator.render.context import RenderContext
+    from generator.scenes.regions import build_region
+    from generator.scenes.sources import SceneSource
+    from generator.serve.batches import BatchMaker, batch_seeds
     from protocols import Batch, Camera, decode_batch, encode_batch
     from trainer.data import LocalSource
     from trainer.models import ModelConfig

@@ -1,6 +1,6 @@
 """Anti-aliasing within every pyramid octave: the exact filter against a supersampled reference.
 
-The reference is written here, independently of ``generator.render``: 4 x 4 bilinear taps per
+The reference is written here, independently of ``generator.render.renderer``: 4 x 4 bilinear taps per
 output pixel, straight from level 0, averaged with a box. Patterns whose correct render is
 nearly uniform grey (a 1 or 2 pixel checker, a 40 m sinusoid) must come out as grey as the
 reference's; markers must stay where the geometry says; real imagery must match it closely.
@@ -13,11 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from generator.cache import PreparedScene, SceneCache, prepare_in_memory
-from generator.camera import PoseSampler
-from generator.regions import build_region, descriptor_for
-from generator.render import Filter, Renderer, exact_plan, warp_matrix
-from generator.scenes import Grid, SceneSource
+from generator.render.camera import PoseSampler
+from generator.render.context import Filter, RenderContext
+from generator.render.renderer import Renderer, exact_plan, warp_matrix
+from generator.scenes.cache import PreparedScene, SceneCache, prepare_in_memory
+from generator.scenes.regions import build_region, descriptor_for
+from generator.scenes.sources import Grid, SceneSource
 from protocols import Camera, Pose
 from tests.conftest import FAKE_ORIGIN, SHARED_DATA
 
@@ -74,7 +75,7 @@ def test_patterns_above_nyquist_render_as_grey_as_the_reference(
     patterns: dict[str, PreparedScene], pattern: str, filter: Filter
 ) -> None:
     scene = patterns[pattern]
-    renderer = Renderer(scene, CAM, filter)
+    renderer = Renderer(scene, RenderContext(CAM, filter=filter))
     worst = []
     for altitude in ALTITUDES:
         for yaw in YAWS:
@@ -96,8 +97,8 @@ def test_the_fast_filter_aliases_where_the_exact_one_does_not(
     scene = patterns["checker2"]
     pose = centre_pose(3000.0, 0.0)
     ref = reference(scene, pose, CAM).std()
-    fast = Renderer(scene, CAM, "fast").render(pose).astype(float).std()
-    exact = Renderer(scene, CAM, "exact").render(pose).astype(float).std()
+    fast = Renderer(scene, RenderContext(CAM, filter="fast")).render(pose).astype(float).std()
+    exact = Renderer(scene, RenderContext(CAM, filter="exact")).render(pose).astype(float).std()
     assert fast > 3 * ref and exact <= 1.3 * ref + 0.5
 
 
@@ -116,7 +117,10 @@ def test_markers_land_where_the_geometry_says(
         grey[r - 1 : r + 2, c - 1 : c + 2] = 250
     scene = scene_of(grey)
     pose = centre_pose(altitude, yaw_deg)
-    crop = Renderer(scene, CAM, filter).render(pose)[..., 0].astype(float) - 100.0  # type: ignore[arg-type]
+    crop = (
+        Renderer(scene, RenderContext(CAM, filter=filter)).render(pose)[..., 0].astype(float)
+        - 100.0
+    )  # type: ignore[arg-type]
     m = np.vstack([warp_matrix(pose, CAM, scene.grid, 0), [0.0, 0.0, 1.0]])
     to_output = np.linalg.inv(m)
     for r, c in zip(rows, cols, strict=True):
@@ -134,7 +138,7 @@ def test_markers_land_where_the_geometry_says(
 @pytest.mark.parametrize("filter", ["exact", "ladder"])
 def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears(filter: str) -> None:
     """Poses that pass the no-data check never blend a no-data pixel in, at any altitude
-    (the ladder filter too: its rungs average valid pixels only, generator/ladder.py)."""
+    (the ladder filter too: its rungs average valid pixels only, generator/render/ladder.py)."""
     grey = np.full((N, N), 200, np.uint8)
     valid = np.ones((N, N), bool)
     valid[:, :300] = False  # no-data is black in the levels, as a real tile's fill
@@ -144,7 +148,7 @@ def test_the_exact_filter_reads_only_the_footprint_the_no_data_check_clears(filt
     g = Grid("EPSG:32632", Affine(10.0, 0.0, LEFT, 0.0, -10.0, TOP), N, N)
     scene = prepare_in_memory(descriptor_for("hole", g), np.repeat(grey[..., None], 3, 2), valid)
     sampler = PoseSampler(CAM, scene.grid, scene.validity, (1000.0, 3700.0))
-    renderer = Renderer(scene, CAM, filter)  # type: ignore[arg-type]
+    renderer = Renderer(scene, RenderContext(CAM, filter=filter))  # type: ignore[arg-type]
     hugging = 0
     for pose in sampler.sample_many(11, 60):
         # push the footprint west until it meets the hole, then check that crop
@@ -181,7 +185,7 @@ def worst_real_correlation(tmp_path: Path, filter: str, altitudes: tuple[float, 
             sampler = PoseSampler(cam, region.grid, region.validity, (altitude, altitude))
             poses += sampler.sample_many(10 + i, 1)
         for scene in region.scenes:
-            renderer = Renderer(scene, cam, filter)  # type: ignore[arg-type]
+            renderer = Renderer(scene, RenderContext(cam, filter=filter))  # type: ignore[arg-type]
             for pose in poses:
                 got = renderer.render(pose).astype(float).ravel()
                 ref = reference(scene, pose, cam).ravel()

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from generator.api import create_app
-from generator.cache import SceneCache
-from generator.regions import build_region
-from generator.render import RenderContext, Renderer
-from generator.scenes import SceneSource
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import build_region
+from generator.scenes.sources import SceneSource
+from generator.serve.preview import create_app
 from protocols import Camera, Pose
 
 CAM = Camera(width=32, height=32)
@@ -69,7 +70,9 @@ def test_preview_pixels_equal_the_renderer_and_pose_is_in_headers(setup) -> None
     )
     img = png(r)
     assert img.shape == (40, 48, 3)
-    expected = Renderer(region.scene("fake"), Camera(width=48, height=40)).render(pose)
+    expected = Renderer(region.scene("fake"), RenderContext(Camera(width=48, height=40))).render(
+        pose
+    )
     assert np.array_equal(img, expected)
     assert float(r.headers["X-Pose-X"]) == pose.x and float(
         r.headers["X-Pose-Yaw"]

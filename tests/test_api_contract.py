@@ -22,11 +22,11 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from generator.api import create_app
-from generator.cache import SceneCache
-from generator.regions import build_region
-from generator.render import RenderContext
-from generator.scenes import SceneSource
+from generator.render.context import RenderContext
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import build_region
+from generator.scenes.sources import SceneSource
+from generator.serve.preview import create_app
 from protocols import Camera
 
 EXAMPLES = 30  # per operation

@@ -83,9 +83,10 @@ def test_the_generator_imports_and_runs_without_torch(tmp_path: Path) -> None:
     assert "region synthetic: 256 x 256 px" in r.stdout
 
 
-# HTTP faces of the trainer side: imported only to serve, where FastAPI must be installed
+# HTTP faces of the trainer side, and the request bounds both services use
+# (protocols/serving.py): imported only to serve, where FastAPI must be installed
 # (``hinted-locate serve`` says so in one line without it, tests/test_extras.py)
-SERVED = {"orchestration.locate_api"}
+SERVED = {"orchestration.locate_api", "protocols.serving"}
 
 
 @pytest.mark.slow

@@ -4,24 +4,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import generator.regions
-from generator.cache import SceneCache
-from generator.convert import Conversion
-from generator.regions import load_scene
-from generator.scenes import SceneSource
+import generator.scenes.regions
+from generator.scenes.cache import SceneCache
+from generator.scenes.convert import Conversion
+from generator.scenes.regions import load_scene
+from generator.scenes.sources import SceneSource
 
 
 @pytest.fixture
 def reads(monkeypatch: pytest.MonkeyPatch) -> list[Path]:
     """Counts how often a source is actually read and converted."""
     calls: list[Path] = []
-    real = generator.regions.read_on_grid
+    real = generator.scenes.regions.read_on_grid
 
     def counting(resolved, grid):  # type: ignore[no-untyped-def]
         calls.append(resolved.path)
         return real(resolved, grid)
 
-    monkeypatch.setattr(generator.regions, "read_on_grid", counting)
+    monkeypatch.setattr(generator.scenes.regions, "read_on_grid", counting)
     return calls
 
 
@@ -77,7 +77,7 @@ def test_failed_build_leaves_no_entry(tmp_path: Path, cache: SceneCache) -> None
 def test_region_validity_is_cached_and_shared(
     tmp_path: Path, fake_dn: np.ndarray, cache: SceneCache
 ) -> None:
-    from generator.regions import build_region
+    from generator.scenes.regions import build_region
     from tests.conftest import write_tif
 
     a = fake_dn.copy()
@@ -102,7 +102,7 @@ def test_processes_sharing_a_cache_build_each_entry_once(tmp_path: Path) -> None
     code = f"""
 import sys, time, numpy as np
 sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-from generator.cache import SceneCache
+from generator.scenes.cache import SceneCache
 from protocols import Bounds, SceneDescriptor
 
 def build():

@@ -6,12 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from generator.cache import PreparedScene, prepare_in_memory
-from generator.camera import PoseSampler
 from generator.errors import FootprintOutsideSceneError, FootprintTooLargeError
-from generator.regions import descriptor_for
-from generator.render import Renderer, warp_matrix
-from generator.scenes import Grid
+from generator.render.camera import PoseSampler
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer, warp_matrix
+from generator.scenes.cache import PreparedScene, prepare_in_memory
+from generator.scenes.regions import descriptor_for
+from generator.scenes.sources import Grid
 from protocols import Camera, Pose, footprint_corners
 from tests.conftest import FAKE_ORIGIN
 
@@ -62,14 +63,18 @@ GREEN = (805.0 - 1000.0, 1000.0 - 1105.0)
 
 
 def test_marker_lands_where_the_geometry_says_north_up(marker_scene: PreparedScene) -> None:
-    crop = Renderer(marker_scene, CAM).render(Pose(x=X0, y=Y0, altitude=ALT_1TO1, yaw=0.0))
+    crop = Renderer(marker_scene, RenderContext(CAM)).render(
+        Pose(x=X0, y=Y0, altitude=ALT_1TO1, yaw=0.0)
+    )
     # 205 m east = 20.5 px right of the image centre (32), 95 m north = 9.5 px up
     assert centroid(crop, 0) == pytest.approx((52.0, 22.0), abs=0.5)
     assert centroid(crop, 1) == pytest.approx((32 - 19.5 - 0.5, 32 + 10.5 - 0.5), abs=0.5)
 
 
 def test_yaw_90_puts_east_at_the_top(marker_scene: PreparedScene) -> None:
-    crop = Renderer(marker_scene, CAM).render(Pose(x=X0, y=Y0, altitude=ALT_1TO1, yaw=math.pi / 2))
+    crop = Renderer(marker_scene, RenderContext(CAM)).render(
+        Pose(x=X0, y=Y0, altitude=ALT_1TO1, yaw=math.pi / 2)
+    )
     # heading east: the marker 205 m east is 20.5 px up, 95 m north is 9.5 px to the left
     assert centroid(crop, 0) == pytest.approx((22.0, 11.0), abs=0.5)
 
@@ -81,7 +86,7 @@ def test_markers_follow_any_yaw_and_altitude(
 ) -> None:
     yaw = math.radians(yaw_deg)
     alt = ALT_1TO1 * zoom
-    crop = Renderer(marker_scene, CAM).render(
+    crop = Renderer(marker_scene, RenderContext(CAM)).render(
         Pose(x=X0, y=Y0, altitude=alt, yaw=yaw), max_invalid=None
     )
     gsd = CAM.gsd(alt)
@@ -96,7 +101,7 @@ def test_fine_checkerboard_from_far_away_renders_grey() -> None:
     board = ((np.add.outer(np.arange(n), np.arange(n)) % 2) * 215 + 20).astype(np.uint8)
     scene = scene_of(np.repeat(board[..., None], 3, axis=2))
     pose = Pose(x=LEFT + 5120.0, y=TOP - 5120.0, altitude=ALT_1TO1 * 8.3, yaw=0.4)
-    crop = Renderer(scene, CAM).render(pose)
+    crop = Renderer(scene, RenderContext(CAM)).render(pose)
     assert abs(crop.mean() - 127.5) < 2 and crop.std() < 3
     # the same warp straight from full resolution aliases into stripes: the test can tell
     naive = cv2.warpAffine(
@@ -111,7 +116,7 @@ def test_fine_checkerboard_from_far_away_renders_grey() -> None:
 def test_narrow_footprint_is_upsampled_smoothly() -> None:
     rgb = np.full((100, 100, 3), 50, np.uint8)
     rgb[:, 50:] = 200
-    crop = Renderer(scene_of(rgb), CAM).render(
+    crop = Renderer(scene_of(rgb), RenderContext(CAM)).render(
         Pose(x=LEFT + 500, y=TOP - 500, altitude=ALT_1TO1 / 4)
     )
     row = crop[32, :, 0].astype(int)
@@ -120,7 +125,7 @@ def test_narrow_footprint_is_upsampled_smoothly() -> None:
 
 
 def test_pose_outside_the_scene_is_an_error_not_a_black_crop(marker_scene: PreparedScene) -> None:
-    r = Renderer(marker_scene, CAM)
+    r = Renderer(marker_scene, RenderContext(CAM))
     with pytest.raises(
         FootprintOutsideSceneError, match=r"footprint leaves scene 'test'.*x must lie in"
     ):
@@ -134,7 +139,7 @@ def test_footprint_over_nodata_is_an_error() -> None:
     valid = np.ones((100, 100), bool)
     valid[48:52, 48:52] = False
     with pytest.raises(FootprintOutsideSceneError, match="covers no-data pixels"):
-        Renderer(scene_of(rgb, valid), CAM).render(
+        Renderer(scene_of(rgb, valid), RenderContext(CAM)).render(
             Pose(x=LEFT + 500, y=TOP - 500, altitude=ALT_1TO1)
         )
 

@@ -27,7 +27,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 # the images' console scripts, as modules of this checkout
-SCRIPTS = {"hinted-generator": "generator.cli", "hinted-train": "orchestration.train"}
+SCRIPTS = {"hinted-generator": "generator.cli", "hinted-train": "orchestration.train_cli"}
 # what a user's .env would set to make the farm small enough for two CPU cores
 DOTENV = {
     "HINTED_TRAINER_BACKBONE": "small",

@@ -149,7 +149,7 @@ def test_the_kind_s_older_name_is_read_in_every_layer(
 ) -> None:
     """``kind`` was ``--model`` and ``HINTED_TRAINER_MODEL`` on the command line: a documented
     command line, a compose file's variable and a config file of the older name still work."""
-    from orchestration.train import _parser, settings_from
+    from orchestration.train_cli import _parser, settings_from
     from protocols.settings import SettingsError
 
     for k in list(os.environ):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from generator.convert import Conversion, to_uint8
+from generator.scenes.convert import Conversion, to_uint8
 
 
 def test_known_dn_map_to_known_bytes() -> None:

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import zmq
 
-from generator.batches import BatchMaker
-from generator.regions import Region
-from generator.render import RenderContext
-from generator.stream import RenderServer, SampleStream, SocketOptions
+from generator.render.context import RenderContext
+from generator.scenes.regions import Region
+from generator.serve.batches import BatchMaker
+from generator.serve.stream import RenderServer, SampleStream, SocketOptions
 from orchestration.farm import main as farm_main
 from protocols import Camera, Split
 from protocols.curve import CurveError, create_keys, load_keys, start_authenticator

@@ -15,11 +15,12 @@ from urllib.parse import unquote_plus
 import numpy as np
 import pytest
 
-from generator.cache import SceneCache
 from generator.fetch.cli import main
 from generator.fetch.transfer import Trust, open_stream
-from generator.render import Renderer
-from generator.tiles import load_manifest, region_from_tiles
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.tiles import load_manifest, region_from_tiles
 from protocols import Camera, Pose, Split
 from tests.fake_hubs import (
     PASSWORD,
@@ -514,7 +515,7 @@ def test_prepare_makes_a_region_the_generator_loads_and_renders(
     scene = region.scenes[0]
     b = scene.descriptor.bounds
     pose = Pose(x=(b.left + b.right) / 2, y=(b.bottom + b.top) / 2, altitude=150.0, yaw=0.3)
-    crop = Renderer(scene, Camera(width=32, height=32)).render(pose)
+    crop = Renderer(scene, RenderContext(Camera(width=32, height=32))).render(pose)
     assert crop.shape == (32, 32, 3) and crop.min() > 0 and crop.std() > 1
     # a second prepare merges: the manifest keeps both scenes once
     (downloads / "S2X_broken.zip").unlink()

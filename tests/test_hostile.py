@@ -22,9 +22,9 @@ import pytest
 import torch
 import zmq
 
-from generator.regions import Region
-from generator.render import RenderContext
-from generator.stream import RenderServer, SocketOptions, StreamStats
+from generator.render.context import RenderContext
+from generator.scenes.regions import Region
+from generator.serve.stream import RenderServer, SocketOptions, StreamStats
 from protocols import (
     Batch,
     BatchHeader,
@@ -218,7 +218,7 @@ def test_the_render_server_answers_hostile_requests_and_serves_on(
 def test_health_says_503_once_a_serving_thread_stopped(region: Region) -> None:
     from fastapi.testclient import TestClient
 
-    from generator.api import create_app
+    from generator.serve.preview import create_app
 
     stats = StreamStats()
     client = TestClient(
@@ -438,7 +438,7 @@ def test_a_signalled_trainer_leaves_no_generator_behind(
     if command == "train":
         out = tmp_path / "run"
         cmd = [
-            sys.executable, "-m", "orchestration.train", "--out", str(out), "--backbone", "small",
+            sys.executable, "-m", "orchestration.train_cli", "--out", str(out), "--backbone", "small",
             "--steps", "100000", "--log-every", "2", "--checkpoint-every", "100000",
             "--whitening-poses", "1000", "--eval-count", "0", "--generators", "1",
             "--stream-address", "tcp://127.0.0.1:*", "--eval-address", "",
@@ -486,8 +486,8 @@ def test_the_scene_cache_sweeps_dead_builds_and_rebuilds_a_truncated_validity(
     import os
     import socket
 
-    from generator.cache import SceneCache
-    from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
 
     cache = tmp_path / "cache"
     (cache / "scenes").mkdir(parents=True)
@@ -510,7 +510,7 @@ def test_the_scene_cache_sweeps_dead_builds_and_rebuilds_a_truncated_validity(
 
 def test_a_manifest_error_names_the_file_and_the_key(tmp_path: Path) -> None:
     from generator.errors import ConfigError
-    from generator.tiles import load_manifest
+    from generator.scenes.tiles import load_manifest
 
     region = tmp_path / "tiles" / "r"
     region.mkdir(parents=True)
@@ -537,9 +537,9 @@ def test_a_generator_refused_without_a_word_says_so(
     generator must notice that nothing it sends arrives."""
     import logging
 
-    import generator.stream as gs
-    from generator.batches import BatchMaker
-    from generator.stream import SampleStream
+    import generator.serve.stream as gs
+    from generator.serve.batches import BatchMaker
+    from generator.serve.stream import SampleStream
     from protocols.curve import create_keys, load_keys
 
     monkeypatch.setattr(gs, "UNDELIVERED_S", 1.0)

@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from generator.cache import PreparedScene, SceneCache
-from generator.camera import PoseSampler
-from generator.ladder import (
+from generator.render.camera import PoseSampler
+from generator.render.context import RenderContext
+from generator.render.ladder import (
     LADDER_STEPS,
     LADDER_VERSION,
     PITCH,
@@ -23,9 +23,11 @@ from generator.ladder import (
     rung_scale,
     rungs_for,
 )
-from generator.regions import build_region, load_scene
-from generator.render import RenderContext, Renderer, prepare_rungs
-from generator.scenes import SceneSource
+from generator.render.renderer import Renderer
+from generator.render.rungs import prepare_rungs, rungs, sweep_rungs
+from generator.scenes.cache import PreparedScene, SceneCache
+from generator.scenes.regions import build_region, load_scene
+from generator.scenes.sources import SceneSource
 from protocols import Camera, Pose
 from tests import test_antialias as antialias
 from tests.test_antialias import (
@@ -87,8 +89,8 @@ def test_patterns_stay_as_grey_as_the_reference_between_and_at_the_rungs(
     the 2 px checker at 2,633 m, 7.5 against 2.0, on a 240-level contrast); the fast
     filter leaves 34 above it at 3 km."""
     scene = patterns[pattern]
-    renderer = Renderer(scene, CAM, "ladder")
-    fast = Renderer(scene, CAM, "fast")
+    renderer = Renderer(scene, RenderContext(CAM, filter="ladder"))
+    fast = Renderer(scene, RenderContext(CAM, filter="fast"))
     for altitude in _between_and_at_the_ends(2000.0, 3000.0):
         for yaw in YAWS:
             pose = centre_pose(altitude, yaw)
@@ -143,7 +145,7 @@ def test_rungs_are_cached_beside_the_scene_built_once_and_rebuilt_when_damaged(
     cam = Camera(width=16, height=16, hfov_deg=60.0)
     render = RenderContext(cam, (400.0, 700.0), filter="ladder")
     scene = load_scene(SceneSource(fake_tile), cache=cache)
-    with caplog.at_level("INFO", logger="hinted.cache"):
+    with caplog.at_level("INFO", logger="hinted.ladder"):
         n = prepare_rungs(scene, render)
     js = rungs_for(cam, render.altitude_range, scene.grid.pixel_size)
     assert n == len(js) > 1 and caplog.text.count("prepared rung") == n
@@ -152,18 +154,18 @@ def test_rungs_are_cached_beside_the_scene_built_once_and_rebuilt_when_damaged(
     # another process (a new scene object on the same cache) opens them, builds nothing
     caplog.clear()
     again = load_scene(SceneSource(fake_tile), cache=SceneCache(cache.root))
-    with caplog.at_level("INFO", logger="hinted.cache"):
+    with caplog.at_level("INFO", logger="hinted.ladder"):
         prepare_rungs(again, render)
     assert "prepared rung" not in caplog.text
-    held = again.rungs.held()
+    held = rungs(again).held()
     assert all(isinstance(r.pixels, np.memmap) for r in held)
     pose = PoseSampler(cam, scene.grid, scene.validity, (550.0, 550.0)).sample_many(1, 1)[0]
-    crop = Renderer(again, cam, "ladder").render(pose)
-    assert np.array_equal(crop, Renderer(scene, cam, "ladder").render(pose))
+    crop = Renderer(again, RenderContext(cam, filter="ladder")).render(pose)
+    assert np.array_equal(crop, Renderer(scene, RenderContext(cam, filter="ladder")).render(pose))
     # a truncated rung file is rebuilt, not read
     (folders[0] / "pixels.npy").write_bytes(b"\x93NUMPY")
     third = load_scene(SceneSource(fake_tile), cache=SceneCache(cache.root))
-    with caplog.at_level("INFO", logger="hinted.cache"):
+    with caplog.at_level("INFO", logger="hinted.ladder"):
         prepare_rungs(third, render)
     assert caplog.text.count("prepared rung") == 1
     # the other filters build none
@@ -180,9 +182,9 @@ def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
     the server no disk)."""
     from fastapi.testclient import TestClient
 
-    from generator.api import create_app
-    from generator.batches import BatchMaker
     from generator.crops import main as crops_main
+    from generator.serve.batches import BatchMaker
+    from generator.serve.preview import create_app
 
     cam = Camera(width=32, height=32)
     region = build_region(
@@ -191,11 +193,15 @@ def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
     render = RenderContext(cam, (150.0, 200.0), filter="ladder")
     scene = region.scene("fake")
     maker = BatchMaker(region, render, split=None)
-    assert len(scene.rungs.held()) == len(rungs_for(cam, (150.0, 200.0), 10.0)) > 0
+    assert len(rungs(scene).held()) == len(rungs_for(cam, (150.0, 200.0), 10.0)) > 0
     sample = maker.sample(3)
     frame = maker.renderers[sample.scene_id].render(sample.pose)
-    assert np.array_equal(frame, Renderer(scene, cam, "ladder").render(sample.pose))
-    assert not np.array_equal(frame, Renderer(scene, cam, "exact").render(sample.pose))
+    assert np.array_equal(
+        frame, Renderer(scene, RenderContext(cam, filter="ladder")).render(sample.pose)
+    )
+    assert not np.array_equal(
+        frame, Renderer(scene, RenderContext(cam, filter="exact")).render(sample.pose)
+    )
 
     client = TestClient(create_app(region, render, max_size=256))
     folders = sorted((tmp_path / "c" / "rungs").iterdir())
@@ -210,21 +216,26 @@ def test_the_stream_the_preview_and_hinted_crops_render_through_the_ladder(
         return cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
     inside = Pose(x=600500.0, y=4999500.0, altitude=180.0, yaw=0.5)
-    ladder = Renderer(scene, cam, "ladder").render(inside)
+    ladder = Renderer(scene, RenderContext(cam, filter="ladder")).render(inside)
     assert np.array_equal(preview(inside), ladder)
-    assert not np.array_equal(ladder, Renderer(scene, cam, "exact").render(inside))
+    assert not np.array_equal(
+        ladder, Renderer(scene, RenderContext(cam, filter="exact")).render(inside)
+    )
     # another lens (coarser pixels at the same altitude) asks for a rung the stream's
     # does not: the exact filter's crop, and no rung built
     lens = Camera(width=20, height=20)
     assert rung_index(lens.gsd(180.0) / 10.0) not in rungs_for(cam, (150.0, 200.0), 10.0)
-    assert np.array_equal(preview(inside, 20), Renderer(scene, lens, "exact").render(inside))
+    assert np.array_equal(
+        preview(inside, 20), Renderer(scene, RenderContext(lens, filter="exact")).render(inside)
+    )
     assert not np.array_equal(
-        Renderer(scene, lens, "exact").render(inside), Renderer(scene, lens, "fast").render(inside)
+        Renderer(scene, RenderContext(lens, filter="exact")).render(inside),
+        Renderer(scene, RenderContext(lens, filter="fast")).render(inside),
     )
     assert sorted((tmp_path / "c" / "rungs").iterdir()) == folders
-    assert len(scene.rungs.held()) == len(folders)
+    assert len(rungs(scene).held()) == len(folders)
     # a scene sent to another process keeps the limit (and opens its rungs again there)
-    sent = pickle.loads(pickle.dumps(scene.rungs))
+    sent = pickle.loads(pickle.dumps(rungs(scene)))
     assert sent.held() == [] and sent.allowed(0, LADDER_STEPS) and not sent.allowed(1, LADDER_STEPS)
 
     out = tmp_path / "crops"
@@ -250,7 +261,7 @@ def test_rungs_of_an_earlier_version_are_swept(fake_tile: Path, tmp_path: Path) 
         (f / "pixels.npy").write_bytes(b"old")
     building = cache.root / "rungs" / f".{scene.path.name}-8-5-v1.tmp-live"  # type: ignore[union-attr]
     building.mkdir()
-    removed = cache.sweep()  # as a cache opened now does
+    removed = sweep_rungs(cache.root)  # as a process's first rung from the cache does
     assert sorted(removed) == sorted(stale)
     assert sorted(p for p in (cache.root / "rungs").iterdir() if p != building) == current
 
@@ -260,7 +271,7 @@ def test_a_rung_built_in_strips_equals_one_built_whole(monkeypatch: pytest.Monke
     rung that OpenCV's area resample of the whole image and the same sharpened 2 x 2
     mean over it give, with and without a mask: nothing lost or doubled at a strip's or
     a band's edge."""
-    from generator import ladder
+    from generator.render import ladder
 
     monkeypatch.setattr(ladder, "_STRIP", 16)
     monkeypatch.setattr(ladder, "_BAND", 5)
@@ -296,7 +307,7 @@ def _replica(tile: str, root: str, start: Any, out: Any) -> None:
     comes first) and prepares its rungs, as BatchMaker does; reports the rungs it built."""
     import time
 
-    import generator.cache as cache_module
+    import generator.render.rungs as cache_module
 
     built: list[int] = []
     real = cache_module.build_rung
@@ -312,7 +323,9 @@ def _replica(tile: str, root: str, start: Any, out: Any) -> None:
     scene = load_scene(SceneSource(Path(tile)), cache=SceneCache(Path(root)))
     prepare_rungs(scene, render)
     sampler = PoseSampler(render.camera, scene.grid, scene.validity, (550.0, 550.0))
-    crop = Renderer(scene, render.camera).render(sampler.sample_many(1, 1)[0])  # the default
+    crop = Renderer(scene, RenderContext(render.camera)).render(
+        sampler.sample_many(1, 1)[0]
+    )  # the default
     out.put((built, crop.tobytes()))
 
 

@@ -1,6 +1,6 @@
 """The packages' layout: no import circle among the project's modules.
 
-A circle (orchestration/locate.py and locate_api.py had one) means two modules that cannot be
+A circle (orchestration/locate_cli.py and locate_api.py had one) means two modules that cannot be
 read, tested or imported one without the other. Every import counts, a function's deferred
 ones too: deferring an import hides a circle from Python, not from the reader.
 """
@@ -95,7 +95,7 @@ def circles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_module_imports_itself_through_others() -> None:
     graph = import_graph(ROOT, PACKAGES)
-    assert "orchestration.answers" in graph["orchestration.locate"]  # the graph sees imports
+    assert "orchestration.answers" in graph["orchestration.locate_cli"]  # the graph sees imports
     assert circles(graph) == []
 
 
@@ -108,3 +108,56 @@ def test_a_circle_is_found(tmp_path: Path) -> None:
     (pkg / "c.py").write_text("import p.a\n")
     (pkg / "d.py").write_text("from p.a import x\n")  # imports into the circle, not part of it
     assert circles(import_graph(tmp_path, ("p",))) == [["p.a", "p.b", "p.c"]]
+
+
+# generator/'s rooms, each a stage that may use those below it and nothing above: the
+# ground (errors), then scenes (from files to a prepared, cached scene), then render
+# (crops of a prepared scene) and fetch (downloads into a tiles folder) side by side, then
+# serve (the stream, the batches, the preview and the viewer), then the commands and their
+# settings on top
+GROUND, TOP = 0, 4
+ROOMS = {"scenes": 1, "render": 2, "fetch": 2, "serve": 3}
+
+
+def room(module: str) -> tuple[str, int]:
+    """A generator module's room and floor."""
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[1] in ROOMS:
+        return parts[1], ROOMS[parts[1]]
+    if module == "generator.errors":
+        return "ground", GROUND
+    return "top", TOP
+
+
+def arrows_up(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a generator module by one on its floor in another room, or below."""
+    bad = []
+    for a, wanted in sorted(graph.items()):
+        if not a.startswith("generator."):
+            continue
+        for b in sorted(wanted):
+            if b.startswith("generator.") and b != "generator":
+                (ra, fa), (rb, fb) = room(a), room(b)
+                if ra != rb and fb >= fa:
+                    bad.append(f"{a} ({ra}) imports {b} ({rb})")
+    return bad
+
+
+def test_the_generators_rooms_import_only_downward() -> None:
+    graph = import_graph(ROOT, ("generator", "protocols"))
+    assert {room(m)[0] for m in graph if m.startswith("generator.")} == {*ROOMS, "ground", "top"}
+    assert "generator.scenes.cache" in graph["generator.render.rungs"]  # the graph sees rooms
+    assert arrows_up(graph) == []
+
+
+def test_an_arrow_up_between_rooms_is_found() -> None:
+    graph = {
+        "generator.scenes.cache": {"generator.render.ladder"},  # up a floor
+        "generator.render.ladder": {"generator.fetch.safe"},  # across, on one floor
+        "generator.serve.stream": {"generator.render.renderer", "generator.errors"},  # down: fine
+        "generator.fetch.safe": set(),
+    }
+    assert arrows_up(graph) == [
+        "generator.render.ladder (render) imports generator.fetch.safe (fetch)",
+        "generator.scenes.cache (scenes) imports generator.render.ladder (render)",
+    ]

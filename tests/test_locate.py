@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from generator.batches import BatchMaker, batch_seeds
-from generator.cache import SceneCache
-from generator.regions import Region, build_region
-from generator.render import RenderContext, Renderer
-from generator.scenes import SceneSource
-from orchestration.locate import main
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region, build_region
+from generator.scenes.sources import SceneSource
+from generator.serve.batches import BatchMaker, batch_seeds
 from orchestration.locate_api import create_app
+from orchestration.locate_cli import main
 from protocols import Batch, Camera, decode_batch, encode_batch
 from tests.conftest import write_fake_tile
 from trainer.data import LocalSource
@@ -81,7 +82,7 @@ def png(img: np.ndarray) -> bytes:
 
 def _crops(region: Region, maker: BatchMaker, n: int) -> tuple[list[np.ndarray], np.ndarray]:
     samples = [maker.sample(10_000 + i) for i in range(n)]
-    r = Renderer(region.scenes[0], CAM)
+    r = Renderer(region.scenes[0], RenderContext(CAM))
     return [r.render(s.pose, max_invalid=None) for s in samples], np.array(
         [[s.pose.x, s.pose.y] for s in samples]
     )
@@ -190,7 +191,7 @@ def test_image_bombs_one_and_six_at_once_stay_within_a_memory_bound(
         port = s.getsockname()[1]
     ckpt = str(trained["runs"]["posenet2"])
     proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestration.locate", "serve", "--checkpoint", ckpt,
+        [sys.executable, "-m", "orchestration.locate_cli", "serve", "--checkpoint", ckpt,
          "--port", str(port), "--device", "cpu"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip

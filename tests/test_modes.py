@@ -11,16 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from generator.batches import BatchMaker
-from generator.cache import SceneCache
-from generator.render import RenderContext, Renderer
-from generator.synthetic import (
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.synthetic import (
     DEFAULT_DATES,
     SyntheticConfig,
     lookalike_centres,
     lookalike_corners,
     synthetic_region,
 )
+from generator.serve.batches import BatchMaker
 from protocols import Camera, Lookalikes, Pose, modes_of
 from trainer.modes import mode_errors, recall_and_best
 
@@ -68,7 +69,7 @@ def test_the_synthetic_region_records_its_patches_and_samples_their_modes(tmp_pa
     samples = [maker.sample(seed) for seed in range(400)]
     many = [s for s in samples if s.modes]
     assert 0 < len(many) < len(samples)
-    renderer = Renderer(region.scenes[0], CAM)
+    renderer = Renderer(region.scenes[0], RenderContext(CAM))
     for s in many[:5]:
         assert len(s.modes) == 3 and (s.pose.x, s.pose.y) in s.modes
         assert s.info.modes == s.modes  # what the evaluation set's header carries
@@ -131,7 +132,7 @@ def test_placed_patches_lie_where_the_setting_says_and_their_modes_render_alike(
     maker = BatchMaker(region, RenderContext(CAM, (500.0, 500.0)))
     many = [s for s in (maker.sample(seed) for seed in range(600)) if s.modes][:4]
     assert many
-    renderer = Renderer(region.scenes[0], CAM)
+    renderer = Renderer(region.scenes[0], RenderContext(CAM))
     for s in many:
         images = [
             renderer.render(s.pose.model_copy(update={"x": x, "y": y})).astype(int)
@@ -312,7 +313,7 @@ def _repeat_tiles(root: Path, fake_dn: np.ndarray, extra: str) -> Path:
 def test_a_real_area_repeated_on_a_larger_grid_is_exact_copies_with_their_modes(
     tmp_path: Path, fake_dn: np.ndarray
 ) -> None:
-    from generator.tiles import region_from_tiles
+    from generator.scenes.tiles import region_from_tiles
 
     tiles = _repeat_tiles(tmp_path / "tiles", fake_dn, "repeat: [2, 3]\n")
     base = region_from_tiles(
@@ -341,7 +342,7 @@ def test_a_real_area_repeated_on_a_larger_grid_is_exact_copies_with_their_modes(
 def test_copies_by_date_show_the_other_dates_of_the_same_split_only(
     tmp_path: Path, fake_dn: np.ndarray
 ) -> None:
-    from generator.tiles import region_from_tiles
+    from generator.scenes.tiles import region_from_tiles
 
     tiles = _repeat_tiles(tmp_path / "tiles", fake_dn, "repeat: [1, 2]\nrepeat_dates: true\n")
     plain = _repeat_tiles(tmp_path / "plain", fake_dn, "")
@@ -366,7 +367,7 @@ def test_a_bad_repeat_is_refused_naming_the_manifest(
     tmp_path: Path, fake_dn: np.ndarray, repeat: str, message: str
 ) -> None:
     from generator.errors import ConfigError
-    from generator.tiles import region_from_tiles
+    from generator.scenes.tiles import region_from_tiles
 
     tiles = _repeat_tiles(tmp_path / "tiles", fake_dn, f"repeat: {repeat}\n")
     with pytest.raises(ConfigError, match=r"region\.yaml: not a valid region manifest") as e:

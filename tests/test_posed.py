@@ -322,11 +322,11 @@ def test_a_corrupt_image_is_a_one_line_error_naming_it(tmp_path: Path) -> None:
 def aerial_frames(fake_tile: Path, tmp_path: Path) -> Path:
     """A folder of frames rendered from the fake tile (its colours are gradients: position can
     be read off a frame) with train.csv (320 frames) and test.csv (64)."""
-    from generator.batches import BatchMaker, batch_seeds
-    from generator.cache import SceneCache
-    from generator.regions import build_region
-    from generator.render import RenderContext
-    from generator.scenes import SceneSource
+    from generator.render.context import RenderContext
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.regions import build_region
+    from generator.scenes.sources import SceneSource
+    from generator.serve.batches import BatchMaker, batch_seeds
     from protocols import Camera
 
     region = build_region(
@@ -422,7 +422,7 @@ SMALL = ["--kind", "posenet2", "--backbone", "small", "--lr", "1e-3",
 def test_hinted_train_and_eval_on_a_folder_and_fine_tuning_from_a_checkpoint(
     aerial_frames: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from orchestration.train import eval_main, train_main
+    from orchestration.train_cli import eval_main, train_main
     from trainer.train import load_checkpoint
 
     data = f"folder:{aerial_frames}"
@@ -513,7 +513,7 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
 
-    from orchestration.train import eval_main, train_main
+    from orchestration.train_cli import eval_main, train_main
     from trainer.train import load_checkpoint
 
     root = plane_scene(tmp_path / "Plane")
@@ -569,7 +569,7 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
 def test_a_bad_dataset_spec_or_a_model_of_the_other_pose_kind_is_refused(
     aerial_frames: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from orchestration.train import train_main
+    from orchestration.train_cli import train_main
 
     assert train_main(["--dataset", "nope:/x", "--out", str(tmp_path / "r2")]) == 1
     assert "give KIND:PATH" in capsys.readouterr().err

@@ -7,11 +7,11 @@ import pytest
 from rasterio.transform import from_origin
 from rasterio.warp import transform as warp_transform
 
-from generator.cache import SceneCache
-from generator.convert import Conversion, to_uint8
 from generator.errors import CorruptRasterError, EmptySceneError, MissingBandError, MissingCRSError
-from generator.regions import build_region, load_scene
-from generator.scenes import SceneSource, resolve
+from generator.scenes.cache import SceneCache
+from generator.scenes.convert import Conversion, to_uint8
+from generator.scenes.regions import build_region, load_scene
+from generator.scenes.sources import SceneSource, resolve
 from tests.conftest import write_tif
 from tests.safe import make_safe
 

@@ -1,4 +1,4 @@
-"""generator/serving.py: the bounds every HTTP server of the project runs with.
+"""protocols/serving.py: the bounds every HTTP server of the project runs with.
 
 A small app served by uvicorn through ``server_config`` (as the preview and ``hinted-locate
 serve`` are) meets idle sockets, slowloris headers, slow bodies, oversized bodies and more
@@ -21,7 +21,7 @@ import pytest
 import uvicorn
 from fastapi import FastAPI, Request
 
-from generator.serving import RequestLimits, ServerLimits, server_config
+from protocols.serving import RequestLimits, ServerLimits, server_config
 
 LIMITS = ServerLimits(
     header_timeout_s=1.5,

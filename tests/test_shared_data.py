@@ -5,11 +5,12 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from generator.cache import SceneCache
-from generator.camera import PoseSampler
-from generator.regions import build_region
-from generator.render import Renderer
-from generator.scenes import SceneSource
+from generator.render.camera import PoseSampler
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import build_region
+from generator.scenes.sources import SceneSource
 from protocols import Camera
 from tests.conftest import SHARED_DATA
 
@@ -31,7 +32,7 @@ def test_pisa_loads_onto_utm_and_renders_both_dates(tmp_path) -> None:  # type: 
     assert 5000 < a.descriptor.bounds.width < 9000  # about 7 km across
     cam = Camera(width=128, height=128)
     poses = PoseSampler(cam, region.grid, region.validity, (300.0, 500.0)).sample_many(0, 6)
-    crops = [Renderer(s, cam).render_batch(poses) for s in region.scenes]
+    crops = [Renderer(s, RenderContext(cam)).render_batch(poses) for s in region.scenes]
     for batch in crops:
         assert (batch > 0).all() and batch.std() > 5
     # the same pose shows the same place on both dates: better correlated than other places

@@ -27,16 +27,16 @@ import psutil
 import pytest
 from fastapi import FastAPI, Request
 
-from generator.api import create_app as preview_app
-from generator.cache import SceneCache
-from generator.regions import Region, build_region
-from generator.render import RenderContext
-from generator.scenes import SceneSource
-from generator.serving import RequestLimits, ServerLimits
+from generator.render.context import RenderContext
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region, build_region
+from generator.scenes.sources import SceneSource
+from generator.serve.preview import create_app as preview_app
 from generator.settings import GeneratorSettings
 from orchestration.locate_api import create_app as locate_app
 from orchestration.locate_api import serve_limits
 from protocols import Camera
+from protocols.serving import RequestLimits, ServerLimits
 from tests.test_serving import serve
 from trainer.locate import Locator
 

@@ -77,7 +77,7 @@ def test_the_trainer_of_each_node_is_its_torchrun_node_rank() -> None:
     assert cmd[cmd.index("--out") + 1] == "/runs/x/posenet2"
     one = SlurmJob(out=Path("/runs/y"), generators=2)  # one process: hinted-train itself
     plain = trainer_command("hinted_residual", _env(one, "cpu-a"), "cpu-a")
-    assert "torch.distributed.run" not in plain and "orchestration.train" in plain
+    assert "torch.distributed.run" not in plain and "orchestration.train_cli" in plain
 
 
 @pytest.mark.parametrize(

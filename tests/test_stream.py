@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import zmq
 
-from generator.batches import BatchMaker
-from generator.regions import Region
-from generator.render import RenderContext, Renderer
-from generator.stream import RenderServer, SampleStream, SocketOptions, StreamStats
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.regions import Region
+from generator.serve.batches import BatchMaker
+from generator.serve.stream import RenderServer, SampleStream, SocketOptions, StreamStats
 from protocols import (
     Batch,
     Camera,
@@ -95,7 +96,7 @@ def test_stream_delivers_batches_from_training_scenes(region: Region, ctx) -> No
         for k, (s, pose) in enumerate(zip(h.samples, poses_from_array(b.poses), strict=True)):
             assert ALT[0] <= pose.altitude <= ALT[1]
             # the pixels are the renderer's for that scene and the pose of the pose array
-            expected = Renderer(region.scene(s.scene_id), CAM).render(pose)
+            expected = Renderer(region.scene(s.scene_id), RenderContext(CAM)).render(pose)
             assert np.array_equal(b.images[k], expected)
     assert stream.stats.batches == 4 and stream.stats.crops == 20
 
@@ -178,7 +179,7 @@ def test_render_server_renders_explicit_poses(region: Region, server) -> None:  
     )
     b = ask(req, RenderRequest(scene_id=scene.id, poses=poses, request_id="r1"))
     assert b.header.request_id == "r1" and b.images.shape == (2, 48, 64, 3)
-    assert np.array_equal(b.images, Renderer(scene, CAM).render_batch(poses))
+    assert np.array_equal(b.images, Renderer(scene, RenderContext(CAM)).render_batch(poses))
 
 
 def test_render_server_draws_a_fixed_evaluation_set_from_test_scenes(
@@ -200,7 +201,7 @@ def test_render_server_draws_a_fixed_evaluation_set_from_test_scenes(
 
 
 def test_render_server_sends_a_scene_overview_spanning_its_bounds(region: Region, server) -> None:  # type: ignore[no-untyped-def]
-    from generator.render import overview
+    from generator.render.renderer import overview
     from trainer.data import request_overview
 
     _, srv = server

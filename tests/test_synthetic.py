@@ -6,10 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from generator.cache import SceneCache
-from generator.camera import PoseSampler
-from generator.render import Renderer
-from generator.synthetic import (
+from generator.render.camera import PoseSampler
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.synthetic import (
     DEFAULT_DATES,
     SyntheticConfig,
     lookalike_centres,
@@ -27,7 +28,7 @@ def test_default_region_is_large_enough_for_default_altitudes() -> None:
     assert cfg.size * cfg.pixel_size >= 40_000
     assert len(cfg.dates) >= 4 and {d.split for d in cfg.dates} == {Split.train, Split.test}
     # every season is in both splits, as the paper splits its scenes
-    from generator.tiles import season_of
+    from generator.scenes.tiles import season_of
 
     for split in (Split.train, Split.test):
         assert {season_of(d.date) for d in cfg.dates if d.split == split} == {
@@ -63,7 +64,7 @@ def test_region_is_georeferenced_with_one_scene_per_date(region) -> None:  # typ
 def test_lookalike_places_are_nearly_identical_and_ordinary_places_differ(region) -> None:  # type: ignore[no-untyped-def]
     centres = lookalike_centres(SMALL)
     assert len(centres) == 3
-    r = Renderer(region.scenes[0], CAM)
+    r = Renderer(region.scenes[0], RenderContext(CAM))
     # 600 m altitude: the 1.4 km footprint fits well inside a 3.2 km patch
     twins = [r.render(Pose(x=x, y=y, altitude=600.0, yaw=0.7)).astype(int) for x, y in centres]
     sampler = PoseSampler(CAM, region.grid, region.validity, (600.0, 600.0))
@@ -89,7 +90,7 @@ def test_dates_differ_as_seasons_do_and_from_place_to_place(region) -> None:  # 
 def test_snow_depends_on_terrain_height() -> None:
     winter = replace(SMALL, dates=(DEFAULT_DATES[0],))
     dn = render_date(winter, winter.dates[0])
-    from generator.synthetic import _layers_cached
+    from generator.scenes.synthetic import _layers_cached
 
     height = _layers_cached(winter).height
     bright = dn.mean(axis=0) > 6000  # snow reflects most of the light
@@ -101,7 +102,7 @@ def test_snow_depends_on_terrain_height() -> None:
 
 
 def test_voronoi_fields_are_irregular_cells_of_the_lattices_size_and_keep_old_keys() -> None:
-    from generator.synthetic import FIELD, HEDGE, _Layers, _layers
+    from generator.scenes.synthetic import FIELD, HEDGE, _Layers, _layers
 
     lattice = SyntheticConfig(size=512, n_lookalikes=0)
     voronoi = replace(lattice, fields="voronoi")

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from generator.cache import SceneCache
 from generator.errors import ConfigError
-from generator.synthetic import SyntheticConfig
-from generator.tiles import (
+from generator.scenes.cache import SceneCache
+from generator.scenes.synthetic import SyntheticConfig
+from generator.scenes.tiles import (
     Season,
     Setup,
     assign_splits,
@@ -160,7 +160,7 @@ def test_the_manifest_example_in_tiles_readme_is_valid() -> None:
 
     import yaml
 
-    from generator.tiles import RegionManifest
+    from generator.scenes.tiles import RegionManifest
 
     text = (Path(__file__).resolve().parents[1] / "tiles" / "README.md").read_text()
     block = re.search(r"```yaml\n(.*?)```", text, re.S)

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from generator.render import RenderContext
+from generator.render.context import RenderContext
 from trainer.errors import TrainerError
 from trainer.hints import HintNoise, RefineConfig, noisy_hints, refine
 from trainer.loss import PoseLoss
@@ -186,10 +186,10 @@ def test_two_hills_toy() -> None:
 
 @pytest.fixture
 def fake_source(fake_tile: Path, tmp_path: Path):  # type: ignore[no-untyped-def]
-    from generator.batches import BatchMaker, batch_seeds
-    from generator.cache import SceneCache
-    from generator.regions import build_region
-    from generator.scenes import SceneSource
+    from generator.scenes.cache import SceneCache
+    from generator.scenes.regions import build_region
+    from generator.scenes.sources import SceneSource
+    from generator.serve.batches import BatchMaker, batch_seeds
     from protocols import Batch, Camera, decode_batch, encode_batch
 
     region = build_region(
@@ -379,8 +379,8 @@ def test_resume_gives_identical_parameters_and_the_same_next_batch(
 def test_hinted_eval_on_a_checkpoint(
     fake_source, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:  # type: ignore[no-untyped-def]
-    from generator.stream import RenderServer, SocketOptions
-    from orchestration.train import eval_main
+    from generator.serve.stream import RenderServer, SocketOptions
+    from orchestration.train_cli import eval_main
     from protocols import Camera, Split
     from trainer.data import LocalSource
     from trainer.train import Trainer
@@ -493,7 +493,7 @@ def test_hinted_eval_stops_at_once_when_its_local_render_server_dies(
 ) -> None:
     import time
 
-    from orchestration.train import eval_main
+    from orchestration.train_cli import eval_main
 
     ckpt = tmp_path / "checkpoint.pt"
     ckpt.write_bytes(b"not read: the evaluation set comes first")

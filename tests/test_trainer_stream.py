@@ -7,11 +7,11 @@ import threading
 import pytest
 import zmq
 
-from generator.batches import BatchMaker
-from generator.cache import SceneCache
-from generator.render import RenderContext
-from generator.stream import SampleStream, SocketOptions
-from generator.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+from generator.render.context import RenderContext
+from generator.scenes.cache import SceneCache
+from generator.scenes.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic_region
+from generator.serve.batches import BatchMaker
+from generator.serve.stream import SampleStream, SocketOptions
 from protocols import Camera, Split
 from trainer.data import StreamSource
 from trainer.errors import NoDataError
@@ -102,7 +102,7 @@ def test_torchrun_two_ranks_train_from_their_own_generators(tmp_path) -> None:  
     out = tmp_path / "ddp"
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(master),
-        "-m", "orchestration.train", "--out", str(out), "--kind", "hinted_residual", "--backbone", "small",
+        "-m", "orchestration.train_cli", "--out", str(out), "--kind", "hinted_residual", "--backbone", "small",
         "--steps", "6", "--log-every", "3", "--eval-every", "6", "--checkpoint-every", "6",
         "--stream-address", f"tcp://127.0.0.1:{base}", "--eval-address", f"tcp://127.0.0.1:{reply}",
         "--generators", "1", "--eval-count", "32", "--max-iter", "3", "--whitening-poses", "1000",
@@ -127,7 +127,7 @@ def test_hinted_train_without_a_generator_says_so_after_its_timeout(
     import logging
     import socket
 
-    from orchestration.train import train_main
+    from orchestration.train_cli import train_main
 
     caplog.set_level(logging.WARNING)
     with socket.socket() as s:

@@ -28,12 +28,13 @@ import pytest
 import uvicorn
 from fastapi.testclient import TestClient
 
-from generator import viewer
-from generator.api import create_app
-from generator.cache import SceneCache
-from generator.regions import Region, build_region
-from generator.render import RenderContext, Renderer
-from generator.scenes import SceneSource
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.scenes.cache import SceneCache
+from generator.scenes.regions import Region, build_region
+from generator.scenes.sources import SceneSource
+from generator.serve import viewer
+from generator.serve.preview import create_app
 from protocols import Camera, Pose
 from protocols.predictions import FIELDS
 from tests.conftest import write_fake_tile
@@ -221,7 +222,7 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     poses = client.get("/poses/random?seed=4&count=20").json()
     assert len(poses) == 20 and poses == client.get("/poses/random?seed=4&count=20").json()
     for p in poses:  # every one renders: the sampler's valid poses
-        Renderer(region.scenes[0], CAM).render(Pose(**p))
+        Renderer(region.scenes[0], RenderContext(CAM)).render(Pose(**p))
     assert client.get("/poses/random?count=100000").status_code == 422
     got = client.get("/runs/exp/pn/predictions?limit=4").json()
     assert got["models"] == ["posenet2 (pn, step 9)"] and len(got["rows"]) == 4
@@ -327,7 +328,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
-    from generator.batches import BatchMaker, batch_seeds
+    from generator.serve.batches import BatchMaker, batch_seeds
     from orchestration.locate_api import create_app as locate_app
     from protocols import decode_batch, encode_batch
     from trainer.data import LocalSource
@@ -357,7 +358,9 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
         create_app(region, RenderContext(CAM, ALT), runs=tmp_path / "runs", localize_url=localize)
     )
     frame = tmp_path / "frame.png"
-    crop = Renderer(region.scenes[0], CAM).render(maker.sample(3).pose, max_invalid=None)
+    crop = Renderer(region.scenes[0], RenderContext(CAM)).render(
+        maker.sample(3).pose, max_invalid=None
+    )
     cv2.imwrite(str(frame), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
 
     opts = webdriver.ChromeOptions()

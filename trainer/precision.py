@@ -1,9 +1,9 @@
 """Which arithmetic a training step uses: bfloat16 only where the hardware does it natively.
 
 A bfloat16 autocast pays on a CUDA GPU that has bfloat16 units and on a CPU with AMX or
-AVX512-BF16 (measured 2.04x the float32 step on pre-made batches on such a Xeon). On a CPU
-without them, PyTorch emulates it: measured about 25x slower than float32 on an AMD EPYC
-without AVX512-BF16 (issue 23), and its slow kernels also round differently. So ``auto``
+AVX512-BF16. On a CPU without them, PyTorch emulates it, many times slower than float32
+(benchmarks/trainer_bench.py measures both, benchmarks/README.md says on which machines),
+and its slow kernels also round differently. So ``auto``
 asks the hardware once per process, logs what it found and picks bfloat16 only where it is
 native; an explicit ``bfloat16`` where it is not is honoured with a warning that gives the
 cost measured on this machine.

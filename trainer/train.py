@@ -124,8 +124,8 @@ class Objective(nn.Module):
 
 def make_optimizer(params: list[nn.Parameter], lr: float, fused: bool = True) -> torch.optim.Adam:
     """Adam, fused where this PyTorch has it for the parameters' device (one kernel for all
-    tensors; measured 1.2 to 1.3x the 64 x 64 small-CNN step rate on this CPU, where the
-    per-tensor loop spent a quarter of each step; benchmarks/trainer_bench.py). The state
+    tensors, where the per-tensor loop spent a share of each step: chosen by
+    benchmarks/trainer_bench.py's step rates). The state
     is the same either way, so checkpoints resume under both."""
     if fused:
         try:

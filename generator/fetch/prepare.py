@@ -28,8 +28,8 @@ from generator.errors import GeneratorError
 from generator.fetch.errors import FetchError, UnsafeNameError
 from generator.fetch.products import REGIONS, product_name, shown
 from generator.fetch.safe import MANIFEST, inner_path, inside, needed
-from generator.scenes import ResolvedSource, SceneSource, resolve
-from generator.tiles import MANIFEST_NAMES, RegionManifest, SceneEntry
+from generator.scenes.sources import ResolvedSource, SceneSource, resolve
+from generator.scenes.tiles import MANIFEST_NAMES, RegionManifest, SceneEntry
 
 log = logging.getLogger("hinted.fetch")
 

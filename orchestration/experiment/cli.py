@@ -5,6 +5,7 @@
   hinted-experiment table runs/exp-synthetic            # recompute from the predictions
   hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
   hinted-experiment diagnose runs/exp-synthetic         # how far the hinted rows follow hints
+  hinted-experiment intervals runs/exp-synthetic        # 95 % bootstrap intervals of the medians
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
 Residual, the capacity control and any tuned rows) for the same number of steps
@@ -185,6 +186,16 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     d.add_argument("folder", type=Path, help="a hinted-experiment --out folder (with runs/)")
     d.add_argument("--count", type=int, default=500, help="evaluation samples to use")
+    iv = sub.add_parser(
+        "intervals", help="95 %% bootstrap intervals of the tables' medians",
+        description="For each row of an --out folder's tables, the median errors (and, on "
+        "the samples with more than one mode, the many-valued table's medians and right-copy "
+        "fraction) with a 95 %% percentile-bootstrap interval over the evaluation samples. "
+        "Writes intervals.md in the folder.",
+    )  # fmt: skip
+    iv.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
+    iv.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
+    iv.add_argument("--seed", type=int, default=0, help="the resampling's seed")
     return p
 
 
@@ -238,6 +249,13 @@ def main(argv: list[str] | None = None) -> int:
                 raise TrainerError(f"--count {args.count}: give at least one sample")
             text = diagnose(args.folder, args.count)
             (args.folder / "diagnosis.md").write_text(text)
+            print(text)
+            return 0
+        if args.command == "intervals":
+            from orchestration.experiment.intervals import intervals
+
+            text = intervals(args.folder, args.resamples, args.seed)
+            (args.folder / "intervals.md").write_text(text)
             print(text)
             return 0
         from orchestration.experiment.run import Runner  # torch, only for training

@@ -25,15 +25,10 @@ pixel that touches no-data holds valid ground only; a footprint that passes the 
 check reads rung pixels whose kernels all overlap it.
 
 Which rung renders an altitude (``rung_index``): the one whose pitch is at most
-``PITCH`` of an output pixel, the largest such. Measured against the tests' 4 x 4
-supersampled reference (tests/test_antialias.py's patterns, markers and the shared real
-areas; benchmarks/README.md): 8 rungs an octave at 0.55 with a = 1/24 keep every pattern's
-grey within 1.13x the reference's (the tests allow the exact filter 1.3x) and correlate
-0.996 with it on real areas. Measured alternatives: a = 1/12 (all the tap's blur taken
-out) correlates 0.997 but leaves the 2 px checker at 2.5 km, yaw 37 degrees, at 1.43x;
-a = 1/16 1.27x and 0.9967; no sharpening 0.91x but 0.994; 4 rungs an octave 1.66x (the
-2 px checker at 2 km, whatever a); 2 rungs 1.66x (and 0.993 at a = 1/12); a pitch of 0.5
-aliases (1 px checker 12x at 3.7 km).
+``PITCH`` of an output pixel, the largest such. ``LADDER_STEPS``, ``PITCH`` and
+``SHARPEN`` were chosen by measurement against the quality tests' 4 x 4 supersampled
+reference (tests/test_antialias.py's patterns, markers and the shared real areas), with
+the alternatives tried and what each left: benchmarks/README.md, "The ladder's design".
 """
 
 from __future__ import annotations
@@ -49,7 +44,7 @@ import numpy.typing as npt
 from protocols import Camera
 
 LADDER_STEPS = 8
-"""Rungs an octave (measured, see the module docstring)."""
+"""Rungs an octave (chosen by measurement: the module docstring says where)."""
 PITCH = 0.55
 """A rung renders output pixels at least 1 / PITCH of its pixels wide."""
 SHARPEN = 1.0 / 24.0
@@ -183,12 +178,9 @@ def build_rung(
 ) -> Rung:
     """Rung ``j`` of a scene (``valid`` None: every pixel is valid).
 
-    Built a strip of rows at a time, in float32, so that beside level 0 and the rung it
-    holds about a hundred MiB: building the 2 km rung of a 10980^2 scene peaked at
-    852 MiB resident (level 0's mapped pages and the rung 635 of them), 1,287 with a
-    mask, where the first versions, step 1 over the whole level in uint16, peaked at
-    1,734 and 2,671. Side by side it took 5.9 s without a mask where they took 8.5,
-    and 14.4 with one where they took 14.5."""
+    Built a strip of rows at a time (``_STRIP``), in float32, so that beside level 0 and
+    the rung it holds a bounded scratch, not a copy of the whole level (the peak resident
+    memory of both versions is in benchmarks/README.md, "The ladder's design")."""
     height, width = level0.shape[:2]
     hj, wj = _sizes(height, width, j, steps)
     sx, sy = width / wj, height / hj

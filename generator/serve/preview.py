@@ -16,12 +16,11 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import numpy.typing as npt
-from fastapi import Depends, FastAPI, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from generator.camera import PoseSampler, half_extent, max_altitude
 from generator.errors import (
     FootprintOutsideSceneError,
     FootprintTooLargeError,
@@ -32,12 +31,16 @@ from generator.errors import (
     UnknownRunError,
     UnknownSceneError,
 )
-from generator.regions import Region
-from generator.render import RenderContext, Renderer, limit_rungs
-from generator.render import overview as overview_image
-from generator.serving import RequestLimits, ServerLimits, document_limits
-from generator.viewer import add_viewer
+from generator.render.camera import PoseSampler, half_extent, max_altitude
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.render.renderer import overview as overview_image
+from generator.render.rungs import limit_rungs
+from generator.scenes.cache import PreparedScene
+from generator.scenes.regions import Region
+from generator.serve.viewer import add_viewer
 from protocols import Bounds, Camera, Pose, SceneDescriptor, footprint_corners
+from protocols.serving import RequestLimits, ServerLimits, document_limits
 
 log = logging.getLogger("hinted.api")
 
@@ -257,48 +260,34 @@ def camera_query(camera: Camera, max_size: int) -> Callable[..., Camera]:
     return query
 
 
-def create_app(
-    region: Region,
-    render: RenderContext,
-    *,
-    max_size: int = 1024,
-    runs: Path | None = None,
-    localize_url: str | None = None,
-    health: Callable[[], dict[str, object]] | None = None,
-    limits: ServerLimits | None = None,
-) -> FastAPI:
-    """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
-    ``limits`` bounds the requests in progress and their bodies (generator/serving.py)."""
-    camera, altitude_range = render.camera, render.altitude_range
-    max_invalid, filter = render.max_invalid, render.filter
-    app = FastAPI(
-        title="Hinted Networks generator preview",
-        description="Rendered camera frames of the loaded region for any pose. Output sides are "
-        f"limited to {max_size} pixels.",
-        version="2",
-    )
-    scenes = {s.id: s for s in region.scenes}
-    for s in region.scenes:  # the ladder's rungs: the stream's altitudes' only, built on first use
-        limit_rungs(s, render)
-    add_error_handlers(app)
-    app.middleware("http")(seeded_preview)
-    # added last, so outermost: a request refused or cut (a stalled body's 408 closes the
-    # socket) never reaches seeded_preview, whose BaseHTTPMiddleware raises on a request that
-    # ends without a response
-    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
-    document_limits(app, limits or ServerLimits())  # its 408, 413, 429 and 503, in OpenAPI
+@dataclass
+class Preview:
+    """What every route of the preview reads: the region, its scenes by id, what it renders
+    with and the largest side it draws."""
 
-    def scene_info(scene_id: str) -> SceneInfo:
-        scene = scenes.get(scene_id)
+    region: Region
+    render: RenderContext
+    max_size: int
+
+    def __post_init__(self) -> None:
+        self.scenes = {s.id: s for s in self.region.scenes}
+
+    def scene(self, scene_id: str) -> PreparedScene:
+        scene = self.scenes.get(scene_id)
         if scene is None:
             raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
-        d = scene.descriptor
-        top = min(altitude_range[1], max_altitude(camera, scene.grid))
+        return scene
+
+    def scene_info(self, scene_id: str) -> SceneInfo:
+        scene = self.scene(scene_id)
+        d, camera = scene.descriptor, self.render.camera
+        low, high = self.render.altitude_range
+        top = min(high, max_altitude(camera, scene.grid))
         ex, ey = half_extent(camera, top, math.pi / 4)  # the widest rotated footprint
         return SceneInfo(
             **d.model_dump(),
             valid_poses=ValidPoses(
-                altitude=(altitude_range[0], top),
+                altitude=(low, top),
                 max_altitude=max_altitude(camera, scene.grid),
                 x_any_yaw=(d.bounds.left + ex, d.bounds.right - ex),
                 y_any_yaw=(d.bounds.bottom + ey, d.bounds.top - ey),
@@ -307,7 +296,20 @@ def create_app(
             ),
         )
 
-    @app.get(
+    def crop(self, scene_id: str, pose: Pose, cam: Camera) -> Response:
+        img = Renderer(self.scene(scene_id), self.render.with_camera(cam)).render(
+            pose, max_invalid=self.render.max_invalid
+        )
+        return Response(_png(img), media_type=PNG, headers=_pose_headers(scene_id, pose))
+
+
+def health_routes(
+    view: Preview, health: Callable[[], dict[str, object]] | None = None
+) -> APIRouter:
+    """``/health``, with the live figures ``health`` gives (the stream's)."""
+    router = APIRouter()
+
+    @router.get(
         "/health",
         response_model=Health,
         responses={503: {"model": Health, "description": "a serving thread has stopped"}},
@@ -317,40 +319,85 @@ def create_app(
         stopped = live.get("stopped") or {}
         body = {
             "status": "stopped" if stopped else "ok",
-            "region": region.name,
-            "scenes": len(scenes),
+            "region": view.region.name,
+            "scenes": len(view.scenes),
             **live,
         }
         # the compose healthcheck sees a dead thread, not a process that merely still runs
         return JSONResponse(body, status_code=503 if stopped else 200)
 
-    @app.get("/scenes", response_model=list[SceneInfo])
+    return router
+
+
+def scene_routes(view: Preview) -> APIRouter:
+    """The scenes, and each scene's overview with a pose's footprint drawn."""
+    router = APIRouter()
+
+    @router.get("/scenes", response_model=list[SceneInfo])
     def get_scenes() -> list[SceneInfo]:
-        return [scene_info(s) for s in scenes]
+        return [view.scene_info(s) for s in view.scenes]
 
-    @app.get("/scenes/{scene_id}", response_model=SceneInfo, responses={404: ERRORS[404]})
+    @router.get("/scenes/{scene_id}", response_model=SceneInfo, responses={404: ERRORS[404]})
     def get_scene(scene_id: str) -> SceneInfo:
-        return scene_info(scene_id)
+        return view.scene_info(scene_id)
 
-    LensQuery = Annotated[Camera, Depends(camera_query(camera, max_size))]
+    @router.get(
+        "/scenes/{scene_id}/overview",
+        responses=_png_response(POSE_HEADERS),
+        response_class=Response,
+    )
+    def overview(
+        scene_id: str,
+        footprint: Annotated[FootprintQuery, Depends(footprint_query)],
+        size: Annotated[int, Query(ge=64, le=view.max_size)] = 512,
+    ) -> Response:
+        """The scene, with the footprint of a pose drawn (its heading edge yellow) when any of
+        x, y and altitude is given (the others default to the scene's centre and the middle of
+        the altitude range; the X-Pose-* headers then say the pose)."""
+        scene = view.scene(scene_id)
+        d = scene.descriptor
+        img = overview_image(scene, size)
+        headers = {"X-Scene": scene_id}
+        pose = footprint.pose(d.bounds, view.render.altitude_range)
+        if pose is not None:
+            img = _draw_footprint(img, d, footprint_corners(pose, view.render.camera))
+            headers.update(_pose_headers(scene_id, pose))
+        return Response(_png(img), media_type=PNG, headers=headers)
+
+    return router
+
+
+def _draw_footprint(
+    img: npt.NDArray[np.uint8], d: SceneDescriptor, corners: npt.NDArray[np.float64]
+) -> npt.NDArray[np.uint8]:
+    """The footprint's outline on an overview of the scene, its top (heading) edge yellow."""
+    px = (corners[:, 0] - d.bounds.left) / d.pixel_size * img.shape[1] / d.width
+    py = (d.bounds.top - corners[:, 1]) / d.pixel_size * img.shape[0] / d.height
+    # far-off poses draw off the image; clip before OpenCV's fixed-point conversion
+    pts = np.round(np.clip(np.stack([px, py], axis=1), -1e5, 1e5) * 16).astype(np.int32)
+    img = np.ascontiguousarray(img)
+    cv2.polylines(img, [pts], True, (255, 40, 40), 2, cv2.LINE_AA, shift=4)
+    cv2.line(img, tuple(pts[0]), tuple(pts[1]), (255, 230, 0), 2, cv2.LINE_AA, shift=4)
+    return img
+
+
+def crop_routes(view: Preview) -> APIRouter:
+    """Crops: at a given pose, or at a valid pose drawn from a seed."""
+    router = APIRouter()
+    region, render = view.region, view.render
+    LensQuery = Annotated[Camera, Depends(camera_query(render.camera, view.max_size))]
     PoseQuery = Annotated[Pose, Depends(pose_query)]
 
-    def crop(scene_id: str, pose: Pose, cam: Camera) -> Response:
-        if scene_id not in scenes:
-            raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
-        img = Renderer(scenes[scene_id], cam, filter).render(pose, max_invalid=max_invalid)
-        return Response(_png(img), media_type=PNG, headers=_pose_headers(scene_id, pose))
-
-    @app.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
+    @router.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview(
         scene: Annotated[str, Query(description="scene id (GET /scenes)")],
         pose: PoseQuery,
         cam: LensQuery,
     ) -> Response:
         """The crop a camera at this pose sees."""
-        return crop(scene, pose, cam)
+        return view.crop(scene, pose, cam)
 
-    @app.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
+    @router.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview_random(
         seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="draws a valid pose")],
         cam: LensQuery,
@@ -362,57 +409,57 @@ def create_app(
         altitude of the generator's range, or, for a lens too wide for the region there, at
         one where every heading's footprint fits (X-Pose-Altitude says which)."""
         rng = np.random.default_rng(seed)
-        ids = list(scenes)
+        ids = list(view.scenes)
         scene_id = scene or ids[int(rng.integers(len(ids)))]
         # a footprint that fits at yaw 0 or 90 degrees up to max_altitude fits at any yaw up
         # to 1/sqrt(2) of it (a square's diagonal), with room to spare
         cap = 0.7 * max_altitude(cam, region.grid)
-        lo, hi = altitude_range
+        lo, hi = render.altitude_range
         sampler = PoseSampler(
-            cam, region.grid, region.validity, (min(lo, cap), min(hi, cap)), max_invalid,
+            cam, region.grid, region.validity, (min(lo, cap), min(hi, cap)), render.max_invalid,
             name=region.name,
         )  # fmt: skip
-        return crop(scene_id, sampler.sample(rng), cam)
+        return view.crop(scene_id, sampler.sample(rng), cam)
 
-    @app.get(
-        "/scenes/{scene_id}/overview",
-        responses=_png_response(POSE_HEADERS),
-        response_class=Response,
+    return router
+
+
+def create_app(
+    region: Region,
+    render: RenderContext,
+    *,
+    max_size: int = 1024,
+    runs: Path | None = None,
+    localize_url: str | None = None,
+    health: Callable[[], dict[str, object]] | None = None,
+    limits: ServerLimits | None = None,
+) -> FastAPI:
+    """The preview app over one region; ``health`` adds live figures (the stream's) to /health;
+    ``limits`` bounds the requests in progress and their bodies (protocols/serving.py)."""
+    app = FastAPI(
+        title="Hinted Networks generator preview",
+        description="Rendered camera frames of the loaded region for any pose. Output sides are "
+        f"limited to {max_size} pixels.",
+        version="2",
     )
-    def overview(
-        scene_id: str,
-        footprint: Annotated[FootprintQuery, Depends(footprint_query)],
-        size: Annotated[int, Query(ge=64, le=max_size)] = 512,
-    ) -> Response:
-        """The scene, with the footprint of a pose drawn (its heading edge yellow) when any of
-        x, y and altitude is given (the others default to the scene's centre and the middle of
-        the altitude range; the X-Pose-* headers then say the pose)."""
-        scene = scenes.get(scene_id)
-        if scene is None:
-            raise UnknownSceneError(f"no scene {scene_id!r}; see GET /scenes for the ids")
-        d = scene.descriptor
-        img = overview_image(scene, size)
-        headers = {"X-Scene": scene_id}
-        pose = footprint.pose(d.bounds, altitude_range)
-        if pose is not None:
-            corners = footprint_corners(pose, camera)
-            px = (corners[:, 0] - d.bounds.left) / d.pixel_size * img.shape[1] / d.width
-            py = (d.bounds.top - corners[:, 1]) / d.pixel_size * img.shape[0] / d.height
-            # far-off poses draw off the image; clip before OpenCV's fixed-point conversion
-            pts = np.round(np.clip(np.stack([px, py], axis=1), -1e5, 1e5) * 16).astype(np.int32)
-            img = np.ascontiguousarray(img)
-            cv2.polylines(img, [pts], True, (255, 40, 40), 2, cv2.LINE_AA, shift=4)
-            # the top edge (the heading side) in yellow
-            cv2.line(img, tuple(pts[0]), tuple(pts[1]), (255, 230, 0), 2, cv2.LINE_AA, shift=4)
-            headers.update(_pose_headers(scene_id, pose))
-        return Response(_png(img), media_type=PNG, headers=headers)
-
+    for s in region.scenes:  # the ladder's rungs: the stream's altitudes' only, built on first use
+        limit_rungs(s, render)
+    add_error_handlers(app)
+    app.middleware("http")(seeded_preview)
+    # added last, so outermost: a request refused or cut (a stalled body's 408 closes the
+    # socket) never reaches seeded_preview, whose BaseHTTPMiddleware raises on a request that
+    # ends without a response
+    app.add_middleware(RequestLimits, limits=limits or ServerLimits())
+    document_limits(app, limits or ServerLimits())  # its 408, 413, 429 and 503, in OpenAPI
+    view = Preview(region, render, max_size)
+    for router in (health_routes(view, health), scene_routes(view), crop_routes(view)):
+        app.include_router(router)
     add_viewer(
         app,
         region,
-        camera,
-        altitude_range,
-        max_invalid=max_invalid,
+        render.camera,
+        render.altitude_range,
+        max_invalid=render.max_invalid,
         runs=runs,
         localize_url=localize_url,
         errors=ERRORS,

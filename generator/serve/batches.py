@@ -19,11 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from generator.cache import PreparedScene
-from generator.camera import PoseSampler
 from generator.errors import RegionError
-from generator.regions import Region
-from generator.render import RenderContext, Renderer, limit_rungs, prepare_rungs
+from generator.render.camera import PoseSampler
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.render.rungs import limit_rungs, prepare_rungs
+from generator.scenes.cache import PreparedScene
+from generator.scenes.regions import Region
 from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, modes_of, poses_array
 
 
@@ -90,7 +92,7 @@ class BatchMaker:
             render.max_invalid,
             name=region.name,
         )
-        self.renderers = {s.id: Renderer(s, camera, render.filter) for s in region.scenes}
+        self.renderers = {s.id: Renderer(s, render) for s in region.scenes}
         for s in region.scenes:  # the ladder filter's rungs: these altitudes' only
             limit_rungs(s, render)
         for s in self.scenes:  # and built ahead of the stream

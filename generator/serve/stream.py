@@ -28,10 +28,11 @@ import numpy.typing as npt
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
-from generator.batches import BatchMaker, batch_seeds, eval_seeds, make_header
 from generator.errors import GeneratorError, UnknownSceneError
-from generator.regions import Region
-from generator.render import RenderContext, Renderer, overview
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer, overview
+from generator.scenes.regions import Region
+from generator.serve.batches import BatchMaker, batch_seeds, eval_seeds, make_header
 from protocols import (
     Camera,
     FrameError,
@@ -424,7 +425,7 @@ class RenderServer:
         camera = req.camera or self.camera
         if req.poses is not None and req.scene_id is not None:
             images = Renderer(
-                self.region.scene(req.scene_id), camera, self.render.filter
+                self.region.scene(req.scene_id), self.render.with_camera(camera)
             ).render_batch(req.poses, max_invalid=self.render.max_invalid)
             samples = [SampleInfo(scene_id=req.scene_id, seed=0) for _ in req.poses]
             header = make_header(

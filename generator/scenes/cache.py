@@ -22,18 +22,17 @@ import re
 import shutil
 import socket
 import tempfile
-import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from generator.ladder import LADDER_VERSION, Rung, build_rung
-from generator.pyramid import Validity, image_pyramid, validity_pyramid
-from generator.scenes import Grid
+from generator.scenes.pyramid import Validity, image_pyramid, validity_pyramid
+from generator.scenes.sources import Grid
 from protocols import SceneDescriptor
 
 log = logging.getLogger("hinted.cache")
@@ -70,8 +69,9 @@ class PreparedScene:
     valid: npt.NDArray[np.bool_]  # (H, W)
     validity: Validity
     path: Path | None = None  # the cache entry, when cached
-    # the ladder filter's rungs (generator/ladder.py), built on first use and kept
-    rungs: Rungs = field(default_factory=lambda: Rungs(), compare=False, repr=False)
+    # what a later stage derives from the scene and keeps with it, by name (the render
+    # room's ladder rungs: generator/render/rungs.py); never part of the scene's identity
+    extras: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def id(self) -> str:
@@ -80,99 +80,6 @@ class PreparedScene:
     @property
     def grid(self) -> Grid:
         return Grid.of(self.descriptor)
-
-    def rung(self, j: int, steps: int) -> Rung:
-        """Rung ``j`` of a ladder of ``steps`` rungs an octave: held, else from the cache
-        beside this scene's entry, else built (and cached, when the scene is)."""
-        return self.rungs.get(self, j, steps)
-
-
-class Rungs:
-    """A scene's rungs, shared by every renderer of it across threads: each is built or
-    opened once (``PreparedScene.rung``)."""
-
-    def __init__(self, allowed: frozenset[tuple[int, int]] | None = None) -> None:
-        self._held: dict[tuple[int, int], Rung] = {}
-        self._lock = threading.Lock()
-        # (j, steps) the renderers may build (generator.render.limit_rungs); None: any
-        self._allowed = allowed
-
-    def allow(self, js: Iterable[int], steps: int) -> None:
-        """Add rungs to those renderers may build, which from the first call are only those."""
-        with self._lock:
-            self._allowed = (self._allowed or frozenset()) | {(j, steps) for j in js}
-
-    def allowed(self, j: int, steps: int) -> bool:
-        return self._allowed is None or (j, steps) in self._allowed
-
-    def get(self, scene: PreparedScene, j: int, steps: int) -> Rung:
-        hit = self._held.get((j, steps))
-        if hit is None:
-            with self._lock:
-                hit = self._held.get((j, steps))
-                if hit is None:
-                    hit = _rung(scene, j, steps)
-                    self._held[(j, steps)] = hit
-        return hit
-
-    def held(self) -> list[Rung]:
-        return list(self._held.values())
-
-    # a scene sent to another process (pickled) takes no rung along, only which it may
-    # build: it opens them again there
-    def __getstate__(self) -> dict[str, object]:
-        return {"allowed": self._allowed}
-
-    def __setstate__(self, state: dict[str, object]) -> None:
-        self.__init__(state.get("allowed"))  # type: ignore[misc]
-
-
-def _rung(scene: PreparedScene, j: int, steps: int) -> Rung:
-    valid = None if scene.validity.all_valid else np.asarray(scene.valid)
-    if scene.path is None:
-        return build_rung(np.asarray(scene.levels[0]), valid, j, steps)
-    # beside the scene's entry, keyed by it and by the rung: the rungs an altitude range
-    # asks for are built once, whichever run asks first
-    root = scene.path.parent.parent
-    folder = root / "rungs" / f"{scene.path.name}-{steps}-{j}-v{LADDER_VERSION}"
-    hit = _load_rung(folder)
-    if hit is not None:
-        return hit
-    with _locked(root, folder.name):
-        hit = _load_rung(folder)
-        if hit is not None:
-            return hit
-        t = time.monotonic()
-        rung = build_rung(np.asarray(scene.levels[0]), valid, j, steps)
-        meta = {"j": j, "steps": steps, "sx": rung.sx, "sy": rung.sy, "version": LADDER_VERSION}
-        SceneCache._publish(folder, {"pixels": rung.pixels}, meta, "rung.json")
-        log.info(
-            "prepared rung %d/%d of scene %s (%d x %d px) in %.1f s",
-            j, steps, scene.id, rung.pixels.shape[1], rung.pixels.shape[0],
-            time.monotonic() - t,
-        )  # fmt: skip
-    loaded = _load_rung(folder)
-    assert loaded is not None
-    return loaded
-
-
-_RUNG_VERSION = re.compile(r"^[^.].*-v(\d+)$")  # a published rung's folder (_rung)
-
-
-def _load_rung(folder: Path) -> Rung | None:
-    meta_file = folder / "rung.json"
-    if not meta_file.is_file():
-        return None
-    try:
-        meta = json.loads(meta_file.read_text())
-        pixels = np.load(folder / "pixels.npy", mmap_mode="r")
-        return Rung(
-            int(meta["j"]), int(meta["steps"]), pixels, float(meta["sx"]), float(meta["sy"])
-        )
-    except (OSError, ValueError, KeyError, EOFError):
-        # damaged after it was written (a truncated file): rebuild it, as scenes are
-        shutil.rmtree(folder, ignore_errors=True)
-        return None
 
 
 def _save_arrays(folder: Path, arrays: dict[str, npt.NDArray[np.generic]]) -> None:
@@ -230,12 +137,13 @@ class SceneCache:
         self.sweep()
 
     def sweep(self) -> list[Path]:
-        """Remove the temporary folders of builds that died mid-write: those of a process of
-        this host that no longer runs, and any older than ``STALE_S`` (another host's)."""
+        """Remove the temporary folders of builds that died mid-write, in every kind of entry
+        (scenes, regions, and what later stages derive, such as the ladder's rungs): those of
+        a process of this host that no longer runs, and any older than ``STALE_S`` (another
+        host's)."""
         removed = []
-        for kind in ("scenes", "regions", "rungs"):
-            folder = self.root / kind
-            if not folder.is_dir():
+        for folder in sorted(self.root.iterdir()) if self.root.is_dir() else ():
+            if not folder.is_dir() or folder.name == "locks":
                 continue
             for tmp in folder.glob(".*"):
                 if tmp.is_dir() and _abandoned(tmp):
@@ -243,18 +151,7 @@ class SceneCache:
                     removed.append(tmp)
         if removed:
             log.info("removed %d unfinished cache entries of dead builds", len(removed))
-        # rungs an earlier LADDER_VERSION built: no key asks for them again
-        rungs = self.root / "rungs"
-        old = [
-            d
-            for d in (rungs.iterdir() if rungs.is_dir() else ())
-            if (m := _RUNG_VERSION.search(d.name)) and int(m[1]) < LADDER_VERSION
-        ]
-        for d in old:
-            shutil.rmtree(d, ignore_errors=True)
-        if old:
-            log.info("removed %d ladder rungs of earlier versions from %s", len(old), rungs)
-        return removed + old
+        return removed
 
     def entry(self, key: str) -> Path:
         return self.root / "scenes" / key
@@ -297,7 +194,7 @@ class SceneCache:
             "all_valid": all_valid,
             "descriptor": descriptor.model_dump(mode="json"),
         }
-        self._publish(self.entry(key), arrays, meta, "scene.json")
+        publish(self.entry(key), arrays, meta, "scene.json")
         # a first run prepares every scene once: one line each is its progress
         log.info(
             "prepared scene %s (%d x %d px, %d pyramid levels) in %.1f s, cached in %s",
@@ -324,7 +221,7 @@ class SceneCache:
             return self.validity(key, build)
 
     def _lock(self, key: str) -> contextlib.AbstractContextManager[None]:
-        return _locked(self.root, key)
+        return locked(self.root, key)
 
     def _build_validity(self, folder: Path, build: Callable[[], npt.NDArray[np.bool_]]) -> None:
         v = validity_pyramid(build())
@@ -333,36 +230,34 @@ class SceneCache:
             arrays[f"any_{k}"] = v.any[k]
             arrays[f"frac_{k}"] = v.frac[k]
         meta = {"levels": v.levels, "all_valid": v.all_valid}
-        self._publish(folder, arrays, meta, "validity.json")
+        publish(folder, arrays, meta, "validity.json")
 
-    @staticmethod
-    def _publish(
-        final: Path,
-        arrays: dict[str, npt.NDArray[np.generic]],
-        meta: Mapping[str, object],
-        meta_name: str,
-    ) -> None:
-        """Write an entry into a temporary folder, then rename it into place in one step."""
-        final.parent.mkdir(parents=True, exist_ok=True)
-        owner = f"{socket.gethostname()}-{os.getpid()}"  # whose it is, for sweep()
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{owner}.", dir=final.parent))
+
+def publish(
+    final: Path,
+    arrays: dict[str, npt.NDArray[np.generic]],
+    meta: Mapping[str, object],
+    meta_name: str,
+) -> None:
+    """Write an entry into a temporary folder, then rename it into place in one step."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    owner = f"{socket.gethostname()}-{os.getpid()}"  # whose it is, for sweep()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{owner}.", dir=final.parent))
+    try:
+        _save_arrays(tmp, arrays)
+        (tmp / meta_name).write_text(json.dumps(meta, indent=1))  # written last: marks completion
         try:
-            _save_arrays(tmp, arrays)
-            (tmp / meta_name).write_text(
-                json.dumps(meta, indent=1)
-            )  # written last: marks completion
-            try:
-                os.rename(tmp, final)
-            except OSError:
-                # Another process finished the same entry first; theirs is as good as ours.
-                if not (final / meta_name).is_file():
-                    raise
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            os.rename(tmp, final)
+        except OSError:
+            # Another process finished the same entry first; theirs is as good as ours.
+            if not (final / meta_name).is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextlib.contextmanager
-def _locked(root: Path, key: str) -> Iterator[None]:
+def locked(root: Path, key: str) -> Iterator[None]:
     """An exclusive lock on building ``key``, across processes that share the cache
     (replicas of a farm, the preview): the first builds, the others block here."""
     locks = root / "locks"
@@ -410,3 +305,22 @@ def _load_validity(folder: Path, meta_file: Path) -> Validity:
     any_ = [np.load(folder / f"any_{k}.npy", mmap_mode="r") for k in range(n)]
     frac = [np.load(folder / f"frac_{k}.npy", mmap_mode="r") for k in range(n)]
     return Validity(any_, frac, all_valid=bool(meta["all_valid"]))
+
+
+def sweep_versions(folder: Path, version: int, what: str) -> list[Path]:
+    """Remove the entries of ``folder`` (one kind of derived entry, each named
+    ``...-v<version>``) that an earlier version of their content built: no key asks for them
+    again. Unfinished builds (hidden folders) are ``SceneCache.sweep``'s."""
+    old = [
+        d
+        for d in (folder.iterdir() if folder.is_dir() else ())
+        if (m := _VERSIONED.search(d.name)) and int(m[1]) < version
+    ]
+    for d in old:
+        shutil.rmtree(d, ignore_errors=True)
+    if old:
+        log.info("removed %d %s of earlier versions from %s", len(old), what, folder)
+    return old
+
+
+_VERSIONED = re.compile(r"^[^.].*-v(\d+)$")  # a published, versioned entry's folder

@@ -1,7 +1,7 @@
 """Pixels: RGB crops of a prepared scene for any pose, rotated by yaw and anti-aliased.
 
 Three filters, chosen by measurement: their rates and memory are benchmarks/render_bench.py's
-(figures in benchmarks/README.md), their aliasing and fidelity tests/test_antialias.py's and
+(figures in benchmarks/results/render_bench.json), their aliasing and fidelity tests/test_antialias.py's and
 tests/test_ladder.py's (the tolerances are in the tests). ``ladder`` is the default,
 ``exact`` the reference the quality tests compare with.
 
@@ -17,7 +17,7 @@ across octaves, but content just above the output's Nyquist frequency inside an 
 shows as moire. Use it where throughput matters more than those frequencies.
 
 ``ladder`` is one bilinear tap per output pixel from a rung of prefiltered copies of the
-scene between the octaves (``generator/ladder.py``: rungs an octave apart by a fraction,
+scene between the octaves (``generator/render/ladder.py``: rungs an octave apart by a fraction,
 each a box two of its pixels wide, sharpened to take half the tap's blur back out). It
 nearly matches the reference, at one warp a crop, as the fast filter, from a rung about
 twice as fine as the fast filter's octave; where it departs, the reference's rotated box
@@ -36,28 +36,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Literal, get_args
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from generator.cache import PreparedScene
-from generator.camera import check_inside, check_valid
-from generator.ladder import LADDER_STEPS, rung_index, rungs_for
-from generator.scenes import Grid
+from generator.render.camera import check_inside, check_valid
+from generator.render.context import Filter, RenderContext
+from generator.render.ladder import LADDER_STEPS, rung_index
+from generator.render.rungs import rungs, scene_rung
+from generator.scenes.cache import PreparedScene
+from generator.scenes.sources import Grid
 from protocols import Camera, Pose
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 
-Filter = Literal["exact", "fast", "ladder"]
-FILTERS: tuple[str, ...] = get_args(Filter)
 # The exact filter's taps per side of an output pixel, at most: at the level it samples,
 # an output pixel spans 2 to 4 of that level's pixels (below 2x: level 0), so 4 x 4 taps
 # sample each level pixel at least once and the pyramid's own 2 x 2 box stays within half
-# an output pixel. Measured on 20 m checkers (tests/test_antialias.py), ceil(ratio) taps
-# leave up to 1.8x the reference's moire at 2.5 to 3 km; 4 taps leave none.
+# an output pixel. Chosen by measurement on tests/test_antialias.py's checkers: fewer taps
+# (ceil(ratio)) leave moire there that 4 do not (benchmarks/README.md's design notes).
 MAX_TAPS = 4
 
 
@@ -99,18 +97,6 @@ def exact_plan(
     return level, k
 
 
-@dataclass(frozen=True)
-class RenderContext:
-    """What a service renders with, one object from the settings to every part that draws
-    poses or crops (the batch maker, the render server, the preview): the camera, the
-    altitudes poses are drawn from, the no-data fraction a crop may hold and the filter."""
-
-    camera: Camera
-    altitude_range: tuple[float, float]
-    max_invalid: float = 0.0
-    filter: Filter = "ladder"
-
-
 def _corners(cam: Camera) -> npt.NDArray[np.float64]:
     """(4, 3) homogeneous output-pixel coordinates of the image's outer corners."""
     w, h = cam.width - 0.5, cam.height - 0.5
@@ -123,16 +109,11 @@ class Renderer:
     Holds a scratch buffer: use one Renderer per thread.
     """
 
-    def __init__(
-        self, scene: PreparedScene, camera: Camera | None = None, filter: Filter = "ladder"
-    ) -> None:
-        if filter not in FILTERS:
-            raise ValueError(
-                f"unknown render filter {filter!r}; choose one of {', '.join(FILTERS)}"
-            )
+    def __init__(self, scene: PreparedScene, render: RenderContext | None = None) -> None:
+        render = render or RenderContext()
         self.scene = scene
-        self.camera = camera or Camera()
-        self.filter = filter
+        self.camera = render.camera
+        self.filter = render.filter
         self.grid = scene.grid
         # plain ndarray views of the memory maps: no subclass overhead per call
         self._levels = [np.asarray(lv) for lv in scene.levels]
@@ -187,12 +168,12 @@ class Renderer:
         if j is None:  # no coarser than level 0: a bilinear tap of it cannot alias
             self._warp(pose, self.camera, 0, out)
             return
-        if not self.scene.rungs.allowed(j, LADDER_STEPS):
+        if not rungs(self.scene).allowed(j, LADDER_STEPS):
             # not a rung the service's camera and altitudes ask for (a preview or a render
             # request at another altitude or lens): the exact filter, which builds nothing
             self._octaves(pose, out, "exact")
             return
-        rung = self.scene.rung(j, LADDER_STEPS)
+        rung = scene_rung(self.scene, j, LADDER_STEPS)
         m = rung.matrix(warp_matrix(pose, self.camera, self.grid, 0))
         # a tap near the scene's edge reads one rung pixel past it: the edge, replicated
         self._warp_from(rung.pixels, m, self.camera, out, cv2.BORDER_REPLICATE)
@@ -256,29 +237,6 @@ class Renderer:
         for i, p in enumerate(poses):
             self.render(p, out=out[i], max_invalid=max_invalid)
         return out
-
-
-def limit_rungs(scene: PreparedScene, render: RenderContext) -> list[int]:
-    """Let the ladder filter build, of ``scene``'s rungs, only those ``render``'s camera and
-    altitudes ask for (with those of any context limited before): its renderers draw any
-    other altitude or lens with the exact filter, so a client asking many altitudes of a
-    preview or a render server makes it build nothing. The rungs (none for the other
-    filters). A scene no context limits builds any rung on first use."""
-    if render.filter != "ladder":
-        return []
-    js = rungs_for(render.camera, render.altitude_range, scene.grid.pixel_size, LADDER_STEPS)
-    scene.rungs.allow(js, LADDER_STEPS)
-    return js
-
-
-def prepare_rungs(scene: PreparedScene, render: RenderContext) -> int:
-    """Limit ``scene``'s rungs to ``render``'s (``limit_rungs``) and build (or open) them
-    ahead, so no crop of a stream waits for one; the number of rungs (none for the other
-    filters)."""
-    js = limit_rungs(scene, render)
-    for j in js:
-        scene.rung(j, LADDER_STEPS)
-    return len(js)
 
 
 def overview(scene: PreparedScene, max_side: int) -> npt.NDArray[np.uint8]:

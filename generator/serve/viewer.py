@@ -33,10 +33,10 @@ from fastapi import FastAPI, Query
 from fastapi.responses import HTMLResponse
 from pydantic import BaseModel, Field
 
-from generator.batches import eval_seeds
-from generator.camera import PoseSampler
 from generator.errors import RunDataError, UnknownRunError
-from generator.regions import Region
+from generator.render.camera import PoseSampler
+from generator.scenes.regions import Region
+from generator.serve.batches import eval_seeds
 from protocols import Camera
 from protocols.predictions import TRAJECTORIES, predictions_file, read_rows, read_trajectories
 
@@ -221,7 +221,7 @@ def add_viewer(
             )
         return out
 
-    page = resources.files("generator").joinpath("static/viewer.html").read_text("utf-8")
+    page = resources.files("generator.serve").joinpath("static/viewer.html").read_text("utf-8")
 
     @app.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
     def viewer() -> HTMLResponse:

@@ -31,12 +31,12 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from generator.cache import SceneCache
-from generator.convert import Conversion
 from generator.errors import ConfigError
-from generator.regions import Region, build_region, repeated
-from generator.scenes import SceneSource, SourceKind, resolve
-from generator.synthetic import SyntheticConfig
+from generator.scenes.cache import SceneCache
+from generator.scenes.convert import Conversion
+from generator.scenes.regions import Region, build_region, repeated
+from generator.scenes.sources import SceneSource, SourceKind, resolve
+from generator.scenes.synthetic import SyntheticConfig
 from protocols import Split, first_error
 
 log = logging.getLogger("hinted.tiles")
@@ -90,7 +90,7 @@ class RegionManifest(BaseModel):
     test_fraction: float = Field(0.5, gt=0, lt=1)
     scenes: list[SceneEntry] = Field(min_length=1)
     # a many-valued truth known by construction: the area repeated [rows, cols] times on a
-    # larger grid (generator.regions.repeated), exact copies or, with repeat_dates, each copy
+    # larger grid (generator.scenes.regions.repeated), exact copies or, with repeat_dates, each copy
     # another date of the same split
     repeat: tuple[Annotated[int, Field(ge=1, le=8)], Annotated[int, Field(ge=1, le=8)]] | None = (
         None

@@ -7,7 +7,7 @@ scenes. On a farm, generators are started elsewhere and connect to
 
 Settings come from the defaults, then ``--config FILE`` (YAML or JSON), then
 ``HINTED_TRAINER_*`` environment variables, then flags. Several GPUs (or CPU
-processes): ``torchrun --nproc_per_node N -m orchestration.train ...``.
+processes): ``torchrun --nproc_per_node N -m orchestration.train_cli ...``.
 """
 
 from __future__ import annotations
@@ -443,5 +443,5 @@ def _evaluate(
         return 1
 
 
-if __name__ == "__main__":  # torchrun --nproc_per_node N -m orchestration.train ...
+if __name__ == "__main__":  # torchrun --nproc_per_node N -m orchestration.train_cli ...
     raise SystemExit(train_main())

@@ -124,8 +124,8 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
                 "pip install 'hinted-networks[trainer,generator]'"
             ) from e
 
-        from generator.serving import server_config
         from orchestration.locate_api import create_app, serve_limits
+        from protocols.serving import server_config
 
         limits = serve_limits(args.max_per_client)
         app = create_app(locator, crs, limits)

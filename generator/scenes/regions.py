@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from generator.cache import PreparedScene, SceneCache, cache_key, file_fingerprint
-from generator.convert import Conversion, to_uint8
 from generator.errors import EmptySceneError, RegionError, UnknownSceneError
-from generator.pyramid import Validity, validity_pyramid
-from generator.scenes import (
+from generator.scenes.cache import PreparedScene, SceneCache, cache_key, file_fingerprint
+from generator.scenes.convert import Conversion, to_uint8
+from generator.scenes.pyramid import Validity, validity_pyramid
+from generator.scenes.sources import (
     Grid,
     ResolvedSource,
     SceneSource,

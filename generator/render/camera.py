@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from generator.errors import FootprintOutsideSceneError, FootprintTooLargeError, NoValidPoseError
-from generator.pyramid import Validity
-from generator.scenes import Grid
+from generator.scenes.pyramid import Validity
+from generator.scenes.sources import Grid
 from protocols import Camera, Pose
 
 TWO_PI = 2.0 * math.pi

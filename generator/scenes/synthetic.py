@@ -32,10 +32,10 @@ import numpy as np
 import numpy.typing as npt
 from affine import Affine
 
-from generator.cache import PreparedScene, SceneCache, cache_key
-from generator.convert import Conversion, to_uint8
-from generator.regions import Region, descriptor_for, region_of
-from generator.scenes import Grid
+from generator.scenes.cache import PreparedScene, SceneCache, cache_key
+from generator.scenes.convert import Conversion, to_uint8
+from generator.scenes.regions import Region, descriptor_for, region_of
+from generator.scenes.sources import Grid
 from protocols import Lookalikes, SceneDescriptor, Split
 
 SYNTHETIC_VERSION = 2  # 2: the scene descriptor records the look-alike patches
