@@ -24,6 +24,7 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 NO_RECORD = "HINTED_BENCH_NO_RECORD"
+_LOAD_AT_START = os.getloadavg()[0]  # a benchmark imports this module as it starts
 
 
 def machine() -> dict[str, Any]:
@@ -52,7 +53,7 @@ def machine() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "memory_gib": mem_gib,
         "bfloat16": sorted(flags & {"amx_bf16", "avx512_bf16"}) or "none native",
-        "load_average_1min": round(os.getloadavg()[0], 2),
+        "load_average_1min": round(_LOAD_AT_START, 2),
         "platform": platform.platform(),
         "versions": versions,
     }

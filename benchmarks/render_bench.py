@@ -329,6 +329,10 @@ def main() -> None:
         print(
             f"wrote {source} ({source.stat().st_size / 2**20:.0f} MiB) in {time.perf_counter() - t:.0f} s"
         )
+    # what was built before this run: a cached scene or rung opens in no time, which is
+    # not its preparation time (the record says which)
+    scene_cached = any((cache / "scenes").glob("*/scene.json"))
+    rungs_cached = any((cache / "rungs").glob("*/rung.json"))
     t = time.perf_counter()
     scene = load_scene(SceneSource(source), cache=SceneCache(cache))
     prep = time.perf_counter() - t
@@ -356,9 +360,11 @@ def main() -> None:
         "scene_px": args.size,
         "cache_entry_mib": round(entry_mib),
         "scene_ready_s": round(prep, 1),
+        "scene_cached_before": scene_cached,
         "ladder_rungs": f"{js[0]}-{js[-1]} of {LADDER_STEPS} an octave",
         "ladder_rungs_mib": round(rungs_mib),
         "ladder_rungs_ready_s": round(rung_s, 1),
+        "ladder_rungs_cached_before": rungs_cached,
         "entry_with_rungs_over_entry": round((entry_mib + rungs_mib) / entry_mib, 2),
     }
     tables = []

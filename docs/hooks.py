@@ -110,17 +110,18 @@ def figures_section(name: str) -> str:
     m = r["machine"]
     versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items())
     out = [
-        f"Written by `{r['command']}` on {r['date']} "
-        f"(`benchmarks/results/{name}.json`).",
+        f"Written by `{r['command']}` on {r['date']} (`benchmarks/results/{name}.json`).",
         "",
         f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; native bfloat16: "
-        f"{_cell(m['bfloat16'])}; load average {m['load_average_1min']} as it began "
-        f"(the cores' count or more: something else ran meanwhile, and its rates are not "
-        f"comparable); {versions}.",
+        f"{_cell(m['bfloat16']).replace(' native', '')}; {versions}. The 1-minute load "
+        f"average as it began: {m['load_average_1min']} (at or above the cores' count, "
+        "something else was running and its rates are not comparable).",
     ]
     for t in r["tables"]:
         out += ["", f"**{t['title']}**", "", "| " + " | ".join(t["columns"]) + " |"]
-        out.append("|" + "|".join("---" if i == 0 else "---:" for i in range(len(t["columns"]))) + "|")
+        out.append(
+            "|" + "|".join("---" if i == 0 else "---:" for i in range(len(t["columns"]))) + "|"
+        )
         out += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in t["rows"]]
     if r["figures"]:
         out += ["", "| figure | value |", "|---|---:|"]

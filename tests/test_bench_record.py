@@ -51,7 +51,7 @@ def test_the_site_renders_a_benchmarks_figures_where_the_readme_marks_them(
     monkeypatch.setattr(hooks, "ROOT", tmp_path)
     page = hooks.benchmarks_page()
     assert "<!--" not in page and page.endswith("after\n")
-    assert "python x.py" in page and "AMD EPYC, 2 cores" in page
+    assert "python x.py" in page and "AMD EPYC, 2 cores" in page and "as it began: 0.1" in page
     assert "| fast | 3,352 |" in page and "median 0.84, min 0.8, max 0.9" in page
     path.unlink()
     with pytest.raises(FileNotFoundError, match=r"x_bench\.json: no figures; run benchmarks"):

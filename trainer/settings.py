@@ -96,7 +96,8 @@ class TrainerSettings(
 # what each command reads
 RUN_FIELDS = (
     "out", "kind", "backbone", "pretrained", "weights", "init", "steps", "max_minutes", "lr", "seed",
-    "loss_whitened", "hint_sigma", "hint_mixture", "hint_flip", "hint_self", "hint_self_steps", "augment",
+    "loss_whitened", "hint_sigma", "hint_mixture", "hint_flip", "hint_self", "hint_self_steps",
+    "augment",
     "precision", "threads", "eval_every", "checkpoint_every", "tensorboard",
     "log_every", "whitening_poses", "change", "max_bad_steps", "replica_timeout",
 )  # fmt: skip
