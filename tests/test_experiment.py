@@ -180,15 +180,16 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         # the long runs, the precision check and the OSCD self-hint sweeps (issue 13) keep the
         # baseline and the hinted rows that compete with it; the synthetic sweep compares
         # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's), and so does the
-        # half-turn diagnosis (its PoseNet2 is diagnosis-low's, at the same steps and seed)
+        # half-turn remedy (its PoseNet2 is diagnosis-low's or lookalikes-low's, at the same
+        # steps and seed)
         kinds = {"hinted_residual"}
-        if path.stem not in ("synthetic-selfhint", "diagnosis-flip"):
+        if path.stem not in ("synthetic-selfhint", "diagnosis-flip", "flip-low"):
             kinds.add("posenet2")
         # the many-valued experiment (issue 26) and its diagnosis (issue 36) set PoseNet2
         # against Hinted Residual rows
         if not path.stem.endswith(
             ("-long", "-selfhint", "-precision")
-        ) and not path.stem.startswith(("lookalikes", "diagnosis")):
+        ) and not path.stem.startswith(("lookalikes", "diagnosis", "flip")):
             kinds.add("hinted_embedding")
         assert {m.kind for m in cfg.models} >= kinds, path.name
         # a committed results folder's config names the filter its crops were rendered with,
