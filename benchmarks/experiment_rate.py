@@ -24,6 +24,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import record  # noqa: E402
+
 TILES = ROOT.parent / "shared" / "data" / "sentinel2-oscd"
 # (label, precision, threads); threads None: torch's default, one per core
 VARIANTS = (
@@ -76,12 +80,18 @@ def main() -> None:
     print(f"\n{os.cpu_count()} cores; median over each run's log intervals, then over rounds")
     print("| variant | images/s, each round | median | / float32, side by side |")
     print("|---|---|---:|---:|")
+    rows = []
     for label, r in rates.items():
         ratios = [a / b for a, b in zip(r, base, strict=True)]
         each = ", ".join(f"{x:,.0f}" for x in r)
-        print(
-            f"| {label} | {each} | {statistics.median(r):,.0f} | {statistics.median(ratios):.2f}x |"
-        )
+        rows.append([label, each, round(statistics.median(r)), round(statistics.median(ratios), 2)])
+        print(f"| {label} | {each} | {rows[-1][2]:,} | {rows[-1][3]:.2f}x |")
+    figures = {"rounds": args.rounds, "steps": args.steps, "skipped_steps": args.skip}
+    figures |= {f"{p}_{t or 'default'}_threads_over_float32": row[3]
+                for (_, p, t), row in zip(VARIANTS, rows, strict=True)}  # fmt: skip
+    columns = ["variant", "images/s, each round", "median", "/ float32, side by side"]
+    title = "hinted-train with 2 local generators, OSCD Pisa, 64 x 64, small CNN: images/s"
+    record.write("experiment_rate", figures, [record.table(title, columns, rows)])
 
 
 if __name__ == "__main__":

@@ -112,8 +112,8 @@ def next_hint(model: PoseNet, prediction: Tensor) -> Tensor:
     training poses' side. The terrestrial loss compares the normalised quaternion, so nothing
     in training bounds the predicted one's length: fed back as it is, a Hinted Residual's
     hint (its own answer plus a residual) drifts off the unit sphere, out of every hint it
-    was trained on, and the refinement diverges (measured on a generated scene: a median of
-    76 m against the mean pose's 6.8 m after 30 iterations; with this, it converges)."""
+    was trained on, and the refinement diverges (on a generated scene it ended far worse
+    than the mean pose; tests/test_hints.py holds every fed-back hint on the sphere)."""
     w = model.whitening
     if w.kind != "6dof":
         return prediction

@@ -193,7 +193,8 @@ class Renderer:
     ) -> None:
         # Copy the footprint's bounding box out of the big level first: the rotated walk
         # through a few hundred KB stays in cache, where walking the whole level's rows
-        # misses on nearly every pixel (about 2x faster on a 10980^2 scene).
+        # misses on nearly every pixel (render_bench chose it; benchmarks/README.md says by
+        # how much).
         corners = self._corners if cam is self.camera else _corners(cam)
         c = corners @ m.T
         x0 = max(math.floor(c[:, 0].min()) - 1, 0)
