@@ -7,7 +7,8 @@ Each benchmark compares its pipelines side by side in one process run and
 prints the ratios (see benchmarks/README.md): the renderer against the naive
 rasterio pipeline (crops/s per core, memory of two processes sharing a scene),
 the generator service (stream throughput, receive rate, REST preview latency),
-and the trainer (step throughput, and the fraction of step time spent waiting
+one trainer rank's receive path (its ceiling from local senders, tcp and ipc), and the
+trainer (step throughput, and the fraction of step time spent waiting
 for data from a local replica). Nothing else should run meanwhile: these
 machines are shared, and a second job halves every rate.
 """
@@ -30,6 +31,7 @@ BENCHES: dict[str, tuple[list[str], list[str]]] = {
         ["--size", "4096", "--crops", "300", "--naive-crops", "20", "--rounds", "2"],
     ),
     "service_bench.py": ([], ["--batches", "6", "--requests", "60"]),
+    "stream_bench.py": ([], ["--rounds", "1", "--seconds", "0.5", "--senders", "1"]),
     "trainer_bench.py": ([], ["--steps", "3"]),
 }
 

@@ -1,8 +1,9 @@
 # Issue 36's half-turn remedy at the full budget: the setup of experiments/lookalikes-low.yaml
 # (1-2 km, 10,000 steps, seed 0, the same evaluation poses), the Hinted Residual with half of
 # its training hints' headings turned a half turn (hint_flip), which at 3,000 steps removed the
-# opposite-heading cluster (results/diagnosis-flip). Its rows compare with lookalikes-low's
-# PoseNet2 and Hinted Residual at equal steps:
+# opposite-heading cluster (results/diagnosis-flip), beside PoseNet2, three seeds (issue 36's
+# part 3; seed 0 of PoseNet2 is lookalikes-low's row again, a check that a seed reproduces).
+# Its rows compare with lookalikes-low's at equal steps:
 #   hinted-experiment run experiments/flip-low.yaml --out results/flip-low --max-minutes 60
 name: flip-low
 description: lookalikes-low's Hinted Residual with half of the training hints turned a half turn
@@ -20,7 +21,7 @@ backbone: small
 precision: auto
 steps: 10000
 lr: 0.0003
-seeds: [0]
+seeds: [0, 1, 2]
 eval_count: 500
 eval_every: 2500
 max_iter: 30
@@ -30,4 +31,5 @@ informed_more: [2560]
 multi_hints: 16
 multi_choose: [consensus]
 models:
+  - {label: PoseNet2, kind: posenet2}
   - {label: "Hinted Residual (hint noise 0.5, half turned)", kind: hinted_residual, hint_sigma: [0.5, 0.5, 0.5, 0.5, 0.5], hint_flip: 0.5}

@@ -261,10 +261,11 @@ def _train(s: TrainerSettings) -> int:
                 # the run's camera is the render server's or the checkpoint's, not whoever
                 # sends first: no frame is read until it is known
                 hold_for_camera=(s.eval_count > 0 and rank == 0) or (s.out / CHECKPOINT).exists(),
+                local_ipc=s.generators > 0,  # this host's generators over ipc, others tcp
             )
             reply = s.eval_address if rank == 0 else ""
             procs = spawn_generators(
-                s.generators, source.endpoint, reply, s.generator_arg, log_dir=s.out / "logs"
+                s.generators, source.local_endpoint, reply, s.generator_arg, log_dir=s.out / "logs"
             )
             if procs:  # with every local generator gone, no batch can come: say so at once
                 source.gone = exited(procs, "the local generators")

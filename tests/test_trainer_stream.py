@@ -61,6 +61,86 @@ def test_stream_source_receives_counts_rejects_and_times_out(tmp_path) -> None: 
         ctx.destroy(linger=0)
 
 
+def _one_batch_parts(n: int = 2) -> list[bytes]:
+    import numpy as np
+
+    from protocols import BatchHeader, Pose, SampleInfo, encode_batch, poses_array
+
+    header = BatchHeader(
+        region="r", replica="t", sequence=0, batch_size=n, camera=Camera(width=8, height=8),
+        image_shape=(n, 8, 8, 3), samples=tuple(SampleInfo(scene_id="s", seed=i) for i in range(n)),
+    )  # fmt: skip
+    images = np.arange(n * 8 * 8 * 3, dtype=np.uint8).reshape(n, 8, 8, 3)
+    poses = poses_array([Pose(x=1.0, y=2.0, altitude=300.0, yaw=0.5)] * n)
+    return [bytes(memoryview(p)) for p in encode_batch(header, images, poses)]
+
+
+def test_receive_modes_view_the_message_copy_it_or_refuse() -> None:
+    import numpy as np
+
+    from protocols import decode_batch
+    from trainer.data import to_train_batch
+    from trainer.errors import TrainerError
+
+    parts = _one_batch_parts()
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    a, b = ctx.socket(zmq.PAIR), ctx.socket(zmq.PAIR)
+    try:
+        a.bind("inproc://modes")
+        b.connect("inproc://modes")
+        a.send_multipart(parts)
+        frames = b.recv_multipart(copy=False)
+        decoded = decode_batch(frames)
+        view = to_train_batch(decoded, "view")  # the message's own memory, no copy
+        assert np.shares_memory(view.images.numpy(), decoded.images)
+        copy = to_train_batch(decoded, "copy")
+        assert not np.shares_memory(copy.images.numpy(), decoded.images)
+        assert (view.images == copy.images).all() and (view.poses == copy.poses).all()
+        del frames, decoded  # the batch keeps the message alive
+        assert int(view.images.sum()) == int(copy.images.sum())
+        # parts from bytes are read-only: a view of them is a copy (torch has no read-only
+        # tensors), not a warning or a tensor that may not be written
+        ro = decode_batch(parts)
+        assert not np.shares_memory(to_train_batch(ro, "view").images.numpy(), ro.images)
+        with pytest.raises(TrainerError, match="receive must be one of view, copy, pinned"):
+            to_train_batch(ro, "mmap")
+        with pytest.raises(TrainerError, match="receive must be one of"):
+            StreamSource("tcp://127.0.0.1:*", receive="zero")
+    finally:
+        a.close(0)
+        b.close(0)
+        ctx.term()
+
+
+def test_local_generators_reach_a_tcp_source_over_its_private_ipc_endpoint() -> None:
+    import os
+    import stat
+
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    src = StreamSource("tcp://127.0.0.1:*", timeout_s=20, context=ctx, local_ipc=True)
+    folder = src.local_endpoint.removeprefix("ipc://").rsplit("/", 1)[0]
+    try:
+        assert src.endpoint.startswith("tcp://") and src.local_endpoint.startswith("ipc://")
+        assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700  # no other user connects
+        for address in (src.local_endpoint, src.endpoint):  # either way in
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 1000)
+            push.connect(address)
+            push.send_multipart(_one_batch_parts(3))
+            assert src.next().images.shape == (3, 8, 8, 3)
+            push.close()
+        assert src.received == 2 and not src.rejected
+    finally:
+        src.close()
+        ctx.destroy(linger=0)
+    assert not os.path.exists(folder)  # the socket and its folder go with the source
+    plain = StreamSource("tcp://127.0.0.1:*", local_ipc=False)
+    try:
+        assert plain.local_endpoint == plain.endpoint
+    finally:
+        plain.close()
+
+
 def test_offset_port_gives_each_rank_its_stream() -> None:
     from trainer.data import offset_port
     from trainer.errors import TrainerError

@@ -2,9 +2,10 @@
 
 Every source is a ``BatchSource``: ``next()`` gives a ``TrainBatch``, and its
 position can be saved and restored with a checkpoint. ``StreamSource`` binds a
-PULL socket (replicas connect to it), decodes frames without copying on a
-background thread, counts and logs every rejected frame, pins memory when a GPU
-is present and keeps a few batches prefetched, so the accelerator does not wait
+PULL socket (replicas connect to it), decodes frames on a background thread into
+tensors that are the received messages' own memory (or one copy into pinned memory
+when a GPU is present), counts and logs every rejected frame, and keeps a few
+batches prefetched, so the accelerator does not wait
 while the farm keeps up. ``LocalSource`` serves batches from a function of the
 batch index (deterministic, so a resumed run sees the same next batch); tests
 wire the generator into it in-process. ``BatchDataset`` wraps any source as a
@@ -17,8 +18,10 @@ import logging
 import math
 import os
 import queue
+import shutil
 import socket
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -128,11 +131,36 @@ def offset_port(address: str, rank: int) -> str:
     return f"{head}:{int(port) + rank}"
 
 
-def to_train_batch(b: Batch, pin: bool = False) -> TrainBatch:
-    images = torch.from_numpy(np.array(b.images))  # one copy out of the receive buffer
-    poses = torch.from_numpy(np.array(b.poses))
-    if pin:
-        images, poses = images.pin_memory(), poses.pin_memory()
+RECEIVE = ("view", "copy", "pinned")
+"""How a received frame becomes a batch's tensors (``StreamSource(receive=...)``):
+
+- ``view``: the tensors are the received message's own memory, no copy (ZeroMQ hands each
+  message over whole and frees it when the last view goes: the batch keeps it alive);
+- ``copy``: one copy out of it (the path before issue 37, and what a source whose buffers
+  are reused needs);
+- ``pinned``: one copy straight into page-locked memory (torch's caching host allocator),
+  for a non-blocking copy to a GPU; before issue 37 this was a copy and a second one into
+  pinned memory.
+
+benchmarks/stream_bench.py measures them side by side."""
+
+
+def to_train_batch(b: Batch, receive: str = "copy") -> TrainBatch:
+    """A decoded batch as tensors, ``receive`` saying how (``RECEIVE``). A ``view`` of
+    arrays that are not writable (a frame built from ``bytes``) is a copy instead: torch has
+    no read-only tensors."""
+    if receive not in RECEIVE:
+        raise TrainerError(f"receive must be one of {', '.join(RECEIVE)}, got {receive!r}")
+    if receive == "view" and b.images.flags.writeable and b.poses.flags.writeable:
+        images, poses = torch.from_numpy(b.images), torch.from_numpy(b.poses)
+    elif receive == "pinned":
+        images = torch.empty(b.images.shape, dtype=torch.uint8, pin_memory=True)
+        poses = torch.empty(b.poses.shape, dtype=torch.float64, pin_memory=True)
+        np.copyto(images.numpy(), b.images)
+        np.copyto(poses.numpy(), b.poses)
+    else:
+        images = torch.from_numpy(np.array(b.images))  # one copy out of the receive buffer
+        poses = torch.from_numpy(np.array(b.poses))
     return TrainBatch(
         images,
         poses,
@@ -171,6 +199,11 @@ class StreamSource:
     counted in ``rejected`` by reason and logged at a bounded rate; the next one is received
     as usual. A wait for data that times out says how many frames arrived and why each kind
     was refused.
+
+    ``receive`` says how a frame becomes tensors (``RECEIVE``; by default the message's own
+    memory, or one copy into pinned memory where CUDA is present). With ``local_ipc`` a tcp
+    source also binds a private ipc endpoint, ``local_endpoint``, for generators started on
+    the same host (``hinted-train --generators``); the others connect to ``endpoint``.
     """
 
     def __init__(
@@ -181,12 +214,13 @@ class StreamSource:
         timeout_s: float = 120.0,
         replica_timeout_s: float = 60.0,
         rcvhwm: int = 4,
-        pin_memory: bool | None = None,
+        receive: str | None = None,
         curve: CurveKeys | None = None,
         context: zmq.Context[zmq.Socket[bytes]] | None = None,
         max_message_mib: float = MAX_MESSAGE_MIB,
         hold_for_camera: bool = False,
         gone: Callable[[], str | None] | None = None,
+        local_ipc: bool = False,
     ) -> None:
         self.address = address
         self.throttle = Throttle(log)
@@ -201,7 +235,11 @@ class StreamSource:
         self.gone = gone
         self.timeout_s = timeout_s
         self.replica_timeout_s = replica_timeout_s
-        self.pin = torch.cuda.is_available() if pin_memory is None else pin_memory
+        if receive is None:  # pinned memory is for a copy to a GPU, and needs one
+            receive = "pinned" if torch.cuda.is_available() else "view"
+        if receive not in RECEIVE:
+            raise TrainerError(f"receive must be one of {', '.join(RECEIVE)}, got {receive!r}")
+        self.receive = receive
         self.rejected: Counter[str] = Counter()
         self._why: dict[str, str] = {}  # reason -> its last message
         self.refused = 0  # handshakes refused (CURVE)
@@ -246,6 +284,10 @@ class StreamSource:
                 "--stream-address"
             ) from None
         self.endpoint = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.local_endpoint = self.endpoint
+        self._ipc_dir: str | None = None
+        if local_ipc and self.endpoint.startswith("tcp://"):
+            self._bind_local_ipc()
         self._thread = threading.Thread(target=self._receive, name="stream-source", daemon=True)
         self._thread.start()
 
@@ -258,6 +300,21 @@ class StreamSource:
     def accept_first_camera(self) -> None:
         """Start reading with no camera named: the first accepted batch's is the run's."""
         self._camera_known.set()
+
+    def _bind_local_ipc(self) -> None:
+        """Also bind an ipc endpoint in a private folder (``local_endpoint``) for generators
+        on this host: ZeroMQ's ipc leaves out the TCP stack, and its ceiling is the higher
+        one (benchmarks/stream_bench.py measures both). Where it cannot be bound (no Unix
+        sockets, a temporary folder whose path is too long) the local generators use tcp."""
+        folder = tempfile.mkdtemp(prefix="hinted-stream-")  # mode 0700: this user's alone
+        address = f"ipc://{folder}/stream"
+        try:
+            self._sock.bind(address)
+        except zmq.ZMQError as e:
+            os.rmdir(folder)
+            log.info("local generators use %s: cannot bind %s (%s)", self.endpoint, address, e)
+            return
+        self._ipc_dir, self.local_endpoint = folder, address
 
     def _bind(self, address: str, wait_s: float = 10.0) -> None:
         """Bind, waiting a little while the port is in use: ZeroMQ closes sockets in the
@@ -294,7 +351,7 @@ class StreamSource:
             try:
                 decoded = decode_batch(frames)
                 self._check_camera(decoded.header)
-                batch = to_train_batch(decoded, self.pin)
+                batch = to_train_batch(decoded, self.receive)
             except FrameError as e:
                 self._reject(e.reason, str(e))
                 continue
@@ -508,6 +565,9 @@ class StreamSource:
         self._sock.close(0)
         if self._auth is not None:
             self._auth.stop()
+        if self._ipc_dir is not None:  # ZeroMQ removes the socket file it bound as it closes
+            shutil.rmtree(self._ipc_dir, ignore_errors=True)
+            self._ipc_dir = None
 
     def close(self) -> None:
         self._stop.set()
