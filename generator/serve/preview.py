@@ -128,10 +128,17 @@ def _png_response(headers: dict[str, Any] | None = None) -> dict[int | str, dict
     return {200: ok, **ERRORS}
 
 
+# zlib's fastest level, and every row filtered with SUB (each byte less the pixel to its
+# left) rather than a filter chosen row by row: the encoding is most of a preview request's
+# own time, and this is the fastest choice that keeps the file about as small
+# (benchmarks/preview_bench.py; an OpenCV without the filter setting chooses its own)
+_PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _PNG_FLAGS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+
 def _png(rgb: npt.NDArray[np.uint8]) -> bytes:
-    ok, buf = cv2.imencode(
-        ".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    )
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), _PNG_FLAGS)
     if not ok:
         raise GeneratorError("PNG encoding failed")
     return bytes(buf)
