@@ -19,6 +19,7 @@ import numpy.typing as npt
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.datastructures import QueryParams
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from generator.errors import (
@@ -40,7 +41,15 @@ from generator.scenes.cache import PreparedScene
 from generator.scenes.regions import Region
 from generator.serve.viewer import add_viewer
 from protocols import Bounds, Camera, Pose, SceneDescriptor, footprint_corners
-from protocols.serving import RequestLimits, ServerLimits, document_limits
+from protocols.serving import (
+    ASGIApp,
+    Receive,
+    RequestLimits,
+    Scope,
+    Send,
+    ServerLimits,
+    document_limits,
+)
 
 log = logging.getLogger("hinted.api")
 
@@ -190,16 +199,28 @@ def add_error_handlers(app: FastAPI) -> None:
         )
 
 
-async def seeded_preview(request: Request, call_next: Callable[[Request], Any]) -> Any:
-    """``/preview?seed=N``, the older spelling of ``/preview/random?seed=N`` (middleware)."""
-    q = request.query_params
-    if request.url.path == "/preview" and "seed" in q:
-        if any(k in q for k in ("x", "y", "altitude")):
-            item = {"loc": ["query", "seed"], "msg": "give either x, y and altitude (and "
-                    "yaw), or a seed (GET /preview/random)", "type": "value_error"}  # fmt: skip
-            return JSONResponse(status_code=422, content={"detail": [item]})
-        request.scope["path"] = "/preview/random"
-    return await call_next(request)
+class SeededPreview:
+    """``/preview?seed=N``, the older spelling of ``/preview/random?seed=N``, as a pure ASGI
+    middleware: Starlette's ``BaseHTTPMiddleware`` (``app.middleware("http")``) passes every
+    response of every route through a task and a memory stream, a cost on each request that
+    benchmarks/preview_bench.py (``--baseline``) measured."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["path"] == "/preview":
+            q = QueryParams(scope.get("query_string", b""))
+            if "seed" in q:
+                if any(k in q for k in ("x", "y", "altitude")):
+                    item = {"loc": ["query", "seed"], "msg": "give either x, y and altitude (and "
+                            "yaw), or a seed (GET /preview/random)", "type": "value_error"}  # fmt: skip
+                    await JSONResponse(status_code=422, content={"detail": [item]})(
+                        scope, receive, send
+                    )
+                    return
+                scope = {**scope, "path": "/preview/random"}
+        await self.app(scope, receive, send)
 
 
 # below a metre a crop is one scene pixel blown up (and 5e-324 m is no altitude at all)
@@ -452,10 +473,9 @@ def create_app(
     for s in region.scenes:  # the ladder's rungs: the stream's altitudes' only, built on first use
         limit_rungs(s, render)
     add_error_handlers(app)
-    app.middleware("http")(seeded_preview)
+    app.add_middleware(SeededPreview)
     # added last, so outermost: a request refused or cut (a stalled body's 408 closes the
-    # socket) never reaches seeded_preview, whose BaseHTTPMiddleware raises on a request that
-    # ends without a response
+    # socket) never reaches the app
     app.add_middleware(RequestLimits, limits=limits or ServerLimits())
     document_limits(app, limits or ServerLimits())  # its 408, 413, 429 and 503, in OpenAPI
     view = Preview(region, render, max_size)
