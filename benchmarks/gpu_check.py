@@ -8,13 +8,15 @@ It measures, in order:
 1. GoogLeNet training images/s at batch 64, bf16 autocast, channels-last, on synthetic
    tensors (a pre-made batch: no data wait);
 2. the same fed through the stream by N local generator processes (N = cores - 2 by
-   default), with the fraction of step time spent waiting for data;
+   default, the default filter), with the fraction of step time spent waiting for data,
+   and the generators' busy cores meanwhile: what one generator core delivers, and so how
+   many it would take to feed 8 such GPUs;
 3. PoseNet2 and Hinted Residual trained for equal wall-clock shares of the time left
    (``--budget-minutes`` in all) at 224 x 224 on the built-in synthetic region, fed by
    the same generators, then evaluated beside the mean pose (``hinted-farm up``).
 
 The table goes to stdout and, with ``--out``, to ``OUT/gpu_check.md`` with the machine's
-description. ``--smoke`` swaps in the small CNN, 32 x 32 crops, a 512 px synthetic region,
+description; a run on a GPU also writes ``benchmarks/results/gpu_check.json``. ``--smoke`` swaps in the small CNN, 32 x 32 crops, a 512 px synthetic region,
 one generator and seconds of training: it checks the path, it measures nothing.
 """
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import socket
@@ -70,10 +73,20 @@ def synthetic_rate(backbone: str, batch: int, size: int, steps: int, tmp: Path) 
     return steps * batch / (time.perf_counter() - t)
 
 
+def _cpu_s(pid: int) -> float:
+    """A process's CPU seconds so far (user and system, its threads included); 0 once gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def stream_rate(
     backbone: str, batch: int, size: int, seconds: float, n_gen: int, gen_args: list[str], tmp: Path
-) -> tuple[float, float]:
-    """(images/s, fraction of step time waiting) trained from ``n_gen`` local generators."""
+) -> tuple[float, float, float]:
+    """(images/s, fraction of step time waiting, the generators' busy cores) trained from
+    ``n_gen`` local generators (the default filter)."""
     from orchestration.processes import spawn_generators, stop
     from trainer.data import StreamSource
     from trainer.models import ModelConfig
@@ -92,6 +105,7 @@ def stream_rate(
         trainer = Trainer(cfg, src, tmp / "stream")
         for _ in range(3):
             trainer.train_step(src.next())  # warm-up; the generators fill their queues
+        cpu0 = sum(_cpu_s(p.pid) for p in procs)
         waited, seen, t = 0.0, 0, time.perf_counter()
         while time.perf_counter() - t < seconds:
             b = src.next()
@@ -99,7 +113,8 @@ def stream_rate(
             seen += len(b.poses)
             trainer.train_step(b)
         total = time.perf_counter() - t
-        return seen / total, waited / total
+        busy = (sum(_cpu_s(p.pid) for p in procs) - cpu0) / total
+        return seen / total, waited / total, busy
     finally:
         stop(procs)
         src.close()
@@ -165,12 +180,34 @@ def _check(
     )
     print(rows[-1], flush=True)
 
-    srate, wait = stream_rate(backbone, batch, size, 5 if smoke else 45, n_gen, gen_args, tmp)
+    srate, wait, busy = stream_rate(backbone, batch, size, 5 if smoke else 45, n_gen, gen_args, tmp)
     rows.append((
         f"2. the same through the stream, {n_gen} local generators",
         f"{srate:,.0f} images/s, {100 * wait:.0f} % of step time waiting ({srate / rate:.2f} of 1.)",
     ))  # fmt: skip
-    print(rows[-1], flush=True)
+    # what one generator core renders and sends, from what they did while feeding step 2
+    per_core = srate / busy if busy > 0 else float("nan")
+    rows.append((
+        "2b. the generators meanwhile",
+        f"{busy:.2f} of their {n_gen} cores busy ({100 * busy / n_gen:.0f} %): "
+        f"{per_core:,.0f} images/s a busy generator core",
+    ))  # fmt: skip
+    need = 8 * rate / per_core if per_core > 0 else float("nan")
+    rows.append((
+        "2c. to feed 8 such GPUs at step 1's rate",
+        f"{8 * rate:,.0f} images/s: about {need:,.0f} generator cores at 2b's rate "
+        f"({math.ceil(need / 8) if need == need else '?'} a GPU; this host has {os.cpu_count()}), "
+        "and each rank receiving its GPU's share (benchmarks/stream_bench.py: one rank's ceiling)",
+    ))  # fmt: skip
+    for row in rows[-3:]:
+        print(row, flush=True)
+    figures: dict[str, object] = {
+        "backbone": backbone, "batch": batch, "size": size, "generators": n_gen,
+        "synthetic_images_per_s": round(rate, 1), "stream_images_per_s": round(srate, 1),
+        "stream_wait_fraction": round(wait, 3), "generator_busy_cores": round(busy, 2),
+        "images_per_s_per_generator_core": round(per_core, 1),
+        "generator_cores_for_8_gpus": round(need, 1),
+    }  # fmt: skip
 
     from orchestration.farm import main as farm
 
@@ -212,6 +249,14 @@ def _check(
     print("\n".join(table))
     if args.out:
         (args.out / "gpu_check.md").write_text("\n".join(table) + "\n")
+    if not smoke:  # the figures beside the other benchmarks' (benchmarks/results/)
+        import torch
+
+        from benchmarks import record
+
+        figures["gpu"] = torch.cuda.get_device_name(0)
+        record.write("gpu_check", figures, [record.table("gpu_check", ["measure", "result"],
+                                                          [list(r) for r in rows])])  # fmt: skip
     return 0
 
 

@@ -277,9 +277,10 @@ def main() -> None:
             )
         keys = {"preview": "preview", "TiTiler": "titiler"}
         for name, xs in named:
-            c = statistics.median(cpu[(keys.get(name, "baseline"), conc)])
+            server_ms = statistics.median(cpu[(keys.get(name, "baseline"), conc)])
             rows.append([
-                name, conc, round(1000 * statistics.median(xs), 2), round(_p(xs, 99), 2), round(c, 2)
+                name, conc, round(1000 * statistics.median(xs), 2), round(_p(xs, 99), 2),
+                round(server_ms, 2),
             ])  # fmt: skip
         figures[f"preview_over_titiler_p50_{conc}_in_flight"] = round(statistics.median(ratio), 2)
     render_ms, encode_ms = 1000 * statistics.median(render), 1000 * statistics.median(encode)

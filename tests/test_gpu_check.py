@@ -22,6 +22,7 @@ def test_the_gpu_check_runs_its_whole_path_on_the_cpu(
     table = (tmp_path / "out" / "gpu_check.md").read_text()
     assert "smoke" in table
     for row in ("| 1. small, batch 8, 32 px, synthetic tensors |", "| 2. the same through the stream",
+                "| 2b. the generators meanwhile | ", "| 2c. to feed 8 such GPUs at step 1's rate | ",
                 "| 3. mean pose (trivial), no training |", "| 3. posenet2", "| 3. hinted_residual"):  # fmt: skip
         assert row in table, row
     assert (tmp_path / "out" / "farm" / "eval" / "results.json").is_file()
