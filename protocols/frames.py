@@ -16,6 +16,23 @@ asks for a scene's thumbnail; its reply is an ``OverviewHeader`` JSON part and
 one uint8 (H, W, 3) buffer, whose corners are the scene's bounds. Nothing here touches a socket, and
 nothing that crosses a socket is pickled. Decoding never trusts the sender:
 every inconsistency raises ``FrameError`` with a reason a receiver can count.
+
+Versions. Every frame says its protocol version, and that version is the lowest that can
+carry what the frame holds: a batch whose samples carry modes (``SampleInfo.modes``) is
+version 4, every other frame version 3. So:
+
+- a reader accepts every version from ``OLDEST_VERSION`` (3) to its own
+  (``PROTOCOL_VERSION``, 4): a newer reader reads an older sender's frames;
+- a frame of a newer version than the reader's is refused as ``wrong-version`` in one
+  line saying that the sender is newer (upgrade the reader); one older than
+  ``OLDEST_VERSION``, that the sender is older (upgrade the sender). A reader of version
+  3 (before 4 existed) refuses anything but 3 in its own line, "frame has protocol version
+  4, this side speaks 3": a newer generator still feeds it one-valued batches, and a
+  many-valued batch is refused by version, not as an unknown key;
+- a frame that holds what its version cannot carry (modes in a version-3 batch) is
+  refused as ``bad-header``.
+
+``tests/test_frames.py`` holds both directions, the old reader taken from git history.
 """
 
 from __future__ import annotations
@@ -48,7 +65,11 @@ from protocols.pose import (
     Split,
 )
 
-Version = Literal[3]
+OLDEST_VERSION: Literal[3] = 3
+"""The oldest protocol version a reader of this release accepts."""
+Version = Literal[3, 4]
+MODES_VERSION: Literal[4] = 4
+"""The version a batch needs once a sample carries modes."""
 POSE_DTYPE = np.dtype("<f8")
 Buffer = bytes | bytearray | memoryview | Any  # anything with the buffer protocol (zmq.Frame too)
 
@@ -87,7 +108,11 @@ class SampleInfo(_Model):
 
 
 class BatchHeader(_Model):
-    version: Version = PROTOCOL_VERSION
+    version: Version = Field(
+        OLDEST_VERSION,
+        description="the lowest that carries the header: 4 where a sample has modes, else 3 "
+        "(set from the samples when not given)",
+    )
     kind: Literal["batch"] = "batch"
     region: str
     replica: str = Field(description="the sending stream's identity: unique per replica start")
@@ -106,8 +131,26 @@ class BatchHeader(_Model):
     samples: tuple[SampleInfo, ...]
     request_id: str | None = Field(None, description="set on the reply to a render request")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _lowest_version(cls, data: Any) -> Any:
+        """A header built without a version gets the lowest that carries it."""
+        if isinstance(data, dict) and "version" not in data:
+            samples = data.get("samples") or ()
+            many = any(
+                (s.modes if isinstance(s, SampleInfo) else isinstance(s, dict) and s.get("modes"))
+                for s in samples
+            )
+            data = {**data, "version": MODES_VERSION if many else OLDEST_VERSION}
+        return data
+
     @model_validator(mode="after")
     def _consistent(self) -> BatchHeader:
+        if self.version < MODES_VERSION and any(s.modes for s in self.samples):
+            raise ValueError(
+                f"samples carry modes in a version {self.version} header; modes need protocol "
+                f"version {MODES_VERSION}"
+            )
         n, h, w, c = self.image_shape
         if n != self.batch_size or len(self.samples) != self.batch_size:
             raise ValueError(
@@ -129,7 +172,7 @@ class BatchHeader(_Model):
 class RenderRequest(_Model):
     """Render explicit poses on one scene, or ``count`` poses drawn from ``seed`` on a split."""
 
-    version: Version = PROTOCOL_VERSION
+    version: Version = OLDEST_VERSION  # the lowest that carries it (the module's docstring)
     kind: Literal["render"] = "render"
     request_id: str = ""
     scene_id: str | None = None
@@ -155,7 +198,7 @@ class RenderRequest(_Model):
 class OverviewRequest(_Model):
     """A scene's thumbnail (the largest side ``max_side`` pixels), to draw footprints on."""
 
-    version: Version = PROTOCOL_VERSION
+    version: Version = OLDEST_VERSION
     kind: Literal["overview"] = "overview"
     request_id: str = ""
     scene_id: str = Field(min_length=1)
@@ -165,7 +208,7 @@ class OverviewRequest(_Model):
 class OverviewHeader(_Model):
     """The reply to an ``OverviewRequest``: the image's corners are the scene's bounds."""
 
-    version: Version = PROTOCOL_VERSION
+    version: Version = OLDEST_VERSION
     kind: Literal["overview-reply"] = "overview-reply"
     request_id: str = ""
     scene: SceneDescriptor
@@ -184,7 +227,7 @@ class OverviewHeader(_Model):
 
 
 class ErrorReply(_Model):
-    version: Version = PROTOCOL_VERSION
+    version: Version = OLDEST_VERSION
     kind: Literal["error"] = "error"
     request_id: str = ""
     reason: str
@@ -262,13 +305,26 @@ def _version_of(raw: bytes) -> tuple[object, object]:
 def _checked_kind(raw: bytes) -> object:
     """The frame's kind, once its protocol version is known to be ours."""
     version, kind = _version_of(raw)
-    if version != PROTOCOL_VERSION:
+    if isinstance(version, int) and not isinstance(version, bool):
+        if version > PROTOCOL_VERSION:
+            raise FrameError(
+                "wrong-version",
+                f"frame has protocol version {version}, newer than this side's (it reads "
+                f"{OLDEST_VERSION} to {PROTOCOL_VERSION}): the sender runs a newer release; "
+                "upgrade this side to it",
+            )
+        if version >= OLDEST_VERSION:
+            return kind
         raise FrameError(
             "wrong-version",
-            f"frame has protocol version {version!r}, this side speaks {PROTOCOL_VERSION}; "
-            "run the same release of generator and trainer",
+            f"frame has protocol version {version}, older than this side reads ({OLDEST_VERSION}"
+            f" to {PROTOCOL_VERSION}): the sender runs an older release; upgrade it",
         )
-    return kind
+    raise FrameError(
+        "wrong-version",
+        f"frame has protocol version {version!r}, not a version number; this side reads "
+        f"{OLDEST_VERSION} to {PROTOCOL_VERSION}",
+    )
 
 
 def decode_batch(parts: Sequence[Buffer]) -> Batch:

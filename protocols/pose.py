@@ -28,9 +28,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from protocols.defaults import HFOV_DEG, HFOV_RANGE
 
-PROTOCOL_VERSION: Literal[3] = 3  # 3: batch headers carry the CRS
-"""Bumped whenever a model or frame layout changes incompatibly (2: the camera in the batch
-header, the pose once per sample, in the pose array only)."""
+PROTOCOL_VERSION: Literal[4] = 4  # 4: a batch header's samples may carry their modes
+"""The newest wire version this side reads and writes, bumped whenever a frame can carry
+something an older reader would refuse (2: the camera in the batch header, the pose once per
+sample, in the pose array only; 3: batch headers carry the CRS; 4: ``SampleInfo.modes``).
+``protocols.frames`` says which versions each side accepts (``OLDEST_VERSION``)."""
 
 POSE_FIELDS = ("x", "y", "altitude", "yaw")
 """The columns of the pose array form, (N, 4) float64."""

@@ -173,7 +173,8 @@ def test_the_trainer_extra_alone_trains_evaluates_and_names_the_missing_extras(
 
 def test_the_extras_table_is_pyprojects() -> None:
     """protocols/extras.py lists, per extra, the distributions pyproject's extra installs (the
-    development tools aside), and each module it names is what that distribution installs."""
+    development and benchmark tools aside: dev, bench), and each module it names is what that
+    distribution installs."""
     import importlib.metadata
     import re
     import tomllib
@@ -183,7 +184,7 @@ def test_the_extras_table_is_pyprojects() -> None:
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
         "optional-dependencies"
     ]
-    assert set(declared) - {"dev"} == set(EXTRAS)
+    assert set(declared) - {"dev", "bench"} == set(EXTRAS)
     for extra, deps in EXTRAS.items():
         names = set()
         for req in declared[extra]:

@@ -1,11 +1,18 @@
 """Batch frames: zero-copy round trip and every way a frame can be refused."""
 
+import io
 import json
+import os
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from protocols import (
+    PROTOCOL_VERSION,
     BatchHeader,
     Camera,
     FrameError,
@@ -22,6 +29,9 @@ from protocols import (
     poses_array,
     poses_from_array,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
+V3_COMMIT = "e4fe586d39579f5ac001f863b35d0d018a320064"  # the last commit whose protocol was 3
 
 
 def _batch(n: int = 3) -> tuple[BatchHeader, np.ndarray, np.ndarray]:
@@ -87,9 +97,82 @@ def test_malformed_frames_are_refused_with_a_reason(parts: list[bytes], reason: 
     assert e.value.reason == reason
 
 
-def test_wrong_version_message_says_what_to_do() -> None:
-    with pytest.raises(FrameError, match="run the same release of generator and trainer"):
-        decode_batch(_with_header({"version": 1}))
+def _many_valued() -> list[bytes]:
+    header, images, poses = _batch()
+    modes = ((1000.0, 2000.0), (6120.0, 2000.0))
+    samples = (SampleInfo(scene_id="s", seed=0, modes=modes), *header.samples[1:])
+    many = BatchHeader(**{**header.model_dump(exclude={"version"}), "samples": samples})
+    return [bytes(p) for p in encode_batch(many, images, poses)]
+
+
+def test_each_frame_carries_the_lowest_version_that_holds_it_and_readers_say_who_is_newer() -> None:
+    from protocols.frames import OLDEST_VERSION
+
+    one, many = _parts(), _many_valued()
+    assert json.loads(one[0])["version"] == OLDEST_VERSION == 3  # what a version-3 reader takes
+    assert json.loads(many[0])["version"] == PROTOCOL_VERSION == 4  # modes need 4
+    assert json.loads(encode_request(RenderRequest(seed=1, count=2))[0])["version"] == 3
+    # this reader reads both
+    assert decode_batch(one).header.samples[0].modes == ()
+    assert decode_batch(many).header.samples[0].modes == ((1000.0, 2000.0), (6120.0, 2000.0))
+    # a newer sender, an older one, a version that is no number: one line each, by name
+    with pytest.raises(FrameError, match=r"version 5, newer than this side's \(it reads 3 to 4\)"
+                       r".*upgrade this side") as e:  # fmt: skip
+        decode_batch(_with_header({"version": 5}))
+    assert e.value.reason == "wrong-version"
+    with pytest.raises(FrameError, match=r"version 2, older than this side reads.*upgrade it"):
+        decode_batch(_with_header({"version": 2}))
+    with pytest.raises(FrameError, match=r"version '3', not a version number"):
+        decode_batch(_with_header({"version": "3"}))
+    with pytest.raises(FrameError, match="not a version number"):
+        decode_request([b'{"version": true, "kind": "render", "seed": 1, "count": 1}'])
+    # what version 3 cannot carry is refused, not read as if it could
+    doc = json.loads(many[0])
+    doc["version"] = 3
+    with pytest.raises(FrameError, match="modes need protocol version 4") as e:
+        decode_batch([json.dumps(doc).encode(), *many[1:]])
+    assert e.value.reason == "bad-header"
+
+
+def test_a_version_3_reader_takes_one_valued_batches_and_refuses_modes_by_version(
+    tmp_path: Path,
+) -> None:
+    """The reader of the release before version 4, from git history (skipped without it)."""
+    old = tmp_path / "old"
+    old.mkdir()
+    try:
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", V3_COMMIT, "protocols"],
+            capture_output=True, check=True, timeout=60,
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip(f"git history with {V3_COMMIT[:10]} (protocol 3) is not here")
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(old, filter="data")
+    for name, parts in (("one", _parts()), ("many", _many_valued())):
+        for i, part in enumerate(parts):
+            (tmp_path / f"{name}{i}").write_bytes(part)
+    reader = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from protocols import FrameError, decode_batch, PROTOCOL_VERSION\n"
+        "assert PROTOCOL_VERSION == 3, PROTOCOL_VERSION\n"
+        "for name in ('one', 'many'):\n"
+        "    parts = [Path(sys.argv[1], f'{name}{i}').read_bytes() for i in range(3)]\n"
+        "    try:\n"
+        "        print(name, 'ok', len(decode_batch(parts).header.samples))\n"
+        "    except FrameError as e:\n"
+        "        print(name, 'refused', e.reason, e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", reader, str(tmp_path)], capture_output=True, text=True,
+        env={**os.environ, "PYTHONPATH": str(old)}, cwd=old, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "one ok 3"  # a newer generator still feeds an older trainer
+    assert lines[1].startswith("many refused wrong-version") and "protocol version 4" in lines[1]
+    assert "this side speaks 3" in lines[1] and "extra" not in lines[1]  # not an unknown key
 
 
 def test_requests_and_error_replies() -> None:
