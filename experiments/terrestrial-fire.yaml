@@ -18,6 +18,7 @@ dataset:
   resize: 256
   workers: 4
   train_eval_count: 1000
+  counts: {train: 2000, test: 2000}  # the paper's: another count is warned of
 backbone: googlenet
 pretrained: true
 precision: auto
@@ -32,3 +33,11 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
   - {label: Hinted Residual, kind: hinted_residual, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
+# the paper's terrestrial table (Lamy-Poirier & Xu): median position and orientation errors;
+# PoseNet2 with its learned loss as its authors published it (Kendall & Cipolla 2017, as the
+# paper quotes it), PoseNet2 as the paper trained it (its baseline), and the two hinted networks
+reference:
+  - {label: "PoseNet2, learned loss (published)", source: "Kendall & Cipolla 2017, as Lamy-Poirier & Xu's terrestrial table quotes it, Fire", median: {position_m: 0.27, orientation_deg: 11.8}}
+  - {label: "PoseNet2 (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Fire", median: {position_m: 0.281, orientation_deg: 11.42}, steps: 50000}
+  - {label: "Hinted Embedding (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Fire", median: {position_m: 0.292, orientation_deg: 12.72}, steps: 50000}
+  - {label: "Hinted Residual (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Fire", median: {position_m: 0.279, orientation_deg: 10.91}, steps: 50000}

@@ -18,6 +18,7 @@ dataset:
   resize: 256
   workers: 4
   train_eval_count: 1000
+  counts: {train: 1532, test: 760}  # the paper's: another count is warned of
 backbone: googlenet
 pretrained: true
 precision: auto
@@ -32,3 +33,11 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
   - {label: Hinted Residual, kind: hinted_residual, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
+# the paper's terrestrial table (Lamy-Poirier & Xu): median position and orientation errors;
+# PoseNet2 with its learned loss as its authors published it (Kendall & Cipolla 2017, as the
+# paper quotes it), PoseNet2 as the paper trained it (its baseline), and the two hinted networks
+reference:
+  - {label: "PoseNet2, learned loss (published)", source: "Kendall & Cipolla 2017, as Lamy-Poirier & Xu's terrestrial table quotes it, Great Court", median: {position_m: 7.0, orientation_deg: 3.65}}
+  - {label: "PoseNet2 (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Great Court", median: {position_m: 6.78, orientation_deg: 5.06}, steps: 100000}
+  - {label: "Hinted Embedding (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Great Court", median: {position_m: 4.98, orientation_deg: 4.84}, steps: 100000}
+  - {label: "Hinted Residual (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Great Court", median: {position_m: 6.75, orientation_deg: 4.49}, steps: 100000}

@@ -17,6 +17,7 @@ dataset:
   resize: 256
   workers: 4
   train_eval_count: 1000
+  counts: {train: 1220, test: 343}  # the paper's: another count is warned of
 backbone: googlenet
 pretrained: true
 precision: auto
@@ -31,6 +32,11 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
   - {label: Hinted Residual, kind: hinted_residual, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
+# the paper's terrestrial table (Lamy-Poirier & Xu): median position and orientation errors;
+# PoseNet2 with its learned loss as its authors published it (Kendall & Cipolla 2017, as the
+# paper quotes it), PoseNet2 as the paper trained it (its baseline), and the two hinted networks
 reference:
+  - {label: "PoseNet2, learned loss (published)", source: "Kendall & Cipolla 2017, as Lamy-Poirier & Xu's terrestrial table quotes it, King's College", median: {position_m: 0.99, orientation_deg: 1.06}}
   - {label: "PoseNet2 (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, King's College", median: {position_m: 1.3, orientation_deg: 1.78}, steps: 100000}
+  - {label: "Hinted Embedding (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, King's College", median: {position_m: 1.67, orientation_deg: 2.22}, steps: 100000}
   - {label: "Hinted Residual (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, King's College", median: {position_m: 0.95, orientation_deg: 1.32}, steps: 100000}

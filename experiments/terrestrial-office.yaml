@@ -18,6 +18,7 @@ dataset:
   resize: 256
   workers: 4
   train_eval_count: 1000
+  counts: {train: 6000, test: 4000}  # the paper's: another count is warned of
 backbone: googlenet
 pretrained: true
 precision: auto
@@ -32,3 +33,11 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
   - {label: Hinted Residual, kind: hinted_residual, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
+# the paper's terrestrial table (Lamy-Poirier & Xu): median position and orientation errors;
+# PoseNet2 with its learned loss as its authors published it (Kendall & Cipolla 2017, as the
+# paper quotes it), PoseNet2 as the paper trained it (its baseline), and the two hinted networks
+reference:
+  - {label: "PoseNet2, learned loss (published)", source: "Kendall & Cipolla 2017, as Lamy-Poirier & Xu's terrestrial table quotes it, Office", median: {position_m: 0.2, orientation_deg: 5.77}}
+  - {label: "PoseNet2 (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Office", median: {position_m: 0.211, orientation_deg: 7.42}, steps: 50000}
+  - {label: "Hinted Embedding (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Office", median: {position_m: 0.237, orientation_deg: 8.11}, steps: 50000}
+  - {label: "Hinted Residual (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Office", median: {position_m: 0.196, orientation_deg: 6.69}, steps: 50000}

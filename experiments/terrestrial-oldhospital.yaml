@@ -18,6 +18,7 @@ dataset:
   resize: 256
   workers: 4
   train_eval_count: 1000
+  counts: {train: 895, test: 182}  # the paper's: another count is warned of
 backbone: googlenet
 pretrained: true
 precision: auto
@@ -32,3 +33,11 @@ models:
   - {label: PoseNet2, kind: posenet2}
   - {label: Hinted Embedding, kind: hinted_embedding, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
   - {label: Hinted Residual, kind: hinted_residual, hint_sigma: [0.3, 0.3, 0.3, 0.3, 0.3]}
+# the paper's terrestrial table (Lamy-Poirier & Xu): median position and orientation errors;
+# PoseNet2 with its learned loss as its authors published it (Kendall & Cipolla 2017, as the
+# paper quotes it), PoseNet2 as the paper trained it (its baseline), and the two hinted networks
+reference:
+  - {label: "PoseNet2, learned loss (published)", source: "Kendall & Cipolla 2017, as Lamy-Poirier & Xu's terrestrial table quotes it, Old Hospital", median: {position_m: 2.17, orientation_deg: 2.94}}
+  - {label: "PoseNet2 (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Old Hospital", median: {position_m: 2.29, orientation_deg: 3.72}, steps: 100000}
+  - {label: "Hinted Embedding (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Old Hospital", median: {position_m: 2.41, orientation_deg: 4.95}, steps: 100000}
+  - {label: "Hinted Residual (the paper's)", source: "Lamy-Poirier & Xu, terrestrial table, Old Hospital", median: {position_m: 2.02, orientation_deg: 3.03}, steps: 100000}

@@ -702,4 +702,10 @@ def test_every_terrestrial_config_is_the_papers_setting() -> None:
         assert (c.lr, c.dataset.batch_size, c.dataset.image_size) == (1e-4, 64, 224)
         assert [m.kind for m in c.models] == ["posenet2", "hinted_embedding", "hinted_residual"]
         assert all(m.hint_sigma == (0.3,) * 5 for m in c.models[1:])
-        assert all("(the paper's)" in r.label for r in c.reference)
+        # the paper's terrestrial table, all four columns (issue 40)
+        assert [r.label for r in c.reference] == [
+            "PoseNet2, learned loss (published)", "PoseNet2 (the paper's)",
+            "Hinted Embedding (the paper's)", "Hinted Residual (the paper's)",
+        ]  # fmt: skip
+        assert all(r.steps in (None, c.steps) for r in c.reference), path
+        assert all(set(r.median) == {"position_m", "orientation_deg"} for r in c.reference)

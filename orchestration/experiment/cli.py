@@ -6,6 +6,7 @@
   hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
   hinted-experiment diagnose runs/exp-synthetic         # how far the hinted rows follow hints
   hinted-experiment intervals runs/exp-synthetic        # 95 % bootstrap intervals of the medians
+  hinted-experiment average runs/terrestrial-chess runs/terrestrial-fire ...  # scenes' mean
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
 Residual, the capacity control and any tuned rows) for the same number of steps
@@ -196,6 +197,15 @@ def _parser() -> argparse.ArgumentParser:
     iv.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
     iv.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     iv.add_argument("--seed", type=int, default=0, help="the resampling's seed")
+    a = sub.add_parser(
+        "average", help="the mean of several scenes' medians, row by row (the paper's averages)",
+        description="The mean over several experiments (one scene each) of each row's median "
+        "errors on the test set from an uninformed first hint, the way the paper averages its "
+        "Cambridge and 7-Scenes scenes, with each scene's medians and sample count; reference "
+        "rows where every scene has one. Measured rows must be the same in every folder.",
+    )  # fmt: skip
+    a.add_argument("folders", type=Path, nargs="+", help="--out folders (or config folders)")
+    a.add_argument("--out", type=Path, default=None, help="also write OUT/table.md")
     return p
 
 
@@ -250,6 +260,17 @@ def main(argv: list[str] | None = None) -> int:
             text = diagnose(args.folder, args.count)
             (args.folder / "diagnosis.md").write_text(text)
             print(text)
+            return 0
+        if args.command == "average":
+            from orchestration.experiment.average import average
+
+            text = average(args.folders)
+            print(text)
+            if args.out is not None:
+                args.out.mkdir(parents=True, exist_ok=True)
+                tmp = args.out / "table.md.tmp"
+                tmp.write_text(text)
+                tmp.replace(args.out / "table.md")
             return 0
         if args.command == "intervals":
             from orchestration.experiment.intervals import intervals

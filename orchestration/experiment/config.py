@@ -9,7 +9,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from protocols import first_error
+from protocols import Split, first_error
 from protocols.defaults import HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.config import (
     Backbone,
@@ -71,6 +71,11 @@ class DatasetSection(BaseModel):
     workers: int = Field(2, ge=0, description="processes decoding the images")
     train_eval_count: int = Field(
         500, ge=1, description="training-split images evaluated (its table and curves)"
+    )
+    counts: dict[Split, int] | None = Field(
+        None,
+        description="the images each split should hold (the paper's counts): a split that "
+        "holds another number is named in a warning, a partial download being the usual cause",
     )
 
     def train_settings(self) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from orchestration.experiment.config import (
     FIX,
     STARTS,
     TRIVIAL,
+    DatasetSection,
     ExperimentConfig,
     ModelSpec,
     compatible_configs,
@@ -58,6 +59,20 @@ from trainer.train import Trainer
 EvalSet = tuple[torch.Tensor, np.ndarray, list[str]]  # images, poses, scene ids
 
 log = logging.getLogger("hinted.experiment")
+
+
+def check_count(d: DatasetSection, split: Split, n: int) -> bool:
+    """Whether ``split`` holds the images the config's ``counts`` say; a warning where not."""
+    want = (d.counts or {}).get(split)
+    if want is None or want == n:
+        return True
+    log.warning(
+        "dataset %s: its %s split holds %d images where %d are expected (the config's "
+        "counts, the paper's); a partial download or another version of the dataset is the "
+        "usual cause, and its results will not compare with the paper's",
+        d.path, split.value, n, want,
+    )  # fmt: skip
+    return False
 
 
 class Runner:
@@ -97,6 +112,7 @@ class Runner:
             # the training split, read once (7-Scenes: a pose file an image) for every row
             self.train_set = read_dataset(cfg.dataset.path, Split.train)
             self.kind = self.train_set.kind
+            check_count(cfg.dataset, Split.train, len(self.train_set))
         # the row sets: a 6-DoF set has no position fix to start from (informed is aerial)
         self.starts = tuple(s for s in STARTS if self.kind == "aerial" or s != "informed")
         if self.kind == "aerial":
@@ -153,6 +169,7 @@ class Runner:
                 whole = self.train_set
             else:
                 whole = read_dataset(d.path, split)
+                check_count(d, split, len(whole))
             data = whole.sample(count, self.cfg.eval_seed)
             pre = preprocess_for(data, d.image_size, d.resize, train=False)
             images, poses = load_eval_set(data, pre, d.workers)
