@@ -45,7 +45,7 @@ VALUES: dict[str, Any] = {
     "seed": 4, "steps": 3, "eval_every": 0, "whitening_poses": 1000, "checkpoint_every": 3,
     "log_every": 3, "tol": 2e-3, "max_iter": 7, "hint_sigma": (1.0, 1.0, 0.5, 0.5, 0.5),
     "hint_mixture": (0.5, 1.0), "hint_self": 0.25, "hint_self_steps": 2,
-    "eval_count": 24, "eval_seed": 9, "generators": 1, "timeout": 45.0,
+    "eval_count": 24, "eval_seed": 9, "generators": 1, "timeout": 45.0, "hidden": (24, 12),
 }  # fmt: skip
 
 
@@ -57,7 +57,15 @@ def test_settings_an_experiment_row_and_a_checkpoint_make_one_config(
             monkeypatch.delenv(k)
     from_settings = load(TrainerSettings, **VALUES).run_config()
 
-    row_keys = ("kind", "hint_sigma", "hint_mixture", "hint_self", "hint_self_steps", "lr")
+    row_keys = (
+        "kind",
+        "hint_sigma",
+        "hint_mixture",
+        "hint_self",
+        "hint_self_steps",
+        "lr",
+        "hidden",
+    )
     experiment = ExperimentConfig.model_validate(
         {
             "name": "x",
@@ -133,7 +141,7 @@ def test_every_run_field_is_a_trainer_setting_of_the_same_name() -> None:
     names = set(RunFields.model_fields)
     for group in GROUPS.values():
         names |= set(group.model_fields)
-    names -= {"hidden", "pose"}  # the head's layers: tests and the paper's; pose: the data's
+    names -= {"pose"}  # what the model predicts: the data's (--dataset), not a setting
     assert {"stream_address", "timeout", "curve_keys"} <= names  # the data source too
     assert names <= set(TrainerSettings.model_fields), names - set(TrainerSettings.model_fields)
     for name in names:  # one default and one description: the config's

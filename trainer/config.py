@@ -59,10 +59,29 @@ class Kind(Frozen):
     )
 
 
-class ModelConfig(Kind, Architecture):
-    hidden: tuple[int, ...] | None = Field(
-        None, description="the head's hidden layers; unset: the paper's for the kind"
+class Head(Frozen):
+    """The regression head after the embedding: what ``--hidden`` sets."""
+
+    hidden: Annotated[tuple[int, ...] | None, NoDecode] = Field(
+        None,
+        description="the head's hidden layer widths, e.g. 1024 2048 1024; unset: the "
+        "paper's for the kind (PoseNet2 2048, the others 1024/2048/1024)",
     )
+
+    @field_validator("hidden", mode="before")
+    @classmethod
+    def _list(cls, v: Any) -> Any:
+        return listish(v)
+
+    @field_validator("hidden")
+    @classmethod
+    def _widths(cls, v: tuple[int, ...] | None) -> tuple[int, ...] | None:
+        if v is not None and (len(v) > 16 or any(w < 1 or w > 65536 for w in v)):
+            raise ValueError(f"hidden {list(v)}: give at most 16 widths from 1 to 65536")
+        return v
+
+
+class ModelConfig(Kind, Architecture, Head):
     pose: Literal["aerial", "6dof"] = Field(
         "aerial",
         description="what the model predicts: aerial poses (x, y, altitude, heading as cos, "

@@ -20,6 +20,7 @@ from trainer.config import (
     Backbone,
     Choose,
     DataSource,
+    Head,
     HintNoise,
     Kind,
     Precision,
@@ -35,8 +36,9 @@ __all__ = ["BACKBONES", "Backbone", "Choose", "Precision", "Start", "TrainerSett
 
 
 class TrainerSettings(
-    BaseSettings, RunFields, Kind, Architecture, HintNoise, SelfHints, RefineConfig, DataSource
-):
+    BaseSettings, RunFields, Kind, Architecture, Head, HintNoise, SelfHints, RefineConfig,
+    DataSource,
+):  # fmt: skip
     """The run's settings are ``trainer/config.py``'s fields, inherited (one default and
     description each); the rest say where the run lives and how this process runs it."""
 
@@ -95,7 +97,8 @@ class TrainerSettings(
 
 # what each command reads
 RUN_FIELDS = (
-    "out", "kind", "backbone", "pretrained", "weights", "init", "steps", "max_minutes", "lr", "seed",
+    "out", "kind", "backbone", "pretrained", "hidden", "weights", "init", "steps", "max_minutes",
+    "lr", "seed",
     "loss_whitened", "hint_sigma", "hint_mixture", "hint_flip", "hint_self", "hint_self_steps",
     "augment",
     "precision", "threads", "eval_every", "checkpoint_every", "tensorboard",

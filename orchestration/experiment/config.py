@@ -14,6 +14,7 @@ from protocols.defaults import HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.config import (
     Backbone,
     Choose,
+    Head,
     HintNoise,
     Precision,
     RefineConfig,
@@ -47,7 +48,7 @@ def fix_sigma(start: str) -> float | None:
 CONSENSUS: tuple[Choose, ...] = ("consensus",)
 
 
-class ModelSpec(HintNoise, SelfHints):
+class ModelSpec(HintNoise, SelfHints, Head):
     """A table row: a model's kind and its own settings (``trainer/config.py``'s fields by
     their one names, ``hint_sigma``, ``hint_self``, ...); ``lr`` and ``precision`` unset are
     the experiment's."""
