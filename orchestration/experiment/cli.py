@@ -6,6 +6,7 @@
   hinted-experiment merge runs/all runs/seed-0 runs/seed-1  # one table from several runs
   hinted-experiment diagnose runs/exp-synthetic         # how far the hinted rows follow hints
   hinted-experiment intervals runs/exp-synthetic        # 95 % bootstrap intervals of the medians
+  hinted-experiment modes runs/exp-lookalikes           # averaging or mode seeking, measured
   hinted-experiment average runs/terrestrial-chess runs/terrestrial-fire ...  # scenes' mean
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
@@ -197,6 +198,14 @@ def _parser() -> argparse.ArgumentParser:
     iv.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
     iv.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     iv.add_argument("--seed", type=int, default=0, help="the resampling's seed")
+    mf = sub.add_parser(
+        "modes", help="averaging and mode seeking measured: answers against the copy offset",
+        description="For each row of an --out folder whose scene has look-alike copies: the "
+        "slope and intercept of its answers on the many-valued samples against the sample's "
+        "offset inside its copy, and where each answer's own intercept falls (on a copy, at "
+        "the copies' centroid, elsewhere). Writes modes.md in the folder.",
+    )  # fmt: skip
+    mf.add_argument("folder", type=Path, help="a hinted-experiment --out folder")
     a = sub.add_parser(
         "average", help="the mean of several scenes' medians, row by row (the paper's averages)",
         description="The mean over several experiments (one scene each) of each row's median "
@@ -259,6 +268,13 @@ def main(argv: list[str] | None = None) -> int:
                 raise TrainerError(f"--count {args.count}: give at least one sample")
             text = diagnose(args.folder, args.count)
             (args.folder / "diagnosis.md").write_text(text)
+            print(text)
+            return 0
+        if args.command == "modes":
+            from orchestration.experiment.modefit import mode_fit
+
+            text = mode_fit(args.folder)
+            (args.folder / "modes.md").write_text(text)
             print(text)
             return 0
         if args.command == "average":

@@ -1,0 +1,50 @@
+"""hinted-experiment modes: averaging, mode seeking and knowing nothing told apart."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestration.experiment.modefit import fit
+
+ROOT = Path(__file__).resolve().parents[1]
+CENTRES = np.array([[0.0, 0.0], [5120.0, 0.0], [5120.0, 5120.0]])
+
+
+def _offsets(n: int = 200, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1500, 1500, (n, 2))
+
+
+def test_averaging_mode_seeking_and_nothing_each_read_as_such() -> None:
+    off = _offsets(2000)
+    rng = np.random.default_rng(1)
+    noise = rng.normal(0, 50, off.shape)
+    averaging = fit(CENTRES.mean(axis=0) + off + noise, off, CENTRES)
+    assert averaging["slope"] == pytest.approx(1.0, abs=0.02)
+    assert averaging["intercept_to_centroid_m"] < 30 and averaging["at_centroid"] == 1.0
+    seeking = fit(CENTRES[rng.integers(0, 3, len(off))] + off + noise, off, CENTRES)
+    # the copies an answer picks scatter the pooled fit: its slope is near 1, not exactly
+    assert seeking["slope"] == pytest.approx(1.0, abs=0.15) and seeking["on_copy"] == 1.0
+    nothing = fit(np.full_like(off, 7000.0) + noise, off, CENTRES)
+    assert abs(nothing["slope"]) < 0.05 and nothing["on_copy"] + nothing["at_centroid"] < 0.5
+    assert averaging["radius_m"] == pytest.approx(1280.0)  # a quarter of the spacing
+
+
+def test_the_command_reads_a_committed_many_valued_folder(tmp_path: Path) -> None:
+    from orchestration.experiment.cli import main
+
+    src = ROOT / "results" / "lookalikes-low"
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("config.yaml", "runs.json", "overview.npz", "predictions.csv.gz"):
+        shutil.copy(src / name, out / name)
+    assert main(["modes", str(out)]) == 0
+    text = (out / "modes.md").read_text()
+    assert text.index("uninformed first hint (a unit normal") < text.index("noisy position fix")
+    assert "| PoseNet2 | 1 | 148 |" in text and "a position fix 2,560 m off" in text
+    (tmp_path / "flat").mkdir()
+    shutil.copy(src / "config.yaml", tmp_path / "flat" / "config.yaml")
+    assert main(["modes", str(tmp_path / "flat")]) == 1  # no overview: said, not a traceback
