@@ -223,3 +223,29 @@ def test_hinted_train_without_a_generator_says_so_after_its_timeout(
     assert "hinted-generator run --stream-address" in err
     assert "waiting for data: no batch for" in caplog.text  # a warning before giving up
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_local_generators_fall_back_to_tcp_where_no_ipc_socket_can_be_bound(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    import tempfile
+
+    deep = tmp_path / ("d" * 60) / ("e" * 60)  # past a Unix socket path's 108 bytes
+    deep.mkdir(parents=True)
+    monkeypatch.setattr(tempfile, "tempdir", str(deep))
+    src = StreamSource("tcp://127.0.0.1:*", local_ipc=True)
+    try:
+        assert src.local_endpoint == src.endpoint
+        assert list(deep.iterdir()) == []  # the folder made for the socket is gone again
+    finally:
+        src.close()
+
+    def no_folder(*_a: object, **_k: object) -> str:
+        raise PermissionError("read-only /tmp")
+
+    monkeypatch.setattr(tempfile, "mkdtemp", no_folder)
+    src = StreamSource("tcp://127.0.0.1:*", local_ipc=True)
+    try:
+        assert src.local_endpoint == src.endpoint
+    finally:
+        src.close()

@@ -306,7 +306,11 @@ class StreamSource:
         on this host: ZeroMQ's ipc leaves out the TCP stack, and its ceiling is the higher
         one (benchmarks/stream_bench.py measures both). Where it cannot be bound (no Unix
         sockets, a temporary folder whose path is too long) the local generators use tcp."""
-        folder = tempfile.mkdtemp(prefix="hinted-stream-")  # mode 0700: this user's alone
+        try:
+            folder = tempfile.mkdtemp(prefix="hinted-stream-")  # mode 0700: this user's alone
+        except OSError as e:  # no writable temporary folder: tcp serves them as well
+            log.info("local generators use %s: no folder for an ipc socket (%s)", self.endpoint, e)
+            return
         address = f"ipc://{folder}/stream"
         try:
             self._sock.bind(address)
