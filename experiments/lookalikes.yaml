@@ -25,6 +25,7 @@ steps: 3000
 lr: 0.0003
 seeds: [0]
 eval_count: 500
+train_eval_seed: 12345  # its results drew the training dates' poses as the test set's (before issue 36)
 eval_every: 1000
 max_iter: 30
 informed_sigma: 1280

@@ -19,6 +19,7 @@ steps: 2000
 lr: 0.0003
 seeds: [0, 1, 2]
 eval_count: 500
+train_eval_seed: 12345  # its results drew the training dates' poses as the test set's (before issue 36)
 eval_every: 500
 max_iter: 30
 informed_sigma: 300

@@ -172,7 +172,7 @@ def check_merge(tmp_path: Path, out: Path, table: str, rows: list[dict[str, str]
 
 
 def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
-    from orchestration.experiment.config import check_generator
+    from orchestration.experiment.config import check_generator, read_config
 
     for path in sorted((ROOT / "experiments").glob("*.yaml")):
         cfg = load_config(path)
@@ -198,6 +198,8 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         if done.is_file():
             recorded = yaml.safe_load(done.read_text())["generator"].get("filter")
             assert recorded in ("fast", "exact") and cfg.generator.get("filter") == recorded
+            # and the training dates' poses as its results drew them (issue 36)
+            assert read_config(done).train_eval_seed == cfg.train_eval_seed, path.name
     paper = load_config(ROOT / "experiments" / "paper.yaml")
     assert (paper.backbone, paper.steps, paper.generator["width"]) == ("googlenet", 500_000, 224)
     bad = tmp_path / "bad.yaml"
@@ -412,3 +414,21 @@ def test_a_bad_config_fails_in_one_line_before_any_child_starts(
     assert len(err.splitlines()) == 1, err
     assert err.startswith(f"hinted-experiment: {path}: ") and re.search(says, err), err
     assert not out.exists() and set(psutil.Process().children(recursive=True)) <= before
+
+
+def test_the_training_dates_poses_are_drawn_apart_from_the_test_poses(tmp_path: Path) -> None:
+    from orchestration.experiment.config import ExperimentConfig, read_config, write_config
+
+    row = [{"label": "P", "kind": "posenet2"}]
+    cfg = ExperimentConfig.model_validate({"name": "x", "eval_seed": 7, "models": row})
+    assert cfg.train_eval_seed == 8  # apart from the test set's poses
+    given = {"name": "x", "train_eval_seed": 7, "models": row}
+    assert ExperimentConfig.model_validate(given).train_eval_seed == 7
+    # a results folder written before the setting drew them with eval_seed: it reads so, and
+    # a rerun under today's default is refused rather than mixed into its table
+    write_config(tmp_path / "config.yaml", cfg)
+    text = (tmp_path / "config.yaml").read_text()
+    (tmp_path / "config.yaml").write_text(
+        "\n".join(x for x in text.splitlines() if not x.startswith("train_eval_seed")) + "\n"
+    )
+    assert read_config(tmp_path / "config.yaml").train_eval_seed == 7

@@ -142,6 +142,12 @@ class ExperimentConfig(BaseModel):
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
     eval_count: int = Field(500, ge=1)
     eval_seed: int = 12345
+    train_eval_seed: int | None = Field(
+        None,
+        description="the seed of the training dates' held-out poses; unset: eval_seed + 1, "
+        "poses apart from the test set's (a results folder from before issue 36 drew them "
+        "with eval_seed itself: the test set's poses on the training dates, and reads so)",
+    )
     eval_every: int = Field(500, ge=0, description="training steps between convergence evals")
     max_iter: int = Field(30, ge=1)
     tol: float = RefineConfig.model_fields["tol"].default
@@ -213,6 +219,8 @@ class ExperimentConfig(BaseModel):
                 "generator and dataset: give one (posed images need no generator; its "
                 f"settings {sorted(self.generator)} would be ignored)"
             )
+        if self.train_eval_seed is None:  # the training dates' poses apart from the test's
+            self.train_eval_seed = self.eval_seed + 1
         return self
 
 
@@ -322,9 +330,14 @@ def write_config(path: Path, cfg: ExperimentConfig) -> None:
 def read_config(path: Path) -> ExperimentConfig:
     """A results folder's config.yaml. One written before runs recorded their filter
     (issue 37) rendered with ``exact``, the default then: it reads so, and a rerun into it
-    with today's default (``ladder``) is refused rather than mixed into its table."""
+    with today's default (``ladder``) is refused rather than mixed into its table. One
+    written before ``train_eval_seed`` (issue 36) drew the training dates' poses with
+    ``eval_seed``, and reads so."""
     try:
-        cfg = ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+        raw = yaml.safe_load(path.read_text())
+        if isinstance(raw, dict) and "train_eval_seed" not in raw:  # before issue 36: the
+            raw["train_eval_seed"] = raw.get("eval_seed", 12345)  # test set's poses
+        cfg = ExperimentConfig.model_validate(raw)
     except (OSError, yaml.YAMLError, ValidationError) as e:
         raise TrainerError(f"{path}: not a readable experiment config ({e})") from e
     return with_filter(cfg, LEGACY_FILTER)

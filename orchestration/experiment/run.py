@@ -129,7 +129,8 @@ class Runner:
         """One fixed set of samples for every model and seed (cached in --out).
 
         On the training scenes the poses are drawn from another seed than any training
-        sample's, so they are held out (poses of the training dates, not their images).
+        sample's, so they are held out (poses of the training dates, not their images), and
+        from ``train_eval_seed``, so they are not the test set's poses either.
         """
         path = self.out / ("eval_set.npz" if split == Split.test else f"eval_set_{split.value}.npz")
         if path.exists():
@@ -138,9 +139,11 @@ class Runner:
             modes = json.loads(str(z["modes"])) if "modes" in z else []
             self.modes[split] = [tuple(map(tuple, m)) for m in modes]
             return torch.from_numpy(z["images"]), z["poses"], [str(s) for s in z["scenes"]]
+        seed = self.cfg.eval_seed if split == Split.test else self.cfg.train_eval_seed
+        assert seed is not None  # set from eval_seed where the config leaves it out
         b = request_eval_set(
             self.reply,
-            self.cfg.eval_seed,
+            seed,
             self.cfg.eval_count,
             timeout_s=self.cfg.timeout,
             split=split,
