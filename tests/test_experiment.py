@@ -180,10 +180,10 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         # the long runs, the precision check and the OSCD self-hint sweeps (issue 13) keep the
         # baseline and the hinted rows that compete with it; the synthetic sweep compares
         # Hinted Residual rows only (its PoseNet2 is synthetic.yaml's), and so does the
-        # half-turn remedy (its PoseNet2 is diagnosis-low's or lookalikes-low's, at the same
-        # steps and seed)
+        # half-turn remedy (its PoseNet2 is diagnosis-low's, lookalikes-low's or
+        # lookalikes-high's, at the same steps and seed)
         kinds = {"hinted_residual"}
-        if path.stem not in ("synthetic-selfhint", "diagnosis-flip", "flip-low"):
+        if path.stem not in ("synthetic-selfhint", "diagnosis-flip", "flip-low", "flip-high"):
             kinds.add("posenet2")
         # the many-valued experiment (issue 26) and its diagnosis (issue 36) set PoseNet2
         # against Hinted Residual rows
