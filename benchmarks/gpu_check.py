@@ -36,6 +36,8 @@ from unittest import mock
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import record  # noqa: E402
+
 
 def _port() -> int:
     with socket.socket() as s:
@@ -73,15 +75,6 @@ def synthetic_rate(backbone: str, batch: int, size: int, steps: int, tmp: Path) 
     return steps * batch / (time.perf_counter() - t)
 
 
-def _cpu_s(pid: int) -> float:
-    """A process's CPU seconds so far (user and system, its threads included); 0 once gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def stream_rate(
     backbone: str, batch: int, size: int, seconds: float, n_gen: int, gen_args: list[str], tmp: Path
 ) -> tuple[float, float, float]:
@@ -105,7 +98,7 @@ def stream_rate(
         trainer = Trainer(cfg, src, tmp / "stream")
         for _ in range(3):
             trainer.train_step(src.next())  # warm-up; the generators fill their queues
-        cpu0 = sum(_cpu_s(p.pid) for p in procs)
+        cpu0 = sum(record.cpu_seconds(p.pid) for p in procs)
         waited, seen, t = 0.0, 0, time.perf_counter()
         while time.perf_counter() - t < seconds:
             b = src.next()
@@ -113,7 +106,7 @@ def stream_rate(
             seen += len(b.poses)
             trainer.train_step(b)
         total = time.perf_counter() - t
-        busy = (sum(_cpu_s(p.pid) for p in procs) - cpu0) / total
+        busy = (sum(record.cpu_seconds(p.pid) for p in procs) - cpu0) / total
         return seen / total, waited / total, busy
     finally:
         stop(procs)
@@ -251,8 +244,6 @@ def _check(
         (args.out / "gpu_check.md").write_text("\n".join(table) + "\n")
     if not smoke:  # the figures beside the other benchmarks' (benchmarks/results/)
         import torch
-
-        from benchmarks import record
 
         figures["gpu"] = torch.cuda.get_device_name(0)
         record.write("gpu_check", figures, [record.table("gpu_check", ["measure", "result"],

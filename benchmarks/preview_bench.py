@@ -137,12 +137,6 @@ def _latencies(base: str, urls: list[str], concurrent: int) -> list[float]:
         return list(pool.map(one, urls))
 
 
-def _cpu_s(pid: int) -> float:
-    """A process's CPU seconds so far, user and system, its threads included."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _p(xs: list[float], q: int) -> float:
     return 1000 * statistics.quantiles(xs, n=100)[q - 1]
 
@@ -225,10 +219,10 @@ def main() -> None:
         for r in range(args.rounds):
             for conc in (1, CONCURRENT):
                 for (name, port, urls), server in zip(targets, servers, strict=True):
-                    c0 = _cpu_s(server.pid)
+                    c0 = record.cpu_seconds(server.pid)
                     xs = _latencies(f"http://127.0.0.1:{port}", urls, conc)
                     cpu.setdefault((name, conc), []).append(
-                        1000 * (_cpu_s(server.pid) - c0) / (len(urls) + 4 * conc)
+                        1000 * (record.cpu_seconds(server.pid) - c0) / (len(urls) + 4 * conc)
                     )
                     lat.setdefault((name, conc), []).extend(xs)
                     per_round.setdefault((name, conc), []).append(statistics.median(xs))

@@ -59,6 +59,15 @@ def machine() -> dict[str, Any]:
     }
 
 
+def cpu_seconds(pid: int) -> float:
+    """A process's CPU seconds so far (user and system, its threads included); 0 once gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def table(title: str, columns: list[str], rows: list[list[Any]]) -> dict[str, Any]:
     return {"title": title, "columns": columns, "rows": rows}
 

@@ -214,21 +214,30 @@ class Lookalikes(_Model):
     how: str = Field("", description="how the copies were made")
 
 
+def copy_of(pose: Pose, camera: Camera, groups: Sequence[Lookalikes]) -> tuple[int, int] | None:
+    """(group, copy) whose square holds ``pose``'s whole footprint; None where none does."""
+    corners = footprint_corners(pose, camera)
+    for gi, g in enumerate(groups):
+        for ci, (cx, cy) in enumerate(g.centres):
+            d = np.abs(corners - (cx, cy))
+            if np.all(d[:, 0] <= g.width / 2) and np.all(d[:, 1] <= g.height / 2):
+                return gi, ci
+    return None
+
+
 def modes_of(pose: Pose, camera: Camera, groups: Sequence[Lookalikes]) -> list[tuple[float, float]]:
     """The (x, y) of every pose that gives the same image as ``pose`` (same altitude and
     heading): one a copy where its footprint lies inside a look-alike square, else its own."""
-    corners = footprint_corners(pose, camera)
-    for g in groups:
-        for cx, cy in g.centres:
-            d = np.abs(corners - (cx, cy))
-            if np.all(d[:, 0] <= g.width / 2) and np.all(d[:, 1] <= g.height / 2):
-                return [
-                    (pose.x, pose.y)
-                    if (ox, oy) == (cx, cy)
-                    else (pose.x + (ox - cx), pose.y + (oy - cy))
-                    for ox, oy in g.centres
-                ]
-    return [(pose.x, pose.y)]
+    found = copy_of(pose, camera, groups)
+    if found is None:
+        return [(pose.x, pose.y)]
+    gi, ci = found
+    g = groups[gi]
+    cx, cy = g.centres[ci]
+    return [
+        (pose.x, pose.y) if k == ci else (pose.x + (ox - cx), pose.y + (oy - cy))
+        for k, (ox, oy) in enumerate(g.centres)
+    ]
 
 
 class SceneDescriptor(_Model):

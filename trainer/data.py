@@ -145,12 +145,17 @@ RECEIVE = ("view", "copy", "pinned")
 benchmarks/stream_bench.py measures them side by side."""
 
 
+def _checked_receive(receive: str) -> str:
+    if receive not in RECEIVE:
+        raise TrainerError(f"receive must be one of {', '.join(RECEIVE)}, got {receive!r}")
+    return receive
+
+
 def to_train_batch(b: Batch, receive: str = "copy") -> TrainBatch:
     """A decoded batch as tensors, ``receive`` saying how (``RECEIVE``). A ``view`` of
     arrays that are not writable (a frame built from ``bytes``) is a copy instead: torch has
     no read-only tensors."""
-    if receive not in RECEIVE:
-        raise TrainerError(f"receive must be one of {', '.join(RECEIVE)}, got {receive!r}")
+    _checked_receive(receive)
     if receive == "view" and b.images.flags.writeable and b.poses.flags.writeable:
         images, poses = torch.from_numpy(b.images), torch.from_numpy(b.poses)
     elif receive == "pinned":
@@ -237,9 +242,7 @@ class StreamSource:
         self.replica_timeout_s = replica_timeout_s
         if receive is None:  # pinned memory is for a copy to a GPU, and needs one
             receive = "pinned" if torch.cuda.is_available() else "view"
-        if receive not in RECEIVE:
-            raise TrainerError(f"receive must be one of {', '.join(RECEIVE)}, got {receive!r}")
-        self.receive = receive
+        self.receive = _checked_receive(receive)
         self.rejected: Counter[str] = Counter()
         self._why: dict[str, str] = {}  # reason -> its last message
         self.refused = 0  # handshakes refused (CURVE)

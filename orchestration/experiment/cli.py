@@ -86,6 +86,14 @@ def merge(out: Path, sources: list[Path]) -> str:
     return write_results(out, cfg, rows, runs)
 
 
+def report(path: Path, text: str) -> None:
+    """Print an analysis and write it to ``path`` whole (a temporary file renamed)."""
+    print(text)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def rewrite(out: Path, text: str) -> None:
     """``table --write``: table.md (``text``, recomputed) and every plot, from the folder's
     written results alone."""
@@ -266,34 +274,27 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.count < 1:
                 raise TrainerError(f"--count {args.count}: give at least one sample")
-            text = diagnose(args.folder, args.count)
-            (args.folder / "diagnosis.md").write_text(text)
-            print(text)
+            report(args.folder / "diagnosis.md", diagnose(args.folder, args.count))
             return 0
         if args.command == "modes":
             from orchestration.experiment.modefit import mode_fit
 
-            text = mode_fit(args.folder)
-            (args.folder / "modes.md").write_text(text)
-            print(text)
+            report(args.folder / "modes.md", mode_fit(args.folder))
             return 0
         if args.command == "average":
             from orchestration.experiment.average import average
 
             text = average(args.folders)
-            print(text)
-            if args.out is not None:
+            if args.out is None:
+                print(text)
+            else:
                 args.out.mkdir(parents=True, exist_ok=True)
-                tmp = args.out / "table.md.tmp"
-                tmp.write_text(text)
-                tmp.replace(args.out / "table.md")
+                report(args.out / "table.md", text)
             return 0
         if args.command == "intervals":
             from orchestration.experiment.intervals import intervals
 
-            text = intervals(args.folder, args.resamples, args.seed)
-            (args.folder / "intervals.md").write_text(text)
-            print(text)
+            report(args.folder / "intervals.md", intervals(args.folder, args.resamples, args.seed))
             return 0
         from orchestration.experiment.run import Runner  # torch, only for training
 

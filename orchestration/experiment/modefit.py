@@ -33,22 +33,11 @@ import numpy.typing as npt
 from orchestration.experiment.config import FIX, STARTS, TRIVIAL, fix_sigma
 from orchestration.experiment.results import read_overview
 from orchestration.experiment.tables import TITLES
-from protocols import Camera, Lookalikes, Pose, footprint_corners
+from protocols import Pose, copy_of
 from trainer.errors import TrainerError
 from trainer.predictions import predictions_in, read_predictions
 
 F64 = npt.NDArray[np.float64]
-
-
-def copy_of(pose: Pose, camera: Camera, groups: tuple[Lookalikes, ...]) -> tuple[int, int] | None:
-    """(group, copy) whose square holds ``pose``'s whole footprint; None where none does."""
-    corners = footprint_corners(pose, camera)
-    for gi, g in enumerate(groups):
-        for ci, (cx, cy) in enumerate(g.centres):
-            d = np.abs(corners - (cx, cy))
-            if np.all(d[:, 0] <= g.width / 2) and np.all(d[:, 1] <= g.height / 2):
-                return gi, ci
-    return None
 
 
 def fit(answers: F64, offsets: F64, centres: F64) -> dict[str, float]:
