@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from generator.render.context import Filter, RenderContext
@@ -18,6 +18,7 @@ from generator.scenes.convert import Conversion
 from generator.scenes.tiles import Season, Setup
 from protocols import Camera
 from protocols.defaults import ALTITUDE_RANGE, HFOV_DEG, PREVIEW_PORT, REPLY_ADDRESS, STREAM_ADDRESS
+from protocols.looks import BOUNDS, Augmentation, Range, check_range
 from protocols.settings import listish, load
 
 if TYPE_CHECKING:
@@ -35,6 +36,24 @@ ENV_PREFIX = "HINTED_"
 
 # a place on the region's side, 0 (the top or left edge) to 1
 Fraction = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+Pair = Annotated[Range, NoDecode]
+
+# the looks' settings by their Augmentation names: augment_brightness is brightness, ...
+LOOK_NAMES = {
+    "augment_brightness": "brightness", "augment_contrast": "contrast",
+    "augment_gamma": "gamma", "augment_channel_spread": "channel_spread",
+    "augment_saturation": "saturation", "augment_haze": "haze", "augment_blur": "blur",
+    "augment_noise": "noise", "augment_transfer": "transfer",
+    "clouds": "cloud_probability", "clouds_cover": "cloud_cover",
+    "clouds_thickness": "cloud_thickness", "clouds_sun_azimuth_deg": "sun_azimuth_deg",
+    "clouds_sun_elevation_deg": "sun_elevation_deg", "clouds_height_m": "cloud_height_m",
+}  # fmt: skip
+
+
+def _look(name: str) -> Any:
+    """A look setting's field: the default and description of its Augmentation field."""
+    f = Augmentation.model_fields[LOOK_NAMES[name]]
+    return Field(f.default, description=f.description)
 
 
 class GeneratorSettings(BaseSettings):
@@ -102,6 +121,32 @@ class GeneratorSettings(BaseSettings):
         "pixel) or fast (one bilinear warp per octave, aliases within an octave); rates and "
         "memory: benchmarks/render_bench.py",
     )
+    # the training samples' looks (generator/render/looks.py, clouds.py): off by default
+    augment: bool = Field(
+        False,
+        description="photometric augmentation of the training stream's crops, each sample's "
+        "drawn from its seed from the augment_* ranges (evaluation sets never)",
+    )
+    augment_brightness: Pair = _look("augment_brightness")
+    augment_contrast: Pair = _look("augment_contrast")
+    augment_gamma: Pair = _look("augment_gamma")
+    augment_channel_spread: float = _look("augment_channel_spread")
+    augment_saturation: Pair = _look("augment_saturation")
+    augment_haze: Pair = _look("augment_haze")
+    augment_blur: Pair = _look("augment_blur")
+    augment_noise: Pair = _look("augment_noise")
+    augment_transfer: float = _look("augment_transfer")
+    clouds: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="the chance a training sample is under synthetic clouds (0: none)",
+    )
+    clouds_cover: Pair = _look("clouds_cover")
+    clouds_thickness: Pair = _look("clouds_thickness")
+    clouds_sun_azimuth_deg: Pair = _look("clouds_sun_azimuth_deg")
+    clouds_sun_elevation_deg: Pair = _look("clouds_sun_elevation_deg")
+    clouds_height_m: Pair = _look("clouds_height_m")
     # which scenes train and test (the paper's setups)
     train_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
     test_seasons: Annotated[tuple[Season, ...] | None, NoDecode] = None
@@ -179,7 +224,11 @@ class GeneratorSettings(BaseSettings):
             return ALTITUDE_PRESETS[str(v[0]).lower()]
         return listish(v)
 
-    @field_validator("percentiles", "train_seasons", "test_seasons", mode="before")
+    @field_validator(
+        "percentiles", "train_seasons", "test_seasons",
+        *(n for n in LOOK_NAMES if n not in ("augment_channel_spread", "augment_transfer", "clouds")),
+        mode="before",
+    )  # fmt: skip
     @classmethod
     def _lists(cls, v: Any) -> Any:
         return listish(v)
@@ -209,6 +258,20 @@ class GeneratorSettings(BaseSettings):
         return v
 
     @property
+    def augmentation(self) -> Augmentation | None:
+        """The training samples' looks, from the augment_* and clouds_* settings (a bad range
+        is named by its setting); None where both are off."""
+        if not self.augment and self.clouds == 0:
+            return None
+        values = {a: getattr(self, n) for n, a in LOOK_NAMES.items()}
+        return Augmentation(photometric=self.augment, **values)
+
+    @field_validator(*(n for n in LOOK_NAMES if LOOK_NAMES[n] in BOUNDS))
+    @classmethod
+    def _within(cls, v: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        return check_range(LOOK_NAMES[str(info.field_name)], v)
+
+    @property
     def preview_limits(self) -> ServerLimits:
         """The preview server's bounds (protocols/serving.py)."""
         from protocols.serving import ServerLimits
@@ -225,7 +288,9 @@ class GeneratorSettings(BaseSettings):
     @property
     def render(self) -> RenderContext:
         """What every part of the service renders with (one object, generator/render/context.py)."""
-        return RenderContext(self.camera, self.altitude, self.max_invalid, self.filter)
+        return RenderContext(
+            self.camera, self.altitude, self.max_invalid, self.filter, self.augmentation
+        )
 
     @property
     def camera(self) -> Camera:
@@ -254,6 +319,7 @@ SOURCE_FIELDS = (
     "max_cloud_cover", "split_seed",
 )  # fmt: skip
 CAMERA_FIELDS = ("width", "height", "hfov_deg", "altitude", "max_invalid", "filter")
+LOOK_FIELDS = ("augment", *LOOK_NAMES)
 STREAM_FIELDS = (
     "seed", "replica_id", "batch_size", "stream_address", "stream_bind", "send_hwm", "sndbuf",
     "max_batches", "log_interval_s", "curve_keys",
@@ -264,7 +330,9 @@ PREVIEW_FIELDS = (
     "preview_max_requests", "preview_max_per_client", "preview_timeout_s", "runs", "localize_url",
 )  # fmt: skip
 # what `hinted-generator run` (and `serve`) read: every part of the service
-RUN_FIELDS = (*SOURCE_FIELDS, *CAMERA_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS)
+RUN_FIELDS = (
+    *SOURCE_FIELDS, *CAMERA_FIELDS, *LOOK_FIELDS, *STREAM_FIELDS, *REPLY_FIELDS, *PREVIEW_FIELDS
+)  # fmt: skip
 
 
 def load_settings(config_file: Path | None = None, **flags: Any) -> GeneratorSettings:

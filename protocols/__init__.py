@@ -35,6 +35,7 @@ from protocols.frames import (
     encode_request,
     first_error,
 )
+from protocols.looks import Augmentation, CloudLayer, Look
 from protocols.pose import (
     POSE_FIELDS,
     PROTOCOL_VERSION,
@@ -67,13 +68,16 @@ __all__ = [
     "REPLY_ADDRESS",
     "STREAM_ADDRESS",
     "TARGET_FIELDS",
+    "Augmentation",
     "Batch",
     "BatchHeader",
     "Bounds",
     "Camera",
+    "CloudLayer",
     "ConversionRecord",
     "ErrorReply",
     "FrameError",
+    "Look",
     "Lookalikes",
     "ModelKind",
     "Overview",

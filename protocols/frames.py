@@ -18,19 +18,21 @@ nothing that crosses a socket is pickled. Decoding never trusts the sender:
 every inconsistency raises ``FrameError`` with a reason a receiver can count.
 
 Versions. Every frame says its protocol version, and that version is the lowest that can
-carry what the frame holds: a batch whose samples carry modes (``SampleInfo.modes``) is
-version 4, every other frame version 3. So:
+carry what the frame holds: a batch whose samples carry a look or whose header carries an
+augmentation (``protocols.looks``), and a render request for clouds, are version 5; a
+batch whose samples carry modes (``SampleInfo.modes``) and nothing of 5 is version 4;
+every other frame version 3. So:
 
 - a reader accepts every version from ``OLDEST_VERSION`` (3) to its own
-  (``PROTOCOL_VERSION``, 4): a newer reader reads an older sender's frames;
+  (``PROTOCOL_VERSION``, 5): a newer reader reads an older sender's frames;
 - a frame of a newer version than the reader's is refused as ``wrong-version`` in one
   line saying that the sender is newer (upgrade the reader); one older than
   ``OLDEST_VERSION``, that the sender is older (upgrade the sender). A reader of version
   3 (before 4 existed) refuses anything but 3 in its own line, "frame has protocol version
   4, this side speaks 3": a newer generator still feeds it one-valued batches, and a
   many-valued batch is refused by version, not as an unknown key;
-- a frame that holds what its version cannot carry (modes in a version-3 batch) is
-  refused as ``bad-header``.
+- a frame that holds what its version cannot carry (modes in a version-3 batch, a look in
+  a version-4 one) is refused as ``bad-header``.
 
 ``tests/test_frames.py`` holds both directions, the old reader taken from git history.
 """
@@ -55,6 +57,7 @@ from pydantic import (
     model_validator,
 )
 
+from protocols.looks import Augmentation, Look
 from protocols.pose import (
     POSE_FIELDS,
     PROTOCOL_VERSION,
@@ -67,9 +70,11 @@ from protocols.pose import (
 
 OLDEST_VERSION: Literal[3] = 3
 """The oldest protocol version a reader of this release accepts."""
-Version = Literal[3, 4]
+Version = Literal[3, 4, 5]
 MODES_VERSION: Literal[4] = 4
 """The version a batch needs once a sample carries modes."""
+LOOKS_VERSION: Literal[5] = 5
+"""The version a frame needs once it carries a look, an augmentation or clouds."""
 POSE_DTYPE = np.dtype("<f8")
 Buffer = bytes | bytearray | memoryview | Any  # anything with the buffer protocol (zmq.Frame too)
 
@@ -96,22 +101,29 @@ class SampleInfo(_Model):
         description="(x, y) of every pose that gives this image (a look-alike place's copies, "
         "its own among them); empty: only its own",
     )
+    look: Look | None = Field(
+        None, description="how the crop was made to look (augmentation, clouds); unset: as is"
+    )
 
     @model_serializer(mode="wrap")
-    def _no_empty_modes(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """A one-valued sample's header entry stays {scene_id, seed}: what readers from before
-        modes existed accept (their SampleInfo forbids unknown keys)."""
+    def _no_empty_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """A one-valued, unaugmented sample's header entry stays {scene_id, seed}: what
+        readers from before modes and looks existed accept (their SampleInfo forbids unknown
+        keys)."""
         out: dict[str, Any] = handler(self)
         if not self.modes:
             out.pop("modes", None)
+        if self.look is None:
+            out.pop("look", None)
         return out
 
 
 class BatchHeader(_Model):
     version: Version = Field(
         OLDEST_VERSION,
-        description="the lowest that carries the header: 4 where a sample has modes, else 3 "
-        "(set from the samples when not given)",
+        description="the lowest that carries the header: 5 where it has an augmentation or a "
+        "sample a look, 4 where a sample has modes, else 3 (set from the samples when not "
+        "given)",
     )
     kind: Literal["batch"] = "batch"
     region: str
@@ -130,6 +142,9 @@ class BatchHeader(_Model):
     pose_fields: tuple[str, str, str, str] = POSE_FIELDS
     samples: tuple[SampleInfo, ...]
     request_id: str | None = Field(None, description="set on the reply to a render request")
+    augmentation: Augmentation | None = Field(
+        None, description="what the sending replica draws its samples' looks from; unset: none"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -137,12 +152,20 @@ class BatchHeader(_Model):
         """A header built without a version gets the lowest that carries it."""
         if isinstance(data, dict) and "version" not in data:
             samples = data.get("samples") or ()
-            many = any(
-                (s.modes if isinstance(s, SampleInfo) else isinstance(s, dict) and s.get("modes"))
-                for s in samples
+            many = any(_field_of(s, "modes") for s in samples)
+            looks = data.get("augmentation") is not None or any(
+                _field_of(s, "look") for s in samples
             )
-            data = {**data, "version": MODES_VERSION if many else OLDEST_VERSION}
+            version = LOOKS_VERSION if looks else MODES_VERSION if many else OLDEST_VERSION
+            data = {**data, "version": version}
         return data
+
+    @model_serializer(mode="wrap")
+    def _no_empty_augmentation(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)  # an older reader's header has no such key
+        if self.augmentation is None:
+            out.pop("augmentation", None)
+        return out
 
     @model_validator(mode="after")
     def _consistent(self) -> BatchHeader:
@@ -150,6 +173,13 @@ class BatchHeader(_Model):
             raise ValueError(
                 f"samples carry modes in a version {self.version} header; modes need protocol "
                 f"version {MODES_VERSION}"
+            )
+        if self.version < LOOKS_VERSION and (
+            self.augmentation is not None or any(s.look for s in self.samples)
+        ):
+            raise ValueError(
+                f"a version {self.version} header carries looks or an augmentation; they need "
+                f"protocol version {LOOKS_VERSION}"
             )
         n, h, w, c = self.image_shape
         if n != self.batch_size or len(self.samples) != self.batch_size:
@@ -181,9 +211,40 @@ class RenderRequest(_Model):
     count: int | None = Field(None, ge=1, le=4096)
     split: Split = Split.test
     camera: Camera | None = None
+    clouds: tuple[float, float] | None = Field(
+        None,
+        description="every crop under clouds of a cover drawn from this range (fractions, "
+        "e.g. (0, 0.1)); unset: as the scenes are",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lowest_version(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "version" not in data and data.get("clouds") is not None:
+            data = {**data, "version": LOOKS_VERSION}
+        return data
+
+    @model_serializer(mode="wrap")
+    def _no_empty_clouds(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        if self.clouds is None:
+            out.pop("clouds", None)
+        return out
 
     @model_validator(mode="after")
     def _one_way(self) -> RenderRequest:
+        if self.clouds is not None:
+            low, high = self.clouds
+            if not 0 <= low <= high <= 1:
+                raise ValueError(
+                    f"clouds must be a cover range 0 <= low <= high <= 1, got {self.clouds}"
+                )
+            if self.poses is not None:
+                raise ValueError("clouds are for a drawn set (seed and count), not explicit poses")
+            if self.version < LOOKS_VERSION:
+                raise ValueError(
+                    f"clouds need protocol version {LOOKS_VERSION}, got {self.version}"
+                )
         explicit = self.poses is not None
         drawn = self.seed is not None or self.count is not None
         if explicit == drawn:
@@ -232,6 +293,13 @@ class ErrorReply(_Model):
     request_id: str = ""
     reason: str
     message: str
+
+
+def _field_of(sample: Any, name: str) -> Any:
+    """A sample's field, whether it is a SampleInfo or the dict it is built from."""
+    if isinstance(sample, SampleInfo):
+        return getattr(sample, name)
+    return sample.get(name) if isinstance(sample, dict) else None
 
 
 Request = RenderRequest | OverviewRequest

@@ -28,10 +28,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from protocols.defaults import HFOV_DEG, HFOV_RANGE
 
-PROTOCOL_VERSION: Literal[4] = 4  # 4: a batch header's samples may carry their modes
+PROTOCOL_VERSION: Literal[5] = 5  # 5: looks (augmentation, clouds) in batches and requests
 """The newest wire version this side reads and writes, bumped whenever a frame can carry
 something an older reader would refuse (2: the camera in the batch header, the pose once per
-sample, in the pose array only; 3: batch headers carry the CRS; 4: ``SampleInfo.modes``).
+sample, in the pose array only; 3: batch headers carry the CRS; 4: ``SampleInfo.modes``;
+5: ``SampleInfo.look``, ``BatchHeader.augmentation`` and ``RenderRequest.clouds``).
 ``protocols.frames`` says which versions each side accepts (``OLDEST_VERSION``)."""
 
 POSE_FIELDS = ("x", "y", "altitude", "yaw")

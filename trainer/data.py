@@ -39,6 +39,7 @@ from zmq.utils.monitor import recv_monitor_message
 
 from protocols import (
     STREAM_ADDRESS,
+    Augmentation,
     Batch,
     BatchHeader,
     Camera,
@@ -76,6 +77,9 @@ class TrainBatch:
     wait_s: float = 0.0  # how long the consumer waited for it
     camera: Camera | None = None  # the camera that took the images (from the frame header)
     crs: str | None = None  # the CRS of the poses' x and y (from the frame header)
+    # what the sending generator drew its crops' looks from (from the frame header): None,
+    # crops as the scenes are
+    augmentation: Augmentation | None = None
 
 
 @runtime_checkable
@@ -172,6 +176,7 @@ def to_train_batch(b: Batch, receive: str = "copy") -> TrainBatch:
         [s.scene_id for s in b.header.samples],
         camera=b.header.camera,
         crs=b.header.crs,
+        augmentation=b.header.augmentation,
     )
 
 
@@ -672,16 +677,20 @@ def request_eval_set(
     curve: CurveKeys | None = None,
     split: Split = Split.test,
     gone: Callable[[], str | None] | None = None,
+    clouds: tuple[float, float] | None = None,
 ) -> Batch:
     """A fixed evaluation set of the test scenes (or ``split``) from a generator's render
-    server; ``gone`` as for ``_ask``."""
+    server; ``gone`` as for ``_ask``; ``clouds``: the same samples, each under synthetic
+    clouds of a cover drawn from this range."""
     parts: list[Batch] = []
     t0 = time.monotonic()
     bar = tqdm(total=count, desc="evaluation set", unit="crop", disable=not sys.stderr.isatty())
     for start in range(0, count, chunk):
         n = min(chunk, count - start)
         # chunks are sub-sets drawn from their own seeds: the same (seed, count) gives the same set
-        req = RenderRequest(seed=seed + start, count=n, split=split, request_id=f"eval-{start}")
+        req = RenderRequest(
+            seed=seed + start, count=n, split=split, request_id=f"eval-{start}", clouds=clouds
+        )
         frames = _ask(address, req, timeout_s, curve, "the evaluation set", gone)
         try:
             parts.append(decode_reply(frames))

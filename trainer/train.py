@@ -9,6 +9,7 @@ states, the data source's position and the full run config.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import os
@@ -29,7 +30,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from protocols import Camera, first_error
+from protocols import Augmentation, Camera, first_error
 from trainer.board import log_crops, log_row, open_board
 from trainer.config import DataSource, RefineConfig, TrainConfig, upgrade
 from trainer.data import BatchSource, TrainBatch, collect_poses
@@ -225,6 +226,9 @@ class Trainer:
         self.skipped: Counter[str] = Counter()  # batches or steps not trained on, by reason
         self.camera: Camera | None = None  # the first trained batch's; saved with checkpoints
         self.crs: str | None = None  # the CRS of the poses, where the frames say (localization)
+        # the batches trained by the augmentation their generator drew looks from ("": none),
+        # saved with checkpoints: a checkpoint says what its crops went through
+        self.looks: dict[str, int] = {}
         self._bad_in_a_row = 0
         self._saved_step = -1
         self._stop = threading.Event()
@@ -318,6 +322,10 @@ class Trainer:
             # (which accepts this camera only) need it
             "camera": self.camera.model_dump() if self.camera is not None else None,
             "crs": self.crs,
+            "looks": [
+                {"augmentation": json.loads(k) if k else None, "batches": n}
+                for k, n in self.looks.items()
+            ],
         }
 
     def finite(self) -> bool:
@@ -351,6 +359,14 @@ class Trainer:
         self.aug_gen.set_state(rng["augment"])
         self.source.load_state_dict(state["source"])
         self.crs = state.get("crs") or None
+        self.looks = {  # a checkpoint from before looks were recorded: none recorded
+            (
+                Augmentation.model_validate(e["augmentation"]).model_dump_json()
+                if e["augmentation"]
+                else ""
+            ): int(e["batches"])
+            for e in state.get("looks", [])
+        }
         if state.get("camera"):
             self.camera = Camera.model_validate(state["camera"])
             use = getattr(self.source, "use_camera", None)
@@ -422,6 +438,8 @@ class Trainer:
             return None
         if self.crs is None and b.crs:
             self.crs = b.crs
+        look = b.augmentation.model_dump_json() if b.augmentation is not None else ""
+        self.looks[look] = self.looks.get(look, 0) + 1
         hint, plan = None, None
         if model.cfg.hinted:
             around = hint_targets(self.cfg.hint_noise, targets(poses.double()), self.hint_gen)

@@ -22,11 +22,13 @@ import numpy.typing as npt
 from generator.errors import RegionError
 from generator.render.camera import PoseSampler
 from generator.render.context import RenderContext
+from generator.render.looks import LookPainter, draw_look
 from generator.render.renderer import Renderer
 from generator.render.rungs import limit_rungs, prepare_rungs
 from generator.scenes.cache import PreparedScene
 from generator.scenes.regions import Region
-from protocols import BatchHeader, Camera, Pose, SampleInfo, Split, modes_of, poses_array
+from protocols import BatchHeader, Camera, Look, Pose, SampleInfo, Split, modes_of, poses_array
+from protocols.looks import Augmentation
 
 
 @dataclass(frozen=True)
@@ -37,11 +39,12 @@ class Sample:
     pose: Pose
     seed: int
     modes: tuple[tuple[float, float], ...] = ()  # where the same image is seen; () only here
+    look: Look | None = None  # how its crop is made to look; None: as the scene is
 
     @property
     def info(self) -> SampleInfo:
         """What the header records of it (the pose goes in the pose array)."""
-        return SampleInfo(scene_id=self.scene_id, seed=self.seed, modes=self.modes)
+        return SampleInfo(scene_id=self.scene_id, seed=self.seed, modes=self.modes, look=self.look)
 
 
 def new_replica_id() -> str:
@@ -68,7 +71,8 @@ def eval_seeds(seed: int, count: int) -> list[int]:
 
 
 class BatchMaker:
-    """Draws samples from seeds over a set of scenes and renders them into batches."""
+    """Draws samples from seeds over a set of scenes and renders them into batches, each
+    sample given a look where the render context has an augmentation."""
 
     def __init__(
         self, region: Region, render: RenderContext, *, split: Split | None = Split.train
@@ -93,6 +97,10 @@ class BatchMaker:
             name=region.name,
         )
         self.renderers = {s.id: Renderer(s, render) for s in region.scenes}
+        self.augmentation: Augmentation | None = render.augmentation
+        if self.augmentation is not None and not self.augmentation.drawn:
+            self.augmentation = None
+        self.painter = LookPainter({s.id: s for s in region.scenes}, camera)
         for s in region.scenes:  # the ladder filter's rungs: these altitudes' only
             limit_rungs(s, render)
         for s in self.scenes:  # and built ahead of the stream
@@ -108,12 +116,18 @@ class BatchMaker:
         if scene.descriptor.lookalikes:  # a many-valued truth, known by construction
             found = modes_of(pose, self.camera, scene.descriptor.lookalikes)
             modes = tuple(found) if len(found) > 1 else ()
-        return Sample(scene_id=scene.id, pose=pose, seed=seed, modes=modes)
+        look = None
+        if self.augmentation is not None:  # another date of this split may lend its colours
+            others = [s.id for s in self.scenes if s.id != scene.id]
+            look = draw_look(self.augmentation, seed, others)
+        return Sample(scene_id=scene.id, pose=pose, seed=seed, modes=modes, look=look)
 
     def render(self, samples: Sequence[Sample], out: npt.NDArray[np.uint8]) -> None:
         for i, s in enumerate(samples):
             # poses from the sampler are valid in every scene of the region: no second check
             self.renderers[s.scene_id].render(s.pose, out=out[i], max_invalid=None)
+            if s.look is not None:
+                self.painter.apply(out[i], s.look, s.pose, s.scene_id, s.seed)
 
     def batch(
         self,
@@ -150,6 +164,7 @@ class BatchMaker:
             stream_seed,
             request_id,
             self.region.grid.crs,
+            self.augmentation,
         )
 
 
@@ -162,6 +177,7 @@ def make_header(
     stream_seed: int = 0,
     request_id: str | None = None,
     crs: str | None = None,
+    augmentation: Augmentation | None = None,
 ) -> BatchHeader:
     return BatchHeader(
         region=region,
@@ -174,4 +190,5 @@ def make_header(
         image_shape=(len(samples), camera.height, camera.width, 3),
         samples=tuple(samples),
         request_id=request_id,
+        augmentation=augmentation,
     )

@@ -30,6 +30,7 @@ from zmq.utils.monitor import recv_monitor_message
 
 from generator.errors import GeneratorError, UnknownSceneError
 from generator.render.context import RenderContext
+from generator.render.looks import only_clouds
 from generator.render.renderer import Renderer, overview
 from generator.scenes.regions import Region
 from generator.serve.batches import BatchMaker, batch_seeds, eval_seeds, make_header
@@ -344,17 +345,24 @@ class RenderServer:
         self.max_count = max_count
         self.stats = stats or StreamStats()
         self.ctx = context or zmq.Context.instance()
-        self._makers: OrderedDict[tuple[Split, Camera], BatchMaker] = OrderedDict()
+        self._makers: OrderedDict[tuple[Split, Camera, tuple[float, float] | None], BatchMaker] = (
+            OrderedDict()
+        )
         self.endpoint = socket_opts.address
         self._sock: zmq.Socket[bytes] | None = None
 
-    def _maker(self, split: Split, camera: Camera) -> BatchMaker:
-        """The batch maker of a (split, camera), from a small LRU cache: every distinct camera
-        a client asks for costs a sampler, and clients may ask for many."""
-        key = (split, camera)
+    def _maker(
+        self, split: Split, camera: Camera, clouds: tuple[float, float] | None = None
+    ) -> BatchMaker:
+        """The batch maker of a (split, camera, clouds), from a small LRU cache: every
+        distinct camera a client asks for costs a sampler, and clients may ask for many. An
+        evaluation set takes none of the training looks, only the clouds it asks for."""
+        key = (split, camera, clouds)
         maker = self._makers.pop(key, None)
         if maker is None:
-            maker = BatchMaker(self.region, replace(self.render, camera=camera), split=split)
+            looks = only_clouds(clouds, self.render.augmentation) if clouds is not None else None
+            ctx = replace(self.render, camera=camera, augmentation=looks)
+            maker = BatchMaker(self.region, ctx, split=split)
         self._makers[key] = maker  # most recent last
         while len(self._makers) > MAX_CAMERAS:
             self._makers.pop(next(iter(self._makers)))
@@ -439,7 +447,7 @@ class RenderServer:
             )
             return encode_batch(header, images, poses_array(req.poses))
         assert req.seed is not None and req.count is not None
-        maker = self._maker(req.split, camera)
+        maker = self._maker(req.split, camera, req.clouds)
         out = np.empty((req.count, camera.height, camera.width, 3), np.uint8)
         header, poses = maker.batch(
             eval_seeds(req.seed, req.count),

@@ -45,6 +45,30 @@ def fix_sigma(start: str) -> float | None:
     return None
 
 
+def cloudy_start(cover: tuple[float, float], train: bool = False) -> str:
+    """The row set of a cloudy evaluation set (``cloudy``): the clear set's samples, each
+    under synthetic clouds of a cover drawn from ``cover`` (fractions)."""
+    base = "uninformed-train" if train else "uninformed"
+    return f"{base}-clouds-{100 * cover[0]:g}-{100 * cover[1]:g}%"
+
+
+def cloud_cover(start: str) -> tuple[float, float] | None:
+    """The cover range of a cloudy row set's name, or None for another row set."""
+    _, sep, rest = start.partition("-clouds-")
+    if not sep or not rest.endswith("%"):
+        return None
+    try:
+        low, high = (float(v) / 100 for v in rest[:-1].split("-"))
+    except ValueError:
+        return None
+    return low, high
+
+
+def on_training_dates(start: str) -> bool:
+    """Whether a row set's samples are the training dates' held-out poses."""
+    return start.split("-clouds-")[0].endswith("-train")
+
+
 CONSENSUS: tuple[Choose, ...] = ("consensus",)
 
 
@@ -156,6 +180,10 @@ class ExperimentConfig(BaseModel):
     # more informed starts, one row set each (informed-SIGMAm), with fixes this many metres
     # off (a prior as a fraction of a many-valued region's copy spacing, say)
     informed_more: list[float] = Field(default_factory=list)
+    # cloudy row sets (issue 42): the test set and the training dates' held-out set again, the
+    # same samples each under synthetic clouds of a cover drawn from each range (fractions,
+    # e.g. [0, 0.1]); the render server draws them, never the training stream's looks
+    cloudy: list[tuple[float, float]] = Field(default_factory=list)
     device: str | None = None
     timeout: float = Field(600.0, gt=0, description="seconds without data before giving up")
     whitening_poses: int = Field(10_000, ge=1000)

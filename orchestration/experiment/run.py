@@ -26,10 +26,13 @@ from orchestration.experiment.config import (
     DatasetSection,
     ExperimentConfig,
     ModelSpec,
+    cloud_cover,
+    cloudy_start,
     compatible_configs,
     fix_sigma,
     informed_start,
     multi_labels,
+    on_training_dates,
     read_config,
     slug,
     sweep_specs,
@@ -101,6 +104,7 @@ class Runner:
         self.train_set: PosedSet | None = None
         # each evaluation sample's modes, by split (a many-valued truth: trainer/modes.py)
         self.modes: dict[Split, list[tuple[tuple[float, float], ...]]] = {}
+        self.cloudy: dict[str, EvalSet] = {}  # the cloudy row sets' samples (cloudy_sets)
         if cfg.dataset is not None:
             from trainer.posed import has_test_split, read_dataset
 
@@ -117,6 +121,10 @@ class Runner:
         self.starts = tuple(s for s in STARTS if self.kind == "aerial" or s != "informed")
         if self.kind == "aerial":
             self.starts += tuple(informed_start(sigma) for sigma in cfg.informed_more)
+            if cfg.dataset is None:
+                self.starts += tuple(
+                    cloudy_start(c, train) for c in cfg.cloudy for train in (False, True)
+                )
 
     def watch(self) -> str | None:
         """Polled in every wait (evaluation sets, overviews, data): a signal stops the wait at
@@ -125,14 +133,20 @@ class Runner:
             raise Interrupted("stopped by a signal while waiting")
         return self.gone() if self.gone is not None else None
 
-    def eval_set(self, split: Split = Split.test) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+    def eval_set(
+        self, split: Split = Split.test, clouds: tuple[float, float] | None = None
+    ) -> tuple[torch.Tensor, np.ndarray, list[str]]:
         """One fixed set of samples for every model and seed (cached in --out).
 
         On the training scenes the poses are drawn from another seed than any training
         sample's, so they are held out (poses of the training dates, not their images), and
-        from ``train_eval_seed``, so they are not the test set's poses either.
+        from ``train_eval_seed``, so they are not the test set's poses either. ``clouds``: the
+        same samples (the same seeds), each under clouds of a cover drawn from the range.
         """
-        path = self.out / ("eval_set.npz" if split == Split.test else f"eval_set_{split.value}.npz")
+        name = "eval_set" if split == Split.test else f"eval_set_{split.value}"
+        if clouds is not None:
+            name += f"_clouds-{100 * clouds[0]:g}-{100 * clouds[1]:g}"
+        path = self.out / f"{name}.npz"
         if path.exists():
             z = np.load(path)
             # each sample's modes (look-alike places; none in a set cached before they were)
@@ -148,6 +162,7 @@ class Runner:
             timeout_s=self.cfg.timeout,
             split=split,
             gone=self.watch,
+            clouds=clouds,
         )
         images, poses = np.array(b.images), np.array(b.poses)
         scenes = [s.scene_id for s in b.header.samples]
@@ -179,6 +194,16 @@ class Runner:
             self.posed[split] = images, poses, [data.scene] * len(data)
         return self.posed[split]
 
+    def cloudy_sets(self) -> dict[str, EvalSet]:
+        """The cloudy row sets' samples, by row set (``cloudy``)."""
+        out = {}
+        for start in self.starts:
+            cover = cloud_cover(start)
+            if cover is not None:
+                split = Split.train if on_training_dates(start) else Split.test
+                out[start] = self.eval_set(split, cover)
+        return out
+
     @contextlib.contextmanager
     def data(self, seed: int) -> Iterator[tuple[EvalSet, EvalSet]]:
         """The test set and the training scenes' set while ``seed``'s data source runs: the
@@ -198,6 +223,7 @@ class Runner:
         try:
             test = self.eval_set()
             held_out = self.eval_set(Split.train)
+            self.cloudy = self.cloudy_sets()
             self.keep_overview(test[2])
             yield test, held_out
         finally:
@@ -350,8 +376,11 @@ class Runner:
                         rows += self._rows(
                             seed, TRIVIAL, "uninformed-train", t_train, held_out[2], None
                         )
+                        for start, (_, c_poses, c_scenes) in self.cloudy.items():
+                            t_cloudy = trivial_baseline(mean_t, c_poses)
+                            rows += self._rows(seed, TRIVIAL, start, t_cloudy, c_scenes, None)
                     for start in self.starts:
-                        imgs, ps, scn = (
+                        imgs, ps, scn = self.cloudy.get(start) or (
                             held_out if start.endswith("-train") else (images, poses, scenes)
                         )
                         r = evaluate(
@@ -411,7 +440,8 @@ class Runner:
             r, seed=seed, start=start, scenes=scenes, model=model,
             iterations=zeros if iters is None else iters,
         )  # fmt: skip
-        modes = self.modes.get(Split.train if start.endswith("-train") else Split.test, [])
+        # a cloudy set's samples are its clear set's, modes and all
+        modes = self.modes.get(Split.train if on_training_dates(start) else Split.test, [])
         if "lateral_m" in r.errors:
             add_mode_columns(rows, r, modes)
         return rows

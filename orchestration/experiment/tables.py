@@ -11,7 +11,16 @@ from typing import Any
 
 import numpy as np
 
-from orchestration.experiment.config import FIX, STARTS, TRIVIAL, Reference, fix_sigma, read_config
+from orchestration.experiment.config import (
+    FIX,
+    STARTS,
+    TRIVIAL,
+    Reference,
+    cloud_cover,
+    fix_sigma,
+    on_training_dates,
+    read_config,
+)
 from trainer.errors import TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF
 from trainer.predictions import predictions_in, read_predictions
@@ -166,19 +175,34 @@ def render_tables(
         {v["start"] for v in summary.values() if fix_sigma(v["start"]) is not None},
         key=lambda x: fix_sigma(x) or 0.0,
     )
+    more += sorted(  # the cloudy sets: the test scenes' first, each by its cover
+        {v["start"] for v in summary.values() if cloud_cover(v["start"]) is not None},
+        key=lambda x: (on_training_dates(x), cloud_cover(x)),
+    )
     for start in (*STARTS, *more):
         if not any(v["start"] == start for v in summary.values()):
             continue  # a run from before this row set existed, or none of posed 6-DoF images
         trivial = summary.get(f"{start}|{TRIVIAL}")
         fix = summary.get(f"{start}|{FIX}")
         head = " | ".join(title for title, _, _ in columns)
-        sigma = fix_sigma(start)
-        title = (
-            f"Test scenes, informed first hint (a position fix {sigma:,.0f} m off), refined "
-            "until it converges"
-            if sigma is not None
-            else (TITLES_POSED if posed else TITLES)[start]
-        )
+        sigma, cover = fix_sigma(start), cloud_cover(start)
+        if sigma is not None:
+            title = (
+                f"Test scenes, informed first hint (a position fix {sigma:,.0f} m off), refined "
+                "until it converges"
+            )
+        elif cover is not None:
+            where = (
+                "Training scenes (held-out poses of the training dates)"
+                if on_training_dates(start)
+                else "Test scenes"
+            )
+            title = (
+                f"{where} under synthetic clouds ({100 * cover[0]:g}-{100 * cover[1]:g} % "
+                "cover, the same samples as the clear set's), uninformed first hint"
+            )
+        else:
+            title = (TITLES_POSED if posed else TITLES)[start]
         lines = [
             f"### {title}",
             "",
