@@ -14,7 +14,9 @@ Run on demand (``make bench``), never in the tests. It
    bounding box, conversion to 8 bits, cv2 rotation, INTER_AREA resize), in
    alternating rounds so all see the same machine load, and prints the rates and
    their ratios: 224 x 224 crops at 2-3 km (the default camera), then 64 x 64 at
-   300-600 m (the experiments' setting);
+   300-600 m (the experiments' setting); and the ladder again with each crop given a
+   training look (the default photometric augmentation; clouds over every crop), whose
+   cost over the render alone is taken per round, side by side;
 5. starts two processes that render from the one cached scene and reads each
    one's proportional set size (PSS) from ``/proc/PID/smaps_rollup``.
 
@@ -46,12 +48,13 @@ from benchmarks.record import table  # noqa: E402
 from generator.render.camera import PoseSampler, half_extent  # noqa: E402
 from generator.render.context import RenderContext  # noqa: E402
 from generator.render.ladder import LADDER_STEPS, LADDER_VERSION, rungs_for  # noqa: E402
+from generator.render.looks import LookPainter, draw_look, only_clouds  # noqa: E402
 from generator.render.renderer import Renderer, warp_matrix  # noqa: E402
 from generator.render.rungs import prepare_rungs  # noqa: E402
 from generator.scenes.cache import PreparedScene, SceneCache  # noqa: E402
 from generator.scenes.regions import load_scene  # noqa: E402
 from generator.scenes.sources import SceneSource  # noqa: E402
-from protocols import Camera, Pose  # noqa: E402
+from protocols import Augmentation, Camera, Look, Pose  # noqa: E402
 
 CAMERA = Camera()  # 224 x 224, 100 degrees
 ALTITUDES = (2000.0, 3000.0)
@@ -141,13 +144,31 @@ def child_speed(args: argparse.Namespace) -> None:
     conv = scene.descriptor.conversion
     assert conv is not None
     naive_poses = poses[: args.naive_crops]
-    rates: dict[str, list[float]] = {k: [] for k in ("fast", "checked", "exact", "ladder", "naive")}
+    rates: dict[str, list[float]] = {
+        k: [] for k in ("fast", "checked", "exact", "ladder", "naive", "looks", "clouds")
+    }
+    # the training looks (generator/render/looks.py): the default photometric augmentation, its
+    # colour transfer from a second "date" (the same scene under another id: the cost is the
+    # same), and clouds over every crop at the default cover (0-30 %), each drawn per pose
+    painter = LookPainter({scene.id: scene, "other-date": scene}, camera)
+    photometric = [draw_look(Augmentation(), i, ["other-date"]) for i in range(len(poses))]
+    cloudy = [draw_look(only_clouds((0.0, 0.3)), i) for i in range(len(poses))]
     batch = np.empty((64, camera.height, camera.width, 3), np.uint8)  # one frame's buffer, reused
 
     def timed(r: Renderer, max_invalid: float | None = None, n: int = len(poses)) -> float:
         t = time.perf_counter()
         for i in range(0, n - 63, 64):
             r.render_batch(poses[i : i + 64], max_invalid=max_invalid, out=batch)
+        return (n // 64 * 64) / (time.perf_counter() - t)
+
+    def looked(r: Renderer, looks: list[Look | None], n: int = len(poses)) -> float:
+        t = time.perf_counter()
+        for i in range(0, n - 63, 64):
+            r.render_batch(poses[i : i + 64], max_invalid=None, out=batch)
+            for k in range(64):
+                look = looks[i + k]
+                assert look is not None
+                painter.apply(batch[k], look, poses[i + k], scene.id, i + k)
         return (n // 64 * 64) / (time.perf_counter() - t)
 
     def naive(p: Pose) -> np.ndarray:
@@ -168,6 +189,8 @@ def child_speed(args: argparse.Namespace) -> None:
             rates["fast"].append(timed(renderers["fast"]))
             rates["checked"].append(timed(renderers["fast"], 0.0))
             rates["ladder"].append(timed(renderers["ladder"]))
+            rates["looks"].append(looked(renderers["ladder"], photometric))
+            rates["clouds"].append(looked(renderers["ladder"], cloudy))
             # the exact filter is the slower one: a quarter of the crops keeps rounds short
             rates["exact"].append(timed(renderers["exact"], None, max(64, len(poses) // 4)))
     print(
@@ -199,6 +222,8 @@ def report_speed(
         "fast": "fast filter (pre-checked)",
         "checked": "fast filter (checks no-data)",
         "naive": "naive (read, convert, rotate)",
+        "looks": "ladder + photometric look",
+        "clouds": "ladder + clouds on every crop",
     }
     for key, name in names.items():
         print(f"{name:<34}{max(r[key]):>14.1f}{statistics.median(r[key]):>10.1f}")
@@ -219,6 +244,14 @@ def report_speed(
         print(
             f"{name} / fast, per round, side by side: median {statistics.median(rs):.2f} "
             f"(min {min(rs):.2f}, max {max(rs):.2f})"
+        )
+    for name in ("looks", "clouds"):  # what a look adds to a crop's render, side by side
+        rs = [lad / f - 1.0 for f, lad in zip(r[name], r["ladder"], strict=True)]
+        figures[f"{name}_cost_over_ladder_per_round"] = _spread(rs, 3)
+        print(
+            f"{name}: cost over the ladder render alone, per round, side by side: median "
+            f"{100 * statistics.median(rs):.1f} % (min {100 * min(rs):.1f} %, max "
+            f"{100 * max(rs):.1f} %)"
         )
     print(f"pose sampling (valid footprints): {r['sample_rate']:.0f} poses/s")
     print(

@@ -1,7 +1,9 @@
 """``hinted-crops``: render sample crops of a region into a folder.
 
 The same random poses (drawn from ``--seed``) are rendered on every scene of the region,
-so the images show one place on each date. The region and camera settings are the
+so the images show one place on each date; with ``--augment`` or ``--clouds`` each crop
+is given the look a training sample of its seed would have (``generator/render/looks.py``),
+what training sees. The region and camera settings are the
 generator's (the same names, ``HINTED_*`` variables and ``--config`` file), so the same
 settings render the same region as ``hinted-generator``; by default the built-in
 synthetic one. ``--size W H``, ``--hfov`` and ``--cache`` are the older spellings of
@@ -24,11 +26,18 @@ import numpy as np
 from generator.errors import GeneratorError
 from generator.loader import open_region
 from generator.render.camera import PoseSampler
+from generator.render.looks import LookPainter, draw_look
 from generator.render.renderer import Renderer
 from generator.scenes.cache import SceneCache
 from generator.scenes.regions import Region, build_region
 from generator.scenes.sources import SceneSource
-from generator.settings import CAMERA_FIELDS, SOURCE_FIELDS, GeneratorSettings, load_settings
+from generator.settings import (
+    CAMERA_FIELDS,
+    LOOK_FIELDS,
+    SOURCE_FIELDS,
+    GeneratorSettings,
+    load_settings,
+)
 from protocols.settings import SettingsError, add_setting_flags, flags_of
 
 log = logging.getLogger("hinted.crops")
@@ -57,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     add_setting_flags(
         p,
         GeneratorSettings,
-        only=(*SOURCE_FIELDS, *CAMERA_FIELDS, "seed"),
+        only=(*SOURCE_FIELDS, *CAMERA_FIELDS, *LOOK_FIELDS, "seed"),
         aliases={"hfov_deg": ["--hfov"], "cache_dir": ["--cache"]},
     )
     p.add_argument(
@@ -112,8 +121,25 @@ def main(argv: list[str] | None = None) -> int:
         poses = sampler.sample_many(settings.seed, args.count)
         args.out.mkdir(parents=True, exist_ok=True)
         rows = []
+        aug = settings.augmentation
+        painter = LookPainter({s.id: s for s in region.scenes}, camera)
+        looks_of: dict[str, list[object]] = {}
         for scene in region.scenes:
             batch = Renderer(scene, settings.render).render_batch(poses, max_invalid=None)
+            if aug is not None:  # each pose's seed: the run's seed and the pose's index
+                others = [  # as in training: a date of the same split lends its colours
+                    s.id for s in region.scenes
+                    if s.id != scene.id and s.descriptor.split == scene.descriptor.split
+                ]  # fmt: skip
+                looks_of[scene.id] = []
+                for i, crop in enumerate(batch):
+                    seed = int(np.random.SeedSequence([settings.seed, i]).generate_state(1)[0])
+                    look = draw_look(aug, seed, others)
+                    if look is not None:
+                        painter.apply(crop, look, poses[i], scene.id, seed)
+                    looks_of[scene.id].append(
+                        look.model_dump(mode="json", exclude_defaults=True) if look else None
+                    )
             for i, crop in enumerate(batch):
                 cv2.imwrite(
                     str(args.out / f"{scene.id}_{i:03d}.png"), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)
@@ -129,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
                 {**p.model_dump(), "yaw_deg": math.degrees(p.yaw), "file_index": i}
                 for i, p in enumerate(poses)
             ],
+            "augmentation": aug.model_dump(mode="json") if aug is not None else None,
+            "looks": looks_of or None,  # by scene, by pose: what each crop was given
         }
         (args.out / "poses.json").write_text(json.dumps(meta, indent=1))
     except (GeneratorError, ValueError) as e:

@@ -41,9 +41,11 @@ Pair = Annotated[Range, NoDecode]
 # the looks' settings by their Augmentation names: augment_brightness is brightness, ...
 LOOK_NAMES = {
     "augment_brightness": "brightness", "augment_contrast": "contrast",
-    "augment_gamma": "gamma", "augment_channel_spread": "channel_spread",
-    "augment_saturation": "saturation", "augment_haze": "haze", "augment_blur": "blur",
-    "augment_noise": "noise", "augment_transfer": "transfer",
+    "augment_gamma": "gamma", "augment_gamma_probability": "gamma_probability",
+    "augment_channel_spread": "channel_spread", "augment_saturation": "saturation",
+    "augment_haze": "haze", "augment_blur": "blur", "augment_blur_probability": "blur_probability",
+    "augment_noise": "noise", "augment_noise_probability": "noise_probability",
+    "augment_transfer": "transfer",
     "clouds": "cloud_probability", "clouds_cover": "cloud_cover",
     "clouds_thickness": "cloud_thickness", "clouds_sun_azimuth_deg": "sun_azimuth_deg",
     "clouds_sun_elevation_deg": "sun_elevation_deg", "clouds_height_m": "cloud_height_m",
@@ -51,9 +53,10 @@ LOOK_NAMES = {
 
 
 def _look(name: str) -> Any:
-    """A look setting's field: the default and description of its Augmentation field."""
+    """A look setting's field: the default, description and bounds of its Augmentation field."""
     f = Augmentation.model_fields[LOOK_NAMES[name]]
-    return Field(f.default, description=f.description)
+    bounds = {k: getattr(m, k) for m in f.metadata for k in ("ge", "le") if hasattr(m, k)}
+    return Field(f.default, description=f.description, **bounds)
 
 
 class GeneratorSettings(BaseSettings):
@@ -130,11 +133,14 @@ class GeneratorSettings(BaseSettings):
     augment_brightness: Pair = _look("augment_brightness")
     augment_contrast: Pair = _look("augment_contrast")
     augment_gamma: Pair = _look("augment_gamma")
+    augment_gamma_probability: float = _look("augment_gamma_probability")
     augment_channel_spread: float = _look("augment_channel_spread")
     augment_saturation: Pair = _look("augment_saturation")
     augment_haze: Pair = _look("augment_haze")
     augment_blur: Pair = _look("augment_blur")
+    augment_blur_probability: float = _look("augment_blur_probability")
     augment_noise: Pair = _look("augment_noise")
+    augment_noise_probability: float = _look("augment_noise_probability")
     augment_transfer: float = _look("augment_transfer")
     clouds: float = Field(
         0.0,
@@ -226,7 +232,7 @@ class GeneratorSettings(BaseSettings):
 
     @field_validator(
         "percentiles", "train_seasons", "test_seasons",
-        *(n for n in LOOK_NAMES if n not in ("augment_channel_spread", "augment_transfer", "clouds")),
+        *(n for n in LOOK_NAMES if LOOK_NAMES[n] in BOUNDS),
         mode="before",
     )  # fmt: skip
     @classmethod

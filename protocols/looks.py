@@ -67,10 +67,15 @@ class Augmentation(_Model):
         description="each channel's gain, contrast and gamma: the drawn value times a factor "
         "in 1 +- this, drawn per channel (a colour cast)",
     )
+    gamma_probability: float = Field(
+        0.1, ge=0, le=1, description="a sample's chance of a gamma other than 1 (a table pass)"
+    )
     saturation: Range = Field((0.6, 1.4), description="1: unchanged, 0: grey")
     haze: Range = Field((0.0, 0.3), description="an additive grey veil, fraction of the pixel")
-    blur: Range = Field((0.0, 1.0), description="Gaussian sigma, output pixels (below 0.3: none)")
-    noise: Range = Field((0.0, 4.0), description="sensor noise sd, 8-bit levels")
+    blur: Range = Field((0.3, 1.0), description="Gaussian sigma, output pixels")
+    blur_probability: float = Field(0.1, ge=0, le=1, description="a sample's chance of blur")
+    noise: Range = Field((1.0, 4.0), description="sensor noise sd, 8-bit levels (whole levels)")
+    noise_probability: float = Field(0.5, ge=0, le=1, description="a sample's chance of noise")
     transfer: float = Field(
         0.5,
         ge=0,
@@ -117,7 +122,7 @@ class Look(_Model):
     haze: float = Field(0.0, ge=0, le=1)
     veil: float = Field(200.0, ge=0, le=255, description="the haze's grey level")
     blur: float = Field(0.0, ge=0, le=16)
-    noise: float = Field(0.0, ge=0, le=64)
+    noise: int = Field(0, ge=0, le=64, description="sd, whole 8-bit levels")
     transfer: str | None = Field(
         None, max_length=500, description="the training date (scene id) whose colours it took"
     )
@@ -126,4 +131,7 @@ class Look(_Model):
     @property
     def plain(self) -> bool:
         """Whether it changes no pixel."""
-        return self == Look()
+        return self == PLAIN
+
+
+PLAIN = Look()

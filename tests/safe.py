@@ -60,8 +60,12 @@ def make_safe(
     offset: int | None = -1000,
     date: str = "2023-06-15",
     zipped: bool = False,
+    clouds: np.ndarray | None = None,
 ) -> Path:
-    """A SAFE holding only what the generator needs: MTD XML and the 10 m B02/B03/B04 as JP2."""
+    """A SAFE holding only what the generator needs: MTD XML and the 10 m B02/B03/B04 as JP2,
+    and with ``clouds`` (a boolean mask of the 10 m grid, its sides even) the product's cloud
+    layer: L2A's SCL at 20 m (class 9, high-probability cloud, where cloudy; 4, vegetation,
+    elsewhere), L1C's MSK_CLASSI_B00 at 20 m here (its first band, opaque clouds)."""
     name = f"S2B_MSI{level}_{date.replace('-', '')}T101559_N{baseline.replace('.', '')}_R065_T32TPP_20230615T122312"
     safe = where / f"{name}.SAFE"
     tag = "L1C" if level == "L1C" else "L2A"
@@ -80,6 +84,22 @@ def make_safe(
             QUALITY=100,
             REVERSIBLE="YES",
         )
+    if clouds is not None:
+        small = clouds.reshape(clouds.shape[0] // 2, 2, clouds.shape[1] // 2, 2).any(axis=(1, 3))
+        if level != "L1C":
+            scl = np.where(small, 9, 4).astype(np.uint8)
+            r20 = img.parent / "R20m"
+            r20.mkdir()
+            path, layer = r20 / "T32TPP_20230615T101559_SCL_20m.jp2", scl[None]
+        else:
+            qi = img.parent / "QI_DATA"
+            qi.mkdir()
+            layer = np.stack([small, np.zeros_like(small), np.zeros_like(small)]).astype(np.uint8)
+            path = qi / "MSK_CLASSI_B00.jp2"
+        write_tif(
+            path, layer, driver="JP2OpenJPEG", transform=from_origin(*FAKE_ORIGIN, 20.0, 20.0),
+            QUALITY=100, REVERSIBLE="YES",
+        )  # fmt: skip
     if not zipped:
         return safe
     archive = shutil.make_archive(str(where / name), "zip", root_dir=where, base_dir=safe.name)

@@ -13,9 +13,11 @@ import pytest
 
 from protocols import (
     PROTOCOL_VERSION,
+    Augmentation,
     BatchHeader,
     Camera,
     FrameError,
+    Look,
     Pose,
     RemoteError,
     RenderRequest,
@@ -32,6 +34,7 @@ from protocols import (
 
 ROOT = Path(__file__).resolve().parents[1]
 V3_COMMIT = "e4fe586d39579f5ac001f863b35d0d018a320064"  # the last commit whose protocol was 3
+V4_COMMIT = "7b756351f3cc26891c680b422a6afd2cc07dcfe6"  # the last commit whose protocol was 4
 
 
 def _batch(n: int = 3) -> tuple[BatchHeader, np.ndarray, np.ndarray]:
@@ -105,20 +108,39 @@ def _many_valued() -> list[bytes]:
     return [bytes(p) for p in encode_batch(many, images, poses)]
 
 
+def _looked() -> list[bytes]:
+    """A batch whose first sample was made to look otherwise (protocol 5)."""
+    header, images, poses = _batch()
+    look = Look(gain=(1.1, 1.0, 0.9), haze=0.2, clouds=None)
+    samples = (SampleInfo(scene_id="s", seed=0, look=look), *header.samples[1:])
+    looked = BatchHeader(
+        **{**header.model_dump(exclude={"version"}), "samples": samples},
+        augmentation=Augmentation(cloud_probability=0.5),
+    )
+    return [bytes(p) for p in encode_batch(looked, images, poses)]
+
+
 def test_each_frame_carries_the_lowest_version_that_holds_it_and_readers_say_who_is_newer() -> None:
     from protocols.frames import OLDEST_VERSION
 
-    one, many = _parts(), _many_valued()
+    one, many, looked = _parts(), _many_valued(), _looked()
     assert json.loads(one[0])["version"] == OLDEST_VERSION == 3  # what a version-3 reader takes
-    assert json.loads(many[0])["version"] == PROTOCOL_VERSION == 4  # modes need 4
+    assert json.loads(many[0])["version"] == 4  # modes need 4
+    assert json.loads(looked[0])["version"] == PROTOCOL_VERSION == 5  # looks need 5
     assert json.loads(encode_request(RenderRequest(seed=1, count=2))[0])["version"] == 3
-    # this reader reads both
+    cloudy = RenderRequest(seed=1, count=2, clouds=(0.0, 0.1))
+    assert json.loads(encode_request(cloudy)[0])["version"] == 5
+    assert decode_request(encode_request(cloudy)) == cloudy
+    # this reader reads all three
     assert decode_batch(one).header.samples[0].modes == ()
     assert decode_batch(many).header.samples[0].modes == ((1000.0, 2000.0), (6120.0, 2000.0))
+    got = decode_batch(looked).header
+    assert got.samples[0].look is not None and got.samples[0].look.haze == 0.2
+    assert got.samples[1].look is None and got.augmentation == Augmentation(cloud_probability=0.5)
     # a newer sender, an older one, a version that is no number: one line each, by name
-    with pytest.raises(FrameError, match=r"version 5, newer than this side's \(it reads 3 to 4\)"
+    with pytest.raises(FrameError, match=r"version 6, newer than this side's \(it reads 3 to 5\)"
                        r".*upgrade this side") as e:  # fmt: skip
-        decode_batch(_with_header({"version": 5}))
+        decode_batch(_with_header({"version": 6}))
     assert e.value.reason == "wrong-version"
     with pytest.raises(FrameError, match=r"version 2, older than this side reads.*upgrade it"):
         decode_batch(_with_header({"version": 2}))
@@ -132,32 +154,51 @@ def test_each_frame_carries_the_lowest_version_that_holds_it_and_readers_say_who
     with pytest.raises(FrameError, match="modes need protocol version 4") as e:
         decode_batch([json.dumps(doc).encode(), *many[1:]])
     assert e.value.reason == "bad-header"
+    doc = json.loads(looked[0])
+    doc["version"] = 4
+    with pytest.raises(FrameError, match="need protocol version 5") as e:
+        decode_batch([json.dumps(doc).encode(), *looked[1:]])
+    assert e.value.reason == "bad-header"
+    doc = json.loads(encode_request(cloudy)[0])
+    doc["version"] = 4
+    with pytest.raises(FrameError, match="clouds need protocol version 5"):
+        decode_request([json.dumps(doc).encode()])
+    with pytest.raises(ValueError, match="cover range"):
+        RenderRequest(seed=1, count=2, clouds=(0.2, 0.1))
 
 
-def test_a_version_3_reader_takes_one_valued_batches_and_refuses_modes_by_version(
-    tmp_path: Path,
+@pytest.mark.parametrize(
+    ("commit", "version", "reads"),
+    [(V3_COMMIT, 3, {"one"}), (V4_COMMIT, 4, {"one", "many"})],
+    ids=["version-3", "version-4"],
+)
+def test_an_older_reader_takes_what_its_version_carries_and_refuses_the_rest_by_version(
+    tmp_path: Path, commit: str, version: int, reads: set[str]
 ) -> None:
-    """The reader of the release before version 4, from git history (skipped without it)."""
+    """The readers of the releases before versions 4 and 5, from git history (skipped
+    without it): a newer generator still feeds them what they can read, and what they
+    cannot is refused by version, not as an unknown key."""
     old = tmp_path / "old"
     old.mkdir()
     try:
         archive = subprocess.run(
-            ["git", "-C", str(ROOT), "archive", V3_COMMIT, "protocols"],
+            ["git", "-C", str(ROOT), "archive", commit, "protocols"],
             capture_output=True, check=True, timeout=60,
         ).stdout  # fmt: skip
     except (OSError, subprocess.SubprocessError):
-        pytest.skip(f"git history with {V3_COMMIT[:10]} (protocol 3) is not here")
+        pytest.skip(f"git history with {commit[:10]} (protocol {version}) is not here")
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(old, filter="data")
-    for name, parts in (("one", _parts()), ("many", _many_valued())):
+    frames = {"one": _parts(), "many": _many_valued(), "looked": _looked()}
+    for name, parts in frames.items():
         for i, part in enumerate(parts):
             (tmp_path / f"{name}{i}").write_bytes(part)
     reader = (
         "import sys\n"
         "from pathlib import Path\n"
         "from protocols import FrameError, decode_batch, PROTOCOL_VERSION\n"
-        "assert PROTOCOL_VERSION == 3, PROTOCOL_VERSION\n"
-        "for name in ('one', 'many'):\n"
+        f"assert PROTOCOL_VERSION == {version}, PROTOCOL_VERSION\n"
+        "for name in ('one', 'many', 'looked'):\n"
         "    parts = [Path(sys.argv[1], f'{name}{i}').read_bytes() for i in range(3)]\n"
         "    try:\n"
         "        print(name, 'ok', len(decode_batch(parts).header.samples))\n"
@@ -169,10 +210,15 @@ def test_a_version_3_reader_takes_one_valued_batches_and_refuses_modes_by_versio
         env={**os.environ, "PYTHONPATH": str(old)}, cwd=old, timeout=120,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
-    assert lines[0] == "one ok 3"  # a newer generator still feeds an older trainer
-    assert lines[1].startswith("many refused wrong-version") and "protocol version 4" in lines[1]
-    assert "this side speaks 3" in lines[1] and "extra" not in lines[1]  # not an unknown key
+    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines())
+    assert set(lines) == set(frames)
+    for name, line in lines.items():
+        if name in reads:
+            assert line == "ok 3", (name, line)
+        else:
+            sent = json.loads(frames[name][0])["version"]
+            assert line.startswith("refused wrong-version"), (name, line)
+            assert f"protocol version {sent}" in line and "extra" not in line, (name, line)
 
 
 def test_requests_and_error_replies() -> None:

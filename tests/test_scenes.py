@@ -199,3 +199,37 @@ def test_corrupt_zip_is_a_clear_error(tmp_path: Path) -> None:
     bad.write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(CorruptRasterError, match=r"S2A_MSIL1C_x\.zip: is not a readable zip"):
         resolve(SceneSource(bad))
+
+
+@pytest.mark.parametrize("zipped", [False, True], ids=["folder", "zip"])
+@pytest.mark.parametrize("level", ["L1C", "L2A"])
+def test_a_products_cloud_layer_makes_its_cloudy_pixels_no_data(
+    tmp_path: Path, fake_dn: np.ndarray, cache: SceneCache, zipped: bool, level: str
+) -> None:
+    from generator.fetch.prepare import prepare
+    from generator.fetch.safe import needed
+    from generator.scenes.tiles import region_from_tiles
+
+    dn = (fake_dn + 1000).astype(np.uint16)
+    clouds = np.zeros(dn.shape[1:], bool)
+    clouds[20:50, 30:70] = True  # a cloud on whole 20 m pixels
+    safe = make_safe(tmp_path / "p", dn, level=level, zipped=zipped, clouds=clouds)
+    r = resolve(SceneSource(safe))
+    assert r.mask_kind == ("scl" if level == "L2A" else "classi") and r.cloud_mask is not None
+    scene = load_scene(r, cache=cache)
+    valid = np.asarray(scene.valid)
+    assert not valid[clouds].any() and valid[~clouds].all()
+    assert not np.asarray(scene.levels[0])[clouds].any()  # DN 0 there, as any no-data
+    plain = load_scene(
+        resolve(SceneSource(make_safe(tmp_path / "q", dn, level=level))), cache=cache
+    )
+    assert np.asarray(plain.valid).all()  # a product without the layer: every pixel valid
+    # sentinel-fetch keeps the layer: the prepared region masks the same pixels
+    assert needed(r.cloud_mask.url.split(".SAFE/")[-1])  # what fetch and prepare keep
+    tiles = tmp_path / "tiles"
+    clear = make_safe(tmp_path / "r", dn, level=level, date="2023-09-15")  # a region has two
+    prepare([safe, clear], tiles, "clouded")
+    region = region_from_tiles(tiles, "clouded", cache=SceneCache(tmp_path / "c2"))
+    by_date = {str(s.descriptor.date): np.asarray(s.valid) for s in region.scenes}
+    assert not by_date["2023-06-15"][clouds].any() and by_date["2023-06-15"][~clouds].all()
+    assert by_date["2023-09-15"].all()

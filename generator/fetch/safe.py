@@ -1,7 +1,9 @@
 """What of a SAFE product the generator needs, and the product's ``manifest.safe``.
 
-The generator reads the 10 m visible bands (B02, B03, B04) and the product
-metadata (``MTD_MSIL1C.xml`` / ``MTD_MSIL2A.xml``): about 1/8 of a 1 GB zip.
+The generator reads the 10 m visible bands (B02, B03, B04), the product
+metadata (``MTD_MSIL1C.xml`` / ``MTD_MSIL2A.xml``) and the cloud layer where the product
+has one (L2A's ``SCL_20m``, L1C's ``MSK_CLASSI_B00``; cloudy pixels are no-data): about
+1/8 of a 1 GB zip.
 ``manifest.safe`` (XFDU) lists every file of the product with its size and
 checksum (MD5, or SHA3-256 in recent processing baselines), so each single file
 can be verified on its own.
@@ -21,6 +23,9 @@ MANIFEST = "manifest.safe"
 _METADATA = re.compile(r"^MTD_MSIL(1C|2A)\.xml$")
 _L1C_BAND = re.compile(r"^GRANULE/[^/]+/IMG_DATA/[^/]+_B0[234]\.jp2$")
 _L2A_BAND = re.compile(r"^GRANULE/[^/]+/IMG_DATA/R10m/[^/]+_B0[234]_10m\.jp2$")
+# the cloud layers (their cloudy pixels are no-data): L2A's scene classification, L1C's mask
+_L2A_SCL = re.compile(r"^GRANULE/[^/]+/IMG_DATA/R20m/[^/]+_SCL_20m\.jp2$")
+_L1C_CLOUDS = re.compile(r"^GRANULE/[^/]+/QI_DATA/MSK_CLASSI_B00\.jp2$")
 
 
 @dataclass(frozen=True)
@@ -68,7 +73,7 @@ def inside(folder: Path, path: str, where: str) -> Path:
 def needed(path: str) -> bool:
     """Whether the generator reads this file of a product (its path inside the .SAFE)."""
     p = path.removeprefix("./")
-    return bool(_METADATA.match(p) or _L1C_BAND.match(p) or _L2A_BAND.match(p))
+    return any(r.match(p) for r in (_METADATA, _L1C_BAND, _L2A_BAND, _L2A_SCL, _L1C_CLOUDS))
 
 
 def parse_manifest(data: bytes, where: str) -> list[DataObject]:

@@ -2,30 +2,31 @@
 
 Drawn from the sample's own seed, on a stream of its own beside the pose's (``LOOK_STREAM``),
 so that turning augmentation on changes no sample's scene or pose, and a header's seeds
-reproduce its looks. Applied to the 8-bit crop after it is rendered, in this order, each a
-step of how a picture of the ground is formed:
+reproduce its looks. Applied to the 8-bit crop after it is rendered, in the order a picture
+of the ground is formed:
 
-1. the date's colours (``transfer``): each channel's mean and sd at the crop's place matched
-   to another training date's at the same place, from a coarse pyramid level (the footprint
-   some 16 pixels across), so that no second crop is rendered;
-2. the light and the sensor's response, per channel: gain, contrast about the crop's mean,
-   gamma;
-3. haze, a grey veil (before or after the saturation is the same for a grey veil);
+1. the scene's light, one ``cv2.transform`` (a 3 x 4 matrix a crop, every step here
+   affine): the date's colours (``transfer``: each channel's mean and sd over the crop's
+   footprint matched to another training date's over the same footprint, both read from
+   a coarse pyramid level, so that no second crop is rendered), the gain and the contrast
+   about the crop's mean per channel, the saturation toward the luma, and the haze (a grey
+   veil);
+2. the clouds and their shadows (``generator/render/clouds.py``);
+3. the sensor: its gamma per channel (a lookup table, ``cv2.LUT``), blur (a Gaussian) and
+   noise (Gaussian, whole levels: two saturating adds of a fixed noise tile's positive and
+   negative parts at an offset drawn per sample; drawing a crop's worth of normals each
+   time would cost more than the rendering).
 
-the three a lookup table per channel, one ``cv2.LUT`` call; then
-
-4. saturation, toward the crop's luma (``cv2.addWeighted``);
-5. clouds and their shadows (``generator/render/clouds.py``);
-6. blur, a Gaussian (below ``MIN_BLUR`` none);
-7. sensor noise, Gaussian, from a fixed noise tile at an offset drawn per sample, added with
-   one ``cv2.addWeighted`` (drawing a crop's worth of normals each time would cost more
-   than the rendering).
-
+Why one matrix: on this project's CPUs a table pass over a 224 x 224 crop costs about a
+third of its ladder render, a 3 x 4 transform a tenth, so the affine steps share one
+transform and the steps that need a pass of their own (gamma, blur) are drawn for a
+fraction of the samples (``gamma_probability``, ``blur_probability``).
 What it costs beside the render: benchmarks/render_bench.py (its ``looks`` figures).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
@@ -33,15 +34,17 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from generator.render.camera import half_extent
 from generator.render.clouds import paint_clouds
 from generator.scenes.cache import PreparedScene
 from protocols import Camera, Pose
-from protocols.looks import Augmentation, CloudLayer, Look
+from protocols.looks import PLAIN, Augmentation, CloudLayer, Look
 
 LOOK_STREAM = 0x100C  # the looks' random stream, beside the sample's own (scene and pose)
 MIN_BLUR = 0.3  # sigma, output pixels: below it a blur changes nearly nothing
-NOISE_SCALE = 16.0  # the noise tile's levels per standard deviation (int8 range: 8 sd)
-STATS_PIXELS = 16  # the footprint's width at the level the transfer's statistics are read
+LUMA = (0.299, 0.587, 0.114)  # RGB to luma (ITU-R BT.601), what saturation keeps
+DRAWS = 28  # the uniforms a look is drawn from (draw_look's indexes)
+STATS_PIXELS = 8  # the footprint's width at the level the transfer's statistics are read
 MIN_SD = 2.0  # a channel flatter than this is not stretched to another date's sd
 
 
@@ -53,44 +56,56 @@ def look_rng(seed: int, part: int = 0) -> np.random.Generator:
 
 def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look | None:
     """The look of the sample of ``seed``: drawn from ``aug``; ``others`` are the training
-    dates it may take its colours from (not its own). None where nothing is drawn."""
+    dates it may take its colours from (not its own). None where nothing is drawn.
+
+    Every number is drawn, used or not, in one call (``DRAWS`` uniforms), so one setting
+    moves no other value of the same sample, and a draw costs microseconds."""
     if not aug.drawn:
         return None
     rng = look_rng(seed)
+    u = rng.random(DRAWS).tolist()
     fields: dict[str, object] = {}
+
+    def within(r: tuple[float, float], v: float) -> float:
+        return r[0] + (r[1] - r[0]) * v
+
+    def per_channel(r: tuple[float, float], at: int) -> tuple[float, float, float]:
+        base, spread = within(r, u[at]), aug.channel_spread
+        return tuple(max(1e-3, base * (1 + spread * (2 * v - 1))) for v in u[at + 1 : at + 4])  # type: ignore[return-value]
+
     if aug.photometric:
-        spread = aug.channel_spread
-
-        def per_channel(r: tuple[float, float]) -> tuple[float, float, float]:
-            base = rng.uniform(*r)
-            jitter = rng.uniform(1 - spread, 1 + spread, 3)
-            return tuple(float(max(1e-3, base * j)) for j in jitter)  # type: ignore[return-value]
-
         fields = {
-            "gain": per_channel(aug.brightness),
-            "contrast": per_channel(aug.contrast),
-            "gamma": per_channel(aug.gamma),
-            "saturation": float(rng.uniform(*aug.saturation)),
-            "haze": float(rng.uniform(*aug.haze)),
-            "veil": float(rng.uniform(170.0, 230.0)),
-            "blur": float(rng.uniform(*aug.blur)),
-            "noise": float(rng.uniform(*aug.noise)),
+            "gain": per_channel(aug.brightness, 0),
+            "contrast": per_channel(aug.contrast, 4),
+            "saturation": within(aug.saturation, u[8]),
+            "haze": within(aug.haze, u[9]),
+            "veil": within((170.0, 230.0), u[10]),
         }
-        if others and rng.random() < aug.transfer:
-            fields["transfer"] = others[int(rng.integers(len(others)))]
-    if rng.random() < aug.cloud_probability:
-        fields["clouds"] = draw_clouds(aug, rng)
+        if u[11] < aug.gamma_probability:
+            fields["gamma"] = per_channel(aug.gamma, 12)
+        if u[16] < aug.blur_probability:
+            fields["blur"] = within(aug.blur, u[17])
+        if u[18] < aug.noise_probability:
+            fields["noise"] = round(within(aug.noise, u[19]))
+        if others and u[20] < aug.transfer:
+            fields["transfer"] = others[min(int(u[21] * len(others)), len(others) - 1)]
+    if u[22] < aug.cloud_probability:
+        fields["clouds"] = draw_clouds(aug, u[23:28])
     return Look.model_validate(fields)
 
 
-def draw_clouds(aug: Augmentation, rng: np.random.Generator) -> CloudLayer:
-    """A cloud layer from ``aug``'s ranges."""
+def draw_clouds(aug: Augmentation, u: Sequence[float]) -> CloudLayer:
+    """A cloud layer from ``aug``'s ranges and five uniforms in [0, 1)."""
+
+    def within(r: tuple[float, float], v: float) -> float:
+        return r[0] + (r[1] - r[0]) * v
+
     return CloudLayer(
-        cover=float(rng.uniform(*aug.cloud_cover)),
-        thickness=float(rng.uniform(*aug.cloud_thickness)),
-        sun_azimuth_deg=float(rng.uniform(*aug.sun_azimuth_deg)),
-        sun_elevation_deg=float(rng.uniform(*aug.sun_elevation_deg)),
-        height_m=float(rng.uniform(*aug.cloud_height_m)),
+        cover=within(aug.cloud_cover, u[0]),
+        thickness=within(aug.cloud_thickness, u[1]),
+        sun_azimuth_deg=within(aug.sun_azimuth_deg, u[2]),
+        sun_elevation_deg=within(aug.sun_elevation_deg, u[3]),
+        height_m=within(aug.cloud_height_m, u[4]),
     )
 
 
@@ -103,24 +118,64 @@ def only_clouds(cover: tuple[float, float], base: Augmentation | None = None) ->
     )
 
 
-def place_stats(
-    scene: PreparedScene, pose: Pose, camera: Camera
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Each channel's mean and sd around ``pose``'s footprint, from a coarse level."""
-    grid = scene.grid
-    reach = math.hypot(*camera.footprint(pose.altitude)) / 2  # any heading's footprint
-    level = int(np.clip(math.floor(math.log2(max(1.0, 2 * reach / STATS_PIXELS / grid.pixel_size))),
-                        0, len(scene.levels) - 1))  # fmt: skip
-    img = scene.levels[level]
-    size = grid.pixel_size * (1 << level)
-    left, _, _, top = grid.bounds
-    c0, c1 = int((pose.x - reach - left) / size), math.ceil((pose.x + reach - left) / size)
-    r0, r1 = int((top - pose.y - reach) / size), math.ceil((top - pose.y + reach) / size)
-    window = np.asarray(img[max(r0, 0) : max(r1, r0 + 1), max(c0, 0) : max(c1, c0 + 1)])
-    px = window.reshape(-1, 3).astype(np.float64)
-    if not len(px):
-        return np.full(3, 127.5), np.full(3, 50.0)
-    return px.mean(axis=0), px.std(axis=0)
+@functools.lru_cache(maxsize=8)
+def noise_tiles(h: int, w: int, sd: int) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    """The positive and negative parts of whole-level Gaussian noise of ``sd`` over (2h, 2w,
+    3), the same everywhere (a fixed seed), made once a size: a crop takes a window of each."""
+    noise = np.random.default_rng([LOOK_STREAM, sd]).normal(0.0, sd, (2 * h, 2 * w, 3))
+    whole = np.rint(noise)
+    pos = np.clip(whole, 0, 255).astype(np.uint8)
+    neg = np.clip(-whole, 0, 255).astype(np.uint8)
+    pos.flags.writeable = neg.flags.writeable = False
+    return pos, neg
+
+
+class PlaceStats:
+    """Each channel's mean and sd over a footprint's east-north bounding box, from the scene
+    level where the footprint is some ``STATS_PIXELS`` across: four reads of that level's
+    summed-area tables (``cv2.integral2``, made once a scene and level), not a pass over
+    its pixels."""
+
+    def __init__(self, scene: PreparedScene) -> None:
+        self.scene = scene
+        self.grid = scene.grid
+        self._tables: dict[int, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
+
+    def _table(self, level: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        if level not in self._tables:
+            img = np.ascontiguousarray(self.scene.levels[level])
+            total, squares = cv2.integral2(img, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+            self._tables[level] = np.asarray(total, np.float64), np.asarray(squares, np.float64)
+        return self._tables[level]
+
+    def __call__(self, pose: Pose, camera: Camera) -> tuple[list[float], list[float]]:
+        grid = self.grid
+        ex, ey = half_extent(camera, pose.altitude, pose.yaw)
+        width = camera.footprint(pose.altitude)[0]
+        level = math.floor(math.log2(max(1.0, width / STATS_PIXELS / grid.pixel_size)))
+        level = min(level, len(self.scene.levels) - 1)
+        total, squares = self._table(level)
+        rows, cols = total.shape[0] - 1, total.shape[1] - 1
+        size = grid.pixel_size * (1 << level)
+        left, _, _, top = grid.bounds
+        c0 = min(cols - 1, max(0, round((pose.x - ex - left) / size)))
+        r0 = min(rows - 1, max(0, round((top - pose.y - ey) / size)))
+        c1 = min(cols, max(c0 + 1, round((pose.x + ex - left) / size)))
+        r1 = min(rows, max(r0 + 1, round((top - pose.y + ey) / size)))
+        n = (r1 - r0) * (c1 - c0)
+        s = (total[r1, c1] - total[r0, c1] - total[r1, c0] + total[r0, c0]) / n
+        q = (squares[r1, c1] - squares[r0, c1] - squares[r1, c0] + squares[r0, c0]) / n
+        mean = s.tolist()
+        return mean, [math.sqrt(max(0.0, v - m * m)) for v, m in zip(q.tolist(), mean, strict=True)]
+
+
+def plain_light(look: Look) -> bool:
+    """Whether step 1 (the one matrix) changes nothing."""
+    one = PLAIN.gain
+    return (
+        look.gain == one and look.contrast == one and look.saturation == 1.0
+        and look.haze == 0.0 and look.transfer is None
+    )  # fmt: skip
 
 
 class LookPainter:
@@ -129,35 +184,38 @@ class LookPainter:
 
     def __init__(self, scenes: Mapping[str, PreparedScene], camera: Camera) -> None:
         self.scenes, self.camera = scenes, camera
-        self._tile = np.zeros((0, 0, 3), np.uint8)  # twice the largest crop, made on first use
+        self.stats = {sid: PlaceStats(scene) for sid, scene in scenes.items()}
 
-    def _noise(self, h: int, w: int) -> npt.NDArray[np.uint8]:
-        th, tw = self._tile.shape[:2]
-        if th < 2 * h or tw < 2 * w:  # the same tile everywhere: a fixed seed
-            rng = np.random.default_rng(LOOK_STREAM)
-            noise = rng.normal(128, NOISE_SCALE, (2 * h, 2 * w, 3))
-            self._tile = np.clip(noise, 0, 255).astype(np.uint8)
-        return self._tile
-
-    def lut(
+    def matrix(
         self, crop: npt.NDArray[np.uint8], look: Look, pose: Pose, scene_id: str
-    ) -> npt.NDArray[np.uint8]:
-        """The (256, 1, 3) table of steps 1-3 for this crop."""
-        a, b = np.ones(3), np.zeros(3)
+    ) -> npt.NDArray[np.float32]:
+        """The (3, 4) affine map of step 1 for this crop: colour transfer, gain, contrast
+        about the crop's mean, saturation, haze (in plain floats: a 3 x 4 matrix in numpy
+        costs more than the transform it drives)."""
+        a, b = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
         if look.transfer is not None and look.transfer in self.scenes:
-            mu_s, sd_s = place_stats(self.scenes[scene_id], pose, self.camera)
-            mu_d, sd_d = place_stats(self.scenes[look.transfer], pose, self.camera)
-            a = np.clip(np.maximum(sd_d, MIN_SD) / np.maximum(sd_s, MIN_SD), 0.5, 2.0)
-            b = mu_d - a * mu_s
-        mean = np.array(cv2.mean(crop)[:3])
-        gain = np.array(look.gain)
-        centre = gain * (a * mean + b)  # the crop's mean after the transfer and the gain
-        x = np.arange(256, dtype=np.float64)[:, None]  # (256, 1) against (3,)
-        v = gain * (a * x + b)
-        v = centre + np.array(look.contrast) * (v - centre)
-        v = 255.0 * np.clip(v / 255.0, 0.0, 1.0) ** np.array(look.gamma)
-        v = (1.0 - look.haze) * v + look.haze * look.veil
-        return np.clip(v + 0.5, 0, 255).astype(np.uint8).reshape(256, 1, 3)
+            mu_s, sd_s = self.stats[scene_id](pose, self.camera)
+            mu_d, sd_d = self.stats[look.transfer](pose, self.camera)
+            a = [
+                min(2.0, max(0.5, max(d, MIN_SD) / max(s_, MIN_SD)))
+                for d, s_ in zip(sd_d, sd_s, strict=True)
+            ]
+            b = [float(md - ai * ms) for md, ai, ms in zip(mu_d, a, mu_s, strict=True)]
+        mean = cv2.mean(crop)
+        scale, shift = [], []  # v = scale * x + shift, per channel
+        for c in range(3):
+            g, k = look.gain[c], look.contrast[c]
+            centre = g * (a[c] * mean[c] + b[c])  # the channel's mean after transfer and gain
+            scale.append(k * g * a[c])
+            shift.append(k * g * b[c] + (1.0 - k) * centre)
+        s, h = look.saturation, look.haze
+        m = np.empty((3, 4), np.float32)
+        for i in range(3):  # toward the luma: out_i = s v_i + (1 - s) luma(v), then the veil
+            mix = [(1.0 - s) * LUMA[j] + (s if i == j else 0.0) for j in range(3)]
+            for j in range(3):
+                m[i, j] = (1.0 - h) * mix[j] * scale[j]
+            m[i, 3] = (1.0 - h) * sum(mix[j] * shift[j] for j in range(3)) + h * look.veil
+        return m
 
     def apply(
         self, crop: npt.NDArray[np.uint8], look: Look, pose: Pose, scene_id: str, seed: int
@@ -166,17 +224,20 @@ class LookPainter:
         if look.plain:
             return
         h, w = crop.shape[:2]
-        cv2.LUT(crop, self.lut(crop, look, pose, scene_id), dst=crop)
-        if look.saturation != 1.0:
-            grey = cv2.cvtColor(cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
-            cv2.addWeighted(crop, look.saturation, grey, 1.0 - look.saturation, 0.0, dst=crop)
+        if not plain_light(look):
+            cv2.transform(crop, self.matrix(crop, look, pose, scene_id), dst=crop)
         rng = look_rng(seed, 1)  # the fields' own draws, beside the numbers'
         if look.clouds is not None:
             paint_clouds(crop, look.clouds, rng, self.camera.gsd(pose.altitude), pose.yaw)
+        if look.gamma != PLAIN.gamma:
+            x = np.arange(256, dtype=np.float64)[:, None] / 255.0  # (256, 1) against (3,)
+            table = 255.0 * x ** np.array(look.gamma) + 0.5
+            cv2.LUT(crop, table.astype(np.uint8).reshape(256, 1, 3), dst=crop)
         if look.blur >= MIN_BLUR:
-            cv2.GaussianBlur(crop, (0, 0), look.blur, dst=crop)
+            k = 3 if look.blur < 0.8 else 5  # the Gaussian's support: +- 2 to 3 sigma
+            cv2.GaussianBlur(crop, (k, k), look.blur, dst=crop)
         if look.noise > 0:
-            tile = self._noise(h, w)
-            oy, ox = (int(v) for v in rng.integers(0, (tile.shape[0] - h, tile.shape[1] - w)))
-            k = look.noise / NOISE_SCALE
-            cv2.addWeighted(crop, 1.0, tile[oy : oy + h, ox : ox + w], k, -128.0 * k, dst=crop)
+            pos, neg = noise_tiles(h, w, look.noise)
+            oy, ox = (int(v) for v in rng.integers(0, (h + 1, w + 1)))
+            cv2.add(crop, pos[oy : oy + h, ox : ox + w], dst=crop)
+            cv2.subtract(crop, neg[oy : oy + h, ox : ox + w], dst=crop)

@@ -101,6 +101,13 @@ def load_scene(
             "id": resolved.scene_id,
             "date": resolved.date,
             "split": split,
+            # a product's cloud layer (its cloudy pixels are no-data); absent from the key
+            # where there is none, so entries of maskless sources keep their keys
+            **(
+                {"cloud_mask": [resolved.cloud_mask.url, resolved.mask_kind]}
+                if resolved.cloud_mask is not None
+                else {}
+            ),
         }
     )
 

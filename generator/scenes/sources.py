@@ -18,6 +18,7 @@ is a metre in every direction. DN 0 and the declared nodata are invalid.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import math
 import re
@@ -46,6 +47,16 @@ from generator.errors import (
 from protocols import SceneDescriptor
 
 SourceKind = Literal["geotiff", "bands", "safe", "rgb8"]
+# a product's cloud layer: L2A's scene classification (SCL, 20 m) or L1C's cloud mask
+# (MSK_CLASSI_B00, 60 m, processing baseline 4 and later: bands opaque clouds, cirrus, snow)
+MaskKind = Literal["scl", "classi"]
+_MASK_FILE: dict[MaskKind, re.Pattern[str]] = {
+    "scl": re.compile(r"/IMG_DATA/R20m/[^/]*_SCL_20m\.jp2$"),
+    "classi": re.compile(r"/QI_DATA/MSK_CLASSI_B00\.jp2$"),
+}
+# SCL classes that are clouds or their shadows: 3 cloud shadow, 8 and 9 cloud (medium and high
+# probability), 10 thin cirrus
+SCL_CLOUDY = (3, 8, 9, 10)
 RGB_BANDS = ("B04", "B03", "B02")  # Sentinel-2 red, green, blue at 10 m
 # Sentinel-2 band_id in the product metadata: B01=0, B02=1, B03=2, B04=3, ...
 _S2_BAND_ID = {"B02": 1, "B03": 2, "B04": 3}
@@ -92,6 +103,9 @@ class ResolvedSource:
     eight_bit: bool
     files: tuple[Path, ...]  # what the cache key depends on
     metadata: dict[str, str] = field(default_factory=dict)
+    # the product's cloud layer, where it has one: its cloudy pixels count as no-data
+    cloud_mask: Band | None = None
+    mask_kind: MaskKind | None = None
 
 
 @dataclass(frozen=True)
@@ -187,17 +201,12 @@ def resolve(source: SceneSource) -> ResolvedSource:
         r = _resolve_raster(source, kind)
     quant = source.quantification if source.quantification is not None else r.quantification
     off = source.offset if source.offset is not None else r.offset
-    return ResolvedSource(
-        path=r.path,
-        kind=r.kind,
-        bands=r.bands,
+    return dataclasses.replace(
+        r,
         scene_id=source.scene_id or r.scene_id,
         date=source.date or r.date,
         quantification=quant,
         offset=off,
-        eight_bit=r.eight_bit,
-        files=r.files,
-        metadata=r.metadata,
     )
 
 
@@ -422,6 +431,9 @@ def _resolve_safe(source: SceneSource) -> ResolvedSource:
     quant = float(meta.get("quantification", "10000"))
     name = path.name.removesuffix(".zip").removesuffix(".SAFE")
     meta["level"] = "L2A" if level2 else "L1C"
+    kind: MaskKind = "scl" if level2 else "classi"
+    masks = [n for n in names if _MASK_FILE[kind].search(f"/{n}")]
+    mask = Band(url(masks[0])) if masks else None
     return ResolvedSource(
         path=path,
         kind="safe",
@@ -433,8 +445,14 @@ def _resolve_safe(source: SceneSource) -> ResolvedSource:
         eight_bit=False,
         files=(path,)
         if not path.is_dir()
-        else (*tuple(path / found[b] for b in RGB_BANDS), path / mtd[0]),
+        else (
+            *tuple(path / found[b] for b in RGB_BANDS),
+            path / mtd[0],
+            *(path / m for m in masks[:1]),
+        ),
         metadata=meta,
+        cloud_mask=mask,
+        mask_kind=kind if mask is not None else None,
     )
 
 
@@ -524,6 +542,10 @@ def read_on_grid(
                     resampling=Resampling.bilinear,
                 )
     valid = np.any(out != 0, axis=0) if resolved.eight_bit else np.all(out != 0, axis=0)
+    if resolved.cloud_mask is not None and resolved.mask_kind is not None:
+        cloudy = read_clouds(resolved.cloud_mask, resolved.mask_kind, grid, resolved.path)
+        valid &= ~cloudy
+        out[:, cloudy] = 0  # no-data, as everywhere: DN 0
     if not valid.any():
         raise EmptySceneError(
             resolved.path,
@@ -531,6 +553,28 @@ def read_on_grid(
             "check that the file covers the region and is not an empty product",
         )
     return out, valid
+
+
+def read_clouds(band: Band, kind: MaskKind, grid: Grid, display: Path) -> npt.NDArray[np.bool_]:
+    """A product's cloud layer on ``grid``, nearest neighbour: True where cloudy (``SCL_CLOUDY``
+    classes; any of the CLASSI mask's opaque-cloud and cirrus bands)."""
+    dst_crs = CRS.from_user_input(grid.crs)
+    with _open(band.url, display) as ds:
+        src_crs = _check_crs(ds, band.url)
+        n = 1 if kind == "scl" else min(2, ds.count)  # CLASSI: opaque clouds, cirrus
+        try:
+            layer = ds.read(list(range(1, n + 1)))
+        except rasterio.errors.RasterioIOError as e:
+            raise CorruptRasterError(
+                band.url, f"cannot be read ({e})", "re-download the file"
+            ) from e
+        cloudy = np.isin(layer[0], SCL_CLOUDY) if kind == "scl" else np.any(layer != 0, axis=0)
+        out = np.zeros((grid.height, grid.width), np.uint8)
+        reproject(
+            cloudy.astype(np.uint8), out, src_transform=ds.transform, src_crs=src_crs,
+            dst_transform=grid.transform, dst_crs=dst_crs, resampling=Resampling.nearest,
+        )  # fmt: skip
+    return out.astype(bool)
 
 
 def _aligned_window(

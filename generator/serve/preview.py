@@ -34,13 +34,14 @@ from generator.errors import (
 )
 from generator.render.camera import PoseSampler, half_extent, max_altitude
 from generator.render.context import RenderContext
+from generator.render.looks import LookPainter, draw_clouds, draw_look, look_rng
 from generator.render.renderer import Renderer
 from generator.render.renderer import overview as overview_image
 from generator.render.rungs import limit_rungs
 from generator.scenes.cache import PreparedScene
 from generator.scenes.regions import Region
 from generator.serve.viewer import add_viewer
-from protocols import Bounds, Camera, Pose, SceneDescriptor, footprint_corners
+from protocols import Augmentation, Bounds, Camera, Look, Pose, SceneDescriptor, footprint_corners
 from protocols.serving import (
     ASGIApp,
     Receive,
@@ -228,6 +229,49 @@ Altitude = Annotated[float, Query(ge=MIN_ALTITUDE, description="metres above gro
 Fov = Annotated[float, Query(ge=1, le=170, description="degrees")]
 
 
+@dataclass(frozen=True)
+class LookQuery:
+    """What a preview crop is made to look like: what training sees (``augment``) and the
+    synthetic clouds of a cover (``clouds``), drawn from ``look_seed``."""
+
+    augment: bool = False
+    clouds: float | None = None
+    look_seed: int = 0
+
+    def look(self, aug: Augmentation, others: list[str]) -> Look | None:
+        """The look, from the service's augmentation ranges (``aug``); None: the scene as is."""
+        if not self.augment and self.clouds is None:
+            return None
+        drawn = aug.model_copy(update={"photometric": self.augment, "cloud_probability": 0.0})
+        look = draw_look(drawn, self.look_seed, others) or Look()
+        if self.clouds is not None:
+            layer = draw_clouds(aug, look_rng(self.look_seed, 2).random(5).tolist())
+            look = look.model_copy(
+                update={"clouds": layer.model_copy(update={"cover": self.clouds})}
+            )
+        return look
+
+
+def look_query(
+    augment: Annotated[
+        bool,
+        Query(
+            description="photometric augmentation as the training stream draws it (the "
+            "generator's augment_* ranges)"
+        ),
+    ] = False,
+    clouds: Annotated[
+        float | None,
+        Query(ge=0, le=1, description="synthetic clouds over this fraction of the crop"),
+    ] = None,
+    look_seed: Annotated[
+        int, Query(ge=0, le=2**63 - 1, description="draws the look and the clouds")
+    ] = 0,
+) -> LookQuery:
+    """A look from its query parameters (a FastAPI dependency); X-Look says what was drawn."""
+    return LookQuery(augment=augment, clouds=clouds, look_seed=look_seed)  # fmt: skip
+
+
 def pose_query(
     x: Annotated[float, Query(description="easting, metres, scene CRS")],
     y: Annotated[float, Query(description="northing, metres, scene CRS")],
@@ -324,11 +368,23 @@ class Preview:
             ),
         )
 
-    def crop(self, scene_id: str, pose: Pose, cam: Camera) -> Response:
-        img = Renderer(self.scene(scene_id), self.render.with_camera(cam)).render(
+    def crop(
+        self, scene_id: str, pose: Pose, cam: Camera, looks: LookQuery | None = None
+    ) -> Response:
+        scene = self.scene(scene_id)
+        img = Renderer(scene, self.render.with_camera(cam)).render(
             pose, max_invalid=self.render.max_invalid
         )
-        return Response(_png(img), media_type=PNG, headers=_pose_headers(scene_id, pose))
+        headers = _pose_headers(scene_id, pose)
+        if looks is not None:
+            # another date of the scene's split may lend its colours, as in training
+            others = [s.id for s in self.region.scenes if s.id != scene_id and
+                      s.descriptor.split == scene.descriptor.split]  # fmt: skip
+            look = looks.look(self.render.augmentation or Augmentation(), others)
+            if look is not None:
+                LookPainter(self.scenes, cam).apply(img, look, pose, scene_id, looks.look_seed)
+                headers["X-Look"] = look.model_dump_json(exclude_defaults=True)
+        return Response(_png(img), media_type=PNG, headers=headers)
 
 
 def health_routes(
@@ -415,20 +471,24 @@ def crop_routes(view: Preview) -> APIRouter:
     region, render = view.region, view.render
     LensQuery = Annotated[Camera, Depends(camera_query(render.camera, view.max_size))]
     PoseQuery = Annotated[Pose, Depends(pose_query)]
+    Looks = Annotated[LookQuery, Depends(look_query)]
 
     @router.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview(
         scene: Annotated[str, Query(description="scene id (GET /scenes)")],
         pose: PoseQuery,
         cam: LensQuery,
+        looks: Looks,
     ) -> Response:
-        """The crop a camera at this pose sees."""
-        return view.crop(scene, pose, cam)
+        """The crop a camera at this pose sees; with ``augment`` or ``clouds``, made to look
+        as a training crop may (X-Look says how)."""
+        return view.crop(scene, pose, cam, looks)
 
     @router.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
     def preview_random(
         seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="draws a valid pose")],
         cam: LensQuery,
+        looks: Looks,
         scene: Annotated[
             str | None, Query(description="scene id (default: drawn from the seed)")
         ] = None,
@@ -447,7 +507,7 @@ def crop_routes(view: Preview) -> APIRouter:
             cam, region.grid, region.validity, (min(lo, cap), min(hi, cap)), render.max_invalid,
             name=region.name,
         )  # fmt: skip
-        return view.crop(scene_id, sampler.sample(rng), cam)
+        return view.crop(scene_id, sampler.sample(rng), cam, looks)
 
     return router
 
