@@ -16,10 +16,10 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from orchestration.answers import answer
+from orchestration.answers import answer, projected
 from protocols.serving import Refusal, RequestLimits, ServerLimits, document_limits
-from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
-from trainer.locate import Locator, decode_frame
+from trainer.errors import FixError, ImageError, ImageTooLargeError, NotAnImageError
+from trainer.locate import Fix, Locator, decode_frame
 
 
 class LocatedPose(BaseModel):
@@ -43,6 +43,19 @@ class Hypothesis(BaseModel):
     heading_deg: float
     support: float = Field(description="the fraction of the hints that ended here")
     iterations: float = Field(description="mean refinement iterations of those hints")
+    distance_m: float | None = Field(None, description="from the fix, where one was given")
+    weight: float | None = Field(
+        None, description="with a fix: support times the fix's likelihood, normalised"
+    )
+
+
+class FixEcho(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    x: float
+    y: float
+    sigma_m: float
+    distance_m: float = Field(description="from the fix to the answer")
 
 
 class Answer(BaseModel):
@@ -56,6 +69,7 @@ class Answer(BaseModel):
     hypotheses: list[Hypothesis] = Field(description="a hinted model's; empty for PoseNet2")
     footprint: dict[str, Any] = Field(description="the ground footprint, a GeoJSON Feature")
     lonlat: bool = Field(description="whether the footprint is in longitude and latitude")
+    fix: FixEcho | None = Field(None, description="the fix the hints were drawn around")
 
 
 def serve_limits(per_client: int = 8) -> ServerLimits:
@@ -83,7 +97,9 @@ def create_app(
     locator: Locator, crs: str | None = None, limits: ServerLimits | None = None
 ) -> FastAPI:
     """``POST /localize``: the body is the image file itself (any content type); query
-    parameters ``hfov_deg`` (the lens's field of view) and ``name``. ``limits`` bound the
+    parameters ``hfov_deg`` (the lens's field of view), ``name``, and a position fix
+    (``fix_x`` and ``fix_y`` in the CRS's metres, or ``fix_lon`` and ``fix_lat``, with
+    ``fix_sigma_m``). ``limits`` bound the
     requests and their bodies (``serve_limits()`` by default).
 
     Frames are decoded one at a time, on one thread: the pixels decoded at once are one
@@ -112,7 +128,7 @@ def create_app(
     app.add_middleware(
         CORSMiddleware, allow_origins=["*"], allow_methods=["GET", "POST"], allow_headers=["*"]
     )
-    status = {NotAnImageError: 415, ImageTooLargeError: 413, ImageError: 400}
+    status = {NotAnImageError: 415, ImageTooLargeError: 413, ImageError: 400, FixError: 422}
     cap = limits.max_body_bytes
     frame = {"type": "string", "format": "binary", "maxLength": cap}
     responses: dict[int | str, dict[str, Any]] = {
@@ -124,6 +140,10 @@ def create_app(
             "the pixels a frame may decode to (ImageTooLargeError)",
         },
         415: {"model": Refusal, "description": "not an image OpenCV decodes (NotAnImageError)"},
+        422: {
+            "description": "a bad query parameter, or a fix that cannot be used (FixError: "
+            "outside the region the model learned, half given, no uncertainty)"
+        },
     }
 
     @app.get("/health")
@@ -157,17 +177,53 @@ def create_app(
         request: Request,
         hfov_deg: float | None = Query(None, ge=1.0, le=170.0),
         name: str = Query("upload", max_length=200),
+        fix_x: float | None = Query(None, description="a position fix: easting, metres, crs"),
+        fix_y: float | None = Query(None, description="a position fix: northing, metres, crs"),
+        fix_lon: float | None = Query(None, ge=-180, le=180, description="a fix: longitude"),
+        fix_lat: float | None = Query(None, ge=-90, le=90, description="a fix: latitude"),
+        fix_sigma_m: float | None = Query(
+            None, gt=0, le=1e7, description="how far off the fix may be (one sd, metres)"
+        ),
     ) -> Any:
         body = await request.body()  # read whole, within the limits, by RequestLimits
+        try:
+            fix = _fix(fix_x, fix_y, fix_lon, fix_lat, fix_sigma_m)
+            if fix is not None:
+                locator.check_fix(fix)  # before any pixel is decoded
+        except FixError as e:
+            return JSONResponse({"detail": str(e), "error": type(e).__name__}, 422)
         try:
             image, shape = await asyncio.get_running_loop().run_in_executor(
                 decoder, decode_frame, body, name, locator.camera
             )
             del body
-            loc = await run_in_threadpool(locator.locate, image, name, hfov_deg, shape)
-        except ImageError as e:
+            loc = await run_in_threadpool(locator.locate, image, name, hfov_deg, shape, fix)
+        except (ImageError, FixError) as e:
             code = next(c for t, c in status.items() if isinstance(e, t))
             return JSONResponse({"detail": str(e), "error": type(e).__name__}, code)
         return answer(loc, crs)
+
+    def _fix(
+        x: float | None, y: float | None, lon: float | None, lat: float | None,
+        sigma: float | None,
+    ) -> Fix | None:  # fmt: skip
+        metres, degrees = (x, y) != (None, None), (lon, lat) != (None, None)
+        if not metres and not degrees:
+            if sigma is not None:
+                raise FixError(
+                    "fix_sigma_m without a fix: give fix_x and fix_y, or fix_lon and fix_lat"
+                )
+            return None
+        if metres and degrees:
+            raise FixError("give the fix once: fix_x and fix_y, or fix_lon and fix_lat")
+        if sigma is None:
+            raise FixError("a fix needs fix_sigma_m: how far off it may be, in metres")
+        if metres:
+            if x is None or y is None:
+                raise FixError("a fix in metres needs both fix_x and fix_y")
+            return Fix(x, y, sigma)
+        if lon is None or lat is None:
+            raise FixError("a fix in degrees needs both fix_lon and fix_lat")
+        return Fix(*projected(crs, lon, lat, "the fix"), sigma)
 
     return app

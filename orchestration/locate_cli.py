@@ -40,6 +40,8 @@ def _line(a: dict[str, Any]) -> str:
         text += "".join(
             f"\n  hypothesis {i + 1}: x {h['x']:.1f}, y {h['y']:.1f}, altitude {h['altitude']:.0f} m, "
             f"heading {h['heading_deg']:.1f} deg, support {100 * h['support']:.0f} %"
+            + (f", {h['distance_m']:.0f} m from the fix" if "distance_m" in h else "")
+            + (f", weight {h['weight']:.2f}" if "weight" in h else "")
             for i, h in enumerate(hyps)
         )
     return text
@@ -62,6 +64,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--hfov-deg", type=float, default=None, help="the frames' field of view")
     p.add_argument("--hints", type=int, default=16, help="first hints per frame (hinted models)")
     p.add_argument("--seed", type=int, default=0, help="the first hints' seed")
+    fix = p.add_mutually_exclusive_group()
+    fix.add_argument(
+        "--fix", type=float, nargs=2, metavar=("X", "Y"), default=None,
+        help="where the camera is thought to be, in the region's CRS (metres): the first "
+        "hints are drawn around it and the hypotheses weighed by it (give --fix-sigma)",
+    )  # fmt: skip
+    fix.add_argument(
+        "--fix-lonlat", type=float, nargs=2, metavar=("LON", "LAT"), default=None,
+        help="the same fix in degrees (needs the region's CRS: the checkpoint's, or --crs)",
+    )  # fmt: skip
+    p.add_argument(
+        "--fix-sigma", type=float, default=None, metavar="M",
+        help="how far off the fix may be: one standard deviation in metres, each of x and y",
+    )  # fmt: skip
     p.add_argument("--geojson", type=Path, default=None, help="write the footprints here")
     p.add_argument("--json", action="store_true", help="print JSON, one object per frame")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda where present)")
@@ -90,6 +106,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--max-per-client {args.max_per_client}: give 1 to 10000")
     if args.hfov_deg is not None and not 1.0 <= args.hfov_deg <= 170.0:
         p.error(f"--hfov-deg {args.hfov_deg}: give 1 to 170 degrees")
+    given = args.fix is not None or args.fix_lonlat is not None
+    if given and args.fix_sigma is None:
+        p.error("a fix needs --fix-sigma: how far off it may be, in metres")
+    if args.fix_sigma is not None and not given:
+        p.error("--fix-sigma without a fix: give --fix X Y or --fix-lonlat LON LAT")
+    if serve and given:
+        p.error("serve takes each request's fix (POST /localize?fix_x=...), not --fix")
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
     try:
         return _run(args, serve)
@@ -101,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace, serve: bool) -> int:
     import torch
 
+    from orchestration.answers import projected
     from trainer.errors import TrainerError
-    from trainer.locate import Locator, decode_frame
+    from trainer.locate import Fix, Locator, decode_frame
 
     if not args.checkpoint.is_file():
         raise OrchestrationError(
@@ -132,6 +156,17 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
         print(f"hinted-locate: POST frames to http://{args.host}:{args.port}/localize", flush=True)
         uvicorn.Server(server_config(app, args.host, args.port, limits, log_level="warning")).run()
         return 0
+    fix = None
+    try:
+        if args.fix is not None:
+            fix = Fix(args.fix[0], args.fix[1], args.fix_sigma)
+        elif args.fix_lonlat is not None:
+            x, y = projected(crs, args.fix_lonlat[0], args.fix_lonlat[1], "--fix-lonlat")
+            fix = Fix(x, y, args.fix_sigma)
+        if fix is not None:
+            locator.check_fix(fix)
+    except TrainerError as e:
+        raise OrchestrationError(str(e)) from e
     answers, failed = [], 0
     for path in args.images:
         try:
@@ -143,7 +178,7 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
         try:
             image, shape = decode_frame(data, str(path), locator.camera)
             del data
-            loc = locator.locate(image, str(path), args.hfov_deg, shape)
+            loc = locator.locate(image, str(path), args.hfov_deg, shape, fix)
         except TrainerError as e:
             print(f"hinted-locate: {e}", file=sys.stderr)
             failed += 1

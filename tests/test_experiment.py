@@ -183,13 +183,19 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         # half-turn remedy (its PoseNet2 is diagnosis-low's, lookalikes-low's or
         # lookalikes-high's, at the same steps and seed)
         kinds = {"hinted_residual"}
-        if path.stem not in ("synthetic-selfhint", "diagnosis-flip", "flip-low", "flip-high"):
+        if path.stem not in (
+            "synthetic-selfhint",
+            "diagnosis-flip",
+            "flip-low",
+            "flip-high",
+            "prior-high",
+        ):
             kinds.add("posenet2")
         # the many-valued experiment (issue 26), its diagnosis (issue 36) and the dates and skies
         # (issue 42: PoseNet2 and the best hinted row) set PoseNet2 against Hinted Residual rows
         if not path.stem.endswith(
             ("-long", "-selfhint", "-precision")
-        ) and not path.stem.startswith(("lookalikes", "diagnosis", "flip", "looks")):
+        ) and not path.stem.startswith(("lookalikes", "diagnosis", "flip", "looks", "prior")):
             kinds.add("hinted_embedding")
         assert {m.kind for m in cfg.models} >= kinds, path.name
         # a committed results folder's config names the filter its crops were rendered with,

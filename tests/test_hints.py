@@ -333,3 +333,31 @@ def test_flipped_hints_are_refused_for_poses_without_a_heading() -> None:
         TrainConfig(model=ModelConfig(pose="6dof"), hint_noise=HintNoise(hint_flip=0.5))
     with pytest.raises(ValueError, match="6-DoF poses have none"):
         hint_targets(HintNoise(hint_flip=0.5), torch.zeros(3, 7), torch.Generator())
+
+
+def test_the_prior_rule_picks_the_hypothesis_the_fix_makes_likely() -> None:
+    """Views over a landmark both hills explain: the consensus takes the better supported
+    hill; a fix near the other hill makes the prior rule take that one, and orders the
+    hypotheses by its weight."""
+    from trainer.hints import Prior
+
+    model, w = hills_model()
+    obs, finals = refined_from_random_starts(model, w, n=40, k=16, seed=3, max_iter=50)
+    consensus = choose(model, obs, finals, "consensus")
+    ok = [i for i, t in enumerate(consensus.top) if len(t) == 2]
+    assert len(ok) > 20
+    to_xy = lambda m: w.dewhiten64(m)[:, :2]  # noqa: E731
+    # a fix at the less supported hill of each view, with a sigma a tenth of their spacing
+    other = torch.stack([consensus.top[i][1][0] if i in ok else consensus.top[i][0][0]
+                         for i in range(len(consensus.top))])  # fmt: skip
+    spacing = float(torch.linalg.norm(to_xy(torch.stack([consensus.top[ok[0]][0][0]]))
+                                      - to_xy(torch.stack([consensus.top[ok[0]][1][0]]))))  # fmt: skip
+    prior = Prior(to_xy(other), 0.1 * spacing, to_xy)
+    picked = choose(model, obs, finals, "prior", prior=prior)
+    for i in ok:
+        assert torch.allclose(picked.chosen[i], other[i], atol=1e-5)
+        assert torch.allclose(picked.top[i][0][0], other[i], atol=1e-5)  # its pick first
+    with pytest.raises(ValueError, match="needs a position fix"):
+        choose(model, obs, finals, "prior")
+    with pytest.raises(ValueError, match="--start informed"):
+        RefineConfig(hints=16, choose="prior")

@@ -7,6 +7,7 @@ crops rendered at known poses better than the mean pose; bad frames get clear er
 from __future__ import annotations
 
 import json
+import math
 import struct
 import zlib
 from pathlib import Path
@@ -357,3 +358,71 @@ def test_a_large_jpeg_is_decoded_at_reduced_size_and_fits_as_the_png_does(
     from_png, _ = decode_frame(png(img), "big.png", cam)
     assert from_jpeg.shape == from_png.shape == (32, 32, 3)
     assert np.abs(from_jpeg.astype(int) - from_png.astype(int)).mean() < 4.0
+
+
+def test_a_fix_draws_the_hints_weighs_the_hypotheses_and_is_refused_outside_the_region(
+    trained: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from trainer.errors import FixError
+    from trainer.locate import Fix
+
+    loc = Locator(trained["runs"]["hinted_residual"], hints=12)
+    images, truth = _crops(trained["region"], trained["maker"], 1)
+    (x0, x1), (y0, y1) = loc.span()
+    assert x0 < truth[0, 0] < x1 and y0 < truth[0, 1] < y1  # the region's span holds its poses
+    fix = Fix(float(truth[0, 0]) + 20.0, float(truth[0, 1]) - 10.0, 50.0)
+    a = loc.locate(images[0], "crop", fix=fix)
+    assert a.fix == fix and a.pose == a.hypotheses[0].pose
+    weights = [h.weight for h in a.hypotheses]
+    assert all(w is not None for w in weights) and sum(weights) == pytest.approx(1.0)  # type: ignore[arg-type]
+    assert weights[0] == max(weights)  # type: ignore[type-var]  # the prior rule's pick first
+    for h in a.hypotheses:
+        assert h.distance_m == pytest.approx(math.hypot(h.pose.x - fix.x, h.pose.y - fix.y))
+    # the first hints were drawn around the fix: a far-off fix moves where they start
+    with pytest.raises(FixError, match="outside the region this model learned"):
+        loc.locate(images[0], "crop", fix=Fix(x1 + 10 * (x1 - x0), y0, 50.0))
+    with pytest.raises(FixError, match="uncertainty"):
+        Fix(fix.x, fix.y, 0.0)
+    # the command: a fix in metres or in degrees, with its uncertainty, or a one-line refusal
+    frame = tmp_path / "frame.png"
+    frame.write_bytes(png(images[0]))
+    ckpt = str(trained["runs"]["hinted_residual"])
+    args = [str(frame), "--checkpoint", ckpt, "--hints", "6", "--json"]
+    assert main([*args, "--fix", str(fix.x), str(fix.y), "--fix-sigma", "50"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["fix"]["sigma_m"] == 50.0 and "lat" in got["fix"]
+    assert all("distance_m" in h and "weight" in h for h in got["hypotheses"])
+    lon, lat = got["fix"]["lon"], got["fix"]["lat"]
+    assert main([*args, "--fix-lonlat", str(lon), str(lat), "--fix-sigma", "50"]) == 0
+    again = json.loads(capsys.readouterr().out)["fix"]
+    assert again["x"] == pytest.approx(fix.x, abs=0.01) and again["y"] == pytest.approx(
+        fix.y, abs=0.01
+    )
+    with pytest.raises(SystemExit):
+        main([*args, "--fix", "1", "2"])  # no --fix-sigma: argparse's usage error
+    assert "needs --fix-sigma" in capsys.readouterr().err
+    assert main([*args, "--fix", str(x1 + 1e6), str(y0), "--fix-sigma", "50"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "outside the region" in err[0]
+    # POST /localize: the same, by query parameters; a half-given or far fix is a 422
+    client = TestClient(create_app(loc, loc.crs))
+    ok = client.post(
+        f"/localize?fix_x={fix.x}&fix_y={fix.y}&fix_sigma_m=50", content=png(images[0])
+    )
+    assert ok.status_code == 200, ok.text
+    assert ok.json()["fix"]["distance_m"] >= 0 and "weight" in ok.json()["hypotheses"][0]
+    assert (
+        client.post(
+            f"/localize?fix_lon={lon}&fix_lat={lat}&fix_sigma_m=50", content=png(images[0])
+        ).status_code
+        == 200
+    )
+    for bad, says in (
+        (f"fix_x={fix.x}&fix_sigma_m=50", "both fix_x and fix_y"),
+        (f"fix_x={fix.x}&fix_y={fix.y}", "needs fix_sigma_m"),
+        (f"fix_x={x1 + 1e6}&fix_y={y0}&fix_sigma_m=50", "outside the region"),
+        ("fix_sigma_m=50", "without a fix"),
+    ):
+        r = client.post(f"/localize?{bad}", content=png(images[0]))
+        assert r.status_code == 422 and says in r.json()["detail"], (bad, r.text)
+    assert client.post("/localize?fix_x=1&fix_y=2&fix_sigma_m=-1", content=b"x").status_code == 422

@@ -208,7 +208,7 @@ def test_the_preview_shows_what_training_sees(region: Region) -> None:
     assert np.array_equal(cloudy, png(q + "&clouds=0.4&look_seed=3")[0])  # the seed draws it
     looked, h2 = png(q + "&augment=true&look_seed=3")
     assert "gain" in json.loads(h2["x-look"]) and not np.array_equal(plain, looked)
-    rnd, h3 = png("/preview/random?seed=2&clouds=0.2")
+    _, h3 = png("/preview/random?seed=2&clouds=0.2")
     assert math.isclose(json.loads(h3["x-look"])["clouds"]["cover"], 0.2)
     for bad in ("&clouds=1.5", "&clouds=x", "&look_seed=-1"):
         r = client.get(q + bad)

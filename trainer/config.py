@@ -34,7 +34,7 @@ from protocols.settings import listish
 BACKBONES = ("googlenet", "resnet18", "resnet34", "resnet50", "small")
 Backbone = Literal["googlenet", "resnet18", "resnet34", "resnet50", "small"]
 Start = Literal["normal", "mean", "uniform", "informed"]
-Choose = Literal["consensus", "residual", "mean"]
+Choose = Literal["consensus", "residual", "mean", "prior"]
 Precision = Literal["auto", "float32", "bfloat16"]
 Sigma = tuple[float, float, float, float, float]
 
@@ -148,7 +148,9 @@ class RefineConfig(Frozen):
     choose: Choose | None = Field(
         None,
         description="with --hints K > 1: one answer per image, the mean of the largest "
-        "cluster of answers (consensus), the most fixed point (residual) or the mean; "
+        "cluster of answers (consensus), the most fixed point (residual), the mean, or, "
+        "from a position fix (--start informed), the cluster its support and the fix's "
+        "likelihood weigh most (prior: the K first hints drawn around one fix an image); "
         "unset: one row per hint",
     )
     uniform_bounds: Annotated[tuple[float, float, float, float] | None, NoDecode] = Field(
@@ -173,6 +175,11 @@ class RefineConfig(Frozen):
     def _uniform_needs_bounds(self) -> RefineConfig:
         if self.start == "uniform" and (self.uniform_bounds is None or not self.uniform_altitude):
             raise ValueError("--start uniform needs --uniform-bounds and --uniform-altitude")
+        if self.choose == "prior" and self.start != "informed":
+            raise ValueError(
+                "--choose prior weighs the hypotheses by a position fix: give --start informed "
+                "(the fix drawn --informed-sigma metres off the truth)"
+            )
         return self
 
 

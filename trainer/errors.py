@@ -39,3 +39,8 @@ class NotAnImageError(ImageError):
 
 class ImageTooLargeError(ImageError):
     """A frame above the size limits (bytes, or pixels read from its header)."""
+
+
+class FixError(TrainerError):
+    """A position fix that cannot be used: outside the region the model learned, or not a
+    position (non-finite, a non-positive uncertainty)."""

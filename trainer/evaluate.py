@@ -18,7 +18,7 @@ import torch
 
 from protocols import from_targets, heading_error_deg, to_targets
 from protocols.defaults import TRIVIAL_NAME
-from trainer.hints import RefineConfig, choose, first_hints, refine
+from trainer.hints import Prior, RefineConfig, choose, draw_fix, first_hints, refine
 from trainer.models import PoseNet
 
 F64 = npt.NDArray[np.float64]
@@ -104,13 +104,20 @@ def evaluate(
     pose_rows = []
     choosing = cfg.choose is not None and cfg.hints > 1 and model.cfg.hinted
     chosen, n_hyp, tops, chosen_iters, first0 = [], [], [], [], []
+    wc = w.on_cpu()
     for i in range(0, len(images), batch_size):
         img = images[i : i + batch_size].to(device)
         p = torch.from_numpy(poses[i : i + batch_size])
         emb = model.embed(img)  # once per image, however many iterations and hints
         finals, its = [], []
+        prior = None
+        around = p  # what an informed start's first hints are drawn around
+        if choosing and cfg.choose == "prior":  # one fix an image; its K hints around it
+            fix = draw_fix(cfg, p, gen)
+            around = fix
+            prior = Prior(fix[:, :2], cfg.informed_sigma, lambda m: wc.dewhiten64(m)[:, :2])
         for _ in range(cfg.hints):
-            h0 = first_hints(cfg, w.on_cpu(), len(img), gen, p)
+            h0 = first_hints(cfg, wc, len(img), gen, around)
             r = refine(model, emb, h0.to(device), cfg.tol, cfg.max_iter)
             trajs.append(r.trajectory.cpu())
             iters.append(r.iterations.cpu())
@@ -121,7 +128,7 @@ def evaluate(
                 first0.append(r.trajectory[0].cpu())
         if choosing:
             assert cfg.choose is not None
-            c = choose(model, emb, torch.stack(finals), cfg.choose)
+            c = choose(model, emb, torch.stack(finals), cfg.choose, prior=prior)
             chosen.append(c.chosen)
             n_hyp.append(c.n_hypotheses)
             tops += c.top
@@ -132,7 +139,6 @@ def evaluate(
     padded = [torch.cat([t, t[-1:].expand(depth - t.shape[0], -1, -1)]) for t in trajs]
     traj = torch.cat(padded, dim=1)  # (T + 1, N * hints, 5)
     all_poses = np.concatenate(pose_rows)
-    wc = w.on_cpu()
     per_iter = [medians(errors(wc.dewhiten64(traj[k]).numpy(), all_poses)) for k in range(depth)]
     final = wc.dewhiten64(traj[-1]).numpy()
     first = wc.dewhiten64(traj[0]).numpy()

@@ -21,6 +21,7 @@ The image embedding is computed once. With several first hints per image,
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import get_args
 
@@ -181,12 +182,18 @@ def first_hints(
         return whitening.whiten(targets(p))
     if poses is None:
         raise ValueError("an informed first hint needs the true poses to perturb")
-    e = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    return whitening.whiten(targets(draw_fix(cfg, poses, gen)))
+
+
+def draw_fix(cfg: RefineConfig, poses: Tensor, gen: torch.Generator) -> Tensor:
+    """(n, 4) noisy position fixes of (n, 4) poses: ``informed_sigma`` metres off in each of
+    x and y, ``informed_heading`` degrees off in heading (one sd each)."""
+    e = torch.randn(len(poses), 3, generator=gen, dtype=torch.float64)
     p = poses.double().clone()
     p[:, 0] += cfg.informed_sigma * e[:, 0]
     p[:, 1] += cfg.informed_sigma * e[:, 1]
     p[:, 3] += math.radians(cfg.informed_heading) * e[:, 2]
-    return whitening.whiten(targets(p))
+    return p
 
 
 @dataclass
@@ -259,19 +266,47 @@ def hypotheses(finals: Tensor, radius: float = CONSENSUS_RADIUS) -> list[list[Te
     return out
 
 
+@dataclass(frozen=True)
+class Prior:
+    """A position fix per image, what ``choose``'s ``prior`` rule weighs hypotheses by: each
+    image's fix (B, 2) in metres, its uncertainty (one sd, metres, each axis), and the map
+    from whitened answers (M, 5) to their (M, 2) positions in metres."""
+
+    xy: Tensor
+    sigma_m: float
+    to_xy: Callable[[Tensor], Tensor]
+
+    def weights(self, means: Tensor, support: Tensor, image: int) -> Tensor:
+        """Each hypothesis's support times the fix's likelihood of its position (a Gaussian
+        of ``sigma_m``), normalised to sum to 1."""
+        d2 = ((self.to_xy(means) - self.xy[image]) ** 2).sum(-1)
+        logw = torch.log(support) - d2 / (2 * self.sigma_m**2)
+        return torch.softmax(logw, 0)
+
+
 @torch.no_grad()
 def choose(
-    model: PoseNet, emb: Tensor, finals: Tensor, rule: Choose, radius: float = CONSENSUS_RADIUS
+    model: PoseNet,
+    emb: Tensor,
+    finals: Tensor,
+    rule: Choose,
+    radius: float = CONSENSUS_RADIUS,
+    prior: Prior | None = None,
 ) -> Choice:
     """One answer per image from its K refined hints ``finals`` (K, B, 5):
 
     - ``consensus``: the mean of the largest hypothesis (ties: the one whose answers move
       least under one more pass, the most fixed);
     - ``residual``: the single answer h with the smallest |f(h) - h|, the most fixed point;
-    - ``mean``: the plain average of the K answers.
+    - ``mean``: the plain average of the K answers;
+    - ``prior``: the hypothesis whose support times the fix's likelihood of its position
+      (``prior``) is largest: where look-alike places make several answers, the fix says
+      which (its hypotheses, ``top``, in that order, each with its support).
     """
     if rule not in CHOOSE_RULES:
         raise ValueError(f"unknown rule {rule!r}; choose one of {', '.join(CHOOSE_RULES)}")
+    if rule == "prior" and prior is None:
+        raise ValueError("the prior rule needs a position fix per image (a Prior)")
     k, b = finals.shape[:2]
     finals = finals.float()
     flat = finals.reshape(k * b, -1).to(emb.device)
@@ -283,8 +318,14 @@ def choose(
     top: list[list[tuple[Tensor, float]]] = []
     for i, g in enumerate(groups):
         g = sorted(g, key=lambda m: (-len(m), float(resid[m, i].mean())))
+        if rule == "prior":
+            assert prior is not None
+            means = torch.stack([finals[m, i].mean(0) for m in g])
+            support = torch.tensor([len(m) / k for m in g], dtype=means.dtype)
+            w = prior.weights(means, support, i)
+            g = [g[j] for j in torch.argsort(w, descending=True, stable=True).tolist()]
         top.append([(finals[m, i].mean(0), len(m) / k) for m in g[:3]])
-        if rule == "consensus":
+        if rule in ("consensus", "prior"):
             chosen[i] = finals[g[0], i].mean(0)
         elif rule == "residual":
             chosen[i] = finals[int(resid[:, i].argmin()), i]

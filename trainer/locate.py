@@ -15,6 +15,14 @@ the refined answers are grouped into hypotheses as ``hinted-eval --choose consen
 groups them (``trainer.hints.hypotheses``: answers within ``CONSENSUS_RADIUS`` whitened
 units agree), each with its support (the fraction of first hints that ended there); the
 best-supported is the answer. PoseNet2 has one answer.
+
+With a position fix (``Fix``: a drifting GPS, the last known place), the first hints are
+drawn around it (its position, ``sigma_m`` metres off in each of x and y; altitude and
+heading as an uninformed start draws them), and the hypotheses are weighed as
+``hinted-eval --choose prior`` weighs them: support times the fix's likelihood of the
+hypothesis's position. Where look-alike places make several answers, this is the drone
+asking which of them it is over; each hypothesis says how far it lies from the fix. A fix
+outside the region the model learned (the span of its training positions) is refused.
 """
 
 from __future__ import annotations
@@ -33,13 +41,15 @@ import torch
 from protocols import Camera, Pose, footprint_corners, wrap_angle
 from trainer.errors import (
     CheckpointError,
+    FixError,
     ImageError,
     ImageTooLargeError,
     NotAnImageError,
 )
-from trainer.hints import RefineConfig, first_hints, hypotheses, refine
+from trainer.hints import Prior, RefineConfig, first_hints, hypotheses, refine
 from trainer.models import PoseNet
 from trainer.train import load_checkpoint, model_from_checkpoint
+from trainer.whitening import targets
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -158,10 +168,36 @@ def fit_to_camera(image: npt.NDArray[np.uint8], camera: Camera) -> npt.NDArray[n
 
 
 @dataclass(frozen=True)
+class Fix:
+    """Where the caller thinks the camera is: x and y in the region's CRS (metres), and how
+    far off that may be (one standard deviation, metres, in each of x and y)."""
+
+    x: float
+    y: float
+    sigma_m: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.x) and math.isfinite(self.y)):
+            raise FixError(f"a fix at ({self.x}, {self.y}) is no position; give finite metres")
+        if not (math.isfinite(self.sigma_m) and self.sigma_m > 0):
+            raise FixError(
+                f"a fix's uncertainty of {self.sigma_m} m; give how far off it may be, in "
+                "metres (above 0)"
+            )
+
+
+# how far from the training positions' mean a fix may lie, in their standard deviations
+# (Mahalanobis, x and y): a uniform square region's corners are at sqrt(6) = 2.45
+FIX_REACH = 2.75
+
+
+@dataclass(frozen=True)
 class Hypothesis:
     pose: Pose
     support: float  # the fraction of first hints whose refinement ended here
     iterations: float  # mean refinement iterations of those hints
+    distance_m: float | None = None  # from the fix, where one was given
+    weight: float | None = None  # the prior rule's: support times the fix's likelihood
 
 
 @dataclass(frozen=True)
@@ -172,6 +208,7 @@ class Location:
     camera: Camera  # the training camera (its footprint is the ground the frame shows)
     corners: npt.NDArray[np.float64]  # (4, 2) ground corners, the heading edge first
     input_shape: tuple[int, int]  # (height, width) of the frame as given
+    fix: Fix | None = None  # what the first hints and the choice were drawn around
 
     @property
     def heading_deg(self) -> float:
@@ -219,6 +256,32 @@ class Locator:
         self.seed = seed
         self._lock = threading.Lock()
 
+    def span(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """About where the training positions lie: x and y, each the mean +- sqrt(3) sd (a
+        uniform spread's edges), from the checkpoint's whitening."""
+        w = self.model.whitening.on_cpu()
+        cov = (w.w_inv @ w.w_inv.T)[:2, :2]
+        mean = w.mean[:2]
+        half = [math.sqrt(3.0 * float(cov[i, i])) for i in range(2)]
+        return (
+            (float(mean[0]) - half[0], float(mean[0]) + half[0]),
+            (float(mean[1]) - half[1], float(mean[1]) + half[1]),
+        )
+
+    def check_fix(self, fix: Fix) -> None:
+        """``FixError`` where ``fix`` lies outside the region the model learned."""
+        w = self.model.whitening.on_cpu()
+        cov = (w.w_inv @ w.w_inv.T)[:2, :2]
+        d = torch.tensor([fix.x, fix.y], dtype=torch.float64) - w.mean[:2]
+        reach = float(torch.sqrt(d @ torch.linalg.solve(cov, d)))
+        if reach > FIX_REACH:
+            (x0, x1), (y0, y1) = self.span()
+            raise FixError(
+                f"the fix ({fix.x:.0f}, {fix.y:.0f}) lies outside the region this model "
+                f"learned (its training positions span about x {x0:.0f} to {x1:.0f}, y "
+                f"{y0:.0f} to {y1:.0f}, in its CRS); give a fix in the region, in its CRS"
+            )
+
     @torch.no_grad()
     def locate(
         self,
@@ -226,10 +289,14 @@ class Locator:
         name: str = "frame",
         hfov_deg: float | None = None,
         input_shape: tuple[int, int] | None = None,
+        fix: Fix | None = None,
     ) -> Location:
         """The pose of one (H, W, 3) uint8 RGB frame; ``hfov_deg`` is its lens's field of view
         when it differs from the training camera's; ``input_shape`` the frame's own (height,
-        width) where ``image`` was already fitted (``decode_frame``)."""
+        width) where ``image`` was already fitted (``decode_frame``); ``fix`` where the
+        caller thinks it is (the first hints drawn around it, the hypotheses weighed by it)."""
+        if fix is not None:
+            self.check_fix(fix)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ImageError(
                 f"{name}: expected an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}"
@@ -241,7 +308,14 @@ class Locator:
             emb = self.model.embed(x)
             n = self.hints
             gen = torch.Generator().manual_seed(self.seed)
-            h0 = first_hints(self.refine_cfg, self.model.whitening.on_cpu(), n, gen)
+            wc = self.model.whitening.on_cpu()
+            h0 = first_hints(self.refine_cfg, wc, n, gen)
+            if fix is not None:  # around the fix; altitude and heading as uninformed
+                drawn = torch.from_numpy(wc.to_poses(h0))
+                e = torch.randn(n, 2, generator=gen, dtype=torch.float64)
+                drawn[:, 0] = fix.x + fix.sigma_m * e[:, 0]
+                drawn[:, 1] = fix.y + fix.sigma_m * e[:, 1]
+                h0 = wc.whiten(targets(drawn))
             r = refine(
                 self.model,
                 emb.expand(n, -1),
@@ -258,9 +332,20 @@ class Locator:
                 math.radians(hfov_deg) / 2
             )
         hyps = []
-        for g in sorted(groups, key=lambda g: (-len(g), float(iters[g].mean()))):
+        groups = sorted(groups, key=lambda g: (-len(g), float(iters[g].mean())))
+        weights: list[float | None] = [None] * len(groups)
+        if fix is not None:  # support times the fix's likelihood (hinted-eval --choose prior)
+            xy = torch.from_numpy(np.stack([poses[g, :2].mean(axis=0) for g in groups]))
+            prior = Prior(torch.tensor([[fix.x, fix.y]], dtype=torch.float64), fix.sigma_m,
+                          lambda m: m)  # fmt: skip
+            support = torch.tensor([len(g) / n for g in groups], dtype=torch.float64)
+            w = prior.weights(xy, support, 0).tolist()
+            order = sorted(range(len(groups)), key=lambda i: -w[i])
+            groups, weights = [groups[i] for i in order], [w[i] for i in order]
+        for g, weight in zip(groups, weights, strict=True):
             p = _mean_pose(poses[g])
-            hyps.append(Hypothesis(p, len(g) / n, float(iters[g].mean())))
+            distance = math.hypot(p.x - fix.x, p.y - fix.y) if fix is not None else None
+            hyps.append(Hypothesis(p, len(g) / n, float(iters[g].mean()), distance, weight))
         best = hyps[0].pose
         corners = footprint_corners(best, self.camera)  # ground: the training camera's view
         scaled = tuple(
@@ -268,8 +353,10 @@ class Locator:
                 Pose(x=h.pose.x, y=h.pose.y, altitude=h.pose.altitude * scale, yaw=h.pose.yaw),
                 h.support,
                 h.iterations,
+                h.distance_m,
+                h.weight,
             )
             for h in hyps
         )
         shape = input_shape or (image.shape[0], image.shape[1])
-        return Location(name, scaled[0].pose, scaled, self.camera, corners, shape)
+        return Location(name, scaled[0].pose, scaled, self.camera, corners, shape, fix)

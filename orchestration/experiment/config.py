@@ -189,7 +189,9 @@ class ExperimentConfig(BaseModel):
     whitening_poses: int = Field(10_000, ge=1000)
     # multi-hint inference (hinted-eval --hints K --choose RULE): every hinted row is also
     # evaluated from K first hints per image, one answer by each rule, as rows of their own
-    # (multi_label); 0: not. On the uninformed starts: an informed first hint is one fix.
+    # (multi_label); 0: not. On the uninformed starts (an informed first hint is one fix),
+    # but for the prior rule: on the informed starts, its K hints drawn around one fix an
+    # image, whose likelihood weighs the hypotheses
     multi_hints: int = Field(0, ge=0, le=256)
     multi_choose: list[Choose] = Field(default_factory=lambda: list(CONSENSUS), min_length=1)
     models: list[ModelSpec] = Field(min_length=1)

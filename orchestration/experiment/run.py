@@ -405,7 +405,13 @@ class Runner:
                         multi_labels(self.cfg, spec), self.cfg.multi_choose, strict=False
                     ):
                         multi = {k: stats[k] for k in ("steps", "train_wall_s")}
-                        for start in ("uninformed", "uninformed-train"):
+                        # the prior rule weighs by a fix: from the informed starts only
+                        multi_starts = (
+                            [s for s in self.starts if s.startswith("informed")]
+                            if rule == "prior"
+                            else ["uninformed", "uninformed-train"]
+                        )
+                        for start in multi_starts:
                             imgs, ps, scn = (
                                 held_out if start.endswith("-train") else (images, poses, scenes)
                             )
