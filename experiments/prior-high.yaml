@@ -25,6 +25,7 @@ steps: 10000
 lr: 0.0003
 seeds: [0]
 eval_count: 500
+ambiguous_count: 300  # the test set drawn on until 300 of its samples are many-valued (it holds 11)
 train_eval_seed: 12345  # flip-high's (lookalikes-high's training-date poses)
 eval_every: 2500
 max_iter: 30

@@ -25,7 +25,9 @@ FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw
 # each "x y altitude heading_deg support"; where the evaluation set knows a many-valued truth
 # (look-alike places, trainer/modes.py): the sample's modes, the error to the nearest and
 # the distance from their centroid, and with a choice rule the fraction of its modes that
-# a hypothesis reaches and the best hypothesis' error to the nearest mode
+# a hypothesis reaches and the best hypothesis' error to the nearest mode; "extra" 1 marks a
+# many-valued sample drawn beyond the test set (an experiment's ambiguous_count): the
+# all-sample tables leave it out, the many-valued ones count it
 OPTIONAL = [
     "hypotheses",
     "top",
@@ -34,6 +36,7 @@ OPTIONAL = [
     "centroid_m",
     "mode_recall",
     "best_hypothesis_m",
+    "extra",
 ]
 NAME = "predictions.csv"
 # 6-DoF results (posed images: position and unit quaternion, trainer/posed.py) have their own
@@ -46,6 +49,11 @@ NAME_6DOF = "predictions_6dof.csv"
 # {"models": {MODEL: {INDEX: [[x, y, altitude, yaw], ...]}}}, iteration 0 the first hint,
 # a converged path ending where it converged
 TRAJECTORIES = "trajectories.json"
+
+
+def is_extra(row: dict[str, Any]) -> bool:
+    """Whether a row is of a many-valued sample drawn beyond the test set (``extra``)."""
+    return str(row.get("extra") or "") not in ("", "0")
 
 
 def predictions_file(folder: Path) -> Path | None:

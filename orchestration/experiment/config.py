@@ -180,6 +180,11 @@ class ExperimentConfig(BaseModel):
     # more informed starts, one row set each (informed-SIGMAm), with fixes this many metres
     # off (a prior as a fraction of a many-valued region's copy spacing, say)
     informed_more: list[float] = Field(default_factory=list)
+    # at least this many many-valued test samples (issue 36): where the test set holds fewer,
+    # it is drawn on (its seeds onward), keeping only the many-valued samples, until it holds
+    # this many; those extra samples are in the many-valued tables (modes.md, intervals,
+    # the mode fit) only, the all-sample tables keep the first eval_count (0: none drawn)
+    ambiguous_count: int = Field(0, ge=0, le=100_000)
     # cloudy row sets (issue 42): the test set and the training dates' held-out set again, the
     # same samples each under synthetic clouds of a cover drawn from each range (fractions,
     # e.g. [0, 0.1]); the render server draws them, never the training stream's looks

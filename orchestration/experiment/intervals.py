@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from orchestration.experiment.tables import error_keys
+from protocols.predictions import is_extra
 from trainer.errors import TrainerError
 from trainer.predictions import predictions_in, read_predictions
 
@@ -86,8 +87,9 @@ def intervals(folder: Path, resamples: int = RESAMPLES, seed: int = 0) -> str:
         lambda: defaultdict(list)
     )
     for r in rows:
-        groups[(str(r["start"]), str(r["model"]))][str(r["seed"])].append(r)
-    ordered = list(groups)  # the predictions file's order: the tables'
+        if not is_extra(r):  # beyond the test set: the many-valued intervals only
+            groups[(str(r["start"]), str(r["model"]))][str(r["seed"])].append(r)
+    ordered = list(dict.fromkeys((str(r["start"]), str(r["model"])) for r in rows))
     level = f"{LEVEL:.0%}"
     out = [
         f"### {level} bootstrap intervals of the tables' medians",
@@ -103,7 +105,7 @@ def intervals(folder: Path, resamples: int = RESAMPLES, seed: int = 0) -> str:
         out += ["", f"**{start}, all samples**", ""]
         out.append("| model | samples | seeds | " + " | ".join(HEADERS[k] for k in keys) + " |")
         out.append("|---|---:|---:|" + "---:|" * len(keys))
-        for g in (g for g in ordered if g[0] == start):
+        for g in (g for g in ordered if g[0] == start and g in groups):
             seeds = groups[g]
             draws = [
                 _draws(len(seeds[s]), resamples, seed, f"{start}|{s}|all") for s in sorted(seeds)

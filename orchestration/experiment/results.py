@@ -21,6 +21,7 @@ from orchestration.experiment.plots import (
 )
 from orchestration.experiment.tables import recompute, summarize
 from protocols import Camera, Overview, OverviewHeader
+from protocols.predictions import is_extra
 from trainer.errors import TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, plot
 from trainer.predictions import NAME, NAME_6DOF, SIX_DOF_NAMES, is_6dof, write_predictions
@@ -190,8 +191,9 @@ def write_results(
 def results_from_rows(
     rows: list[dict[str, Any]], runs: dict[str, Any], start: str = "uninformed"
 ) -> tuple[list[EvalResult], list[str], str]:
-    """The EvalResults of the lowest seed (the plots' seed), rebuilt from the predictions."""
-    rows = [r for r in rows if r["start"] == start]
+    """The EvalResults of the lowest seed (the plots' seed), rebuilt from the predictions
+    (the test set's samples: none drawn beyond it, ``extra``)."""
+    rows = [r for r in rows if r["start"] == start and not is_extra(r)]
     if not rows:
         return [], [], ""
     seed = min({str(r["seed"]) for r in rows}, key=int)

@@ -62,6 +62,7 @@ from trainer.train import Trainer
 EvalSet = tuple[torch.Tensor, np.ndarray, list[str]]  # images, poses, scene ids
 
 log = logging.getLogger("hinted.experiment")
+MAX_AMBIGUOUS_DRAWN = 200_000  # samples drawn beyond the test set for ambiguous_count, at most
 
 
 def check_count(d: DatasetSection, split: Split, n: int) -> bool:
@@ -105,6 +106,9 @@ class Runner:
         # each evaluation sample's modes, by split (a many-valued truth: trainer/modes.py)
         self.modes: dict[Split, list[tuple[tuple[float, float], ...]]] = {}
         self.cloudy: dict[str, EvalSet] = {}  # the cloudy row sets' samples (cloudy_sets)
+        # the many-valued samples drawn beyond the test set (ambiguous_count), their modes
+        self.extra: EvalSet | None = None
+        self.extra_modes: list[tuple[tuple[float, float], ...]] = []
         if cfg.dataset is not None:
             from trainer.posed import has_test_split, read_dataset
 
@@ -194,6 +198,68 @@ class Runner:
             self.posed[split] = images, poses, [data.scene] * len(data)
         return self.posed[split]
 
+    def ambiguous_set(self) -> EvalSet | None:
+        """The many-valued samples drawn beyond the test set until it holds
+        ``ambiguous_count`` (the same seeds onward, one-valued ones left out; cached in --out),
+        or None where it holds enough or none is asked for."""
+        want = self.cfg.ambiguous_count - sum(len(m) > 1 for m in self.modes.get(Split.test, []))
+        if self.cfg.ambiguous_count == 0 or want <= 0:
+            return None
+        path = self.out / "eval_set_ambiguous.npz"
+        if path.exists():
+            z = np.load(path)
+            self.extra_modes = [tuple(map(tuple, m)) for m in json.loads(str(z["modes"]))]
+            return torch.from_numpy(z["images"]), z["poses"], [str(x) for x in z["scenes"]]
+        chunk, drawn = 500, self.cfg.eval_count
+        images, poses, scenes = [], [], []
+        modes: list[tuple[tuple[float, float], ...]] = []
+        while len(modes) < want and drawn < self.cfg.eval_count + MAX_AMBIGUOUS_DRAWN:
+            b = request_eval_set(
+                self.reply, self.cfg.eval_seed + drawn, chunk, timeout_s=self.cfg.timeout,
+                gone=self.watch,
+            )  # fmt: skip
+            drawn += chunk
+            for i, s in enumerate(b.header.samples):
+                if len(s.modes) > 1 and len(modes) < want:
+                    images.append(np.array(b.images[i]))
+                    poses.append(np.array(b.poses[i]))
+                    scenes.append(s.scene_id)
+                    modes.append(s.modes)
+        if len(modes) < want:
+            log.warning(
+                "ambiguous_count %d: %d more many-valued samples found in %d drawn beyond the "
+                "test set; the many-valued tables hold fewer", self.cfg.ambiguous_count,
+                len(modes), drawn - self.cfg.eval_count,
+            )  # fmt: skip
+        if not modes:
+            return None
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        doc = np.array(json.dumps([[list(xy) for xy in m] for m in modes]))
+        np.savez(tmp, images=np.stack(images), poses=np.stack(poses), scenes=np.array(scenes),
+                 modes=doc)  # fmt: skip
+        tmp.replace(path)
+        self.extra_modes = modes
+        return torch.from_numpy(np.stack(images)), np.stack(poses), scenes
+
+    def extra_rows(
+        self, seed: int, model: str, start: str, r: EvalResult, iters: np.ndarray | None
+    ) -> list[dict[str, Any]]:
+        """``_rows`` of an evaluation of the extra many-valued samples: their indexes after
+        the test set's, each marked ``extra``."""
+        assert self.extra is not None
+        rows = self._rows(seed, model, start, r, self.extra[2], iters, self.extra_modes)
+        for row in rows:
+            row["index"] = int(row["index"]) + self.cfg.eval_count
+            row["extra"] = 1
+        return rows
+
+    def with_extra(self, start: str) -> bool:
+        """Whether a row set is evaluated on the extra many-valued samples too: the test
+        scenes' clear ones."""
+        return (
+            self.extra is not None and not on_training_dates(start) and cloud_cover(start) is None
+        )
+
     def cloudy_sets(self) -> dict[str, EvalSet]:
         """The cloudy row sets' samples, by row set (``cloudy``)."""
         out = {}
@@ -224,6 +290,7 @@ class Runner:
             test = self.eval_set()
             held_out = self.eval_set(Split.train)
             self.cloudy = self.cloudy_sets()
+            self.extra = self.ambiguous_set()
             self.keep_overview(test[2])
             yield test, held_out
         finally:
@@ -379,6 +446,11 @@ class Runner:
                         for start, (_, c_poses, c_scenes) in self.cloudy.items():
                             t_cloudy = trivial_baseline(mean_t, c_poses)
                             rows += self._rows(seed, TRIVIAL, start, t_cloudy, c_scenes, None)
+                        if self.extra is not None:
+                            t_extra = trivial_baseline(mean_t, self.extra[1])
+                            for start in self.starts:
+                                if self.with_extra(start):
+                                    rows += self.extra_rows(seed, TRIVIAL, start, t_extra, None)
                     for start in self.starts:
                         imgs, ps, scn = self.cloudy.get(start) or (
                             held_out if start.endswith("-train") else (images, poses, scenes)
@@ -398,6 +470,18 @@ class Runner:
                                 r, predictions=r.first, errors=errors(r.first, r.truth)
                             )
                             rows += self._rows(seed, FIX, start, fix, scenes, None)
+                        if self.with_extra(start):
+                            assert self.extra is not None
+                            rx = evaluate(
+                                self.model, self.extra[0], self.extra[1], self.refine_cfg(start),
+                                name=spec.label, device=self.device, seed=seed,
+                            )  # fmt: skip
+                            rows += self.extra_rows(seed, spec.label, start, rx, rx.iterations)
+                            if start.startswith("informed") and spec is specs[0]:
+                                fx = dataclasses.replace(
+                                    rx, predictions=rx.first, errors=errors(rx.first, rx.truth)
+                                )
+                                rows += self.extra_rows(seed, FIX, start, fx, None)
                         stats[f"eval_wall_s_{start}"] = r.wall_s
                         stats[f"per_iteration_{start}"] = r.per_iteration
                     per_seed[spec.label] = stats
@@ -422,6 +506,13 @@ class Runner:
                                 self.model, imgs, ps, rc, name=label, device=self.device, seed=seed
                             )
                             rows += self._rows(seed, label, start, r, scn, r.iterations)
+                            if self.with_extra(start):
+                                assert self.extra is not None
+                                rx = evaluate(
+                                    self.model, self.extra[0], self.extra[1], rc, name=label,
+                                    device=self.device, seed=seed,
+                                )  # fmt: skip
+                                rows += self.extra_rows(seed, label, start, rx, rx.iterations)
                             multi[f"eval_wall_s_{start}"] = r.wall_s
                         per_seed[label] = multi
                 runs["seeds"][str(seed)] = per_seed
@@ -438,16 +529,19 @@ class Runner:
         r: EvalResult,
         scenes: list[str],
         iters: np.ndarray | None,
+        modes: list[tuple[tuple[float, float], ...]] | None = None,
     ) -> list[dict[str, Any]]:
-        """One evaluation's prediction rows, scored against the samples' modes where the set
-        has a many-valued truth; ``iters`` None: refined nothing (zeros)."""
+        """One evaluation's prediction rows, scored against the samples' modes (``modes``, or
+        the row set's split's) where the set has a many-valued truth; ``iters`` None:
+        refined nothing (zeros)."""
         zeros = np.zeros(len(r.truth), np.int64)
         rows = rows_of(
             r, seed=seed, start=start, scenes=scenes, model=model,
             iterations=zeros if iters is None else iters,
         )  # fmt: skip
         # a cloudy set's samples are its clear set's, modes and all
-        modes = self.modes.get(Split.train if on_training_dates(start) else Split.test, [])
+        if modes is None:
+            modes = self.modes.get(Split.train if on_training_dates(start) else Split.test, [])
         if "lateral_m" in r.errors:
             add_mode_columns(rows, r, modes)
         return rows

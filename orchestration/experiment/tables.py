@@ -21,6 +21,7 @@ from orchestration.experiment.config import (
     on_training_dates,
     read_config,
 )
+from protocols.predictions import is_extra
 from trainer.errors import TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF
 from trainer.predictions import predictions_in, read_predictions
@@ -45,6 +46,8 @@ def summarize(rows: list[dict[str, Any]], runs: dict[str, Any]) -> dict[str, dic
         lambda: defaultdict(list)
     )
     for r in rows:
+        if is_extra(r):  # a many-valued sample beyond the test set: its own tables only
+            continue
         g = groups[(str(r["start"]), str(r["model"]), str(r["seed"]))]
         for k in (*keys, "iterations"):
             g[k].append(float(r[k]))
@@ -282,6 +285,8 @@ def by_altitude(rows: list[dict[str, Any]], runs: dict[str, Any], edges: Sequenc
     samples: dict[tuple[str, int], set[tuple[str, str]]] = defaultdict(set)
     many: dict[tuple[str, int], set[tuple[str, str]]] = defaultdict(set)
     for r in rows:
+        if is_extra(r):
+            continue
         altitude = float(r["altitude"])
         band = next((i for i, (lo, hi) in enumerate(bands) if lo <= altitude < hi), None)
         if band is None:
