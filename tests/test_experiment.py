@@ -438,3 +438,64 @@ def test_the_training_dates_poses_are_drawn_apart_from_the_test_poses(tmp_path: 
         "\n".join(x for x in text.splitlines() if not x.startswith("train_eval_seed")) + "\n"
     )
     assert read_config(tmp_path / "config.yaml").train_eval_seed == 7
+
+
+def test_extra_many_valued_samples_prior_rows_and_cloudy_sets_go_where_they_belong(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ambiguous_count draws the test set on, keeping many-valued samples only: they are in
+    the many-valued tables, never in the all-sample ones. multi_choose prior runs on the
+    informed starts; cloudy row sets hold the clear sets' samples under clouds."""
+    from orchestration.experiment.tables import summarize, summarize_modes
+    from trainer.predictions import read_predictions
+
+    monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
+    tiny = {
+        **TINY,
+        "generator": {"synthetic_size": 1024, "synthetic_lookalike_px": 400, "width": 32,
+                      "height": 32, "hfov_deg": 40, "batch_size": 16, "altitude": [3000, 5000]},
+        "seeds": [0], "steps": 12, "eval_count": 40, "ambiguous_count": 6,
+        "informed_sigma": 1280, "multi_hints": 4, "multi_choose": ["consensus", "prior"],
+        "cloudy": [[0.1, 0.3]],
+    }  # fmt: skip
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(tiny))
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 0
+    rows = read_predictions(out / "predictions.csv")
+    extra = [r for r in rows if r.get("extra") == "1"]
+    plain = [r for r in rows if r.get("extra") != "1"]
+    assert extra and all(int(r["modes"]) > 1 and int(r["index"]) >= 40 for r in extra)
+    assert {r["start"] for r in extra} == {"uninformed", "informed"}  # test scenes, clear
+    n_many = len(
+        {
+            r["index"]
+            for r in plain
+            if r["start"] == "uninformed" and str(r.get("modes") or "1") not in ("", "1")
+        }
+    )
+    n_extra = len(
+        {r["index"] for r in extra if r["model"] == "PoseNet2" and r["start"] == "uninformed"}
+    )
+    assert n_many + n_extra >= 6
+    runs = json.loads((out / "runs.json").read_text())
+    summary = summarize(rows, runs)
+    for key, s in summary.items():  # the all-sample medians are of the first eval_count only
+        start, model = key.split("|")
+        mine = [float(r["lateral_m"]) for r in plain if r["start"] == start and r["model"] == model]
+        assert s["lateral_m"] == pytest.approx(float(np.median(mine))), key
+    modes = summarize_modes(rows)
+    assert modes["uninformed|PoseNet2"]["samples"] == n_many + n_extra
+    prior = [r for r in rows if r["model"] == "Hinted Residual, 4 hints, prior"]
+    assert prior and {r["start"] for r in prior} == {"informed"}
+    consensus = [r for r in rows if r["model"] == "Hinted Residual, 4 hints, consensus"]
+    assert {r["start"] for r in consensus} == {"uninformed", "uninformed-train"}
+    cloudy = {r["start"] for r in rows if "-clouds-" in r["start"]}
+    assert cloudy == {"uninformed-clouds-10-30%", "uninformed-train-clouds-10-30%"}
+    clear = np.load(out / "eval_set.npz")
+    clouded = np.load(out / "eval_set_clouds-10-30.npz")
+    assert np.array_equal(clear["poses"], clouded["poses"])
+    assert not np.array_equal(clear["images"], clouded["images"])
+    table = (out / "table.md").read_text()
+    assert "under synthetic clouds (10-30 % cover" in table
+    assert main(["table", str(out), "--check"]) == 0
