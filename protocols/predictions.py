@@ -25,7 +25,8 @@ FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw
 # each "x y altitude heading_deg support"; where the evaluation set knows a many-valued truth
 # (look-alike places, trainer/modes.py): the sample's modes, the error to the nearest and
 # the distance from their centroid, and with a choice rule the fraction of its modes that
-# a hypothesis reaches and the best hypothesis' error to the nearest mode; "extra" 1 marks a
+# a hypothesis reaches and the best hypothesis' error to the nearest mode, and the same of
+# every one of the K answers ("mode_recall_k", "best_answer_m"); "extra" 1 marks a
 # many-valued sample drawn beyond the test set (an experiment's ambiguous_count): the
 # all-sample tables leave it out, the many-valued ones count it
 OPTIONAL = [
@@ -36,6 +37,8 @@ OPTIONAL = [
     "centroid_m",
     "mode_recall",
     "best_hypothesis_m",
+    "mode_recall_k",
+    "best_answer_m",
     "extra",
 ]
 NAME = "predictions.csv"

@@ -71,6 +71,9 @@ class EvalResult:
     # the refinement path of the first TRAJECTORIES rows: (T + 1, M, 4) poses, iteration 0
     # the first hint (converged samples repeat their answer); None with a choice rule
     trajectories: F64 | None = None
+    # with a choice rule: every one of the K answers' positions, (K, N, 2) metres (what
+    # the recall of the modes from all K answers is counted from, not the top three)
+    answers_xy: F64 | None = None
 
     def predictions_xy(self) -> F64:
         """(N, 2) predicted easting and northing of aerial predictions."""
@@ -104,6 +107,7 @@ def evaluate(
     pose_rows = []
     choosing = cfg.choose is not None and cfg.hints > 1 and model.cfg.hinted
     chosen, n_hyp, tops, chosen_iters, first0 = [], [], [], [], []
+    answers: list[F64] = []  # with a choice rule: each batch's (K, B, 2) answer positions
     wc = w.on_cpu()
     for i in range(0, len(images), batch_size):
         img = images[i : i + batch_size].to(device)
@@ -128,7 +132,11 @@ def evaluate(
                 first0.append(r.trajectory[0].cpu())
         if choosing:
             assert cfg.choose is not None
-            c = choose(model, emb, torch.stack(finals), cfg.choose, prior=prior)
+            stacked = torch.stack(finals)  # (K, B, 5)
+            c = choose(model, emb, stacked, cfg.choose, prior=prior)
+            if w.kind == "aerial":
+                xy = wc.dewhiten64(stacked.reshape(-1, stacked.shape[-1]))[:, :2]
+                answers.append(xy.reshape(stacked.shape[0], stacked.shape[1], 2).numpy())
             chosen.append(c.chosen)
             n_hyp.append(c.n_hypotheses)
             tops += c.top
@@ -169,6 +177,7 @@ def evaluate(
         wc.dewhiten64(torch.cat(first0)).numpy(),
         torch.cat(n_hyp).numpy().astype(np.int64),
         [[(wc.dewhiten64(h[None])[0].numpy(), sup) for h, sup in t] for t in tops],
+        answers_xy=np.concatenate(answers, axis=1) if answers else None,
     )
 
 

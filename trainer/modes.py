@@ -121,6 +121,11 @@ def add_mode_columns(rows: list[dict[str, object]], r: EvalResult, modes: Sequen
         for i, row in enumerate(rows):
             row["mode_recall"] = float(rb["recall"][i])
             row["best_hypothesis_m"] = float(rb["best_of_k_m"][i])
+    if r.answers_xy is not None:  # and every one of the K answers, not the top three
+        ra = recall_and_best(r.answers_xy, r.truth[:, :2], modes, MODE_RADIUS_M)
+        for i, row in enumerate(rows):
+            row["mode_recall_k"] = float(ra["recall"][i])
+            row["best_answer_m"] = float(ra["best_of_k_m"][i])
 
 
 def hypothesis_scores(r: EvalResult, modes: Sequence[Modes], radius: float) -> dict[str, F64]:

@@ -72,7 +72,11 @@ def summarize(rows: list[dict[str, Any]], runs: dict[str, Any]) -> dict[str, dic
     return out
 
 
-MODE_KEYS = ("lateral_m", "nearest_mode_m", "centroid_m", "mode_recall", "best_hypothesis_m")
+MODE_KEYS = (
+    "lateral_m", "nearest_mode_m", "centroid_m", "mode_recall", "best_hypothesis_m",
+    "mode_recall_k", "best_answer_m",
+)  # fmt: skip
+MEANS = ("mode_recall", "mode_recall_k", "right_copy")  # fractions: means, not medians
 
 
 def summarize_modes(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -101,7 +105,7 @@ def summarize_modes(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         s["samples"] = len(g["modes"])
         s["modes"] = sorted({int(m) for m in g["modes"]})
         s["seeds"][seed] = {
-            k: float(np.mean(g[k]) if k in ("mode_recall", "right_copy") else np.median(g[k]))
+            k: float(np.mean(g[k]) if k in MEANS else np.median(g[k]))
             for k in (*MODE_KEYS, "right_copy")
             if g[k]
         }
@@ -126,19 +130,33 @@ def _mode_lines(start: str, order: list[str], modes: dict[str, dict[str, Any]]) 
         "mode and from the modes' centroid (mode averaging is near it and far from both "
         "others); the fraction of answers on the right copy (nearer the true pose than any "
         "other mode); for a choice rule's rows, the mean fraction of the modes that one of its "
-        "hypotheses (up to three) reaches within 500 m, and the median best-hypothesis error.",
+        "hypotheses (up to three) reaches within 500 m, and the median best-hypothesis error"
+        + (
+            "; and the same counted from every one of its K answers."
+            if any("mode_recall_k" in s for _, s in here)
+            else "."
+        ),
         "",
         "| model | true pose (m) | nearest mode (m) | modes' centroid (m) | right copy "
         "| mode recall | best hypothesis (m) |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
+    every = any("mode_recall_k" in s for _, s in here)  # runs from before it: as they were
+    if every:
+        lines[-2] += " mode recall, all K answers | best of K answers (m) |"
+        lines[-1] += "---:|---:|"
     for model, s in here:
         recall = f"{s['mode_recall']:.2f}" if "mode_recall" in s else ""
         best = f"{s['best_hypothesis_m']:,.0f}" if "best_hypothesis_m" in s else ""
-        lines.append(
+        line = (
             f"| {model} | {s['lateral_m']:,.0f} | {s['nearest_mode_m']:,.0f} "
             f"| {s['centroid_m']:,.0f} | {s['right_copy']:.2f} | {recall} | {best} |"
         )
+        if every:
+            k = f"{s['mode_recall_k']:.2f}" if "mode_recall_k" in s else ""
+            b = f"{s['best_answer_m']:,.0f}" if "best_answer_m" in s else ""
+            line += f" {k} | {b} |"
+        lines.append(line)
     return lines
 
 
