@@ -54,7 +54,7 @@ from generator.render.rungs import prepare_rungs  # noqa: E402
 from generator.scenes.cache import PreparedScene, SceneCache  # noqa: E402
 from generator.scenes.regions import load_scene  # noqa: E402
 from generator.scenes.sources import SceneSource  # noqa: E402
-from protocols import Augmentation, Camera, Look, Pose  # noqa: E402
+from protocols import Augmentation, Camera, Pose  # noqa: E402
 
 CAMERA = Camera()  # 224 x 224, 100 degrees
 ALTITUDES = (2000.0, 3000.0)
@@ -151,8 +151,7 @@ def child_speed(args: argparse.Namespace) -> None:
     # colour transfer from a second "date" (the same scene under another id: the cost is the
     # same), and clouds over every crop at the default cover (0-30 %), each drawn per pose
     painter = LookPainter({scene.id: scene, "other-date": scene}, camera)
-    photometric = [draw_look(Augmentation(), i, ["other-date"]) for i in range(len(poses))]
-    cloudy = [draw_look(only_clouds((0.0, 0.3)), i) for i in range(len(poses))]
+    photometric, cloudy = Augmentation(), only_clouds((0.0, 0.3))
     batch = np.empty((64, camera.height, camera.width, 3), np.uint8)  # one frame's buffer, reused
 
     def timed(r: Renderer, max_invalid: float | None = None, n: int = len(poses)) -> float:
@@ -161,12 +160,14 @@ def child_speed(args: argparse.Namespace) -> None:
             r.render_batch(poses[i : i + 64], max_invalid=max_invalid, out=batch)
         return (n // 64 * 64) / (time.perf_counter() - t)
 
-    def looked(r: Renderer, looks: list[Look | None], n: int = len(poses)) -> float:
+    def looked(r: Renderer, aug: Augmentation, n: int = len(poses)) -> float:
+        """Crops/s of the render with each crop's look drawn (as a batch maker draws it, with
+        the sample) and applied."""
         t = time.perf_counter()
         for i in range(0, n - 63, 64):
+            looks = [draw_look(aug, i + k, ["other-date"]) for k in range(64)]
             r.render_batch(poses[i : i + 64], max_invalid=None, out=batch)
-            for k in range(64):
-                look = looks[i + k]
+            for k, look in enumerate(looks):
                 assert look is not None
                 painter.apply(batch[k], look, poses[i + k], scene.id, i + k)
         return (n // 64 * 64) / (time.perf_counter() - t)

@@ -49,21 +49,36 @@ MIN_SD = 2.0  # a channel flatter than this is not stretched to another date's s
 
 
 def look_rng(seed: int, part: int = 0) -> np.random.Generator:
-    """A sample's looks' generator: the sample's seed, on the looks' own stream (part 0 the
-    numbers, part 1 the noise and cloud fields)."""
+    """A sample's looks' generator: the sample's seed, on the looks' own stream (part 1 the
+    cloud fields)."""
     return np.random.default_rng([seed, LOOK_STREAM, part])
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def uniforms(seed: int, n: int, part: int = 0) -> list[float]:
+    """``n`` uniforms in [0, 1) of a sample's seed on the looks' stream (``part`` 0 the look's
+    numbers, 2 the noise's offsets): SplitMix64 of the seed's counter, a hash rather than a
+    generator, since seeding one (``look_rng``) costs more than a look's whole draw."""
+    base = np.uint64((seed ^ (LOOK_STREAM << 48) ^ (part << 40)) & (2**64 - 1))
+    with np.errstate(over="ignore"):
+        z = base + np.arange(1, n + 1, dtype=np.uint64) * _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+    return ((z >> np.uint64(11)).astype(np.float64) * 2.0**-53).tolist()
 
 
 def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look | None:
     """The look of the sample of ``seed``: drawn from ``aug``; ``others`` are the training
     dates it may take its colours from (not its own). None where nothing is drawn.
 
-    Every number is drawn, used or not, in one call (``DRAWS`` uniforms), so one setting
-    moves no other value of the same sample, and a draw costs microseconds."""
+    Every number is drawn, used or not, at once (``DRAWS`` uniforms), so one setting moves
+    no other value of the same sample, and a draw costs microseconds."""
     if not aug.drawn:
         return None
-    rng = look_rng(seed)
-    u = rng.random(DRAWS).tolist()
+    u = uniforms(seed, DRAWS)
     fields: dict[str, object] = {}
 
     def within(r: tuple[float, float], v: float) -> float:
@@ -226,9 +241,9 @@ class LookPainter:
         h, w = crop.shape[:2]
         if not plain_light(look):
             cv2.transform(crop, self.matrix(crop, look, pose, scene_id), dst=crop)
-        rng = look_rng(seed, 1)  # the fields' own draws, beside the numbers'
-        if look.clouds is not None:
-            paint_clouds(crop, look.clouds, rng, self.camera.gsd(pose.altitude), pose.yaw)
+        if look.clouds is not None:  # the field's own generator, beside the numbers
+            gsd = self.camera.gsd(pose.altitude)
+            paint_clouds(crop, look.clouds, look_rng(seed, 1), gsd, pose.yaw)
         if look.gamma != PLAIN.gamma:
             x = np.arange(256, dtype=np.float64)[:, None] / 255.0  # (256, 1) against (3,)
             table = 255.0 * x ** np.array(look.gamma) + 0.5
@@ -238,6 +253,7 @@ class LookPainter:
             cv2.GaussianBlur(crop, (k, k), look.blur, dst=crop)
         if look.noise > 0:
             pos, neg = noise_tiles(h, w, look.noise)
-            oy, ox = (int(v) for v in rng.integers(0, (h + 1, w + 1)))
+            uy, ux = uniforms(seed, 2, part=2)
+            oy, ox = min(h, int(uy * (h + 1))), min(w, int(ux * (w + 1)))
             cv2.add(crop, pos[oy : oy + h, ox : ox + w], dst=crop)
             cv2.subtract(crop, neg[oy : oy + h, ox : ox + w], dst=crop)
