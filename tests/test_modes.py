@@ -272,9 +272,9 @@ def test_an_experiment_on_a_many_valued_region_tables_its_modes(
     (line, *_) = [  # the many-valued table's row: its recall and best hypothesis given
         x
         for x in table.splitlines()
-        if x.startswith("| Hinted Residual, 4 hints") and x.count("|") == 8
+        if x.startswith("| Hinted Residual, 4 hints") and x.count("|") == 10
     ]
-    assert not line.endswith("|  |  |")
+    assert not line.endswith("|  |  |")  # and its recall from all 4 answers
     assert main(["table", str(out), "--check"]) == 0
     assert (out / "modes.jpg").stat().st_size > 10_000  # the figure of one ambiguous sample
 
