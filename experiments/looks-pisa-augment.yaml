@@ -23,7 +23,7 @@ steps: 10000
 lr: 0.0003
 seeds: [0]
 eval_count: 500
-train_eval_seed: 1  # the default: eval_seed + 1
+train_eval_seed: 1  # the training dates' held-out poses from a seed of their own (not the test set's)
 eval_every: 2500
 max_iter: 30
 informed_sigma: 300
