@@ -203,7 +203,8 @@ def test_configs_in_the_repository_are_valid(tmp_path: Path) -> None:
         done = ROOT / "results" / cfg.name / "config.yaml"
         if done.is_file():
             recorded = yaml.safe_load(done.read_text())["generator"].get("filter")
-            assert recorded in ("fast", "exact") and cfg.generator.get("filter") == recorded
+            assert recorded in ("fast", "exact", "ladder"), (path.name, recorded)
+            assert cfg.generator.get("filter") == recorded, path.name
             # and the training dates' poses as its results drew them (issue 36)
             assert read_config(done).train_eval_seed == cfg.train_eval_seed, path.name
     paper = load_config(ROOT / "experiments" / "paper.yaml")
