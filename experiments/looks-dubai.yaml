@@ -4,7 +4,8 @@
 # looks-dubai-augment.yaml (the same, with photometric and cloud augmentation) is compared
 # with at equal steps. Besides the usual row sets, the test set and the training date's
 # held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples).
-# About 20 minutes a row alone on a 2-core CPU; in pieces:
+# 5-8 minutes a row alone on a 2-core CPU (313-539 s measured; two runs at once are several
+# times slower each); in pieces:
 #   hinted-experiment run experiments/looks-dubai.yaml --out results/looks-dubai --max-minutes 60
 name: looks-dubai
 description: OSCD dubai, December trains, March tests, 300-600 m, 10,000 steps, no augmentation

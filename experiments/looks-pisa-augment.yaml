@@ -3,7 +3,8 @@
 # PoseNet2 and today's best hinted row, WITH photometric and cloud augmentation, against
 # looks-pisa.yaml (the same without) at equal steps. Besides the usual row sets, the test set
 # and the training date's held-out set again under synthetic clouds (0-10 % and 10-30 % cover;
-# the same samples). About 20 minutes a row alone on a 2-core CPU; in pieces:
+# the same samples). 5-8 minutes a row alone on a 2-core CPU (313-539 s measured; two runs at
+# once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-augment.yaml --out results/looks-pisa-augment --max-minutes 60
 name: looks-pisa-augment
 description: OSCD pisa, summer trains, winter tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
