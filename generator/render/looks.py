@@ -17,10 +17,10 @@ of the ground is formed:
    negative parts at an offset drawn per sample; drawing a crop's worth of normals each
    time would cost more than the rendering).
 
-Why one matrix: on this project's CPUs a table pass over a 224 x 224 crop costs about a
-third of its ladder render, a 3 x 4 transform a tenth, so the affine steps share one
-transform and the steps that need a pass of their own (gamma, blur) are drawn for a
-fraction of the samples (``gamma_probability``, ``blur_probability``).
+Why one matrix: every pass over a crop costs a share of a one-warp ladder render, and a
+table pass more than a 3 x 4 transform, so the affine steps share one transform and the
+steps that need a pass of their own (gamma, blur) are drawn for a fraction of the samples
+(``gamma_probability``, ``blur_probability``).
 What it costs beside the render: benchmarks/render_bench.py (its ``looks`` figures).
 """
 
