@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # torch loads only once the command line is known to be good
     import numpy as np
     import torch
 
+    from trainer.posed import PosedSet
 
 log = logging.getLogger("hinted.trainer")
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -158,15 +159,25 @@ def _check_start(s: TrainerSettings, kind: str) -> None:
         )
 
 
-def posed_eval(s: TrainerSettings) -> tuple[torch.Tensor, np.ndarray, list[str]]:
-    """The ``--dataset``'s test split (``--eval-count`` of it, drawn with ``--eval-seed``):
-    images centre-cropped, poses, scene ids."""
+def posed_test(s: TrainerSettings) -> PosedSet:
+    """The ``--dataset``'s test split: ``--eval-count`` of it, drawn with ``--eval-seed``."""
     from protocols import Split
-    from trainer.posed import load_eval_set, preprocess_for, read_dataset
+    from trainer.posed import read_dataset
 
     assert s.dataset is not None
     test = read_dataset(s.dataset, Split.test).sample(s.eval_count, s.eval_seed)
     _check_start(s, test.kind)
+    return test
+
+
+def posed_eval(
+    s: TrainerSettings, test: PosedSet | None = None
+) -> tuple[torch.Tensor, np.ndarray, list[str]]:
+    """The ``--dataset``'s test split (``posed_test``, or ``test``): images centre-cropped,
+    poses, scene ids."""
+    from trainer.posed import load_eval_set, preprocess_for
+
+    test = test or posed_test(s)
     pre = preprocess_for(test, s.image_size, s.resize, train=False)
     images, poses = load_eval_set(test, pre, s.dataset_workers)
     return images, poses, [test.scene] * len(test)
@@ -375,10 +386,13 @@ def _evaluate(
 ) -> int:
     import torch
 
+    from protocols import Split
     from protocols.predictions import NAME_6DOF, TRAJECTORIES
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, plot, table, trivial_baseline
+    from trainer.image_index import write_image_index
     from trainer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
+    from trainer.posed import read_dataset
     from trainer.predictions import (
         prediction_rows,
         prediction_rows_6dof,
@@ -392,8 +406,10 @@ def _evaluate(
     try:
         camera = None  # posed images: no render server, no overview to draw footprints on
         modes: list[tuple[tuple[float, float], ...]] = []
+        test = None
         if s.dataset:
-            images, poses, scenes = posed_eval(s)
+            test = posed_test(s)
+            images, poses, scenes = posed_eval(s, test)
         else:
             images, poses, scenes, camera, modes = eval_set(s, procs)
         device = s.device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -432,9 +448,15 @@ def _evaluate(
                     rows += these
                 write_predictions(out / "predictions.csv", rows)
                 write_trajectories(out / TRAJECTORIES, results)
-            else:  # 6-DoF: their own columns and file (the viewer reads aerial rows only)
+            else:  # 6-DoF: their own columns and file, and the images the viewer shows
                 rows = [row for r in results for row in prediction_rows_6dof(r, **common)]
                 write_predictions(out / NAME_6DOF, rows)
+                write_trajectories(out / TRAJECTORIES, results)
+                if test is not None and test.kind == "6dof":
+                    assert s.dataset is not None
+                    train = read_dataset(s.dataset, Split.train)
+                    index = write_image_index(out, s.dataset.partition(":")[0], test, train)
+                    print(f"images: {index}", file=sys.stderr)
             if camera is not None:
                 footprints(s, out, results, scenes, camera)
             plot(results, out)

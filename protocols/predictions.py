@@ -49,8 +49,8 @@ FIELDS_6DOF = ["seed", "model", "start", "index", "scene", "x", "y", "z", "qw", 
                "position_m", "orientation_deg", "iterations"]  # fmt: skip
 NAME_6DOF = "predictions_6dof.csv"
 # beside it (hinted-eval --out): the refinement paths of the first rows of each model,
-# {"models": {MODEL: {INDEX: [[x, y, altitude, yaw], ...]}}}, iteration 0 the first hint,
-# a converged path ending where it converged
+# {"models": {MODEL: {INDEX: [[x, y, altitude, yaw], ...]}}} (6-DoF: [x, y, z, qw, qx, qy,
+# qz] steps), iteration 0 the first hint, a converged path ending where it converged
 TRAJECTORIES = "trajectories.json"
 
 
@@ -59,11 +59,12 @@ def is_extra(row: dict[str, Any]) -> bool:
     return str(row.get("extra") or "") not in ("", "0")
 
 
-def predictions_file(folder: Path) -> Path | None:
-    """``folder``'s predictions file (plain or gzipped), or None."""
-    for name in (NAME, NAME + ".gz"):
-        if (folder / name).is_file():
-            return folder / name
+def predictions_file(folder: Path, name: str = NAME) -> Path | None:
+    """``folder``'s predictions file (plain or gzipped), or None; ``name`` ``NAME_6DOF`` for
+    a 6-DoF run's."""
+    for file in (name, name + ".gz"):
+        if (folder / file).is_file():
+            return folder / file
     return None
 
 

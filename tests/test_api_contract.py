@@ -72,8 +72,10 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
         "fake", [SceneSource(fake_tile, scene_id="fake")], cache=SceneCache(tmp_path / "c")
     )
     from tests.test_viewer import write_run
+    from tests.test_viewer_6dof import write_6dof_run
 
     write_run(tmp_path / "runs" / "one")  # the viewer's run endpoints have a run to serve
+    write_6dof_run(tmp_path / "runs" / "six")  # and its 6-DoF ones
     app = create_app(
         region,
         RenderContext(Camera(width=32, height=32), (120.0, 200.0)),
@@ -89,9 +91,10 @@ def test_every_answer_is_one_the_openapi_document_promises(fake_tile: Path, tmp_
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     calls, _ = _exercise(schema)
     # every operation was exercised: /health, /scenes, /scenes/{id}, the previews, the
-    # overview, and the viewer's config, poses, runs, a run's predictions and a sample's path
-    assert len(calls) == 11, calls
-    assert sum(calls.values()) >= 11 * 10
+    # overview, and the viewer's config, poses, runs, a run's predictions and a sample's path,
+    # a 6-DoF run's rows and thumbnails
+    assert len(calls) == 13, calls
+    assert sum(calls.values()) >= 13 * 10
     print(f"schemathesis: {sum(calls.values())} requests over {len(calls)} operations: {calls}")
 
 

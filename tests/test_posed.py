@@ -643,6 +643,12 @@ def test_hinted_experiment_runs_a_6dof_dataset_with_the_papers_numbers_as_refere
     assert table.count("(the paper's)") == 1  # in the test split's table only
     assert main(["table", str(out), "--check"]) == 0
     assert (out / "convergence.png").is_file() and (out / "error_distributions.png").is_file()
+    # the viewer's image index of the test split, every image with its nearest training one
+    from protocols.posed_images import read_index, thumb_path
+
+    index = read_index(out)
+    assert index is not None and len(index["test"]) == 48
+    assert all(thumb_path(out, "test", i).is_file() for i in range(48))
     # a rerun into the same --out resumes every row's checkpoint: nothing retrains
     stats = out / "runs" / "seed-0" / "posenet2" / "train_stats.json"
     before = stats.read_text()

@@ -217,7 +217,9 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     assert cfg["camera"] == CAM.model_dump() and cfg["altitude"] == list(ALT)
     assert [r["name"] for r in cfg["runs"]] == ["broken", "exp/pn"]
     assert cfg["runs"][0]["damaged"] and not cfg["runs"][0]["predictions"]
-    assert cfg["runs"][1] == {"name": "exp/pn", "damaged": None, "predictions": True}
+    assert cfg["runs"][1] == {
+        "name": "exp/pn", "kind": "aerial", "damaged": None, "predictions": True
+    }  # fmt: skip
     assert cfg["localize_url"] == "http://x:1"
     poses = client.get("/poses/random?seed=4&count=20").json()
     assert len(poses) == 20 and poses == client.get("/poses/random?seed=4&count=20").json()
@@ -248,9 +250,9 @@ def test_the_viewer_endpoints(region: Region, tmp_path: Path) -> None:
     reads: list[Path] = []
     real = viewer.read_rows
 
-    def counting(path: Path) -> list[dict[str, str]]:
+    def counting(path: Path, *fields: Any) -> list[dict[str, str]]:
         reads.append(path)
-        return real(path)
+        return real(path, *fields)
 
     viewer._rows.cache_clear()
     with pytest.MonkeyPatch.context() as mp:

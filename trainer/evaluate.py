@@ -68,8 +68,9 @@ class EvalResult:
     # as (metric target (5,), support)
     n_hypotheses: npt.NDArray[np.int64] | None = None
     top: list[list[tuple[F64, float]]] | None = None
-    # the refinement path of the first TRAJECTORIES rows: (T + 1, M, 4) poses, iteration 0
-    # the first hint (converged samples repeat their answer); None with a choice rule
+    # the refinement path of the first TRAJECTORIES rows: (T + 1, M, 4) aerial poses or
+    # (T + 1, M, 7) 6-DoF ones, iteration 0 the first hint (converged samples repeat their
+    # answer); None with a choice rule
     trajectories: F64 | None = None
     # with a choice rule: every one of the K answers' positions, (K, N, 2) metres (what
     # the recall of the modes from all K answers is counted from, not the top three)
@@ -153,11 +154,14 @@ def evaluate(
     all_iters = torch.cat(iters)
     if not choosing:
         e = errors(final, all_poses)
-        paths = None  # the refinement paths of the first rows, aerial poses (the viewer's)
-        if w.kind == "aerial":
-            kept = traj[:, :TRAJECTORIES]
-            flat = from_targets(wc.dewhiten64(kept.reshape(-1, kept.shape[-1])).numpy())
-            paths = flat.reshape(kept.shape[0], kept.shape[1], 4)
+        # the refinement paths of the first rows (the viewer's): aerial poses, or 6-DoF
+        # positions and unit quaternions
+        kept = traj[:, :TRAJECTORIES]
+        flat_w = kept.reshape(-1, kept.shape[-1])
+        flat = (
+            wc.to_poses(flat_w) if w.kind == "6dof" else from_targets(wc.dewhiten64(flat_w).numpy())
+        )
+        paths = flat.reshape(kept.shape[0], kept.shape[1], flat.shape[-1])
         return EvalResult(
             name, medians(e), per_iter, float(all_iters.float().mean()), wall, final,
             all_poses, e, all_iters.numpy().astype(np.int64), first, trajectories=paths,

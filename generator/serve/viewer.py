@@ -9,6 +9,13 @@ generator draws them (``/poses/random``), and the run folders under ``--runs`` w
 per-sample predictions (``/runs``, ``/runs/{name}/predictions``), read with the standard
 library: the generator imports nothing of the trainer.
 
+A 6-DoF run (posed images: ``predictions_6dof.csv``, with the image index and thumbnails of
+protocols/posed_images.py) has a page of its own, ``/viewer/6dof?run=NAME``: its cameras in
+plan and elevation, true and predicted, each with its optical axis; a hinted row's
+refinement path; the per-image errors, sortable; an image beside its nearest training
+image. Its rows come from ``/runs/{name}/posed``, its thumbnails from
+``/runs/{name}/thumbs/{split}/{key}.jpg`` (files of the run folder, named by number only).
+
 A damaged run file (cut, corrupt, binary, a missing column, refinement paths of another
 shape, or more than ``MAX_RUN_FILE_BYTES`` of text) is the run's state, not a server fault:
 its requests answer 409 with the reason, naming the file relative to ``--runs`` (never a
@@ -26,11 +33,12 @@ import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import FastAPI, Query
-from fastapi.responses import HTMLResponse
+from fastapi import Path as Path_
+from fastapi.responses import FileResponse, HTMLResponse
 from pydantic import BaseModel, Field
 
 from generator.errors import RunDataError, UnknownRunError
@@ -38,7 +46,16 @@ from generator.render.camera import PoseSampler
 from generator.scenes.regions import Region
 from generator.serve.batches import eval_seeds
 from protocols import Camera
-from protocols.predictions import TRAJECTORIES, predictions_file, read_rows, read_trajectories
+from protocols.posed_images import NAME as IMAGE_INDEX
+from protocols.posed_images import read_index, thumb_path
+from protocols.predictions import (
+    FIELDS_6DOF,
+    NAME_6DOF,
+    TRAJECTORIES,
+    predictions_file,
+    read_rows,
+    read_trajectories,
+)
 
 log = logging.getLogger("hinted.viewer")
 
@@ -52,6 +69,9 @@ class RunInfo(BaseModel):
     """A run folder under ``--runs`` and what is wrong with its files, if anything."""
 
     name: str = Field(description="its path under --runs, with /")
+    kind: str = Field(
+        "aerial", description="aerial (predictions.csv) or 6dof (predictions_6dof.csv)"
+    )
     damaged: str | None = Field(
         None, description="why a file of the run cannot be read (None: both read)"
     )
@@ -60,8 +80,8 @@ class RunInfo(BaseModel):
 
 def run_folders(root: Path | None) -> dict[str, Path]:
     """Run name (its path under ``root``, with /) to folder, for every folder holding
-    predictions, at most ``RUN_DEPTH`` levels down. Names come only from this listing, so a
-    request can name no folder outside ``root``."""
+    predictions (aerial or 6-DoF), at most ``RUN_DEPTH`` levels down. Names come only from
+    this listing, so a request can name no folder outside ``root``."""
     if root is None or not root.is_dir():
         return {}
     found: dict[str, Path] = {}
@@ -69,7 +89,7 @@ def run_folders(root: Path | None) -> dict[str, Path]:
     for _ in range(RUN_DEPTH + 1):
         nxt = []
         for folder in frontier:
-            if predictions_file(folder) is not None:
+            if predictions_file(folder) or predictions_file(folder, NAME_6DOF):
                 found[folder.relative_to(root).as_posix() or "."] = folder
             try:
                 nxt += sorted(p for p in folder.iterdir() if p.is_dir() and not p.is_symlink())
@@ -110,8 +130,10 @@ def _check_size(path: Path) -> None:
 
 @dataclass(frozen=True)
 class _Verdict:
+    kind: str  # aerial or 6dof
     predictions: str | None  # why the predictions cannot be read
     trajectories: str | None  # why the refinement paths cannot be read
+    images: str | None = None  # why a 6-DoF run's image index cannot be read
 
 
 _verdicts: dict[tuple[str, int, int], str | None] = {}  # (file, mtime, size) -> problem
@@ -142,26 +164,56 @@ def _file_problem(path: Path, read: Any, root: Path) -> str | None:
 
 
 def run_verdict(root: Path, folder: Path) -> _Verdict:
-    """What is wrong with ``folder``'s predictions and refinement paths."""
+    """What is wrong with ``folder``'s predictions, refinement paths and (a 6-DoF run's)
+    image index."""
+    trajectories = _file_problem(folder / TRAJECTORIES, lambda p: read_trajectories(p.parent), root)
     preds = predictions_file(folder)
+    if preds is None and (six := predictions_file(folder, NAME_6DOF)) is not None:
+        return _Verdict(
+            "6dof",
+            _file_problem(six, lambda p: predictions_rows(p, FIELDS_6DOF), root),
+            trajectories,
+            _file_problem(folder / IMAGE_INDEX, lambda p: read_index(p.parent), root),
+        )
     return _Verdict(
+        "aerial",
         None if preds is None else _file_problem(preds, predictions_rows, root),
-        _file_problem(folder / TRAJECTORIES, lambda p: read_trajectories(p.parent), root),
+        trajectories,
     )
 
 
 @functools.lru_cache(maxsize=4)
-def _rows(path: str, mtime_ns: int, size: int) -> tuple[dict[str, str], ...]:
+def _rows(
+    path: str, mtime_ns: int, size: int, fields: tuple[str, ...]
+) -> tuple[dict[str, str], ...]:
     """A predictions file's rows, parsed once while it stays as it is (its modification time
     and size are the key: a run rewritten in place is read again; a bad file is not kept)."""
-    return tuple(read_rows(Path(path)))
+    return tuple(read_rows(Path(path), list(fields)))
 
 
-def predictions_rows(path: Path) -> tuple[dict[str, str], ...]:
-    """``read_rows`` of ``path``, from the cache of the last few files the viewer read: a long
-    run's file of tens of thousands of rows is parsed once, not at every request."""
+def predictions_rows(path: Path, fields: list[str] | None = None) -> tuple[dict[str, str], ...]:
+    """``read_rows`` of ``path`` (the aerial columns, or ``fields``), from the cache of the
+    last few files the viewer read: a long run's file of tens of thousands of rows is parsed
+    once, not at every request."""
+    from protocols.predictions import FIELDS
+
     st = path.stat()
-    return _rows(str(path), st.st_mtime_ns, st.st_size)
+    return _rows(str(path), st.st_mtime_ns, st.st_size, tuple(fields or FIELDS))
+
+
+@functools.lru_cache(maxsize=4)
+def _index(path: str, mtime_ns: int, size: int) -> dict[str, Any] | None:
+    return read_index(Path(path).parent)
+
+
+def image_index(folder: Path) -> dict[str, Any] | None:
+    """``read_index`` of a run folder, parsed once while the file stays as it is."""
+    path = folder / IMAGE_INDEX
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return _index(str(path), st.st_mtime_ns, st.st_size)
 
 
 def _number(row: dict[str, str], key: str) -> float:
@@ -171,16 +223,17 @@ def _number(row: dict[str, str], key: str) -> float:
     return v
 
 
-def _step(step: Any) -> list[float] | None:
-    """One step of a refinement path, ``[x, y, altitude, yaw]``, or None where it is not four
-    finite numbers (a damaged file's step is skipped, the others drawn)."""
-    if not isinstance(step, list) or len(step) != 4:
+def _step(step: Any, width: int = 4) -> list[float] | None:
+    """One step of a refinement path, ``[x, y, altitude, yaw]`` (``width`` 7: ``[x, y, z, qw,
+    qx, qy, qz]``), or None where it is not that many finite numbers (a damaged file's step
+    is skipped, the others drawn)."""
+    if not isinstance(step, list) or len(step) != width:
         return None
     try:
         out = [float(v) for v in step if isinstance(v, int | float) and not isinstance(v, bool)]
     except OverflowError:  # an integer past float's range
         return None
-    return out if len(out) == 4 and all(map(math.isfinite, out)) else None
+    return out if len(out) == width and all(map(math.isfinite, out)) else None
 
 
 def add_viewer(
@@ -215,17 +268,24 @@ def add_viewer(
             out.append(
                 RunInfo(
                     name=name,
-                    damaged=v.predictions or v.trajectories,
+                    kind=v.kind,
+                    damaged=v.predictions or v.trajectories or v.images,
                     predictions=v.predictions is None,
                 )
             )
         return out
 
-    page = resources.files("generator.serve").joinpath("static/viewer.html").read_text("utf-8")
+    static = resources.files("generator.serve").joinpath("static")
+    page = static.joinpath("viewer.html").read_text("utf-8")
+    page_6dof = static.joinpath("viewer_6dof.html").read_text("utf-8")
 
     @app.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
     def viewer() -> HTMLResponse:
         return HTMLResponse(page)
+
+    @app.get("/viewer/6dof", response_class=HTMLResponse, include_in_schema=False)
+    def viewer_6dof() -> HTMLResponse:
+        return HTMLResponse(page_6dof)
 
     @app.get("/viewer/config")
     def viewer_config() -> dict[str, Any]:
@@ -282,7 +342,8 @@ def add_viewer(
                 f"{name}: cannot read its refinement paths ({_relative(str(e), root)})"
             ) from None
         path = paths.get(model, {}).get(str(index), [])
-        clean = [step for step in map(_step, path) if step is not None]
+        width = 7 if predictions_file(folder, NAME_6DOF) and not predictions_file(folder) else 4
+        clean = [s for s in (_step(step, width) for step in path) if s is not None]
         return {"run": name, "model": model, "index": index, "path": clean}
 
     @app.get("/runs/{name:path}/predictions", responses=run_errors)
@@ -297,6 +358,11 @@ def add_viewer(
         file holds."""
         folder = run_folders(runs).get(name)
         path = predictions_file(folder) if folder is not None else None
+        if folder is not None and path is None:
+            raise UnknownRunError(
+                f"run {name!r} is a 6-DoF run: its rows are at /runs/{name}/posed, its page "
+                f"/viewer/6dof?run={name}"
+            )
         if path is None or folder is None or root is None:
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
         again = "write them again with hinted-eval --out or hinted-experiment"
@@ -337,3 +403,104 @@ def add_viewer(
             if len(out) >= limit:
                 break
         return {"run": name, "models": models, "scenes": scenes, "rows": out}
+
+    def six_dof_run(name: str) -> tuple[Path, Path]:
+        """A 6-DoF run's folder and predictions file; 404 where ``name`` is none."""
+        folder = run_folders(runs).get(name)
+        path = predictions_file(folder, NAME_6DOF) if folder is not None else None
+        if folder is None or path is None or root is None:
+            raise UnknownRunError(f"no 6-DoF run {name!r} (predictions_6dof.csv); see GET /runs")
+        if predictions_file(folder) is not None:
+            raise UnknownRunError(
+                f"run {name!r} holds aerial predictions; its page is /viewer, not /viewer/6dof"
+            )
+        return folder, path
+
+    @app.get("/runs/{name:path}/posed", responses=run_errors)
+    def run_posed(
+        name: str,
+        limit: Annotated[int, Query(ge=1, le=MAX_ROWS)] = 500,
+        model: Annotated[str | None, Query(max_length=200)] = None,
+        start: Annotated[str | None, Query(max_length=200)] = None,
+    ) -> dict[str, Any]:
+        """Up to ``limit`` rows of a 6-DoF run's predictions (of one ``model`` and one first
+        hint, ``start``: the first of the file's where not given), the quaternions as written
+        (a PoseNet2 answer's unnormalised), each test image's path, thumbnail and nearest
+        training image from the run's image index, and the training cameras' positions."""
+        folder, path = six_dof_run(name)
+        assert root is not None
+        again = "write them again with hinted-eval --out or hinted-experiment"
+        verdict = run_verdict(root, folder)
+        if verdict.predictions is not None:
+            raise RunDataError(
+                f"{name}: cannot read its predictions ({verdict.predictions}); {again}"
+            )
+        try:
+            rows = predictions_rows(path, FIELDS_6DOF)
+        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:  # changed since
+            raise RunDataError(
+                f"{name}: cannot read its predictions ({_relative(str(e), root)}); {again}"
+            ) from None
+        index = None if verdict.images is not None else image_index(folder)
+        models = sorted({r["model"] for r in rows if r["model"]})
+        starts = list(dict.fromkeys(r["start"] for r in rows if r["start"]))
+        start = start if start is not None else (starts[0] if starts else None)
+        test = (index or {}).get("test", []) if start and not start.endswith("-train") else []
+        train = (index or {}).get("train", {})
+        out = []
+        for r in rows:
+            if (model is not None and r["model"] != model) or r["start"] != start:
+                continue
+            try:
+                row: dict[str, Any] = {
+                    "model": r["model"],
+                    "seed": int(r["seed"]),
+                    "index": int(r["index"]),
+                    "scene": r["scene"],
+                    "iterations": int(float(r["iterations"] or 0)),
+                    **{k: _number(r, k) for k in FIELDS_6DOF[5:-1]},
+                }
+            except (KeyError, ValueError):
+                continue  # a damaged row: skipped, the others drawn
+            i = row["index"]
+            if 0 <= i < len(test):
+                t = test[i]
+                near = train.get(str(t.get("nearest")))
+                row["image"] = {"path": t["path"], "thumb": bool(t.get("thumb"))}
+                if near is not None:
+                    row["nearest"] = {
+                        "key": int(t["nearest"]), "path": near["path"], "pose": near["pose"],
+                        "thumb": bool(near.get("thumb")), "distance_m": t.get("nearest_m"),
+                        "angle_deg": t.get("nearest_deg"),
+                    }  # fmt: skip
+            out.append(row)
+            if len(out) >= limit:
+                break
+        return {
+            "run": name,
+            "models": models,
+            "starts": starts,
+            "start": start,
+            "rows": out,
+            "dataset": (index or {}).get("dataset"),
+            "rotation": (index or {}).get("rotation"),
+            "positions": (index or {}).get("positions", []),
+            "images": verdict.images
+            or (None if index is not None else "no image index: write it with hinted-eval --out"),
+        }
+
+    @app.get(
+        "/runs/{name:path}/thumbs/{split}/{key}.jpg",
+        responses={**run_errors, 200: {"content": {"image/jpeg": {}}}},
+        response_class=FileResponse,
+    )
+    def run_thumb(
+        name: str, split: Literal["test", "train"], key: Annotated[int, Path_(ge=0)]
+    ) -> FileResponse:
+        """A 6-DoF run's thumbnail of test image ``key`` or of training image ``key``
+        (``split``), as its image index names them."""
+        folder, _ = six_dof_run(name)
+        path = thumb_path(folder, split, key)
+        if not path.is_file() or path.is_symlink():
+            raise UnknownRunError(f"{name}: no thumbnail of {split} image {key}")
+        return FileResponse(path, media_type="image/jpeg")

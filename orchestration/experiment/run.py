@@ -102,6 +102,7 @@ class Runner:
         # a posed-image dataset: its pose kind (aerial or 6dof) and its two evaluation sets
         self.kind = "aerial"
         self.posed: dict[Split, EvalSet] = {}
+        self.posed_data: dict[Split, PosedSet] = {}  # their images, for the viewer's index
         self.train_set: PosedSet | None = None
         # each evaluation sample's modes, by split (a many-valued truth: trainer/modes.py)
         self.modes: dict[Split, list[tuple[tuple[float, float], ...]]] = {}
@@ -196,6 +197,7 @@ class Runner:
             pre = preprocess_for(data, d.image_size, d.resize, train=False)
             images, poses = load_eval_set(data, pre, d.workers)
             self.posed[split] = images, poses, [data.scene] * len(data)
+            self.posed_data[split] = data
         return self.posed[split]
 
     def ambiguous_set(self) -> EvalSet | None:
@@ -519,6 +521,13 @@ class Runner:
         parts.append((self.out, rows, runs))
         rows, runs = merge_results(parts, [m.label for m in cfg.models], replace=True)
         write_results(self.out, cfg, rows, runs)
+        test = self.posed_data.get(Split.test)
+        if self.kind == "6dof" and test is not None and self.train_set is not None:
+            from trainer.image_index import write_image_index
+
+            assert cfg.dataset is not None
+            layout = cfg.dataset.path.partition(":")[0]
+            print(f"images: {write_image_index(self.out, layout, test, self.train_set)}")
         return runs
 
     def _rows(
