@@ -30,7 +30,12 @@ Failure: ``--signal=B:TERM@LEAD`` gives the batch shell SIGTERM before the time 
 stops the trainer step (which saves a checkpoint), and, while training is unfinished,
 resubmits the same script with ``sbatch --dependency=afterany:JOBID``: the next job resumes
 from the checkpoints. ``scancel --signal=TERM`` (the steps) does the same. A failed trainer
-(not a signal) is not resubmitted.
+(not a signal) is not resubmitted. A node lost mid-run: SLURM cancels the job once the node
+stops answering (``SlurmdTimeout``), and with ``--requeue`` (the script asks for it)
+requeues it under its own id; the script sees its ``Restarts`` count past its run's and
+resubmits nothing, and the requeued job resumes from the last checkpoint once the
+allocation's nodes are back (the rendezvous is static: the job waits for as many nodes as
+it asked for, it does not shrink to the ones left).
 
 The tasks' own logic is this module's ``task`` commands (``python -m orchestration.slurm
 generator|trainer|evaluate``), run by the job's steps; they read the job's settings from
@@ -164,6 +169,7 @@ def _allocation(job: SlurmJob, command: Sequence[str]) -> list[str]:
         f"#SBATCH --signal=B:TERM@{job.signal_lead_s}",
         f"#SBATCH --output={job.out}/logs/slurm-%j.out",
         "#SBATCH --open-mode=append",
+        "#SBATCH --requeue",
     ]
     if job.gpus_per_node:
         head.append(f"#SBATCH --gpus-per-node={job.gpus_per_node}")
@@ -308,6 +314,15 @@ def _ending(job: SlurmJob) -> list[str]:
         '        --output="$HINTED_SLURM_OUT/logs/slurm-%j-evaluate.log" \\',
         '        "$PY" -m orchestration.slurm evaluate',
         "    finish $?",
+        "fi",
+        "# a job SLURM itself requeued (a node failed, or scontrol requeue) runs again under its",
+        "# own id, its Restarts count past this run's: a resubmission would be a second job on",
+        "# the same run folder, and the trainer's failure is the lost node's",
+        'restarts=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | grep -o "Restarts=[0-9]*")',
+        'if [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null; then',
+        '    say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes '
+        'from the checkpoints when its nodes are back; no resubmission"',
+        "    finish 0",
         "fi",
         f'if [ "$rc" = {RESUMABLE} ] || [ "$stopping" = 1 ]; then',
         "    n=${HINTED_SLURM_RESUBMIT:-0}",

@@ -10,6 +10,7 @@
 #SBATCH --signal=B:TERM@120
 #SBATCH --output=/shared/runs/paper/logs/slurm-%j.out
 #SBATCH --open-mode=append
+#SBATCH --requeue
 #SBATCH --gpus-per-node=4
 #SBATCH --partition=gpu
 #SBATCH --mem-per-cpu=4G
@@ -93,6 +94,14 @@ if [ "$rc" = 0 ]; then
         --output="$HINTED_SLURM_OUT/logs/slurm-%j-evaluate.log" \
         "$PY" -m orchestration.slurm evaluate
     finish $?
+fi
+# a job SLURM itself requeued (a node failed, or scontrol requeue) runs again under its
+# own id, its Restarts count past this run's: a resubmission would be a second job on
+# the same run folder, and the trainer's failure is the lost node's
+restarts=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | grep -o "Restarts=[0-9]*")
+if [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null; then
+    say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes from the checkpoints when its nodes are back; no resubmission"
+    finish 0
 fi
 if [ "$rc" = 3 ] || [ "$stopping" = 1 ]; then
     n=${HINTED_SLURM_RESUBMIT:-0}

@@ -210,3 +210,72 @@ def test_the_farm_spans_both_nodes_and_a_killed_generator_is_restarted() -> None
     assert (host / "eval" / "results.json").is_file()
     for node in ("node1", "node2"):
         wait(lambda n=node: not farm_processes(n), f"the tasks on {node} to be gone", 60)
+
+
+def step_of(path: Path) -> int:
+    import torch
+
+    return int(torch.load(path, map_location="cpu", weights_only=False)["step"])
+
+
+def test_a_node_lost_mid_run_ends_the_job_and_its_requeue_resumes_from_the_checkpoint() -> None:
+    """Node 2's container killed mid-run (a node failure): SLURM cancels the job once the
+    node stops answering (SlurmdTimeout, 30 s here) and requeues it (the script's --requeue);
+    node1 is let go in a bounded time, the last checkpoint is on the shared folder, the script
+    resubmits nothing (a second job on the same folder), and once node 2 is back the requeued
+    job resumes at the saved step and completes."""
+    out = "/shared/lost"
+    host = SHARED / "lost"
+    ckpt = host / "hinted_residual" / "checkpoint.pt"
+    job = submit(out, "--steps", "600")
+    wait(lambda: ckpt.exists() and step_of(ckpt) >= 80, "a second checkpoint", 420)
+    subprocess.run(["docker", "kill", f"{PREFIX}-node2"], check=True, capture_output=True)
+    lost = time.monotonic()
+    wait(lambda: job_state(job) != "RUNNING" and not farm_processes("node1"), "node1 let go", 180)
+    print(f"node1 let go {time.monotonic() - lost:.0f} s after node 2 was lost")
+    saved = step_of(ckpt)
+    assert 80 <= saved < 600
+    shown = dexec("ctl", "scontrol", "show", "job", job)
+    assert "Restarts=1" in shown and "Requeue=1" in shown, shown
+    subprocess.run(["docker", "start", f"{PREFIX}-node2"], check=True, capture_output=True)
+    wait(lambda: job_state(job) == "COMPLETED", f"the requeued job {job} to complete", 600)
+    log = (host / "logs" / f"slurm-{job}.out").read_text()
+    assert "SLURM requeued this job: it resumes" in log and "resubmitted as job" not in log, log
+    assert dexec("ctl", "squeue", "-h").strip() == ""  # no second job waits on this one
+    trainer = (host / "logs" / f"slurm-{job}-trainer-0.log").read_text()
+    assert f"resumed from {out}/hinted_residual/checkpoint.pt at step {saved}" in trainer
+    assert step_of(ckpt) == 600
+    assert (host / "eval" / "results.json").is_file()
+    for node in ("node1", "node2"):
+        wait(lambda n=node: not farm_processes(n), f"the tasks on {node} to be gone", 60)
+
+
+def test_a_real_time_limit_saves_resubmits_and_the_next_job_resumes_at_the_saved_step() -> None:
+    """A two-minute job whose signal comes a minute before the limit: SLURM itself sends the
+    batch shell SIGTERM (no scancel), the trainer saves, the script resubmits, and the next
+    job resumes exactly at the saved step (then is cancelled: one resubmission allowed)."""
+    out = "/shared/limit"
+    host = SHARED / "limit"
+    ckpt = host / "hinted_residual" / "checkpoint.pt"
+    job = submit(out, "--steps", "100000", "--time", "2", "--signal-lead", "60", "--resubmits", "1")
+    wait(lambda: not queued(job), f"job {job} to reach its signal and end", 240)
+    log = (host / "logs" / f"slurm-{job}.out").read_text()
+    assert "SIGTERM (the time limit is near, or scancel)" in log, log
+    assert job_state(job) == "COMPLETED", log  # ended before the limit, not TIMEOUT
+    m = re.search(r"resubmitted as job (\d+)", log)
+    assert m, log
+    nxt = m[1]
+    trainer = (host / "logs" / f"slurm-{job}-trainer-0.log").read_text()
+    saved = re.search(r"stopped by signal 15 at step (\d+); the checkpoint is saved", trainer)
+    assert saved, trainer[-3000:]
+    assert step_of(ckpt) == int(saved[1])
+    resumed = host / "logs" / f"slurm-{nxt}-trainer-0.log"
+    line = f"resumed from {out}/hinted_residual/checkpoint.pt at step {saved[1]}"
+    wait(lambda: resumed.exists() and line in resumed.read_text(), "the next job to resume", 300)
+    assert "resubmission 1 of 1" in (host / "logs" / f"slurm-{nxt}.out").read_text()
+    dexec("ctl", "scancel", nxt)
+    wait(lambda: not queued(nxt), f"job {nxt} to end", 180)
+    assert "none left" in (host / "logs" / f"slurm-{nxt}.out").read_text()
+    assert dexec("ctl", "squeue", "-h").strip() == ""
+    for node in ("node1", "node2"):
+        wait(lambda n=node: not farm_processes(n), f"the tasks on {node} to be gone", 60)
