@@ -173,6 +173,12 @@ def test_a_damaged_image_index_greys_the_run_and_the_predictions_still_load(
     (runs / "plane" / NAME).unlink()
     got = client.get("/runs/plane/posed").json()
     assert got["images"].startswith("no image index")
+    # a thumbnail folder linked out of the run folder serves nothing
+    outside = tmp_path / "outside"
+    shutil.copytree(runs / "plane" / "thumbs", outside)
+    shutil.rmtree(runs / "plane" / "thumbs")
+    (runs / "plane" / "thumbs").symlink_to(outside)
+    assert client.get("/runs/plane/thumbs/test/0.jpg").status_code == 404
 
 
 @pytest.mark.slow

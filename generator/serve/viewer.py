@@ -49,6 +49,7 @@ from protocols import Camera
 from protocols.posed_images import NAME as IMAGE_INDEX
 from protocols.posed_images import read_index, thumb_path
 from protocols.predictions import (
+    FIELDS,
     FIELDS_6DOF,
     NAME_6DOF,
     TRAJECTORIES,
@@ -163,12 +164,18 @@ def _file_problem(path: Path, read: Any, root: Path) -> str | None:
     return _verdicts[key]
 
 
+def run_kind(folder: Path) -> str:
+    """``6dof`` for a folder of 6-DoF predictions alone, else ``aerial``."""
+    six = predictions_file(folder, NAME_6DOF) is not None
+    return "6dof" if six and predictions_file(folder) is None else "aerial"
+
+
 def run_verdict(root: Path, folder: Path) -> _Verdict:
     """What is wrong with ``folder``'s predictions, refinement paths and (a 6-DoF run's)
     image index."""
     trajectories = _file_problem(folder / TRAJECTORIES, lambda p: read_trajectories(p.parent), root)
     preds = predictions_file(folder)
-    if preds is None and (six := predictions_file(folder, NAME_6DOF)) is not None:
+    if run_kind(folder) == "6dof" and (six := predictions_file(folder, NAME_6DOF)) is not None:
         return _Verdict(
             "6dof",
             _file_problem(six, lambda p: predictions_rows(p, FIELDS_6DOF), root),
@@ -195,8 +202,6 @@ def predictions_rows(path: Path, fields: list[str] | None = None) -> tuple[dict[
     """``read_rows`` of ``path`` (the aerial columns, or ``fields``), from the cache of the
     last few files the viewer read: a long run's file of tens of thousands of rows is parsed
     once, not at every request."""
-    from protocols.predictions import FIELDS
-
     st = path.stat()
     return _rows(str(path), st.st_mtime_ns, st.st_size, tuple(fields or FIELDS))
 
@@ -342,7 +347,7 @@ def add_viewer(
                 f"{name}: cannot read its refinement paths ({_relative(str(e), root)})"
             ) from None
         path = paths.get(model, {}).get(str(index), [])
-        width = 7 if predictions_file(folder, NAME_6DOF) and not predictions_file(folder) else 4
+        width = 7 if run_kind(folder) == "6dof" else 4
         clean = [s for s in (_step(step, width) for step in path) if s is not None]
         return {"run": name, "model": model, "index": index, "path": clean}
 
@@ -501,6 +506,7 @@ def add_viewer(
         (``split``), as its image index names them."""
         folder, _ = six_dof_run(name)
         path = thumb_path(folder, split, key)
-        if not path.is_file() or path.is_symlink():
+        inside = path.resolve().is_relative_to(folder.resolve())  # no link out of the run
+        if not inside or not path.is_file() or path.is_symlink():
             raise UnknownRunError(f"{name}: no thumbnail of {split} image {key}")
         return FileResponse(path, media_type="image/jpeg")
