@@ -53,15 +53,16 @@ def free_port() -> int:
 class Farm:
     """One compose project on the engine, with the files it is run with."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, project: str = PROJECT) -> None:
         self.tmp = tmp
+        self.project = project
         self.port = free_port()
         self.env = {**os.environ, **SMALL, "PREVIEW_PORT": str(self.port)}
         self.files = ["docker-compose.yml"]
 
     def compose(self, *args: str, timeout: float = 600, check: bool = True) -> str:
         files = [a for f in self.files for a in ("-f", f)]
-        cmd = ["docker", "compose", "-p", PROJECT, *files, *args]
+        cmd = ["docker", "compose", "-p", self.project, *files, *args]
         r = subprocess.run(
             cmd, cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=timeout
         )
@@ -94,7 +95,7 @@ class Farm:
         self.wait_for(lambda: self.step() >= start + steps, f"{steps} more steps {what}")
 
     def leftovers(self) -> dict[str, list[str]]:
-        label = f"label=com.docker.compose.project={PROJECT}"
+        label = f"label=com.docker.compose.project={self.project}"
         found = {}
         for kind, cmd in {
             "containers": ["ps", "-aq"],
@@ -265,6 +266,82 @@ def test_curve_trains_and_refuses_a_foreign_key(farm: Farm) -> None:
     assert "(3 sending)" not in farm.logs("trainer")
     farm.trains_on("beside the refused generator")
     subprocess.run(["docker", "rm", "-f", f"{PROJECT}-foreign"], capture_output=True, timeout=60)
+
+
+def test_curve_across_hosts_through_published_ports_only(farm: Farm) -> None:
+    """The README's replicas on other hosts: the trainer in one compose project, the
+    generators in a second one on another Docker network, reaching each other only through
+    ports published on the host (each side's other host is ``host-gateway``: the host's
+    address as a container sees it), CURVE on both. It trains, and a foreign key is refused."""
+    keys, foreign = farm.tmp / "keys", farm.tmp / "foreign"
+    farm.compose("down", "-v", "--timeout", "20", timeout=180)  # the one-project farm
+    stream, reply = free_port(), free_port()
+    (farm.tmp / "trainer-host.yml").write_text(
+        "services:\n"
+        "  trainer:\n"
+        f'    ports: ["{stream}:5555"]\n'
+        '    extra_hosts: ["generators-host:host-gateway"]\n'
+        f"    environment: {{HINTED_TRAINER_EVAL_ADDRESS: 'tcp://generators-host:{reply}'}}\n"
+    )
+    (farm.tmp / "generator-host.yml").write_text(
+        "services:\n"
+        "  generator:\n"
+        "    deploy: {replicas: 1}\n"
+        f'    ports: ["{reply}:5554"]\n'
+        '    extra_hosts: ["trainer-host:host-gateway"]\n'
+        f"    environment: {{HINTED_STREAM_ADDRESS: 'tcp://trainer-host:{stream}'}}\n"
+    )
+    hosts = {
+        side: Farm(farm.tmp, f"{PROJECT}-{side}") for side in ("trainers", "generators")
+    }  # fmt: skip
+    for side, f in hosts.items():
+        f.env["HINTED_KEYS"] = str(keys)
+        f.files = ["docker-compose.yml", "docker-compose.curve.yml",
+                   str(farm.tmp / ("trainer-host.yml" if side == "trainers" else "generator-host.yml"))]  # fmt: skip
+    trainers, generators = hosts["trainers"], hosts["generators"]
+    try:
+        generators.compose("up", "-d", "generator", timeout=300)
+        trainers.compose("up", "-d", "--no-deps", "trainer", timeout=300)
+        networks = {
+            side: subprocess.run(
+                ["docker", "network", "ls", "-q", "--filter",
+                 f"label=com.docker.compose.project={f.project}"],
+                capture_output=True, text=True, timeout=60,
+            ).stdout.split()
+            for side, f in hosts.items()
+        }  # fmt: skip
+        assert networks["trainers"] and networks["generators"]
+        assert not set(networks["trainers"]) & set(networks["generators"])
+        trainers.wait_for(lambda: "(1 sending)" in trainers.logs("trainer"), "the replica to join")
+        trainers.trains_on("across the two projects")
+        subprocess.run(
+            ["docker", "run", "-d", "--name", f"{PROJECT}-foreign", "--network",
+             networks["generators"][0], "--add-host", "trainer-host:host-gateway",
+             "-v", f"{foreign / 'generator'}:/keys:ro", "-e", "HINTED_CURVE_KEYS=/keys",
+             "-e", f"HINTED_STREAM_ADDRESS=tcp://trainer-host:{stream}",
+             "-e", "HINTED_STREAM_BIND=false",
+             *[a for k, v in SMALL.items() if not k.startswith("HINTED_TRAINER_")
+               for a in ("-e", f"{k}={v}")],
+             "hinted-networks/generator:latest", "hinted-generator", "run"],
+            check=True, capture_output=True, timeout=60,
+        )  # fmt: skip
+
+        def foreign_log() -> str:
+            r = subprocess.run(["docker", "logs", f"{PROJECT}-foreign"], capture_output=True,
+                               text=True, timeout=60)  # fmt: skip
+            return r.stdout + r.stderr
+
+        trainers.wait_for(lambda: "refused this generator's key" in foreign_log(), "the refusal")
+        assert "(2 sending)" not in trainers.logs("trainer")
+        trainers.trains_on("beside the refused generator")
+    finally:
+        subprocess.run(
+            ["docker", "rm", "-f", f"{PROJECT}-foreign"], capture_output=True, timeout=60
+        )
+        for f in hosts.values():
+            f.compose("down", "-v", "--timeout", "20", timeout=180, check=False)
+    for f in hosts.values():
+        assert f.leftovers() == {"containers": [], "networks": [], "volumes": []}
 
 
 def test_down_leaves_no_container_network_or_volume(farm: Farm) -> None:
