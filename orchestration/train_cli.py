@@ -177,7 +177,7 @@ def posed_eval(
     poses, scene ids."""
     from trainer.posed import load_eval_set, preprocess_for
 
-    test = test or posed_test(s)
+    test = posed_test(s) if test is None else test
     pre = preprocess_for(test, s.image_size, s.resize, train=False)
     images, poses = load_eval_set(test, pre, s.dataset_workers)
     return images, poses, [test.scene] * len(test)
@@ -455,8 +455,11 @@ def _evaluate(
                 if test is not None and test.kind == "6dof":
                     assert s.dataset is not None
                     train = read_dataset(s.dataset, Split.train)
-                    index = write_image_index(out, s.dataset.partition(":")[0], test, train)
-                    print(f"images: {index}", file=sys.stderr)
+                    try:
+                        index = write_image_index(out, s.dataset.partition(":")[0], test, train)
+                        print(f"images: {index}", file=sys.stderr)
+                    except OSError as e:  # the predictions are written; the viewer says so
+                        log.warning("no image index for the viewer in %s: %s", out, e)
             if camera is not None:
                 footprints(s, out, results, scenes, camera)
             plot(results, out)
