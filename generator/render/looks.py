@@ -70,6 +70,11 @@ def uniforms(seed: int, n: int, part: int = 0) -> list[float]:
     return ((z >> np.uint64(11)).astype(np.float64) * 2.0**-53).tolist()
 
 
+def within(r: tuple[float, float], v: float) -> float:
+    """The point ``v`` of the way (a uniform in [0, 1)) through the range ``r``."""
+    return r[0] + (r[1] - r[0]) * v
+
+
 def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look | None:
     """The look of the sample of ``seed``: drawn from ``aug``; ``others`` are the training
     dates it may take its colours from (not its own). None where nothing is drawn.
@@ -80,9 +85,6 @@ def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look 
         return None
     u = uniforms(seed, DRAWS)
     fields: dict[str, object] = {}
-
-    def within(r: tuple[float, float], v: float) -> float:
-        return r[0] + (r[1] - r[0]) * v
 
     def per_channel(r: tuple[float, float], at: int) -> tuple[float, float, float]:
         base, spread = within(r, u[at]), aug.channel_spread
@@ -111,10 +113,6 @@ def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look 
 
 def draw_clouds(aug: Augmentation, u: Sequence[float]) -> CloudLayer:
     """A cloud layer from ``aug``'s ranges and five uniforms in [0, 1)."""
-
-    def within(r: tuple[float, float], v: float) -> float:
-        return r[0] + (r[1] - r[0]) * v
-
     return CloudLayer(
         cover=within(aug.cloud_cover, u[0]),
         thickness=within(aug.cloud_thickness, u[1]),
