@@ -213,6 +213,9 @@ def test_the_preview_shows_what_training_sees(region: Region) -> None:
     for bad in ("&clouds=1.5", "&clouds=x", "&look_seed=-1"):
         r = client.get(q + bad)
         assert r.status_code == 422 and r.json()["detail"][0]["loc"][0] == "query", bad
+    doc = client.get("/openapi.json").json()["paths"]
+    for path in ("/preview", "/preview/random"):  # the header is documented where it is sent
+        assert "X-Look" in doc[path]["get"]["responses"]["200"]["headers"], path
 
 
 def test_a_checkpoint_says_what_its_crops_went_through(region: Region, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -124,6 +124,15 @@ POSE_HEADERS: dict[str, Any] = {
         )
     },
 }
+# the crops' own: what look was drawn, where one was asked for (augment, clouds)
+CROP_HEADERS: dict[str, Any] = {
+    **POSE_HEADERS,
+    "X-Look": {
+        "description": "the look drawn for the crop (JSON: protocols.looks.Look, its "
+        "non-default fields), where augment or clouds asked for one",
+        "schema": {"type": "string"},
+    },
+}
 ERRORS: dict[int | str, dict[str, object]] = {
     404: {"model": ErrorBody, "description": "no such scene"},
     422: {"model": ValidationBody, "description": "values that cannot be served"},
@@ -473,7 +482,7 @@ def crop_routes(view: Preview) -> APIRouter:
     PoseQuery = Annotated[Pose, Depends(pose_query)]
     Looks = Annotated[LookQuery, Depends(look_query)]
 
-    @router.get("/preview", responses=_png_response(POSE_HEADERS), response_class=Response)
+    @router.get("/preview", responses=_png_response(CROP_HEADERS), response_class=Response)
     def preview(
         scene: Annotated[str, Query(description="scene id (GET /scenes)")],
         pose: PoseQuery,
@@ -484,7 +493,7 @@ def crop_routes(view: Preview) -> APIRouter:
         as a training crop may (X-Look says how)."""
         return view.crop(scene, pose, cam, looks)
 
-    @router.get("/preview/random", responses=_png_response(POSE_HEADERS), response_class=Response)
+    @router.get("/preview/random", responses=_png_response(CROP_HEADERS), response_class=Response)
     def preview_random(
         seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="draws a valid pose")],
         cam: LensQuery,
