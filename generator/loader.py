@@ -54,8 +54,20 @@ def open_region(settings: GeneratorSettings) -> Region:
     folder is set (or the region is named ``synthetic``)."""
     cache = SceneCache(settings.cache_dir)
     if settings.tiles is None or settings.region == "synthetic":
+        if settings.repeat is not None or settings.repeat_dates:
+            raise RegionError(
+                "repeat and repeat_dates repeat a tiles region; the synthetic region's "
+                "look-alikes are synthetic_lookalikes: give a tiles folder and region, or unset "
+                "repeat"
+            )
         cfg = synthetic_setup(synthetic_config(settings), settings.setup)
         return synthetic_region(cfg, settings.conversion, cache)
     return region_from_tiles(
-        settings.tiles, settings.region, settings.setup, conversion=settings.conversion, cache=cache
+        settings.tiles,
+        settings.region,
+        settings.setup,
+        conversion=settings.conversion,
+        cache=cache,
+        repeat=settings.repeat,
+        repeat_dates=settings.repeat_dates,
     )

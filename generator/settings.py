@@ -100,6 +100,17 @@ class GeneratorSettings(BaseSettings):
         description="synthetic region: its fields as a lattice of rectangles (unchanged by a "
         "half turn) or as irregular Voronoi cells of the same mean size",
     )
+    repeat: Annotated[tuple[int, int] | None, NoDecode] = Field(
+        None,
+        description="a tiles region repeated rows,cols times on a grid that many times larger, "
+        "a many-valued truth known by construction (e.g. '2,2'; unset: the manifest's repeat, "
+        "if any)",
+    )
+    repeat_dates: bool | None = Field(
+        None,
+        description="with repeat: each copy another date of the same split, alike without "
+        "being equal (unset: the manifest's; false: exact copies)",
+    )
     # 16 to 8 bits
     stretch: Literal["range", "percentile"] = "range"
     reflectance_low: float = 0.0
@@ -231,7 +242,7 @@ class GeneratorSettings(BaseSettings):
         return listish(v)
 
     @field_validator(
-        "percentiles", "train_seasons", "test_seasons",
+        "percentiles", "train_seasons", "test_seasons", "repeat",
         *(n for n in LOOK_NAMES if LOOK_NAMES[n] in BOUNDS),
         mode="before",
     )  # fmt: skip
@@ -320,7 +331,8 @@ class GeneratorSettings(BaseSettings):
 # Which settings each command reads (its --help lists these only).
 SOURCE_FIELDS = (
     "tiles", "region", "cache_dir", "synthetic_size", "synthetic_lookalikes",
-    "synthetic_lookalike_px", "synthetic_lookalike_at", "synthetic_fields", "stretch",
+    "synthetic_lookalike_px", "synthetic_lookalike_at", "synthetic_fields", "repeat",
+    "repeat_dates", "stretch",
     "reflectance_low", "reflectance_high", "gamma", "percentiles", "train_seasons", "test_seasons",
     "max_cloud_cover", "split_seed",
 )  # fmt: skip

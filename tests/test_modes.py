@@ -373,3 +373,50 @@ def test_a_bad_repeat_is_refused_naming_the_manifest(
     with pytest.raises(ConfigError, match=r"region\.yaml: not a valid region manifest") as e:
         region_from_tiles(tiles, "area", cache=SceneCache(tmp_path / "c"))
     assert message in str(e.value)
+
+
+def test_the_repeat_setting_repeats_a_region_without_a_manifest_of_its_own(
+    tmp_path: Path, fake_dn: np.ndarray, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # HINTED_REPEAT / HINTED_REPEAT_DATES (a real area from a read-only folder, repeated) give
+    # the region its manifest's repeat would; a bad value, a repeat of the synthetic region
+    # or repeat_dates alone are refused naming the setting
+    from generator.errors import ConfigError, GeneratorError, RegionError
+    from generator.loader import open_region
+    from generator.scenes.tiles import region_from_tiles
+    from generator.settings import load_settings
+
+    by_manifest = region_from_tiles(
+        _repeat_tiles(tmp_path / "m", fake_dn, "repeat: [1, 2]\nrepeat_dates: true\n"),
+        "area",
+        cache=SceneCache(tmp_path / "c0"),
+    )
+    plain = _repeat_tiles(tmp_path / "plain", fake_dn, "")
+    monkeypatch.setenv("HINTED_REPEAT", "1,2")
+    monkeypatch.setenv("HINTED_REPEAT_DATES", "true")
+    settings = load_settings(tiles=plain, region="area", cache_dir=tmp_path / "c1")
+    assert (settings.repeat, settings.repeat_dates) == ((1, 2), True)
+    region_from = open_region(settings)
+    assert region_from.grid == by_manifest.grid
+    for a, b in zip(region_from.scenes, by_manifest.scenes, strict=True):
+        assert np.array_equal(np.asarray(a.levels[0]), np.asarray(b.levels[0]))
+        assert a.descriptor.lookalikes == b.descriptor.lookalikes
+    monkeypatch.setenv("HINTED_REPEAT_DATES", "false")  # the setting stands for the manifest's
+    exact = open_region(
+        load_settings(tiles=tmp_path / "m", region="area", cache_dir=tmp_path / "c2")
+    )
+    assert "exact copies" in exact.scenes[0].descriptor.lookalikes[0].how
+    monkeypatch.delenv("HINTED_REPEAT_DATES")
+    monkeypatch.setenv("HINTED_REPEAT", "9,1")
+    with pytest.raises(RegionError, match=r"'area': repeat \[9, 1\]: give rows and columns"):
+        open_region(load_settings(tiles=plain, region="area", cache_dir=tmp_path / "c3"))
+    monkeypatch.setenv("HINTED_REPEAT", "2,2")
+    with pytest.raises(RegionError, match="repeat a tiles region"):
+        open_region(load_settings(cache_dir=tmp_path / "c4", synthetic_size=256))
+    monkeypatch.delenv("HINTED_REPEAT")
+    monkeypatch.setenv("HINTED_REPEAT_DATES", "1")
+    with pytest.raises(ConfigError, match="repeat_dates without repeat"):
+        open_region(load_settings(tiles=plain, region="area", cache_dir=tmp_path / "c5"))
+    monkeypatch.setenv("HINTED_REPEAT", "two")
+    with pytest.raises((GeneratorError, ValueError), match="repeat"):
+        load_settings(tiles=plain, region="area")

@@ -283,7 +283,12 @@ def region_from_tiles(
     *,
     conversion: Conversion | None = None,
     cache: SceneCache | None = None,
+    repeat: tuple[int, int] | None = None,
+    repeat_dates: bool | None = None,
 ) -> Region:
+    """The region ``name`` of the tiles folder, its scenes chosen by ``setup``; ``repeat``
+    and ``repeat_dates``, where given, stand for the manifest's (the same area repeated on a
+    larger grid without a manifest of its own)."""
     manifest, folder = load_manifest(tiles, name)
     sources = sources_of(manifest, folder)
     resolved = [resolve(s) for s in sources]
@@ -325,8 +330,14 @@ def region_from_tiles(
         conversion=conversion,
         cache=cache,
     )
-    if manifest.repeat is not None:
-        region = repeated(region, manifest.repeat, manifest.repeat_dates, cache)
+    repeat = repeat if repeat is not None else manifest.repeat
+    by_date = repeat_dates if repeat_dates is not None else manifest.repeat_dates
+    if repeat is not None:
+        region = repeated(region, repeat, by_date, cache)
+    elif repeat_dates:
+        raise ConfigError(
+            f"region {name!r}: repeat_dates without repeat: give repeat (rows,cols) as well"
+        )
     return region
 
 
