@@ -3,7 +3,10 @@
 Trains a Hinted Residual network and a PoseNet2 baseline on the configured
 region (by default the built-in synthetic one), each for a wall-clock budget,
 fed by ``--generators`` local generator processes, then evaluates both on the
-test scenes and prints the table. The same settings as ``docker-compose.yml``
+test scenes and prints two tables: from an uninformed first hint, beside the mean
+pose, and from a noisy position fix (``--fix-sigma`` metres, ``--fix-heading``
+degrees), beside the fix itself: where look-alike places make the image alone
+many-valued, the fix is what lets a hinted network pick the right one. The same settings as ``docker-compose.yml``
 (``HINTED_*`` variables reach the generators, ``HINTED_TRAINER_*`` the trainer). Ctrl-C stops every process; a
 rerun resumes the checkpoints in ``--out``.
 
@@ -24,7 +27,7 @@ from typing import Any
 from orchestration.processes import spawn_viewer, stop
 from orchestration.train_cli import eval_main, train_main
 from protocols.curve import CurveError, create_keys
-from protocols.defaults import REPLY_ADDRESS, STREAM_ADDRESS, TRIVIAL_NAME
+from protocols.defaults import FIX_NAME, REPLY_ADDRESS, STREAM_ADDRESS, TRIVIAL_NAME
 
 MODELS = ("hinted_residual", "posenet2")
 
@@ -59,6 +62,21 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--batch-size", type=int, default=64, help="default 64")
     up.add_argument("--eval-count", type=int, default=500, help="default 500")
     up.add_argument("--lr", type=float, default=1e-4, help="default 1e-4")
+    up.add_argument(
+        "--fix-sigma",
+        type=float,
+        default=300.0,
+        metavar="M",
+        help="the second evaluation's position fix: metres of error in each of x and y, one "
+        "sd (default 300)",
+    )
+    up.add_argument(
+        "--fix-heading",
+        type=float,
+        default=30.0,
+        metavar="DEG",
+        help="the position fix's heading error, degrees, one sd (default 30)",
+    )
     up.add_argument("--stream-address", default=STREAM_ADDRESS, help=f"default {STREAM_ADDRESS}")
     up.add_argument("--eval-address", default=REPLY_ADDRESS, help=f"default {REPLY_ADDRESS}")
     up.add_argument(
@@ -286,10 +304,30 @@ def main(argv: list[str] | None = None) -> int:
             if rc != 0:
                 return rc
             checkpoints.append(str(args.out / model / "checkpoint.pt"))
-        print("hinted-farm: evaluating on the test scenes", file=sys.stderr)
+        print(
+            "hinted-farm: evaluating on the test scenes from an uninformed first hint (a unit "
+            "normal draw), refined until it converges",
+            file=sys.stderr,
+        )
         rc = eval_main([*checkpoints, f"--out={args.out / 'eval'}", *common])
         if rc == 0 and (line := _best(args.out / "eval" / "results.json")) is not None:
             print(f"hinted-farm: {line}", file=sys.stderr)
+        if rc == 0:
+            print(
+                f"hinted-farm: evaluating the same test scenes from a position fix "
+                f"({args.fix_sigma:,.0f} m in x and y, {args.fix_heading:g} degrees in heading, "
+                "one sd), the fix itself its own row",
+                file=sys.stderr,
+            )
+            fix = [
+                "--start=informed",
+                f"--informed-sigma={args.fix_sigma}",
+                f"--informed-heading={args.fix_heading}",
+            ]
+            rc = eval_main([*checkpoints, f"--out={args.out / 'eval-fix'}", *fix, *common])
+            results = args.out / "eval-fix" / "results.json"
+            if rc == 0 and (line := _best(results, FIX_NAME, "the fix's own")) is not None:
+                print(f"hinted-farm: from the fix, {line}", file=sys.stderr)
         if rc == 0 and args.view is None:
             # run from `make farm`, `make view` serves these runs with the same settings
             how = (
@@ -298,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
                 else f"hinted-generator preview --runs {args.out} (the same HINTED_* settings)"
             )
             print(
-                f"hinted-farm: results, predictions and plots in {args.out / 'eval'}; on the "
+                f"hinted-farm: results, predictions and plots in {args.out / 'eval'} and "
+                f"{args.out / 'eval-fix'}; on the "
                 f"map: {how}, then open http://127.0.0.1:8000/viewer (or rerun with --view)",
                 file=sys.stderr,
             )
@@ -313,21 +352,23 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _best(results: Path) -> str | None:
+def _best(results: Path, against: str = TRIVIAL_NAME, whose: str = "the mean pose's") -> str | None:
     """'best: posenet2 at 0.23 x the mean pose's median lateral error (1,180 m against
-    5,091 m)', from hinted-eval's results.json; None where it cannot be read."""
+    5,091 m)', from hinted-eval's results.json, against its row ``against`` (the mean pose,
+    or the fix); None where it cannot be read."""
     try:
         rows = json.loads(results.read_text())
         lateral = {r["name"]: float(r["median"]["lateral_m"]) for r in rows}
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    trivial = lateral.pop(TRIVIAL_NAME, None)
-    if not lateral or not trivial:
+    base = lateral.pop(against, None)
+    lateral = {k: v for k, v in lateral.items() if k not in (TRIVIAL_NAME, FIX_NAME)}
+    if not lateral or not base:
         return None
     name, best = min(lateral.items(), key=lambda kv: kv[1])
     return (
-        f"best: {name.split(' (')[0]} at {best / trivial:.2f} x the mean pose's median lateral "
-        f"error ({best:,.0f} m against {trivial:,.0f} m)"
+        f"best: {name.split(' (')[0]} at {best / base:.2f} x {whose} median lateral "
+        f"error ({best:,.0f} m against {base:,.0f} m)"
     )
 
 

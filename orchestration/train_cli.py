@@ -389,7 +389,7 @@ def _evaluate(
     from protocols import Split
     from protocols.predictions import NAME_6DOF, TRAJECTORIES
     from trainer.errors import TrainerError
-    from trainer.evaluate import evaluate, plot, table, trivial_baseline
+    from trainer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
     from trainer.image_index import write_image_index
     from trainer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
     from trainer.posed import read_dataset
@@ -422,6 +422,8 @@ def _evaluate(
             name = f"{cfg.model.kind} ({path.parent.name}, step {step})"
             results.append(evaluate(model, images, poses, refine, name=name, device=device))
         assert whitening is not None
+        if refine.start == "informed" and len(results[0].first) == len(results[0].truth):
+            results.insert(0, fix_result(results[0]))  # the same fixes for every model
         results.insert(0, trivial_baseline(whitening.mean.cpu().numpy(), poses))
         print(table(results))
         if modes and many_valued(modes).any():

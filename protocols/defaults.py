@@ -29,3 +29,5 @@ HFOV_RANGE: tuple[float, float] = (1.0, 170.0)
 
 # the name of the mean-pose row in hinted-eval's and hinted-experiment's results
 TRIVIAL_NAME = "mean pose (trivial)"
+# the row of an informed evaluation's first hints themselves: what a network must beat
+FIX_NAME = "the position fix itself (no network)"

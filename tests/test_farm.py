@@ -33,18 +33,47 @@ def test_farm_trains_both_models_and_prints_the_table(
     captured = capsys.readouterr()
     out = captured.out
     assert "mean pose (trivial)" in out and "hinted_residual" in out and "posenet2" in out
-    # the closing lines: the best model against the mean pose, the plot, the viewer's address
-    closing = captured.err.strip().splitlines()[-2:]
+    # two tables: uninformed, then from a position fix with the fix as its own row
+    assert out.count("mean pose (trivial)") == 2
+    assert out.count("the position fix itself (no network)") == 1
+    assert out.index("mean pose (trivial)") < out.index("the position fix itself")
+    # the closing lines: the best model against the mean pose, against the fix, the viewer
+    err = captured.err.strip().splitlines()
+    best = [line for line in err if "best: " in line]
+    assert len(best) == 2, err
+    model = r"(posenet2|hinted_residual) at \d+\.\d\d x"
     assert re.fullmatch(
-        r"hinted-farm: best: (posenet2|hinted_residual) at \d+\.\d\d x the mean pose's median "
-        r"lateral error \([\d,]+ m against [\d,]+ m\)",
-        closing[0],
-    ), closing
-    assert "http://127.0.0.1:8000/viewer" in closing[1] and "--runs" in closing[1]
+        rf"hinted-farm: best: {model} the mean pose's median lateral error "
+        r"\([\d,]+ m against [\d,]+ m\)",
+        best[0],
+    ), best
+    assert re.fullmatch(
+        rf"hinted-farm: from the fix, best: {model} the fix's own median lateral error "
+        r"\([\d,]+ m against [\d,]+ m\)",
+        best[1],
+    ), best
+    assert "http://127.0.0.1:8000/viewer" in err[-1] and "--runs" in err[-1]
+    assert err.index(best[1]) == len(err) - 2
     for model in ("hinted_residual", "posenet2"):
         assert (tmp_path / "farm" / model / "checkpoint.pt").exists()
-    assert (tmp_path / "farm" / "eval" / "results.json").exists()
-    assert (tmp_path / "farm" / "eval" / "footprints.png").stat().st_size > 10_000
+    for run in ("eval", "eval-fix"):
+        assert (tmp_path / "farm" / run / "results.json").exists()
+        assert (tmp_path / "farm" / run / "footprints.png").stat().st_size > 10_000
+    # the fix's row is the first hints the models were refined from: the same fixes for both
+    # (up to each model's whitening's round trip)
+    import json
+
+    rows = {
+        r["name"]: r
+        for r in json.loads((tmp_path / "farm" / "eval-fix" / "results.json").read_text())
+    }
+    fix = rows["the position fix itself (no network)"]
+    assert fix["mean_iterations"] == 0 and fix["median"]["altitude_m"] < 1e-6
+    for name, r in rows.items():
+        if name.startswith(("hinted_residual", "posenet2")):
+            first = r["per_iteration"][0]
+            assert first["lateral_m"] == pytest.approx(fix["median"]["lateral_m"], rel=1e-6)
+            assert first["heading_deg"] == pytest.approx(fix["median"]["heading_deg"], rel=1e-6)
     # --view serves the viewer over the results: what it starts, checked here without blocking
     import time
 
@@ -64,7 +93,9 @@ def test_farm_trains_both_models_and_prints_the_table(
             except httpx.HTTPError:
                 time.sleep(0.3)
         assert cfg is not None, "the viewer did not answer"
-        assert [r["name"] for r in cfg["runs"]] == ["eval"] and cfg["camera"]["width"] == 32
+        assert [r["name"] for r in cfg["runs"]] == ["eval", "eval-fix"] and cfg["camera"][
+            "width"
+        ] == 32
         assert "<svg" in httpx.get(f"http://127.0.0.1:{view_port}/viewer").text
     finally:
         stop([proc])

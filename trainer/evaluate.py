@@ -17,7 +17,7 @@ import numpy.typing as npt
 import torch
 
 from protocols import from_targets, heading_error_deg, to_targets
-from protocols.defaults import TRIVIAL_NAME
+from protocols.defaults import FIX_NAME, TRIVIAL_NAME
 from trainer.hints import Prior, RefineConfig, choose, draw_fix, first_hints, refine
 from trainer.models import PoseNet
 
@@ -194,6 +194,16 @@ def trivial_baseline(mean_t: F64, poses: F64) -> EvalResult:
     return EvalResult(
         TRIVIAL_NAME, m, [m], 0.0, 0.0, mean, poses, e, np.zeros(len(poses), np.int64)
     )
+
+
+def fix_result(r: EvalResult) -> EvalResult:
+    """The first hints of ``r``, an informed evaluation, as their own row: the position fix
+    itself, what a network must beat to add to it (every model of one evaluation draws the
+    same fixes, from the same seed)."""
+    e = errors(r.first, r.truth)
+    m = medians(e)
+    zeros = np.zeros(len(r.first), np.int64)
+    return EvalResult(FIX_NAME, m, [m], 0.0, 0.0, r.first, r.truth, e, zeros, r.first)
 
 
 def mean_target(poses: F64) -> F64:

@@ -10,7 +10,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocols import Split, first_error
-from protocols.defaults import HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
+from protocols.defaults import FIX_NAME, HINTED_KINDS, TRIVIAL_NAME, HintedKind, ModelKind
 from trainer.config import (
     Backbone,
     Choose,
@@ -24,7 +24,7 @@ from trainer.config import (
 from trainer.errors import TrainerError
 
 TRIVIAL = TRIVIAL_NAME
-FIX = "the position fix itself (no network)"
+FIX = FIX_NAME
 # (row set, first hint, scenes): the test scenes twice, and held-out poses of the training scenes,
 # which tells "learned nothing" from "learned the training dates only"
 STARTS = ("uninformed", "informed", "uninformed-train")

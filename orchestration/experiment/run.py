@@ -5,7 +5,6 @@ already holds."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import sys
@@ -53,7 +52,13 @@ from protocols import Split
 from trainer.config import RefineConfig
 from trainer.data import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
-from trainer.evaluate import EvalResult, errors, evaluate, mean_target, trivial_baseline
+from trainer.evaluate import (
+    EvalResult,
+    evaluate,
+    fix_result,
+    mean_target,
+    trivial_baseline,
+)
 from trainer.modes import add_mode_columns
 from trainer.posed import PosedSet, PosedSource
 from trainer.predictions import predictions_in, read_predictions, rows_of
@@ -468,10 +473,7 @@ class Runner:
                         )
                         rows += self._rows(seed, spec.label, start, r, scn, r.iterations)
                         if start.startswith("informed") and spec is specs[0]:  # the hint alone
-                            fix = dataclasses.replace(
-                                r, predictions=r.first, errors=errors(r.first, r.truth)
-                            )
-                            rows += self._rows(seed, FIX, start, fix, scenes, None)
+                            rows += self._rows(seed, FIX, start, fix_result(r), scenes, None)
                         if self.with_extra(start):
                             assert self.extra is not None
                             rx = evaluate(
@@ -480,10 +482,7 @@ class Runner:
                             )  # fmt: skip
                             rows += self.extra_rows(seed, spec.label, start, rx, rx.iterations)
                             if start.startswith("informed") and spec is specs[0]:
-                                fx = dataclasses.replace(
-                                    rx, predictions=rx.first, errors=errors(rx.first, rx.truth)
-                                )
-                                rows += self.extra_rows(seed, FIX, start, fx, None)
+                                rows += self.extra_rows(seed, FIX, start, fix_result(rx), None)
                         stats[f"eval_wall_s_{start}"] = r.wall_s
                         stats[f"per_iteration_{start}"] = r.per_iteration
                     per_seed[spec.label] = stats
