@@ -303,7 +303,9 @@ def served(request: pytest.FixtureRequest) -> Iterator[Any]:
         t.join(10)
 
 
-def _browser() -> tuple[str, str]:
+def chrome() -> Any:
+    """A headless Chromium under Selenium (Debian's chromium and chromedriver; skips naming
+    what to install where either is missing). The caller quits it."""
     chromium = (
         os.environ.get("HINTED_CHROMIUM")
         or shutil.which("chromium")
@@ -318,14 +320,19 @@ def _browser() -> tuple[str, str]:
     pytest.importorskip(
         "selenium", reason="pip install selenium (the dev extra) for the browser test"
     )
-    return chromium, driver
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+              "--window-size=1300,900"):  # fmt: skip
+        opts.add_argument(a)
+    return webdriver.Chrome(service=Service(driver), options=opts)
 
 
 @pytest.mark.slow
 def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) -> None:
-    chromium, chromedriver = _browser()
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
@@ -365,12 +372,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     )
     cv2.imwrite(str(frame), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
 
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-              "--window-size=1300,900"):  # fmt: skip
-        opts.add_argument(a)
-    driver = webdriver.Chrome(service=Service(chromedriver), options=opts)
+    driver = chrome()
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     wait = WebDriverWait(driver, 30)
     try:

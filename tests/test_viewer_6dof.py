@@ -21,7 +21,7 @@ from generator.scenes.regions import Region
 from generator.serve.preview import create_app
 from protocols.posed_images import NAME, read_index, thumb_path
 from tests.test_posed import SMALL, plane_scene
-from tests.test_viewer import ALT, ARTIFACTS, CAM, _browser, region, served  # noqa: F401
+from tests.test_viewer import ALT, ARTIFACTS, CAM, chrome, region, served  # noqa: F401
 
 N_TEST = 12
 
@@ -187,19 +187,11 @@ def test_the_6dof_page_in_a_browser(
     six_dof_runs: Path,
     served: Any,  # noqa: F811
 ) -> None:
-    chromium, chromedriver = _browser()
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
     preview = served(create_app(region, RenderContext(CAM, ALT), runs=six_dof_runs))
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-              "--window-size=1300,900"):  # fmt: skip
-        opts.add_argument(a)
-    driver = webdriver.Chrome(service=Service(chromedriver), options=opts)
+    driver = chrome()
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     wait = WebDriverWait(driver, 30)
     try:
