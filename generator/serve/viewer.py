@@ -351,6 +351,22 @@ def add_viewer(
         clean = [s for s in (_step(step, width) for step in path) if s is not None]
         return {"run": name, "model": model, "index": index, "path": clean}
 
+    def rows_of_run(
+        name: str, path: Path, problem: str | None, fields: list[str] | None = None
+    ) -> tuple[dict[str, str], ...]:
+        """A run's prediction rows; 409 naming the run where its verdict (``problem``) or
+        the file, changed since it was judged, says they cannot be read."""
+        assert root is not None
+        again = "write them again with hinted-eval --out or hinted-experiment"
+        if problem is not None:
+            raise RunDataError(f"{name}: cannot read its predictions ({problem}); {again}")
+        try:
+            return predictions_rows(path, fields)
+        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:  # changed since
+            raise RunDataError(
+                f"{name}: cannot read its predictions ({_relative(str(e), root)}); {again}"
+            ) from None
+
     @app.get("/runs/{name:path}/predictions", responses=run_errors)
     def run_predictions(
         name: str,
@@ -370,16 +386,7 @@ def add_viewer(
             )
         if path is None or folder is None or root is None:
             raise UnknownRunError(f"no run {name!r} with predictions; see GET /runs")
-        again = "write them again with hinted-eval --out or hinted-experiment"
-        problem = run_verdict(root, folder).predictions
-        if problem is not None:
-            raise RunDataError(f"{name}: cannot read its predictions ({problem}); {again}")
-        try:
-            rows = predictions_rows(path)
-        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:  # changed since
-            raise RunDataError(
-                f"{name}: cannot read its predictions ({_relative(str(e), root)}); {again}"
-            ) from None
+        rows = rows_of_run(name, path, run_verdict(root, folder).predictions)
         models = sorted({r["model"] for r in rows if r["model"]})
         scenes = sorted({r["scene"] for r in rows if r["scene"]})
         out = []
@@ -434,18 +441,8 @@ def add_viewer(
         training image from the run's image index, and the training cameras' positions."""
         folder, path = six_dof_run(name)
         assert root is not None
-        again = "write them again with hinted-eval --out or hinted-experiment"
         verdict = run_verdict(root, folder)
-        if verdict.predictions is not None:
-            raise RunDataError(
-                f"{name}: cannot read its predictions ({verdict.predictions}); {again}"
-            )
-        try:
-            rows = predictions_rows(path, FIELDS_6DOF)
-        except (OSError, csv.Error, ValueError, zlib.error, EOFError) as e:  # changed since
-            raise RunDataError(
-                f"{name}: cannot read its predictions ({_relative(str(e), root)}); {again}"
-            ) from None
+        rows = rows_of_run(name, path, verdict.predictions, FIELDS_6DOF)
         index = None if verdict.images is not None else image_index(folder)
         models = sorted({r["model"] for r in rows if r["model"]})
         starts = list(dict.fromkeys(r["start"] for r in rows if r["start"]))
