@@ -5,7 +5,8 @@
 # seed, 10,000 steps. Uninformed and from a fix half the east-west copy spacing off (3,080 m),
 # 16 hints by consensus and by prior, on 300 many-valued samples beside the 500 test poses.
 # repeat_dates (each copy another date of the training split) needs two dates in each split;
-# the OSCD areas have one in each, so the copies here are exact.
+# the OSCD areas have one in each (the generator refuses repeat_dates there), so the copies
+# here are exact.
 #   hinted-experiment run experiments/lookalikes-dubai-high.yaml --out results/lookalikes-dubai-high --max-minutes 60
 name: lookalikes-dubai-high
 description: OSCD dubai repeated 2 x 2, the high setup, PoseNet2 and the half-turned Hinted Residual, one seed

@@ -417,6 +417,17 @@ def test_the_repeat_setting_repeats_a_region_without_a_manifest_of_its_own(
     monkeypatch.setenv("HINTED_REPEAT_DATES", "1")
     with pytest.raises(ConfigError, match="repeat_dates without repeat"):
         open_region(load_settings(tiles=plain, region="area", cache_dir=tmp_path / "c5"))
+    # two dates, one in each split: repeat_dates would make exact copies, and says so
+    two = tmp_path / "two" / "area"
+    two.mkdir(parents=True)
+    for f in sorted((plain / "area").glob("s[02].tif")):
+        (two / f.name).write_bytes(f.read_bytes())
+    (two / "region.yaml").write_text(
+        "scenes:\n  - {path: s0.tif, id: s0, split: train}\n  - {path: s2.tif, id: s2, split: test}\n"
+    )
+    monkeypatch.setenv("HINTED_REPEAT", "2,2")
+    with pytest.raises(RegionError, match=r"its (train|test) split has one date \(s[02]\)"):
+        open_region(load_settings(tiles=two.parent, region="area", cache_dir=tmp_path / "c6"))
     monkeypatch.setenv("HINTED_REPEAT", "two")
     with pytest.raises((GeneratorError, ValueError), match="repeat"):
         load_settings(tiles=plain, region="area")

@@ -228,6 +228,15 @@ def repeated(
             f"region {region.name!r}: repeat {list(repeat)}: give rows and columns from 1 to "
             f"{MAX_REPEAT}, at least two copies in all"
         )
+    if by_date:
+        for split in {s.descriptor.split for s in region.scenes}:
+            ids = [s.descriptor.id for s in region.scenes if s.descriptor.split == split]
+            if len(ids) < 2:
+                raise RegionError(
+                    f"region {region.name!r}: repeat_dates, but its {split} split has one "
+                    f"date ({ids[0]}), so its copies would be exact: give the split more dates, "
+                    "or repeat_dates false for exact copies"
+                )
     g = region.grid
     grid = Grid(g.crs, g.transform, g.width * cols, g.height * rows)
     w, h = g.width * g.pixel_size, g.height * g.pixel_size
