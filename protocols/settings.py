@@ -129,7 +129,7 @@ def add_setting_flags(
         kw: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS, "help": helptext}
         if name in append:
             p.add_argument(*flags, action="append", metavar="ARG", **kw)
-        elif ann is bool:
+        elif ann is bool or ann == bool | None:  # unset: stays out, --no-X sets False
             p.add_argument(*flags, action=argparse.BooleanOptionalAction, **kw)
         elif _is_tuple(ann):
             p.add_argument(*flags, nargs="+", metavar=name.upper(), **kw)

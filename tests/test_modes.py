@@ -431,3 +431,26 @@ def test_the_repeat_setting_repeats_a_region_without_a_manifest_of_its_own(
     monkeypatch.setenv("HINTED_REPEAT", "two")
     with pytest.raises((GeneratorError, ValueError), match="repeat"):
         load_settings(tiles=plain, region="area")
+
+
+def test_repeat_and_repeat_dates_as_flags_and_as_an_experiment_passes_them() -> None:
+    # a setting that may stay unset (repeat_dates: None, the manifest's) has --X and --no-X,
+    # so an experiment's `repeat_dates: false` reaches its generators as a flag they take
+    import argparse
+
+    from generator.settings import GeneratorSettings, load_settings
+    from orchestration.processes import generator_flags
+    from protocols.settings import add_setting_flags, flags_of
+
+    p = argparse.ArgumentParser()
+    add_setting_flags(p, GeneratorSettings, only=("repeat", "repeat_dates"))
+    for argv, want in (
+        ([], (None, None)),
+        (["--repeat", "2", "2", "--no-repeat-dates"], ((2, 2), False)),
+        (["--repeat", "2", "3", "--repeat-dates"], ((2, 3), True)),
+    ):
+        s = load_settings(**flags_of(p.parse_args(argv), GeneratorSettings))
+        assert (s.repeat, s.repeat_dates) == want, argv
+    flags = generator_flags({"repeat": [2, 2], "repeat_dates": False})
+    s = load_settings(**flags_of(p.parse_args(flags), GeneratorSettings))
+    assert (s.repeat, s.repeat_dates) == ((2, 2), False), flags
