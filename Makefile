@@ -16,13 +16,18 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-# The main job, in a demo setting (chosen so that a person sees it localize on this CPU; not a
-# paper result): Hinted Residual and PoseNet2 on a 20 km synthetic region (2048 px at 10 m)
-# for 4 minutes each, fed by two local generators, then the evaluation table, the footprint
-# plot and the viewer's address. `make view` serves the viewer over the same region.
-DEMO := HINTED_SYNTHETIC_SIZE=2048
+# The main job, in a demo setting (chosen by measurement so that a person sees, on this CPU,
+# the regime the method is for; not a paper result): a 10 km synthetic region (1024 px at
+# 10 m) holding three exact 4 km copies of one patch, seen from 3-5 km with a 40 degree
+# camera (the high look-alike setup of experiments/lookalikes-high-300.yaml). Hinted Residual
+# (hint noise 0.5, half of its training hints turned a half turn: the row RESULTS.md keeps)
+# and PoseNet2, 4 minutes each, fed by two local generators, then two tables: uninformed,
+# and from a position fix half the copies' spacing off, the fix its own row. `make view`
+# serves the viewer over the same region.
+DEMO := HINTED_SYNTHETIC_SIZE=1024 HINTED_SYNTHETIC_LOOKALIKE_PX=400 HINTED_ALTITUDE=high \
+	HINTED_HFOV_DEG=40 HINTED_TRAINER_HINT_SIGMA=0.5,0.5,0.5,0.5,0.5 HINTED_TRAINER_HINT_FLIP=0.5
 farm: setup
-	$(DEMO) $(VENV)/bin/hinted-farm up --generators 2 --minutes 4 --lr 3e-4
+	$(DEMO) $(VENV)/bin/hinted-farm up --generators 2 --minutes 4 --lr 3e-4 --fix-sigma 2560
 
 # The browser viewer over the demo's synthetic region, with the runs under ./runs.
 view: setup
