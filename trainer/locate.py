@@ -256,12 +256,16 @@ class Locator:
         self.seed = seed
         self._lock = threading.Lock()
 
+    def _positions(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The training positions' mean (2,) and covariance (2, 2), from the checkpoint's
+        whitening."""
+        w = self.model.whitening.on_cpu()
+        return w.mean[:2], (w.w_inv @ w.w_inv.T)[:2, :2]
+
     def span(self) -> tuple[tuple[float, float], tuple[float, float]]:
         """About where the training positions lie: x and y, each the mean +- sqrt(3) sd (a
         uniform spread's edges), from the checkpoint's whitening."""
-        w = self.model.whitening.on_cpu()
-        cov = (w.w_inv @ w.w_inv.T)[:2, :2]
-        mean = w.mean[:2]
+        mean, cov = self._positions()
         half = [math.sqrt(3.0 * float(cov[i, i])) for i in range(2)]
         return (
             (float(mean[0]) - half[0], float(mean[0]) + half[0]),
@@ -270,9 +274,8 @@ class Locator:
 
     def check_fix(self, fix: Fix) -> None:
         """``FixError`` where ``fix`` lies outside the region the model learned."""
-        w = self.model.whitening.on_cpu()
-        cov = (w.w_inv @ w.w_inv.T)[:2, :2]
-        d = torch.tensor([fix.x, fix.y], dtype=torch.float64) - w.mean[:2]
+        mean, cov = self._positions()
+        d = torch.tensor([fix.x, fix.y], dtype=torch.float64) - mean
         reach = float(torch.sqrt(d @ torch.linalg.solve(cov, d)))
         if reach > FIX_REACH:
             (x0, x1), (y0, y1) = self.span()
