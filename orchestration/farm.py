@@ -3,12 +3,13 @@
 Trains a Hinted Residual network and a PoseNet2 baseline on the configured
 region (by default the built-in synthetic one), each for a wall-clock budget,
 fed by ``--generators`` local generator processes, then evaluates both on the
-test scenes and prints two tables: from an uninformed first hint, beside the mean
-pose, and from a noisy position fix (``--fix-sigma`` metres, ``--fix-heading``
-degrees), beside the fix itself: where look-alike places make the image alone
-many-valued, the fix is what lets a hinted network pick the right one. The same settings as ``docker-compose.yml``
-(``HINTED_*`` variables reach the generators, ``HINTED_TRAINER_*`` the trainer). Ctrl-C stops every process; a
-rerun resumes the checkpoints in ``--out``.
+test scenes and prints two tables: from an uninformed first hint, beside the
+mean pose, and from a noisy position fix (``--fix-sigma`` metres,
+``--fix-heading`` degrees), beside the fix itself; where look-alike places make
+the image alone many-valued, the fix is what lets a hinted network pick the
+right one. The same settings as ``docker-compose.yml`` (``HINTED_*`` variables
+reach the generators, ``HINTED_TRAINER_*`` the trainer). Ctrl-C stops every
+process; a rerun resumes the checkpoints in ``--out``.
 
 ``hinted-farm keys DIR`` makes the CURVE key pairs for a farm on an untrusted
 network: DIR/trainer for the trainer, DIR/generator for every replica.
