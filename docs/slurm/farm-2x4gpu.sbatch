@@ -97,22 +97,9 @@ if [ "$rc" = 0 ]; then
 fi
 # a job SLURM itself requeued (a node failed, or scontrol requeue) runs again under its
 # own id, its Restarts count past this run's: a resubmission would be a second job on
-# the same run folder, and the trainer's failure is the lost node's. The controller
-# may count the requeue, or answer at all, only after it has signalled this script:
-# asked again for a few seconds before deciding
-requeued() {
-    local shown
-    for _ in $(seq 10); do
-        shown=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null)
-        restarts=$(grep -o "Restarts=[0-9]*" <<<"$shown")
-        [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null && return 0
-        grep -Eq "JobState=(NODE_FAIL|REQUEUE|REQUEUE_HOLD|REQUEUE_FED)|Reason=NodeDown" \
-            <<<"$shown" && return 0
-        sleep 1
-    done
-    return 1
-}
-if requeued; then
+# the same run folder, and the trainer's failure is the lost node's
+restarts=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | grep -o "Restarts=[0-9]*")
+if [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null; then
     say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes from the checkpoints when its nodes are back; no resubmission"
     finish 0
 fi
