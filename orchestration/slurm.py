@@ -32,7 +32,11 @@ resubmits the same script with ``sbatch --dependency=afterany:JOBID``: the next 
 from the checkpoints. ``scancel --signal=TERM`` (the steps) does the same. A failed trainer
 (not a signal) is not resubmitted. A node lost mid-run: SLURM cancels the job once the node
 stops answering (``SlurmdTimeout``), and with ``--requeue`` (the script asks for it)
-requeues it under its own id; the script sees its ``Restarts`` count past its run's and
+requeues it under its own id. The trainer's step usually fails first (its peers' collective
+breaks within seconds); a trainer that failed with no stop asked, on an allocation where a
+one-task-a-node probe step does not answer, waits up to ``SlurmdTimeout`` plus a minute for
+that verdict (the signal the controller then sends is not a stop to resubmit after). The
+script sees its ``Restarts`` count past its run's and
 resubmits nothing, and the requeued job resumes from the last checkpoint once the
 allocation's nodes are back (the rendezvous is static: the job waits for as many nodes as
 it asked for, it does not shrink to the ones left).
@@ -291,6 +295,7 @@ def _steps(job: SlurmJob) -> list[str]:
         "trainer=$!",
         'wait "$trainer"; rc=$?',
         'while kill -0 "$trainer" 2>/dev/null; do wait "$trainer"; rc=$?; done',
+        "asked=$stopping  # a stop asked before the trainer ended: the time limit, or scancel",
         'say "the trainer step ended with status $rc"',
         "",
     ]
@@ -318,13 +323,39 @@ def _ending(job: SlurmJob) -> list[str]:
         "# a job SLURM itself requeued (a node failed, or scontrol requeue) runs again under its",
         "# own id, its Restarts count past this run's: a resubmission would be a second job on",
         "# the same run folder, and the trainer's failure is the lost node's",
-        'restarts=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | grep -o "Restarts=[0-9]*")',
-        'if [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null; then',
-        '    say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes '
-        'from the checkpoints when its nodes are back; no resubmission"',
-        "    finish 0",
+        "requeued() {",
+        "    local shown restarts",
+        '    shown=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null)',
+        '    restarts=$(grep -o "Restarts=[0-9]*" <<<"$shown")',
+        '    [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null && return 0',
+        '    grep -Eq "JobState=(NODE_FAIL|REQUEUE[A-Z_]*)|Reason=NodeDown" <<<"$shown"',
+        "}",
+        "# the controller requeues a job only once the lost node has been silent for its",
+        "# SlurmdTimeout, and then signals every process of this script (the check in flight",
+        "# dies with it): a trainer that failed unasked, on an allocation with a node that does",
+        "# not answer, waits for that verdict rather than resubmitting or failing early",
+        f'if [ "$rc" != {RESUMABLE} ] && [ "$asked" = 0 ] && ! requeued; then',
+        '    if ! timeout 45 srun --overlap --gres=none --nodes="$nodes" --ntasks="$nodes" \\',
+        "        --ntasks-per-node=1 --cpus-per-task=1 true >/dev/null 2>&1; then",
+        "        limit=$(scontrol show config 2>/dev/null | awk '$1 == \"SlurmdTimeout\" {print $3}')",
+        "        limit=$(( ${limit:-300} + 60 ))",
+        '        say "a node of the allocation does not answer: waiting up to $limit s for SLURM to '
+        'requeue the job"',
+        '        for _ in $(seq "$limit"); do requeued && break; sleep 1; done',
+        "    fi",
         "fi",
-        f'if [ "$rc" = {RESUMABLE} ] || [ "$stopping" = 1 ]; then',
+        "# a stop the trainer did not end with its own status may be the requeue's signal",
+        f'for _ in $(seq $([ "$rc" = {RESUMABLE} ] && echo 1 || echo 5)); do',
+        "    if requeued; then",
+        '        say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes '
+        'from the checkpoints when its nodes are back; no resubmission"',
+        "        finish 0",
+        "    fi",
+        f'    [ "$rc" = {RESUMABLE} ] || sleep 1',
+        "done",
+        "# resubmitted after a stop asked before the trainer ended (a signal after its failure",
+        "# is the requeue's, or a scancel of a failed run)",
+        f'if [ "$rc" = {RESUMABLE} ] || [ "$asked" = 1 ]; then',
         "    n=${HINTED_SLURM_RESUBMIT:-0}",
         '    if [ "$n" -lt "$HINTED_SLURM_RESUBMITS" ]; then',
         "        # the next job starts once this one has ended, however it ends, and resumes",

@@ -78,6 +78,7 @@ generators=$!
 trainer=$!
 wait "$trainer"; rc=$?
 while kill -0 "$trainer" 2>/dev/null; do wait "$trainer"; rc=$?; done
+asked=$stopping  # a stop asked before the trainer ended: the time limit, or scancel
 say "the trainer step ended with status $rc"
 
 finish() {
@@ -98,12 +99,37 @@ fi
 # a job SLURM itself requeued (a node failed, or scontrol requeue) runs again under its
 # own id, its Restarts count past this run's: a resubmission would be a second job on
 # the same run folder, and the trainer's failure is the lost node's
-restarts=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | grep -o "Restarts=[0-9]*")
-if [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null; then
-    say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes from the checkpoints when its nodes are back; no resubmission"
-    finish 0
+requeued() {
+    local shown restarts
+    shown=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null)
+    restarts=$(grep -o "Restarts=[0-9]*" <<<"$shown")
+    [ "${restarts#Restarts=}" -gt "${SLURM_RESTART_COUNT:-0}" ] 2>/dev/null && return 0
+    grep -Eq "JobState=(NODE_FAIL|REQUEUE[A-Z_]*)|Reason=NodeDown" <<<"$shown"
+}
+# the controller requeues a job only once the lost node has been silent for its
+# SlurmdTimeout, and then signals every process of this script (the check in flight
+# dies with it): a trainer that failed unasked, on an allocation with a node that does
+# not answer, waits for that verdict rather than resubmitting or failing early
+if [ "$rc" != 3 ] && [ "$asked" = 0 ] && ! requeued; then
+    if ! timeout 45 srun --overlap --gres=none --nodes="$nodes" --ntasks="$nodes" \
+        --ntasks-per-node=1 --cpus-per-task=1 true >/dev/null 2>&1; then
+        limit=$(scontrol show config 2>/dev/null | awk '$1 == "SlurmdTimeout" {print $3}')
+        limit=$(( ${limit:-300} + 60 ))
+        say "a node of the allocation does not answer: waiting up to $limit s for SLURM to requeue the job"
+        for _ in $(seq "$limit"); do requeued && break; sleep 1; done
+    fi
 fi
-if [ "$rc" = 3 ] || [ "$stopping" = 1 ]; then
+# a stop the trainer did not end with its own status may be the requeue's signal
+for _ in $(seq $([ "$rc" = 3 ] && echo 1 || echo 5)); do
+    if requeued; then
+        say "the trainer step ended (status $rc) and SLURM requeued this job: it resumes from the checkpoints when its nodes are back; no resubmission"
+        finish 0
+    fi
+    [ "$rc" = 3 ] || sleep 1
+done
+# resubmitted after a stop asked before the trainer ended (a signal after its failure
+# is the requeue's, or a scancel of a failed run)
+if [ "$rc" = 3 ] || [ "$asked" = 1 ]; then
     n=${HINTED_SLURM_RESUBMIT:-0}
     if [ "$n" -lt "$HINTED_SLURM_RESUBMITS" ]; then
         # the next job starts once this one has ended, however it ends, and resumes
