@@ -108,8 +108,9 @@ class GeneratorSettings(BaseSettings):
     )
     repeat_dates: bool | None = Field(
         None,
-        description="with repeat: each copy another date of the same split, alike without "
-        "being equal (unset: the manifest's; false: exact copies)",
+        description="with repeat: each copy one date of the same split (copy k its date k, "
+        "in every scene of it), alike without being equal (unset: the manifest's; false: exact "
+        "copies)",
     )
     # 16 to 8 bits
     stretch: Literal["range", "percentile"] = "range"

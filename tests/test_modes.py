@@ -339,24 +339,28 @@ def test_a_real_area_repeated_on_a_larger_grid_is_exact_copies_with_their_modes(
     assert len(modes) == 6 and (left + 2500.0, top - 1500.0) in modes
 
 
-def test_copies_by_date_show_the_other_dates_of_the_same_split_only(
+def test_copies_by_date_show_one_date_of_the_same_split_each_in_every_scene_of_it(
     tmp_path: Path, fake_dn: np.ndarray
 ) -> None:
+    # each copy fixed to one date of its split: a date's crop of a place lies in one copy
+    # only, whichever scene of the split it was drawn from (turned a scene, every copy would
+    # show every date somewhere in the split: exact copies again for the network)
     from generator.scenes.tiles import region_from_tiles
 
-    tiles = _repeat_tiles(tmp_path / "tiles", fake_dn, "repeat: [1, 2]\nrepeat_dates: true\n")
+    tiles = _repeat_tiles(tmp_path / "tiles", fake_dn, "repeat: [1, 3]\nrepeat_dates: true\n")
     plain = _repeat_tiles(tmp_path / "plain", fake_dn, "")
     base = {
         s.id: np.asarray(s.levels[0])
         for s in region_from_tiles(plain, "area", cache=SceneCache(tmp_path / "c0")).scenes
     }
     region = region_from_tiles(tiles, "area", cache=SceneCache(tmp_path / "c"))
-    other = {"s0": "s1", "s1": "s0", "s2": "s3", "s3": "s2"}  # train with train, test with test
+    dates = {"train": ("s0", "s1", "s0"), "test": ("s2", "s3", "s2")}  # never across splits
     for scene in region.scenes:
         img = np.asarray(scene.levels[0])
-        assert np.array_equal(img[:, :100], base[scene.id])
-        assert np.array_equal(img[:, 100:], base[other[scene.id]])
-        assert "another date of the same split" in scene.descriptor.lookalikes[0].how
+        for c, shown in enumerate(dates[scene.descriptor.split.value]):
+            assert np.array_equal(img[:, c * 100 : (c + 1) * 100], base[shown]), (scene.id, c)
+        assert "each copy one date of the same split" in scene.descriptor.lookalikes[0].how
+    assert [s.id for s in region.scenes] == ["s0", "s1", "s2", "s3"]  # each keeps its own id
 
 
 @pytest.mark.parametrize(

@@ -219,9 +219,12 @@ def repeated(
     """``region`` repeated ``repeat`` = (rows, cols) times on a grid that many times larger
     (its top-left corner the region's): a many-valued truth known by construction, each
     scene's descriptor recording the copies (``Lookalikes``). Exact copies by default; with
-    ``by_date`` copy (i, j) of a scene shows the scene ``i * cols + j`` places after it among
-    the region's scenes of the same split (the same place on other dates; the test dates
-    never enter a training scene)."""
+    ``by_date`` copy (i, j) shows, in every scene of a split, that split's date number
+    ``(i * cols + j) % n`` (the same place on another date; the test dates never enter a
+    training scene). Fixed a copy, not turned a scene: were each scene's copies its dates in
+    turn, a date's crop of a place would lie at every copy somewhere in the split, and the
+    copies would be exact again for a network trained on all of it; fixed, each copy is told
+    from the others only by what differs between the dates."""
     rows, cols = repeat
     if not (1 <= rows <= MAX_REPEAT and 1 <= cols <= MAX_REPEAT) or rows * cols < 2:
         raise RegionError(
@@ -245,19 +248,19 @@ def repeated(
         (left + (j + 0.5) * w, top - (i + 0.5) * h) for i in range(rows) for j in range(cols)
     )
     how = f"the area repeated {rows} x {cols}, " + (
-        "each copy another date of the same split" if by_date else "exact copies"
+        "each copy one date of the same split, fixed a copy" if by_date else "exact copies"
     )
     group = Lookalikes(width=w, height=h, centres=centres, how=how)
     cache = cache or SceneCache()
     scenes = []
     for scene in region.scenes:
         same = [s for s in region.scenes if s.descriptor.split == scene.descriptor.split]
-        at = same.index(scene)
-        sources = [same[(at + c) % len(same)] if by_date else scene for c in range(rows * cols)]
+        sources = [same[c % len(same)] if by_date else scene for c in range(rows * cols)]
         key = cache_key(
             {
                 "repeat": [rows, cols],
                 "by_date": by_date,
+                "scene": scene.id,
                 "of": [s.path.name if s.path is not None else s.id for s in sources],
             }
         )

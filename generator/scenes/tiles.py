@@ -91,7 +91,7 @@ class RegionManifest(BaseModel):
     scenes: list[SceneEntry] = Field(min_length=1)
     # a many-valued truth known by construction: the area repeated [rows, cols] times on a
     # larger grid (generator.scenes.regions.repeated), exact copies or, with repeat_dates, each copy
-    # another date of the same split
+    # one date of the same split
     repeat: tuple[Annotated[int, Field(ge=1, le=8)], Annotated[int, Field(ge=1, le=8)]] | None = (
         None
     )
