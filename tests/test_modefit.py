@@ -33,6 +33,21 @@ def test_averaging_mode_seeking_and_nothing_each_read_as_such() -> None:
     assert averaging["radius_m"] == pytest.approx(1280.0)  # a quarter of the spacing
 
 
+def test_which_copy_an_answer_is_on_the_truths_or_another_of_its_column() -> None:
+    # copies 1 and 2 share an easting (a column); an answer that reads the column but not
+    # the copy is on the truth's copy or the other of its column, never on copy 0
+    off = _offsets(3000)
+    rng = np.random.default_rng(2)
+    truth = rng.integers(1, 3, len(off))
+    picked = rng.integers(1, 3, len(off))
+    f = fit(CENTRES[picked] + off, off, CENTRES, truth)
+    assert f["on_truth"] == pytest.approx(0.5, abs=0.03)
+    assert f["on_truth"] + f["on_column"] == pytest.approx(1.0)
+    wrong = fit(CENTRES[np.zeros(len(off), int)] + off, off, CENTRES, truth)
+    assert wrong["on_truth"] == wrong["on_column"] == 0.0 and wrong["on_copy"] == 1.0
+    assert "on_truth" not in fit(CENTRES[picked] + off, off, CENTRES)  # no truth, not said
+
+
 def test_the_command_reads_a_committed_many_valued_folder(tmp_path: Path) -> None:
     from orchestration.experiment.cli import main
 

@@ -40,9 +40,14 @@ from trainer.predictions import predictions_in, read_predictions
 F64 = npt.NDArray[np.float64]
 
 
-def fit(answers: F64, offsets: F64, centres: F64) -> dict[str, float]:
+def fit(
+    answers: F64, offsets: F64, centres: F64, truth: npt.NDArray[np.intp] | None = None
+) -> dict[str, float]:
     """The slope and intercept of ``answers`` (n, 2) against ``offsets`` (n, 2), and where
-    each answer's own intercept (answer less offset) falls among ``centres`` (k, 2)."""
+    each answer's own intercept (answer less offset) falls among ``centres`` (k, 2); with
+    ``truth`` (n,), each sample's own copy, which copy it is on: the truth's, or another of
+    the truth's column (the same easting: in a ``repeat`` with ``repeat_dates`` and as many
+    dates as columns, the same date)."""
     n = len(answers)
     # answer_d = a_d + b * offset_d for d in (x, y): one slope, an intercept per axis
     design = np.zeros((2 * n, 3))
@@ -58,7 +63,16 @@ def fit(answers: F64, offsets: F64, centres: F64) -> dict[str, float]:
     to_centroid = np.hypot(*(own - centroid).T)
     on_copy = to_copy <= radius
     at_centroid = ~on_copy & (to_centroid <= radius)
+    which: dict[str, float] = {}
+    if truth is not None:
+        nearest = np.argmin(np.hypot(*(own[:, None, :] - centres[None]).transpose(2, 0, 1)), axis=1)
+        column = np.isclose(centres[nearest, 0], centres[truth, 0])
+        which = {
+            "on_truth": float((on_copy & (nearest == truth)).mean()),
+            "on_column": float((on_copy & (nearest != truth) & column).mean()),
+        }
     return {
+        **which,
         "slope": float(b),
         "intercept_to_centroid_m": float(np.hypot(ax - centroid[0], ay - centroid[1])),
         "intercept_to_copy_m": float(np.min(np.hypot(ax - centres[:, 0], ay - centres[:, 1]))),
@@ -75,7 +89,8 @@ COLUMNS = (
     ("intercept_to_centroid_m", "intercept to centroid (m)", 0),
     ("intercept_to_copy_m", "intercept to nearest copy (m)", 0),
     ("on_copy", "own intercept on a copy", 2), ("at_centroid", "at the centroid", 2),
-    ("elsewhere", "elsewhere", 2),
+    ("elsewhere", "elsewhere", 2), ("on_truth", "on the truth's copy", 2),
+    ("on_column", "on another copy of its column", 2),
 )  # fmt: skip
 
 
@@ -92,8 +107,8 @@ def mode_fit(out: Path) -> str:
     if rows and "altitude" not in rows[0]:
         raise TrainerError(f"{out}: 6-DoF predictions have no look-alike copies")
     # (start, model, seed, group) -> answers, offsets
-    data: dict[tuple[str, str, str, int], tuple[list[Any], list[Any]]] = defaultdict(
-        lambda: ([], [])
+    data: dict[tuple[str, str, str, int], tuple[list[Any], list[Any], list[int]]] = defaultdict(
+        lambda: ([], [], [])
     )
     where: dict[tuple[float, float, float, float], tuple[int, int] | None] = {}
     for r in rows:
@@ -108,17 +123,20 @@ def mode_fit(out: Path) -> str:
             continue
         gi, ci = found
         cx, cy = groups[gi].centres[ci]
-        answers, offsets = data[(str(r["start"]), str(r["model"]), str(r["seed"]), gi)]
+        answers, offsets, truth = data[(str(r["start"]), str(r["model"]), str(r["seed"]), gi)]
         answers.append((float(r["pred_x"]), float(r["pred_y"])))
         offsets.append((key[0] - cx, key[1] - cy))
+        truth.append(ci)
     if not data:
         raise TrainerError(f"{out}: no many-valued sample in its predictions")
     per: dict[tuple[str, str, int], list[dict[str, float]]] = defaultdict(list)
-    for (start, model, _seed, gi), (answers, offsets) in data.items():
+    for (start, model, _seed, gi), (answers, offsets, truth) in data.items():
         if len(answers) < 3:
             continue
         centres = np.array(groups[gi].centres, dtype=np.float64)
-        per[(start, model, gi)].append(fit(np.array(answers), np.array(offsets), centres))
+        per[(start, model, gi)].append(
+            fit(np.array(answers), np.array(offsets), centres, np.array(truth))
+        )
     lines = [
         "Averaging and mode seeking, measured as such (`hinted-experiment modes`): each row's "
         "answers on the many-valued samples against the sample's offset inside its copy. "
@@ -128,7 +146,9 @@ def mode_fit(out: Path) -> str:
         "intercepts fall says where the answers sit, not which copy was read). On a copy or "
         "at the centroid: within "
         f"{next(iter(per.values()))[0]['radius_m']:,.0f} m (a quarter of the copies' "
-        "spacing). The mean over seeds of each seed's figures.",
+        "spacing). Which copy an answer is on: the truth's, or another in the truth's "
+        "column (the same easting; a repeat with repeat_dates shows one date a column where "
+        "it has as many dates as columns). The mean over seeds of each seed's figures.",
     ]
     have = {k[0] for k in per}
     more = sorted((s for s in have if s not in STARTS), key=lambda s: fix_sigma(s) or 0.0)
