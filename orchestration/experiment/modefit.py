@@ -59,13 +59,14 @@ def fit(
     spacing = min(float(np.hypot(*(p - q))) for p, q in combinations(centres, 2))
     radius = spacing / 4
     own = answers - offsets
-    to_copy = np.min(np.hypot(*(own[:, None, :] - centres[None]).transpose(2, 0, 1)), axis=1)
+    apart = np.hypot(*(own[:, None, :] - centres[None]).transpose(2, 0, 1))  # (n, k)
+    to_copy = apart.min(axis=1)
     to_centroid = np.hypot(*(own - centroid).T)
     on_copy = to_copy <= radius
     at_centroid = ~on_copy & (to_centroid <= radius)
     which: dict[str, float] = {}
     if truth is not None:
-        nearest = np.argmin(np.hypot(*(own[:, None, :] - centres[None]).transpose(2, 0, 1)), axis=1)
+        nearest = apart.argmin(axis=1)
         column = np.isclose(centres[nearest, 0], centres[truth, 0])
         which = {
             "on_truth": float((on_copy & (nearest == truth)).mean()),
