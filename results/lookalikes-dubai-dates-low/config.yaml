@@ -1,0 +1,91 @@
+name: lookalikes-dubai-dates-low
+description: OSCD dubai repeated 2 x 2, each copy one of its two dates, the low setup,
+  PoseNet2 and the half-turned Hinted Residual, one seed
+generator:
+  filter: ladder
+  tiles: experiments/tiles
+  region: dubai-dates
+  repeat:
+  - 2
+  - 2
+  repeat_dates: true
+  width: 64
+  height: 64
+  hfov_deg: 40
+  batch_size: 64
+  altitude:
+  - 1000
+  - 2000
+  augment: false
+  clouds: 0
+generators: 2
+dataset: null
+reference: []
+backbone: small
+pretrained: false
+precision: auto
+steps: 10000
+lr: 0.0003
+seeds:
+- 0
+eval_count: 500
+eval_seed: 12345
+train_eval_seed: 1
+eval_every: 2500
+max_iter: 30
+tol: 0.001
+informed_sigma: 3080.0
+informed_heading: 30.0
+informed_more: []
+ambiguous_count: 300
+cloudy: []
+device: null
+timeout: 600.0
+whitening_poses: 10000
+multi_hints: 16
+multi_choose:
+- consensus
+- prior
+models:
+- hidden: null
+  hint_self: 0.0
+  hint_self_steps: 3
+  hint_sigma:
+  - 0.2
+  - 0.2
+  - 0.2
+  - 0.5
+  - 0.5
+  hint_mixture: null
+  hint_flip: 0.0
+  label: PoseNet2
+  kind: posenet2
+  lr: null
+  precision: null
+- hidden: null
+  hint_self: 0.0
+  hint_self_steps: 3
+  hint_sigma:
+  - 0.5
+  - 0.5
+  - 0.5
+  - 0.5
+  - 0.5
+  hint_mixture: null
+  hint_flip: 0.5
+  label: Hinted Residual (hint noise 0.5, half turned)
+  kind: hinted_residual
+  lr: null
+  precision: null
+sweep_kind: hinted_residual
+sweep_scales:
+- 0.05
+- 0.1
+- 0.2
+- 0.5
+- 1.0
+sweep_mixture:
+- 0.05
+- 0.2
+- 1.0
+sweep_steps: null
