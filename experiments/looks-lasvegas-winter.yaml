@@ -1,0 +1,38 @@
+# Issue 42: another day, another sky. The OSCD area "lasvegas" (../shared/data/sentinel2-oscd;
+# the second date, winter (2018-02-05), trains; the first, summer (2015-08-20), tests:
+# split_seed 3 swaps the two) at 300-600 m, 10,000 steps a row, the reverse of
+# looks-lasvegas*.yaml, PoseNet2 and today's best hinted row, WITHOUT augmentation: the baseline
+# that looks-lasvegas-winter-augment.yaml (the same, with photometric and cloud augmentation) is
+# compared with at equal steps. Besides the usual row sets, the test set and the training date's
+# held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Not
+# run yet: the forward rows took 5-9 minutes a row alone on a 2-core CPU (two runs at once are
+# several times slower each); in pieces:
+#   hinted-experiment run experiments/looks-lasvegas-winter.yaml --out results/looks-lasvegas-winter --max-minutes 60
+name: looks-lasvegas-winter
+description: OSCD lasvegas reversed, winter (2018-02-05) trains, summer (2015-08-20) tests, 300-600 m, 10,000 steps, no augmentation
+generator:
+  filter: ladder
+  tiles: ../shared/data/sentinel2-oscd
+  region: lasvegas
+  split_seed: 3  # the two dates' split swapped: winter (2018-02-05) trains, summer (2015-08-20) tests
+  width: 64
+  height: 64
+  batch_size: 64
+  altitude: [300, 600]
+  augment: false  # the baseline: crops as the scenes are (the default of every experiment)
+  clouds: 0
+generators: 2
+backbone: small
+steps: 10000
+lr: 0.0003
+seeds: [0]
+eval_count: 500
+train_eval_seed: 1  # the training dates' held-out poses from a seed of their own (not the test set's)
+eval_every: 2500
+max_iter: 30
+informed_sigma: 300
+informed_heading: 30
+cloudy: [[0, 0.1], [0.1, 0.3]]
+models:
+  - {label: PoseNet2, kind: posenet2}
+  - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}

@@ -1,0 +1,36 @@
+# Issue 42: another day, another sky. The OSCD area "mumbai" (../shared/data/sentinel2-oscd; the
+# first date, 2015-11-30, trains; the second, 2018-03-19, tests) at 300-600 m, 10,000 steps a
+# row, PoseNet2 and today's best hinted row, WITHOUT augmentation: the baseline that
+# looks-mumbai-augment.yaml (the same, with photometric and cloud augmentation) is compared with
+# at equal steps. Besides the usual row sets, the test set and the training date's held-out set
+# again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). 5-7 minutes a row
+# alone on a 2-core CPU (309 s PoseNet2, 401 s the Hinted Residual, measured alone; two runs at
+# once are several times slower each); in pieces:
+#   hinted-experiment run experiments/looks-mumbai.yaml --out results/looks-mumbai --max-minutes 60
+name: looks-mumbai
+description: OSCD mumbai, the first date (2015-11-30) trains, the second (2018-03-19) tests, 300-600 m, 10,000 steps, no augmentation
+generator:
+  filter: ladder
+  tiles: ../shared/data/sentinel2-oscd
+  region: mumbai
+  width: 64
+  height: 64
+  batch_size: 64
+  altitude: [300, 600]
+  augment: false  # the baseline: crops as the scenes are (the default of every experiment)
+  clouds: 0
+generators: 2
+backbone: small
+steps: 10000
+lr: 0.0003
+seeds: [0]
+eval_count: 500
+train_eval_seed: 1  # the training dates' held-out poses from a seed of their own (not the test set's)
+eval_every: 2500
+max_iter: 30
+informed_sigma: 300
+informed_heading: 30
+cloudy: [[0, 0.1], [0.1, 0.3]]
+models:
+  - {label: PoseNet2, kind: posenet2}
+  - {label: Hinted Residual (hint noise 1), kind: hinted_residual, hint_sigma: [1, 1, 1, 1, 1]}
