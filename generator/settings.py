@@ -45,7 +45,7 @@ LOOK_NAMES = {
     "augment_channel_spread": "channel_spread", "augment_saturation": "saturation",
     "augment_haze": "haze", "augment_blur": "blur", "augment_blur_probability": "blur_probability",
     "augment_noise": "noise", "augment_noise_probability": "noise_probability",
-    "augment_transfer": "transfer",
+    "augment_transfer": "transfer", "augment_probability": "probability",
     "clouds": "cloud_probability", "clouds_cover": "cloud_cover",
     "clouds_thickness": "cloud_thickness", "clouds_sun_azimuth_deg": "sun_azimuth_deg",
     "clouds_sun_elevation_deg": "sun_elevation_deg", "clouds_height_m": "cloud_height_m",
@@ -142,6 +142,7 @@ class GeneratorSettings(BaseSettings):
         description="photometric augmentation of the training stream's crops, each sample's "
         "drawn from its seed from the augment_* ranges (evaluation sets never)",
     )
+    augment_probability: float = _look("augment_probability")
     augment_brightness: Pair = _look("augment_brightness")
     augment_contrast: Pair = _look("augment_contrast")
     augment_gamma: Pair = _look("augment_gamma")

@@ -14,9 +14,17 @@ Pixels are not made here: ``generator/render/looks.py`` applies a look to an 8-b
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
+    model_validator,
+)
 
 
 def _ordered(v: tuple[float, float]) -> tuple[float, float]:
@@ -57,6 +65,13 @@ class Augmentation(_Model):
     group; ``cloud_probability`` 0 draws no clouds."""
 
     photometric: bool = True
+    probability: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="a sample's chance of a photometric look (the others keep the scene's "
+        "light and colours; clouds are drawn apart)",
+    )
     brightness: Range = Field((0.75, 1.3), description="gain, all channels (then spread)")
     contrast: Range = Field((0.75, 1.3), description="about the crop's mean (then spread)")
     gamma: Range = Field((0.8, 1.25), description="exponent on 0-1 values (then spread)")
@@ -96,10 +111,17 @@ class Augmentation(_Model):
             check_range(name, getattr(self, name))
         return self
 
+    @model_serializer(mode="wrap")
+    def _no_default_probability(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)  # a protocol-5 reader made before it has no such key
+        if self.probability == 1.0:
+            out.pop("probability", None)
+        return out
+
     @property
     def drawn(self) -> bool:
         """Whether any sample gets a look at all."""
-        return self.photometric or self.cloud_probability > 0
+        return (self.photometric and self.probability > 0) or self.cloud_probability > 0
 
 
 class CloudLayer(_Model):

@@ -31,6 +31,7 @@ from protocols import (
     decode_reply,
     encode_request,
 )
+from protocols.looks import PLAIN
 from protocols.settings import SettingsError
 from tests.conftest import small_region
 
@@ -151,6 +152,31 @@ def test_a_seed_reproduces_its_look_and_augmentation_moves_no_pose(region: Regio
         assert s.look is not None and s.look.transfer in (train_ids - {s.scene_id}) | {None}
         assert s.look == draw_look(aug, s.seed, sorted(train_ids - {s.scene_id}))
     assert not np.array_equal(out_a, out_p)
+
+
+def test_augment_probability_leaves_the_other_crops_as_the_scene_is() -> None:
+    every, half = (
+        Augmentation(cloud_probability=0.3),
+        Augmentation(cloud_probability=0.3, probability=0.5),
+    )
+    looks = [(draw_look(every, s, ["other"]), draw_look(half, s, ["other"])) for s in range(400)]
+    lit = [h for _, h in looks if h is not None and h.gain != PLAIN.gain]
+    assert 160 <= len(lit) <= 240  # about half the crops take a photometric look
+    for a, h in looks:
+        assert a is not None and h is not None and h.clouds == a.clouds  # clouds drawn apart
+        if h.gain != PLAIN.gain:  # a drawn look is the one it would be on every crop
+            assert h == a
+        else:
+            assert h.model_copy(update={"clouds": None}) == PLAIN
+    # a header's augmentation at the default says nothing of it, as before the setting was
+    assert "probability" not in every.model_dump() and half.model_dump()["probability"] == 0.5
+    assert Augmentation.model_validate(half.model_dump()) == half
+    assert (
+        not Augmentation(probability=0.0).drawn
+        and Augmentation(probability=0.0, cloud_probability=0.1).drawn
+    )
+    with pytest.raises(SettingsError, match=r"--augment-probability"):
+        load_settings(augment=True, augment_probability=1.5)
 
 
 def test_evaluation_sets_take_no_training_look_only_the_clouds_asked_for(region: Region) -> None:

@@ -43,7 +43,7 @@ from protocols.looks import PLAIN, Augmentation, CloudLayer, Look
 LOOK_STREAM = 0x100C  # the looks' random stream, beside the sample's own (scene and pose)
 MIN_BLUR = 0.3  # sigma, output pixels: below it a blur changes nearly nothing
 LUMA = (0.299, 0.587, 0.114)  # RGB to luma (ITU-R BT.601), what saturation keeps
-DRAWS = 28  # the uniforms a look is drawn from (draw_look's indexes)
+DRAWS = 29  # the uniforms a look is drawn from (draw_look's indexes)
 STATS_PIXELS = 8  # the footprint's width at the level the transfer's statistics are read
 MIN_SD = 2.0  # a channel flatter than this is not stretched to another date's sd
 
@@ -90,7 +90,7 @@ def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look 
         base, spread = within(r, u[at]), aug.channel_spread
         return tuple(max(1e-3, base * (1 + spread * (2 * v - 1))) for v in u[at + 1 : at + 4])  # type: ignore[return-value]
 
-    if aug.photometric:
+    if aug.photometric and u[28] < aug.probability:
         fields = {
             "gain": per_channel(aug.brightness, 0),
             "contrast": per_channel(aug.contrast, 4),
