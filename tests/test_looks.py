@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from generator.render.clouds import paint_clouds
+from generator.render.clouds import paint_clouds, quantile
 from generator.render.context import RenderContext
 from generator.render.looks import LookPainter, draw_look, look_rng, only_clouds
 from generator.scenes.regions import Region
@@ -104,6 +104,14 @@ def test_the_colour_transfer_takes_another_dates_colours_at_the_same_place(regio
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+
+def test_the_cover_threshold_is_numpys_quantile_to_the_bit() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        values = rng.random((int(rng.integers(1, 40)), int(rng.integers(1, 40))), dtype=np.float32)
+        q = float(rng.choice([0.0, 1.0, 0.5, rng.random()]))
+        assert quantile(values, q) == float(np.quantile(values, q))
 
 
 def test_clouds_cover_their_fraction_and_cast_shadows_away_from_the_sun() -> None:

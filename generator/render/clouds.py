@@ -46,6 +46,27 @@ def fractal(rng: np.random.Generator, h: int, w: int, cells: float) -> npt.NDArr
     return out
 
 
+def quantile(values: npt.NDArray[np.float32], q: float) -> float:
+    """``np.quantile(values, q)`` (its default, linear method), the same number to the bit,
+    from a partition of the two order statistics it interpolates: ``np.quantile``'s general
+    path costs ten times the rest of a small layer."""
+    flat = values.ravel()
+    n = flat.size
+    virtual = (n - 1) * q
+    lo = min(max(math.floor(virtual), 0), n - 1)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(flat, (lo, hi))
+    a, b = part[lo], part[hi]
+    t = virtual - lo
+    diff = b - a  # in the values' precision, as numpy's _lerp has it
+    return float(b - diff * (1.0 - t)) if t >= 0.5 else float(a + diff * t)
+
+
+def _three(plane: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """An (H, W) plane as (H, W, 3), each channel the same."""
+    return cv2.merge([plane, plane, plane])  # type: ignore[return-value]
+
+
 def shadow_offset_px(layer: CloudLayer, gsd_m: float) -> tuple[float, float]:
     """The shadow's offset from its cloud in output pixels (right, down) of a crop whose up
     is north; a turned crop's caller turns the azimuth by its heading first."""
@@ -80,7 +101,7 @@ def paint_clouds(
     cells = (max(w, h) * gsd_m / CELL_M) * (max(wq + 2 * mx, hq + 2 * my) / max(wq, hq))
     field = fractal(rng, hq + 2 * my, wq + 2 * mx, cells)
     inner = field[my : my + hq, mx : mx + wq]
-    threshold = float(np.quantile(inner, 1.0 - layer.cover)) if layer.cover < 1 else -1.0
+    threshold = quantile(inner, 1.0 - layer.cover) if layer.cover < 1 else -1.0
     spread = max(float(field.max()) - threshold, 1e-6)
     core = np.clip((field - threshold) / spread, 0.0, 1.0)
     edge = np.clip(core / SOFT, 0.0, 1.0)
@@ -90,12 +111,15 @@ def paint_clouds(
     sy = round(max(-my, min(my, dy / SCALE)))
     shadow = np.ascontiguousarray(alpha[my - sy : my - sy + hq, mx - sx : mx - sx + wq])
     size = (w, h)
-    a = cv2.resize(cloud, size, interpolation=cv2.INTER_LINEAR)[..., None]
-    s = cv2.resize(shadow, size, interpolation=cv2.INTER_LINEAR)[..., None]
-    bright = cv2.resize(np.ascontiguousarray(core[my : my + hq, mx : mx + wq]), size)[..., None]
-    img = crop.astype(np.float32)
-    img *= 1.0 - SHADOW * s
-    white = 215.0 + 40.0 * bright  # sunlit tops brighter than thin edges
-    img += a * (white - img)
-    np.clip(img, 0, 255, out=img)
-    crop[...] = (img + 0.5).astype(np.uint8)
+    a = cv2.resize(cloud, size, interpolation=cv2.INTER_LINEAR)
+    sh = cv2.resize(shadow, size, interpolation=cv2.INTER_LINEAR)
+    bright = cv2.resize(np.ascontiguousarray(core[my : my + hq, mx : mx + wq]), size)
+    # out = ground * (1 - SHADOW s) * (1 - a) + a * white: the shadow darkens the ground, the
+    # cloud covers the darkened ground by its opacity; both factors are single planes, made
+    # three-channel once, so that the crop itself takes one multiply and one add
+    keep = (1.0 - SHADOW * sh) * (1.0 - a)
+    cover = a * (215.0 + 40.0 * bright)  # sunlit tops brighter than thin edges
+    img = cv2.multiply(crop, _three(keep), dtype=cv2.CV_32F)
+    cv2.add(img, _three(cover), dst=img)
+    img += 0.5  # rounded to the nearest level: at most 255 by construction, never below 0
+    crop[...] = img
