@@ -111,15 +111,15 @@ def paint_clouds(
     sy = round(max(-my, min(my, dy / SCALE)))
     shadow = np.ascontiguousarray(alpha[my - sy : my - sy + hq, mx - sx : mx - sx + wq])
     size = (w, h)
-    a = cv2.resize(cloud, size, interpolation=cv2.INTER_LINEAR)
-    sh = cv2.resize(shadow, size, interpolation=cv2.INTER_LINEAR)
-    bright = cv2.resize(np.ascontiguousarray(core[my : my + hq, mx : mx + wq]), size)
+    a = np.asarray(cv2.resize(cloud, size, interpolation=cv2.INTER_LINEAR), np.float32)
+    sh = np.asarray(cv2.resize(shadow, size, interpolation=cv2.INTER_LINEAR), np.float32)
+    bright = np.asarray(cv2.resize(np.ascontiguousarray(core[my : my + hq, mx : mx + wq]), size))
     # out = ground * (1 - SHADOW s) * (1 - a) + a * white: the shadow darkens the ground, the
     # cloud covers the darkened ground by its opacity; both factors are single planes, made
     # three-channel once, so that the crop itself takes one multiply and one add
     keep = (1.0 - SHADOW * sh) * (1.0 - a)
     cover = a * (215.0 + 40.0 * bright)  # sunlit tops brighter than thin edges
-    img = cv2.multiply(crop, _three(keep), dtype=cv2.CV_32F)
+    img = np.asarray(cv2.multiply(crop, _three(keep), dtype=cv2.CV_32F), np.float32)
     cv2.add(img, _three(cover), dst=img)
     img += 0.5  # rounded to the nearest level: at most 255 by construction, never below 0
     crop[...] = img
