@@ -5,9 +5,9 @@
 # does the training date's error come back toward the unaugmented run's (looks-pisa.yaml, the
 # goal 1.15x) while the winter date and the clouds keep their gain? At equal steps. Besides
 # the usual row sets, the test set and the training date's held-out set again under synthetic
-# clouds (0-10 % and 10-30 % cover; the same samples). Not run yet: the augmented rows of
-# looks-lasvegas-augment.yaml took 484-518 s a row alone on a 2-core CPU (two runs at once
-# are several times slower each); in pieces:
+# clouds (0-10 % and 10-30 % cover; the same samples). Results: results/looks-pisa-gentle. The
+# Hinted Residual row took 842 s alone on a 2-core CPU (PoseNet2's 882 s shared the cores with
+# other work: not comparable; two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-gentle.yaml --out results/looks-pisa-gentle --max-minutes 60
 name: looks-pisa-gentle
 description: OSCD pisa, summer trains, winter tests, 300-600 m, 10,000 steps, gentler photometric and cloud augmentation
