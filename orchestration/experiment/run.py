@@ -260,6 +260,23 @@ class Runner:
             row["extra"] = 1
         return rows
 
+    def on_extra(
+        self, seed: int, label: str, start: str, refine: RefineConfig, with_fix: bool = False
+    ) -> list[dict[str, Any]]:
+        """The rows of the model under ``label`` on the extra many-valued samples from
+        ``start`` (none where that row set takes none), and the fix's beside them."""
+        if not self.with_extra(start):
+            return []
+        assert self.extra is not None
+        rx = evaluate(
+            self.model, self.extra[0], self.extra[1], refine, name=label, device=self.device,
+            seed=seed,
+        )  # fmt: skip
+        rows = self.extra_rows(seed, label, start, rx, rx.iterations)
+        if with_fix:
+            rows += self.extra_rows(seed, FIX, start, fix_result(rx), None)
+        return rows
+
     def with_extra(self, start: str) -> bool:
         """Whether a row set is evaluated on the extra many-valued samples too: the test
         scenes' clear ones."""
@@ -474,15 +491,10 @@ class Runner:
                         rows += self._rows(seed, spec.label, start, r, scn, r.iterations)
                         if start.startswith("informed") and spec is specs[0]:  # the hint alone
                             rows += self._rows(seed, FIX, start, fix_result(r), scenes, None)
-                        if self.with_extra(start):
-                            assert self.extra is not None
-                            rx = evaluate(
-                                self.model, self.extra[0], self.extra[1], self.refine_cfg(start),
-                                name=spec.label, device=self.device, seed=seed,
-                            )  # fmt: skip
-                            rows += self.extra_rows(seed, spec.label, start, rx, rx.iterations)
-                            if start.startswith("informed") and spec is specs[0]:
-                                rows += self.extra_rows(seed, FIX, start, fix_result(rx), None)
+                        rows += self.on_extra(
+                            seed, spec.label, start, self.refine_cfg(start),
+                            with_fix=start.startswith("informed") and spec is specs[0],
+                        )  # fmt: skip
                         stats[f"eval_wall_s_{start}"] = r.wall_s
                         stats[f"per_iteration_{start}"] = r.per_iteration
                     per_seed[spec.label] = stats
@@ -507,13 +519,7 @@ class Runner:
                                 self.model, imgs, ps, rc, name=label, device=self.device, seed=seed
                             )
                             rows += self._rows(seed, label, start, r, scn, r.iterations)
-                            if self.with_extra(start):
-                                assert self.extra is not None
-                                rx = evaluate(
-                                    self.model, self.extra[0], self.extra[1], rc, name=label,
-                                    device=self.device, seed=seed,
-                                )  # fmt: skip
-                                rows += self.extra_rows(seed, label, start, rx, rx.iterations)
+                            rows += self.on_extra(seed, label, start, rc)
                             multi[f"eval_wall_s_{start}"] = r.wall_s
                         per_seed[label] = multi
                 runs["seeds"][str(seed)] = per_seed
