@@ -7,8 +7,8 @@
 # toward the unaugmented run's (looks-pisa.yaml, the goal 1.15x) while the winter date and
 # the clouds keep their gain? At equal steps. Besides the usual row sets, the test set and the
 # training date's held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the
-# same samples). Not run yet: the augmented rows of looks-pisa-gentle.yaml took 8-11 minutes a
-# row alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
+# same samples). Results: results/looks-pisa-half. 790 s PoseNet2 and 575 s the Hinted Residual
+# alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-half.yaml --out results/looks-pisa-half --max-minutes 60
 name: looks-pisa-half
 description: OSCD pisa, summer trains, winter tests, 300-600 m, 10,000 steps, default photometric augmentation on half the crops, clouds on a quarter
