@@ -49,7 +49,7 @@ def fractal(rng: np.random.Generator, h: int, w: int, cells: float) -> npt.NDArr
 def quantile(values: npt.NDArray[np.float32], q: float) -> float:
     """``np.quantile(values, q)`` (its default, linear method), the same number to the bit,
     from a partition of the two order statistics it interpolates: ``np.quantile``'s general
-    path costs ten times the rest of a small layer."""
+    path took a third of a 64 px layer's time."""
     flat = values.ravel()
     n = flat.size
     virtual = (n - 1) * q
