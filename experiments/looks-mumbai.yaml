@@ -3,9 +3,9 @@
 # row, PoseNet2 and today's best hinted row, WITHOUT augmentation: the baseline that
 # looks-mumbai-augment.yaml (the same, with photometric and cloud augmentation) is compared with
 # at equal steps. Besides the usual row sets, the test set and the training date's held-out set
-# again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). 5-7 minutes a row
-# alone on a 2-core CPU (309 s PoseNet2, 401 s the Hinted Residual, measured alone; two runs at
-# once are several times slower each); in pieces:
+# again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Results:
+# results/looks-mumbai. 9-10 minutes a row alone on a 2-core CPU (524 s PoseNet2, 578 s the
+# Hinted Residual; two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-mumbai.yaml --out results/looks-mumbai --max-minutes 60
 name: looks-mumbai
 description: OSCD mumbai, the first date (2015-11-30) trains, the second (2018-03-19) tests, 300-600 m, 10,000 steps, no augmentation
