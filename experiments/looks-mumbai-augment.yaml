@@ -3,8 +3,9 @@
 # row, PoseNet2 and today's best hinted row, WITH photometric and cloud augmentation, against
 # looks-mumbai.yaml (the same without) at equal steps. Besides the usual row sets, the test set
 # and the training date's held-out set again under synthetic clouds (0-10 % and 10-30 % cover;
-# the same samples). 8-9 minutes a row alone on a 2-core CPU (484 s PoseNet2, 518 s the Hinted
-# Residual, measured alone; two runs at once are several times slower each); in pieces:
+# the same samples). Results: results/looks-mumbai-augment. 9-12 minutes a row alone on a 2-core
+# CPU (527 s PoseNet2, 713 s the Hinted Residual; two runs at once are several times slower
+# each); in pieces:
 #   hinted-experiment run experiments/looks-mumbai-augment.yaml --out results/looks-mumbai-augment --max-minutes 60
 name: looks-mumbai-augment
 description: OSCD mumbai, the first date (2015-11-30) trains, the second (2018-03-19) tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
