@@ -4,9 +4,9 @@
 # as looks-pisa-augment.yaml has them) and no photometric look: what the clouds alone cost on
 # the training date, against looks-pisa.yaml (neither) and looks-pisa-augment.yaml (both), at
 # equal steps. Besides the usual row sets, the test set and the training date's held-out set
-# again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Not run yet: the
-# rows of looks-pisa-gentle.yaml took 842 s a row alone on a 2-core CPU (two runs at once are
-# several times slower each); in pieces:
+# again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Results:
+# results/looks-pisa-clouds. 576 s PoseNet2 and 680 s the Hinted Residual alone on a 2-core CPU
+# (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-clouds.yaml --out results/looks-pisa-clouds --max-minutes 60
 name: looks-pisa-clouds
 description: OSCD pisa, summer trains, winter tests, 300-600 m, 10,000 steps, synthetic clouds on half the crops, no photometric look
