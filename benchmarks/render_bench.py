@@ -48,7 +48,7 @@ from benchmarks.record import table  # noqa: E402
 from generator.render.camera import PoseSampler, half_extent  # noqa: E402
 from generator.render.context import RenderContext  # noqa: E402
 from generator.render.ladder import LADDER_STEPS, LADDER_VERSION, rungs_for  # noqa: E402
-from generator.render.looks import LookPainter, draw_look, only_clouds  # noqa: E402
+from generator.render.looks import LookPainter, draw_looks, only_clouds  # noqa: E402
 from generator.render.renderer import Renderer, warp_matrix  # noqa: E402
 from generator.render.rungs import prepare_rungs  # noqa: E402
 from generator.scenes.cache import PreparedScene, SceneCache  # noqa: E402
@@ -161,15 +161,14 @@ def child_speed(args: argparse.Namespace) -> None:
         return (n // 64 * 64) / (time.perf_counter() - t)
 
     def looked(r: Renderer, aug: Augmentation, n: int = len(poses)) -> float:
-        """Crops/s of the render with each crop's look drawn (as a batch maker draws it, with
-        the sample) and applied."""
+        """Crops/s of the render with each crop's look drawn and applied as a batch maker
+        does (a frame's looks drawn together with its samples, then applied to its crops)."""
         t = time.perf_counter()
         for i in range(0, n - 63, 64):
-            looks = [draw_look(aug, i + k, ["other-date"]) for k in range(64)]
+            seeds = list(range(i, i + 64))
+            looks = draw_looks(aug, seeds, [["other-date"]] * 64)
             r.render_batch(poses[i : i + 64], max_invalid=None, out=batch)
-            for k, look in enumerate(looks):
-                assert look is not None
-                painter.apply(batch[k], look, poses[i + k], scene.id, i + k)
+            painter.apply_many(batch, looks, poses[i : i + 64], [scene.id] * 64, seeds)
         return (n // 64 * 64) / (time.perf_counter() - t)
 
     def naive(p: Pose) -> np.ndarray:

@@ -26,7 +26,7 @@ import numpy as np
 from generator.errors import GeneratorError
 from generator.loader import open_region
 from generator.render.camera import PoseSampler
-from generator.render.looks import LookPainter, draw_look
+from generator.render.looks import LookPainter, draw_looks
 from generator.render.renderer import Renderer
 from generator.scenes.cache import SceneCache
 from generator.scenes.regions import Region, build_region
@@ -131,15 +131,16 @@ def main(argv: list[str] | None = None) -> int:
                     s.id for s in region.scenes
                     if s.id != scene.id and s.descriptor.split == scene.descriptor.split
                 ]  # fmt: skip
-                looks_of[scene.id] = []
-                for i, crop in enumerate(batch):
-                    seed = int(np.random.SeedSequence([settings.seed, i]).generate_state(1)[0])
-                    look = draw_look(aug, seed, others)
-                    if look is not None:
-                        painter.apply(crop, look, poses[i], scene.id, seed)
-                    looks_of[scene.id].append(
-                        look.model_dump(mode="json", exclude_defaults=True) if look else None
-                    )
+                seeds = [
+                    int(np.random.SeedSequence([settings.seed, i]).generate_state(1)[0])
+                    for i in range(len(batch))
+                ]
+                looks = draw_looks(aug, seeds, [others] * len(seeds))
+                painter.apply_many(batch, looks, poses, [scene.id] * len(seeds), seeds)
+                looks_of[scene.id] = [
+                    look.model_dump(mode="json", exclude_defaults=True) if look else None
+                    for look in looks
+                ]
             for i, crop in enumerate(batch):
                 cv2.imwrite(
                     str(args.out / f"{scene.id}_{i:03d}.png"), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)

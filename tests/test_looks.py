@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from generator.render.clouds import paint_clouds, quantile
 from generator.render.context import RenderContext
-from generator.render.looks import LookPainter, draw_look, look_rng, only_clouds
+from generator.render.looks import LookPainter, draw_look, draw_looks, look_rng, only_clouds
 from generator.scenes.regions import Region
 from generator.serve.batches import BatchMaker
 from generator.serve.preview import create_app
@@ -160,6 +160,38 @@ def test_a_seed_reproduces_its_look_and_augmentation_moves_no_pose(region: Regio
         assert s.look is not None and s.look.transfer in (train_ids - {s.scene_id}) | {None}
         assert s.look == draw_look(aug, s.seed, sorted(train_ids - {s.scene_id}))
     assert not np.array_equal(out_a, out_p)
+
+
+def test_a_frames_looks_drawn_and_applied_together_are_those_of_one_at_a_time(
+    region: Region,
+) -> None:
+    # every step on: the colour transfer, clouds, gamma, blur and noise on many of the crops
+    aug = Augmentation(
+        cloud_probability=0.5, gamma_probability=0.5, blur_probability=0.5, transfer=0.7
+    )
+    ids = [s.id for s in region.scenes][:2]  # two dates, each lending the other its colours
+    seeds = [int(s) for s in np.random.SeedSequence(7).generate_state(48, dtype=np.uint64)]
+    others = [[i for i in ids if i != ids[k % 2]] for k in range(len(seeds))]
+    looks = draw_looks(aug, seeds, others)
+    assert looks == [draw_look(aug, s, o) for s, o in zip(seeds, others, strict=True)]
+    drawn = [lk for lk in looks if lk is not None]
+    for step in ("transfer", "clouds", "gamma", "blur", "noise"):
+        assert sum(bool(getattr(lk, step) != getattr(PLAIN, step)) for lk in drawn) >= 5, step
+    rng = np.random.default_rng(3)
+    crops = np.clip(120 + rng.normal(0, 30, (len(seeds), 64, 64, 3)), 0, 255).astype(np.uint8)
+    poses = [
+        Pose(x=float(x), y=float(y), altitude=1800.0, yaw=float(t))
+        for x, y, t in rng.uniform((-300, -300, 0), (300, 300, 6.28), (len(seeds), 3))
+    ]
+    scene_ids = [ids[k % 2] for k in range(len(seeds))]
+    painter = LookPainter({s.id: s for s in region.scenes}, CAM)
+    together, one_by_one = crops.copy(), crops.copy()
+    painter.apply_many(together, looks, poses, scene_ids, seeds)
+    for k, look in enumerate(looks):
+        if look is not None:
+            painter.apply(one_by_one[k], look, poses[k], scene_ids[k], seeds[k])
+    assert np.array_equal(together, one_by_one)
+    assert (together != crops).any(axis=(1, 2, 3)).sum() == len(drawn)  # each drawn look shows
 
 
 def test_augment_probability_leaves_the_other_crops_as_the_scene_is() -> None:

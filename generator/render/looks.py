@@ -20,7 +20,11 @@ of the ground is formed:
 Why one matrix: every pass over a crop costs a share of a one-warp ladder render, and a
 table pass more than a 3 x 4 transform, so the affine steps share one transform and the
 steps that need a pass of their own (gamma, blur) are drawn for a fraction of the samples
-(``gamma_probability``, ``blur_probability``).
+(``gamma_probability``, ``blur_probability``). And why a batch's looks are drawn and their
+matrices made together (``draw_looks``, ``LookPainter.apply_many``): a numpy call costs about
+the same for a frame's numbers as for one crop's, and made a crop at a time (in numpy or in
+plain floats) they cost about as much as the transform they drive; together they are the
+same numbers, and the same pixels.
 What it costs beside the render: benchmarks/render_bench.py (its ``looks`` figures).
 """
 
@@ -61,9 +65,16 @@ def uniforms(seed: int, n: int, part: int = 0) -> list[float]:
     """``n`` uniforms in [0, 1) of a sample's seed on the looks' stream (``part`` 0 the look's
     numbers, 2 the noise's offsets): SplitMix64 of the seed's counter, a hash rather than a
     generator, since seeding one (``look_rng``) costs more than a look's whole draw."""
-    base = np.uint64((seed ^ (LOOK_STREAM << 48) ^ (part << 40)) & (2**64 - 1))
+    return uniform_rows([seed], n, part)[0]
+
+
+def uniform_rows(seeds: Sequence[int], n: int, part: int = 0) -> list[list[float]]:
+    """``uniforms`` of many seeds in one numpy pass (row k those of ``seeds[k]``, the same
+    numbers): numpy's cost here is per call, not per value."""
+    key = (LOOK_STREAM << 48) ^ (part << 40)
+    base = np.array([(s ^ key) & (2**64 - 1) for s in seeds], np.uint64)
     with np.errstate(over="ignore"):
-        z = base + np.arange(1, n + 1, dtype=np.uint64) * _GOLDEN
+        z = base[:, None] + np.arange(1, n + 1, dtype=np.uint64) * _GOLDEN  # (len(seeds), n)
         z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z ^= z >> np.uint64(31)
@@ -81,9 +92,21 @@ def draw_look(aug: Augmentation, seed: int, others: Sequence[str] = ()) -> Look 
 
     Every number is drawn, used or not, at once (``DRAWS`` uniforms), so one setting moves
     no other value of the same sample, and a draw costs microseconds."""
+    return draw_looks(aug, [seed], [others])[0]
+
+
+def draw_looks(
+    aug: Augmentation, seeds: Sequence[int], others: Sequence[Sequence[str]]
+) -> list[Look | None]:
+    """``draw_look`` of each of ``seeds`` (``others[k]`` the dates sample k may take its
+    colours from), their uniforms drawn together: a batch's looks, the same as one by one."""
     if not aug.drawn:
-        return None
-    u = uniforms(seed, DRAWS)
+        return [None] * len(seeds)
+    return [look_of(aug, u, o) for u, o in zip(uniform_rows(seeds, DRAWS), others, strict=True)]
+
+
+def look_of(aug: Augmentation, u: Sequence[float], others: Sequence[str]) -> Look:
+    """The look that ``DRAWS`` uniforms ``u`` give under ``aug``."""
     fields: dict[str, object] = {}
 
     def per_channel(r: tuple[float, float], at: int) -> tuple[float, float, float]:
@@ -199,59 +222,97 @@ class LookPainter:
         self.scenes, self.camera = scenes, camera
         self.stats = {sid: PlaceStats(scene) for sid, scene in scenes.items()}
 
-    def matrix(
-        self, crop: npt.NDArray[np.uint8], look: Look, pose: Pose, scene_id: str
+    def transfer(self, look: Look, pose: Pose, scene_id: str) -> tuple[list[float], list[float]]:
+        """The colour transfer's per-channel map ``a x + b`` (identity without one): the
+        crop's date's mean and sd over the footprint matched to ``look.transfer``'s."""
+        if look.transfer is None or look.transfer not in self.scenes:
+            return [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
+        mu_s, sd_s = self.stats[scene_id](pose, self.camera)
+        mu_d, sd_d = self.stats[look.transfer](pose, self.camera)
+        a = [
+            min(2.0, max(0.5, max(d, MIN_SD) / max(s_, MIN_SD)))
+            for d, s_ in zip(sd_d, sd_s, strict=True)
+        ]
+        return a, [float(md - ai * ms) for md, ai, ms in zip(mu_d, a, mu_s, strict=True)]
+
+    def matrices(
+        self,
+        crops: Sequence[npt.NDArray[np.uint8]],
+        looks: Sequence[Look],
+        poses: Sequence[Pose],
+        scene_ids: Sequence[str],
     ) -> npt.NDArray[np.float32]:
-        """The (3, 4) affine map of step 1 for this crop: colour transfer, gain, contrast
-        about the crop's mean, saturation, haze (in plain floats: a 3 x 4 matrix in numpy
-        costs more than the transform it drives)."""
-        a, b = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
-        if look.transfer is not None and look.transfer in self.scenes:
-            mu_s, sd_s = self.stats[scene_id](pose, self.camera)
-            mu_d, sd_d = self.stats[look.transfer](pose, self.camera)
-            a = [
-                min(2.0, max(0.5, max(d, MIN_SD) / max(s_, MIN_SD)))
-                for d, s_ in zip(sd_d, sd_s, strict=True)
-            ]
-            b = [float(md - ai * ms) for md, ai, ms in zip(mu_d, a, mu_s, strict=True)]
-        mean = cv2.mean(crop)
-        scale, shift = [], []  # v = scale * x + shift, per channel
-        for c in range(3):
-            g, k = look.gain[c], look.contrast[c]
-            centre = g * (a[c] * mean[c] + b[c])  # the channel's mean after transfer and gain
-            scale.append(k * g * a[c])
-            shift.append(k * g * b[c] + (1.0 - k) * centre)
-        s, h = look.saturation, look.haze
-        m = np.empty((3, 4), np.float32)
-        for i in range(3):  # toward the luma: out_i = s v_i + (1 - s) luma(v), then the veil
-            mix = [(1.0 - s) * LUMA[j] + (s if i == j else 0.0) for j in range(3)]
-            for j in range(3):
-                m[i, j] = (1.0 - h) * mix[j] * scale[j]
-            m[i, 3] = (1.0 - h) * sum(mix[j] * shift[j] for j in range(3)) + h * look.veil
+        """The (n, 3, 4) affine maps of step 1 for these crops: colour transfer, gain,
+        contrast about the crop's mean, saturation, haze; the numbers of all the crops in
+        one numpy pass (one crop's 3 x 4 matrix in numpy costs more than its transform)."""
+        ab = [self.transfer(lk, p, sid) for lk, p, sid in zip(looks, poses, scene_ids, strict=True)]
+        a = np.array([t[0] for t in ab])  # (n, 3)
+        b = np.array([t[1] for t in ab])  # (n, 3)
+        mean = np.array([cv2.mean(c)[:3] for c in crops])  # (n, 3), the crop's own
+        g = np.array([lk.gain for lk in looks])  # (n, 3)
+        k = np.array([lk.contrast for lk in looks])  # (n, 3)
+        s = np.array([lk.saturation for lk in looks])[:, None, None]  # (n, 1, 1)
+        h = np.array([lk.haze for lk in looks])[:, None]  # (n, 1)
+        veil = np.array([lk.veil for lk in looks])[:, None]  # (n, 1)
+        centre = g * (a * mean + b)  # each channel's mean after transfer and gain
+        scale = k * g * a  # v = scale * x + shift, per channel
+        shift = k * g * b + (1.0 - k) * centre
+        # toward the luma: out_i = s v_i + (1 - s) luma(v), then the veil
+        mix = (1.0 - s) * np.array(LUMA) + s * np.eye(3)  # (n, 3, 3), [i, j]
+        m = np.empty((len(looks), 3, 4), np.float32)
+        m[:, :, :3] = (1.0 - h)[:, :, None] * mix * scale[:, None, :]
+        t = mix * shift[:, None, :]
+        m[:, :, 3] = (1.0 - h) * (t[:, :, 0] + t[:, :, 1] + t[:, :, 2]) + h * veil
         return m
 
     def apply(
         self, crop: npt.NDArray[np.uint8], look: Look, pose: Pose, scene_id: str, seed: int
     ) -> None:
         """``crop`` (H, W, 3), rendered at ``pose`` on ``scene_id``, given ``look`` in place."""
-        if look.plain:
-            return
-        h, w = crop.shape[:2]
-        if not plain_light(look):
-            cv2.transform(crop, self.matrix(crop, look, pose, scene_id), dst=crop)
-        if look.clouds is not None:  # the field's own generator, beside the numbers
-            gsd = self.camera.gsd(pose.altitude)
-            paint_clouds(crop, look.clouds, look_rng(seed, 1), gsd, pose.yaw)
-        if look.gamma != PLAIN.gamma:
-            x = np.arange(256, dtype=np.float64)[:, None] / 255.0  # (256, 1) against (3,)
-            table = 255.0 * x ** np.array(look.gamma) + 0.5
-            cv2.LUT(crop, table.astype(np.uint8).reshape(256, 1, 3), dst=crop)
-        if look.blur >= MIN_BLUR:
-            k = 3 if look.blur < 0.8 else 5  # the Gaussian's support: +- 2 to 3 sigma
-            cv2.GaussianBlur(crop, (k, k), look.blur, dst=crop)
-        if look.noise > 0:
-            pos, neg = noise_tiles(h, w, look.noise)
-            uy, ux = uniforms(seed, 2, part=2)
-            oy, ox = min(h, int(uy * (h + 1))), min(w, int(ux * (w + 1)))
-            cv2.add(crop, pos[oy : oy + h, ox : ox + w], dst=crop)
-            cv2.subtract(crop, neg[oy : oy + h, ox : ox + w], dst=crop)
+        self.apply_many([crop], [look], [pose], [scene_id], [seed])
+
+    def apply_many(
+        self,
+        crops: npt.NDArray[np.uint8] | Sequence[npt.NDArray[np.uint8]],
+        looks: Sequence[Look | None],
+        poses: Sequence[Pose],
+        scene_ids: Sequence[str],
+        seeds: Sequence[int],
+    ) -> None:
+        """Each of ``crops`` (H, W, 3; a batch, or a list) given its look in place (None or
+        plain: as it is), the numbers of all of them drawn together (``matrices``, the
+        noise's offsets): the same pixels as one ``apply`` a crop."""
+        todo = [(i, lk) for i, lk in enumerate(looks) if lk is not None and not lk.plain]
+        lit = [(i, lk) for i, lk in todo if not plain_light(lk)]
+        if lit:
+            ms = self.matrices(
+                [crops[i] for i, _ in lit],
+                [lk for _, lk in lit],
+                [poses[i] for i, _ in lit],
+                [scene_ids[i] for i, _ in lit],
+            )
+            for (i, _), m in zip(lit, ms, strict=True):
+                cv2.transform(crops[i], m, dst=crops[i])
+        noised = [i for i, lk in todo if lk.noise > 0]
+        offsets = dict(
+            zip(noised, uniform_rows([seeds[i] for i in noised], 2, part=2), strict=True)
+        )
+        for i, look in todo:
+            crop, pose = crops[i], poses[i]
+            h, w = crop.shape[:2]
+            if look.clouds is not None:  # the field's own generator, beside the numbers
+                gsd = self.camera.gsd(pose.altitude)
+                paint_clouds(crop, look.clouds, look_rng(seeds[i], 1), gsd, pose.yaw)
+            if look.gamma != PLAIN.gamma:
+                x = np.arange(256, dtype=np.float64)[:, None] / 255.0  # (256, 1) against (3,)
+                table = 255.0 * x ** np.array(look.gamma) + 0.5
+                cv2.LUT(crop, table.astype(np.uint8).reshape(256, 1, 3), dst=crop)
+            if look.blur >= MIN_BLUR:
+                k = 3 if look.blur < 0.8 else 5  # the Gaussian's support: +- 2 to 3 sigma
+                cv2.GaussianBlur(crop, (k, k), look.blur, dst=crop)
+            if i in offsets:
+                pos, neg = noise_tiles(h, w, look.noise)
+                uy, ux = offsets[i]
+                oy, ox = min(h, int(uy * (h + 1))), min(w, int(ux * (w + 1)))
+                cv2.add(crop, pos[oy : oy + h, ox : ox + w], dst=crop)
+                cv2.subtract(crop, neg[oy : oy + h, ox : ox + w], dst=crop)

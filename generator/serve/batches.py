@@ -22,7 +22,7 @@ import numpy.typing as npt
 from generator.errors import RegionError
 from generator.render.camera import PoseSampler
 from generator.render.context import RenderContext
-from generator.render.looks import LookPainter, draw_look
+from generator.render.looks import LookPainter, draw_looks
 from generator.render.renderer import Renderer
 from generator.render.rungs import limit_rungs, prepare_rungs
 from generator.scenes.cache import PreparedScene
@@ -108,26 +108,46 @@ class BatchMaker:
 
     def sample(self, seed: int, scene_index: int | None = None) -> Sample:
         """The sample of ``seed``: a scene drawn from it (or the given one) and a valid pose."""
-        rng = np.random.default_rng(seed)
-        k = int(rng.integers(len(self.scenes)))
-        scene = self.scenes[k if scene_index is None else scene_index % len(self.scenes)]
-        pose = self.sampler.sample(rng)
-        modes: tuple[tuple[float, float], ...] = ()
-        if scene.descriptor.lookalikes:  # a many-valued truth, known by construction
-            found = modes_of(pose, self.camera, scene.descriptor.lookalikes)
-            modes = tuple(found) if len(found) > 1 else ()
-        look = None
+        return self.samples([seed], None if scene_index is None else [scene_index])[0]
+
+    def samples(
+        self, seeds: Sequence[int], scene_indexes: Sequence[int] | None = None
+    ) -> list[Sample]:
+        """``sample`` of each of ``seeds`` (``scene_indexes``: the given scenes), their looks
+        drawn together."""
+        drawn = []
+        for n, seed in enumerate(seeds):
+            rng = np.random.default_rng(seed)
+            k = int(rng.integers(len(self.scenes)))
+            if scene_indexes is not None:
+                k = scene_indexes[n] % len(self.scenes)
+            scene = self.scenes[k]
+            pose = self.sampler.sample(rng)
+            modes: tuple[tuple[float, float], ...] = ()
+            if scene.descriptor.lookalikes:  # a many-valued truth, known by construction
+                found = modes_of(pose, self.camera, scene.descriptor.lookalikes)
+                modes = tuple(found) if len(found) > 1 else ()
+            drawn.append((scene.id, pose, seed, modes))
+        looks: list[Look | None] = [None] * len(drawn)
         if self.augmentation is not None:  # another date of this split may lend its colours
-            others = [s.id for s in self.scenes if s.id != scene.id]
-            look = draw_look(self.augmentation, seed, others)
-        return Sample(scene_id=scene.id, pose=pose, seed=seed, modes=modes, look=look)
+            others = [[s.id for s in self.scenes if s.id != sid] for sid, *_ in drawn]
+            looks = draw_looks(self.augmentation, seeds, others)
+        return [
+            Sample(scene_id=sid, pose=pose, seed=seed, modes=modes, look=look)
+            for (sid, pose, seed, modes), look in zip(drawn, looks, strict=True)
+        ]
 
     def render(self, samples: Sequence[Sample], out: npt.NDArray[np.uint8]) -> None:
         for i, s in enumerate(samples):
             # poses from the sampler are valid in every scene of the region: no second check
             self.renderers[s.scene_id].render(s.pose, out=out[i], max_invalid=None)
-            if s.look is not None:
-                self.painter.apply(out[i], s.look, s.pose, s.scene_id, s.seed)
+        self.painter.apply_many(
+            out,
+            [s.look for s in samples],
+            [s.pose for s in samples],
+            [s.scene_id for s in samples],
+            [s.seed for s in samples],
+        )
 
     def batch(
         self,
@@ -141,7 +161,7 @@ class BatchMaker:
         even: bool = False,
     ) -> tuple[BatchHeader, npt.NDArray[np.float64]]:
         """Render the samples of ``seeds``; ``even`` spreads them over the scenes in turn."""
-        samples = [self.sample(s, i if even else None) for i, s in enumerate(seeds)]
+        samples = self.samples(seeds, range(len(seeds)) if even else None)
         self.render(samples, out)
         return self.header(samples, replica, sequence, stream_seed, request_id), poses_array(
             [s.pose for s in samples]
