@@ -4,9 +4,10 @@
 # looks-lasvegas*.yaml, PoseNet2 and today's best hinted row, WITHOUT augmentation: the baseline
 # that looks-lasvegas-winter-augment.yaml (the same, with photometric and cloud augmentation) is
 # compared with at equal steps. Besides the usual row sets, the test set and the training date's
-# held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Not
-# run yet: the forward rows took 5-9 minutes a row alone on a 2-core CPU (two runs at once are
-# several times slower each); in pieces:
+# held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples).
+# Results: results/looks-lasvegas-winter. 650 s PoseNet2 (it shared the cores with tests: not
+# comparable) and 614 s the Hinted Residual on a 2-core CPU (two runs at once are several times
+# slower each); in pieces:
 #   hinted-experiment run experiments/looks-lasvegas-winter.yaml --out results/looks-lasvegas-winter --max-minutes 60
 name: looks-lasvegas-winter
 description: OSCD lasvegas reversed, winter (2018-02-05) trains, summer (2015-08-20) tests, 300-600 m, 10,000 steps, no augmentation
