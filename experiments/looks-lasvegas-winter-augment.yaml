@@ -4,9 +4,9 @@
 # looks-lasvegas*.yaml, PoseNet2 and today's best hinted row, WITH photometric and cloud
 # augmentation, against looks-lasvegas-winter.yaml (the same without) at equal steps. Besides
 # the usual row sets, the test set and the training date's held-out set again under synthetic
-# clouds (0-10 % and 10-30 % cover; the same samples). Not run yet: the forward rows took 5-9
-# minutes a row alone on a 2-core CPU (two runs at once are several times slower each); in
-# pieces:
+# clouds (0-10 % and 10-30 % cover; the same samples). Results:
+# results/looks-lasvegas-winter-augment. 708 s PoseNet2 and 646 s the Hinted Residual alone on a
+# 2-core CPU but for short checks (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-lasvegas-winter-augment.yaml --out results/looks-lasvegas-winter-augment --max-minutes 60
 name: looks-lasvegas-winter-augment
 description: OSCD lasvegas reversed, winter (2018-02-05) trains, summer (2015-08-20) tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
