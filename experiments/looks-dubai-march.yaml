@@ -4,9 +4,9 @@
 # and today's best hinted row, WITHOUT augmentation: the baseline that
 # looks-dubai-march-augment.yaml (the same, with photometric and cloud augmentation) is compared
 # with at equal steps. Besides the usual row sets, the test set and the training date's held-out
-# set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Not run yet:
-# the forward rows took 5-9 minutes a row alone on a 2-core CPU (two runs at once are several
-# times slower each); in pieces:
+# set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Results:
+# results/looks-dubai-march. 411 s PoseNet2 and 535 s the Hinted Residual alone on a 2-core CPU
+# (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-dubai-march.yaml --out results/looks-dubai-march --max-minutes 60
 name: looks-dubai-march
 description: OSCD dubai reversed, March (2018-03-30) trains, December (2015-12-11) tests, 300-600 m, 10,000 steps, no augmentation
