@@ -4,8 +4,9 @@
 # and today's best hinted row, WITH photometric and cloud augmentation, against
 # looks-dubai-march.yaml (the same without) at equal steps. Besides the usual row sets, the test
 # set and the training date's held-out set again under synthetic clouds (0-10 % and 10-30 %
-# cover; the same samples). Not run yet: the forward rows took 5-9 minutes a row alone on a
-# 2-core CPU (two runs at once are several times slower each); in pieces:
+# cover; the same samples). Results: results/looks-dubai-march-augment. 644 s PoseNet2 and 740 s
+# the Hinted Residual alone on a 2-core CPU (two runs at once are several times slower each); in
+# pieces:
 #   hinted-experiment run experiments/looks-dubai-march-augment.yaml --out results/looks-dubai-march-augment --max-minutes 60
 name: looks-dubai-march-augment
 description: OSCD dubai reversed, March (2018-03-30) trains, December (2015-12-11) tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
