@@ -4,8 +4,9 @@
 # hinted row, WITHOUT augmentation: the baseline that looks-mumbai-march-augment.yaml (the same,
 # with photometric and cloud augmentation) is compared with at equal steps. Besides the usual
 # row sets, the test set and the training date's held-out set again under synthetic clouds (0-10
-# % and 10-30 % cover; the same samples). Not run yet: the forward rows took 5-9 minutes a row
-# alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
+# % and 10-30 % cover; the same samples). Results: results/looks-mumbai-march. 495 s PoseNet2
+# and 593 s the Hinted Residual alone on a 2-core CPU (two runs at once are several times slower
+# each); in pieces:
 #   hinted-experiment run experiments/looks-mumbai-march.yaml --out results/looks-mumbai-march --max-minutes 60
 name: looks-mumbai-march
 description: OSCD mumbai reversed, the second date (2018-03-19) trains, the first (2015-11-30) tests, 300-600 m, 10,000 steps, no augmentation
