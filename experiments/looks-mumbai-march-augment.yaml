@@ -3,9 +3,9 @@
 # 300-600 m, 10,000 steps a row, the reverse of looks-mumbai*.yaml, PoseNet2 and today's best
 # hinted row, WITH photometric and cloud augmentation, against looks-mumbai-march.yaml (the same
 # without) at equal steps. Besides the usual row sets, the test set and the training date's
-# held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples). Not
-# run yet: the forward rows took 5-9 minutes a row alone on a 2-core CPU (two runs at once are
-# several times slower each); in pieces:
+# held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples).
+# Results: results/looks-mumbai-march-augment. 702 s PoseNet2 and 836 s the Hinted Residual
+# alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-mumbai-march-augment.yaml --out results/looks-mumbai-march-augment --max-minutes 60
 name: looks-mumbai-march-augment
 description: OSCD mumbai reversed, the second date (2018-03-19) trains, the first (2015-11-30) tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
