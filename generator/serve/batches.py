@@ -101,6 +101,8 @@ class BatchMaker:
         if self.augmentation is not None and not self.augmentation.drawn:
             self.augmentation = None
         self.painter = LookPainter({s.id: s for s in region.scenes}, camera)
+        # the dates of this split that may lend a sample of each scene their colours
+        self.others = {s.id: [o.id for o in self.scenes if o.id != s.id] for s in self.scenes}
         for s in region.scenes:  # the ladder filter's rungs: these altitudes' only
             limit_rungs(s, render)
         for s in self.scenes:  # and built ahead of the stream
@@ -129,8 +131,8 @@ class BatchMaker:
                 modes = tuple(found) if len(found) > 1 else ()
             drawn.append((scene.id, pose, seed, modes))
         looks: list[Look | None] = [None] * len(drawn)
-        if self.augmentation is not None:  # another date of this split may lend its colours
-            others = [[s.id for s in self.scenes if s.id != sid] for sid, *_ in drawn]
+        if self.augmentation is not None:
+            others = [self.others[sid] for sid, *_ in drawn]
             looks = draw_looks(self.augmentation, seeds, others)
         return [
             Sample(scene_id=sid, pose=pose, seed=seed, modes=modes, look=look)
