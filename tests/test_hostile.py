@@ -855,3 +855,42 @@ def test_an_oversize_part_counts_once_after_valid_frames_or_as_the_first(tmp_pat
         time.sleep(1.5)  # every connection's end judged, the empty reconnects' included
         assert src.rejected["too-large"] == 4, src.rejected
         assert sum(src.rejected.values()) == 4, src.rejected
+
+
+def test_a_connection_closed_before_the_source_looked_is_judged_by_its_frames(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A sender that sends a few batches and closes before the receive loop answers its
+    accept (a busy trainer: the duplicate of its socket cannot be taken any more) is not
+    counted as ``too-large``: its frames are still read after ZeroMQ says it closed. One
+    whose first frame was over the limit left nothing and is counted (CI once counted the
+    first kind, which failed tests/test_trainer_stream.py)."""
+    import trainer.data
+
+    monkeypatch.setattr(trainer.data, "_duplicate", lambda fd: None)  # every race lost
+    with _stream(timeout_s=20, max_message_mib=1, hold_for_camera=True) as (ctx, src, push):
+        # frames wait unread while the source holds for its camera; its events do not
+        quick = ctx.socket(zmq.PUSH)
+        quick.setsockopt(zmq.LINGER, 2000)
+        quick.connect(src.endpoint)
+        for i in range(3):
+            quick.send_multipart(parts(batch(i)))
+        _wait(lambda: src.connections == 2, "the quick sender's handshake", 10)
+        quick.close()
+        _wait(lambda: src.connections == 1, "the quick sender's close to be seen", 10)
+        src.use_camera(CAM, "the test")
+        assert len([src.next() for _ in range(3)]) == 3
+        time.sleep(0.5)
+        assert not src.rejected, src.rejected
+        good = parts(batch(9))
+        over = ctx.socket(zmq.PUSH)
+        over.setsockopt(zmq.LINGER, 0)
+        over.connect(src.endpoint)
+        over.send_multipart([good[0], b"\0" * (2 * 2**20), good[2]])
+        _wait(lambda: src.rejected["too-large"] == 1, "the first-frame drop counted", 10)
+        push.send_multipart(parts(batch(10)))  # the source still works
+        assert src.next().poses.shape == (8, 4)
+        assert sum(src.rejected.values()) == 1, src.rejected
+        # (not closed before: with every race lost, the empty reconnect that ZeroMQ makes
+        # after the drop would count once more as it closes; the duplicate tells it apart)
+        over.close()

@@ -201,7 +201,12 @@ class StreamSource:
     that a connection closed, not why, so the source holds a duplicate of each accepted
     connection's socket and, when ZeroMQ closes it, looks at which side closed it
     (``_dropped``): a sender that closed (a generator that stops, the empty reconnect of a
-    sender that then closes) is not counted. The duplicate keeps a dropped connection open
+    sender that then closes) is not counted. A connection closed before its duplicate could
+    be taken is judged by its frames: its last ones are still read after ZeroMQ says it
+    closed (each frame names its connection, ``SRCFD``), so one that delivered a frame was
+    closed by its sender (a generator that sent a few batches and stopped while this side
+    was busy), and one the socket has nothing left of was dropped at its first frame. The
+    duplicate keeps a dropped connection open
     until that look, a fraction of a millisecond: frames its sender had queued behind the
     oversize part go into it and are lost with it (before, they went out on the reconnect). Every frame that does
     not decode, whose camera is not the run's (``camera``), whose images are smaller than
@@ -254,6 +259,9 @@ class StreamSource:
         # connection fd -> a duplicate of its socket (None: closed before it could be taken),
         # to tell when it closes whether its sender closed it or MAXMSGSIZE dropped it
         self._peers: dict[int, socket.socket | None] = {}
+        # connections closed before their duplicate was taken: judged by whether a frame of
+        # theirs is still read (their sender closed them) or none is left (dropped)
+        self._unsure: set[int] = set()
         self.received = 0
         self.connections = 0
         self.last_seen: dict[str, float] = {}  # replica -> monotonic time of its last batch
@@ -351,15 +359,19 @@ class StreamSource:
                 if self._monitor.poll(100, zmq.POLLIN):
                     self._drain_events()
                 continue
-            ready = dict(poller.poll(100))
+            poller.poll(100)
             # every event, before the next frame: a connection's ACCEPTED is queued before its
             # first frame can be read, so the frame is credited to it and not to an earlier
             # connection that had the same descriptor (and was dropped mid-frame)
             self._drain_events()
             self._check_silence()
-            if self._sock not in ready:
+            # asked after the events: ZeroMQ makes a connection's frames readable before it
+            # says the connection closed, so what a closed connection sent is readable now
+            if not self._sock.poll(0, zmq.POLLIN):
+                self._settle_unsure()
                 continue
             frames = self._sock.recv_multipart(copy=False)
+            self._unsure.discard(frames[0].get(zmq.SRCFD))  # it delivered: its sender closed it
             try:
                 decoded = decode_batch(frames)
                 self._check_camera(decoded.header)
@@ -382,14 +394,30 @@ class StreamSource:
                     self._check_silence()  # judged (and its duplicate let go) at once
 
     def _judge_closed(self, fd: int) -> None:
-        """Count the connection ``fd``, now closed, as ``too-large`` if this side dropped it."""
-        if fd in self._peers and _dropped(self._peers.pop(fd)):
-            self._reject(
-                "too-large",
-                f"a generator's connection was dropped mid-frame: a frame part over "
-                f"--max-frame-mib ({self.max_message_mib:g} MiB) drops its sender before it is "
-                "allocated; raise --max-frame-mib, or send smaller frames",
-            )
+        """Count the connection ``fd``, now closed, as ``too-large`` if this side dropped it;
+        one closed before its duplicate was taken is judged by its frames (``_unsure``)."""
+        if fd not in self._peers:
+            return
+        peer = self._peers.pop(fd)
+        if peer is None:
+            self._unsure.add(fd)
+        elif _dropped(peer):
+            self._count_drop()
+
+    def _settle_unsure(self) -> None:
+        """Nothing is left to read: a connection that closed before its duplicate was taken
+        and delivered no frame was dropped at its first frame's header."""
+        for _ in range(len(self._unsure)):
+            self._count_drop()
+        self._unsure.clear()
+
+    def _count_drop(self) -> None:
+        self._reject(
+            "too-large",
+            f"a generator's connection was dropped mid-frame: a frame part over "
+            f"--max-frame-mib ({self.max_message_mib:g} MiB) drops its sender before it is "
+            "allocated; raise --max-frame-mib, or send smaller frames",
+        )
 
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
@@ -474,6 +502,9 @@ class StreamSource:
         if kind == zmq.EVENT_ACCEPTED:
             fd = int(ev["value"])
             self._judge_closed(fd)  # (an earlier connection of the number, not yet judged)
+            if fd in self._unsure:  # its frames can no longer be told from the new one's
+                self._unsure.discard(fd)
+                self._count_drop()
             self._peers[fd] = _duplicate(fd)
         elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
             self.connections += 1
@@ -762,16 +793,11 @@ def _duplicate(fd: int) -> socket.socket | None:
         return None
 
 
-def _dropped(peer: socket.socket | None) -> bool:
+def _dropped(peer: socket.socket) -> bool:
     """Whether a connection that ZeroMQ closed, with ``peer`` its duplicate, was dropped
     by this side (MAXMSGSIZE) rather than closed by its sender. The sender closed it when
     the duplicate reads the end of the stream (or a reset); this side dropped it when the
-    sender is still there, with the rest of the oversize part unread or nothing yet. A
-    connection closed before its duplicate could be taken (None) lasted less than the
-    receive loop's answer to its accept: a drop at its first frame's header is that fast;
-    a sender's handshake and close rarely are."""
-    if peer is None:
-        return True
+    sender is still there, with the rest of the oversize part unread or nothing yet."""
     try:
         peer.setblocking(False)
         return bool(peer.recv(1, socket.MSG_PEEK))
