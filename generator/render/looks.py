@@ -30,6 +30,7 @@ What it costs beside the render: benchmarks/render_bench.py (its ``looks`` figur
 
 from __future__ import annotations
 
+import enum
 import functools
 import math
 from collections.abc import Mapping, Sequence
@@ -47,7 +48,33 @@ from protocols.looks import PLAIN, Augmentation, CloudLayer, Look
 LOOK_STREAM = 0x100C  # the looks' random stream, beside the sample's own (scene and pose)
 MIN_BLUR = 0.3  # sigma, output pixels: below it a blur changes nearly nothing
 LUMA = (0.299, 0.587, 0.114)  # RGB to luma (ITU-R BT.601), what saturation keeps
-DRAWS = 29  # the uniforms a look is drawn from (draw_look's indexes)
+
+
+class Slot(enum.IntEnum):
+    """Where each number of a look is drawn in its row of ``DRAWS`` uniforms: a per-channel
+    value takes four (its base, then one a channel), a ``*_DRAWN`` slot says whether its
+    step is drawn at all, the clouds take five (``draw_clouds``). Fixed: a new number goes
+    at the end, so that no seed's looks change."""
+
+    GAIN = 0  # to 3
+    CONTRAST = 4  # to 7
+    SATURATION = 8
+    HAZE = 9
+    VEIL = 10
+    GAMMA_DRAWN = 11
+    GAMMA = 12  # to 15
+    BLUR_DRAWN = 16
+    BLUR = 17
+    NOISE_DRAWN = 18
+    NOISE = 19
+    TRANSFER_DRAWN = 20
+    TRANSFER = 21
+    CLOUDS_DRAWN = 22
+    CLOUDS = 23  # to 27
+    PHOTOMETRIC_DRAWN = 28
+
+
+DRAWS = 29  # the uniforms a look is drawn from (``Slot``)
 STATS_PIXELS = 8  # the footprint's width at the level the transfer's statistics are read
 MIN_SD = 2.0  # a channel flatter than this is not stretched to another date's sd
 
@@ -113,24 +140,25 @@ def look_of(aug: Augmentation, u: Sequence[float], others: Sequence[str]) -> Loo
         base, spread = within(r, u[at]), aug.channel_spread
         return tuple(max(1e-3, base * (1 + spread * (2 * v - 1))) for v in u[at + 1 : at + 4])  # type: ignore[return-value]
 
-    if aug.photometric and u[28] < aug.probability:
+    if aug.photometric and u[Slot.PHOTOMETRIC_DRAWN] < aug.probability:
         fields = {
-            "gain": per_channel(aug.brightness, 0),
-            "contrast": per_channel(aug.contrast, 4),
-            "saturation": within(aug.saturation, u[8]),
-            "haze": within(aug.haze, u[9]),
-            "veil": within((170.0, 230.0), u[10]),
+            "gain": per_channel(aug.brightness, Slot.GAIN),
+            "contrast": per_channel(aug.contrast, Slot.CONTRAST),
+            "saturation": within(aug.saturation, u[Slot.SATURATION]),
+            "haze": within(aug.haze, u[Slot.HAZE]),
+            "veil": within((170.0, 230.0), u[Slot.VEIL]),
         }
-        if u[11] < aug.gamma_probability:
-            fields["gamma"] = per_channel(aug.gamma, 12)
-        if u[16] < aug.blur_probability:
-            fields["blur"] = within(aug.blur, u[17])
-        if u[18] < aug.noise_probability:
-            fields["noise"] = round(within(aug.noise, u[19]))
-        if others and u[20] < aug.transfer:
-            fields["transfer"] = others[min(int(u[21] * len(others)), len(others) - 1)]
-    if u[22] < aug.cloud_probability:
-        fields["clouds"] = draw_clouds(aug, u[23:28])
+        if u[Slot.GAMMA_DRAWN] < aug.gamma_probability:
+            fields["gamma"] = per_channel(aug.gamma, Slot.GAMMA)
+        if u[Slot.BLUR_DRAWN] < aug.blur_probability:
+            fields["blur"] = within(aug.blur, u[Slot.BLUR])
+        if u[Slot.NOISE_DRAWN] < aug.noise_probability:
+            fields["noise"] = round(within(aug.noise, u[Slot.NOISE]))
+        if others and u[Slot.TRANSFER_DRAWN] < aug.transfer:
+            pick = min(int(u[Slot.TRANSFER] * len(others)), len(others) - 1)
+            fields["transfer"] = others[pick]
+    if u[Slot.CLOUDS_DRAWN] < aug.cloud_probability:
+        fields["clouds"] = draw_clouds(aug, u[Slot.CLOUDS : Slot.CLOUDS + 5])
     return Look.model_validate(fields)
 
 
