@@ -5,7 +5,7 @@
 # looks-pisa-winter-augment.yaml (the same, with photometric and cloud augmentation) is compared
 # with at equal steps. Besides the usual row sets, the test set and the training date's
 # held-out set again under synthetic clouds (0-10 % and 10-30 % cover; the same samples).
-# Not run yet: the summer-trained rows of looks-pisa*.yaml took 313-539 s a row alone on a
+# Results: results/looks-pisa-winter. 534 s PoseNet2 and 676 s the Hinted Residual alone on a
 # 2-core CPU (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-winter.yaml --out results/looks-pisa-winter --max-minutes 60
 name: looks-pisa-winter
