@@ -4,8 +4,8 @@
 # PoseNet2 and today's best hinted row, WITH photometric and cloud augmentation, against
 # looks-pisa-winter.yaml (the same without) at equal steps. Besides the usual row sets, the test set
 # and the training date's held-out set again under synthetic clouds (0-10 % and 10-30 % cover;
-# the same samples). Not run yet: the summer-trained rows of looks-pisa*.yaml took 313-539 s
-# a row alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
+# the same samples). Results: results/looks-pisa-winter-augment. 665 s PoseNet2 and 817 s the
+# Hinted Residual alone on a 2-core CPU (two runs at once are several times slower each); in pieces:
 #   hinted-experiment run experiments/looks-pisa-winter-augment.yaml --out results/looks-pisa-winter-augment --max-minutes 60
 name: looks-pisa-winter-augment
 description: OSCD pisa reversed, winter trains, summer tests, 300-600 m, 10,000 steps, photometric and cloud augmentation
