@@ -7,7 +7,9 @@
 # the usual row sets, the test set and the training date's held-out set again under synthetic
 # clouds (0-10 % and 10-30 % cover; the same samples). Results: results/looks-pisa-gentle. The
 # Hinted Residual row took 842 s alone on a 2-core CPU (PoseNet2's 882 s shared the cores with
-# other work: not comparable; two runs at once are several times slower each); in pieces:
+# other work: not comparable; two runs at once are several times slower each). A second seed:
+# results/looks-pisa-gentle-seed1 (--seeds 1; 653 s PoseNet2 and 845 s the Hinted Residual alone).
+# In pieces:
 #   hinted-experiment run experiments/looks-pisa-gentle.yaml --out results/looks-pisa-gentle --max-minutes 60
 name: looks-pisa-gentle
 description: OSCD pisa, summer trains, winter tests, 300-600 m, 10,000 steps, gentler photometric and cloud augmentation
