@@ -206,13 +206,12 @@ class StreamSource:
     closed (each frame names its connection, ``SRCFD``), so one that delivered a frame was
     closed by its sender (a generator that sent a few batches and stopped while this side
     was busy), and one the socket has nothing left of was dropped at its first frame. The
-    duplicate keeps a dropped connection open
-    until that look, a fraction of a millisecond: frames its sender had queued behind the
-    oversize part go into it and are lost with it (before, they went out on the reconnect). Every frame that does
-    not decode, whose camera is not the run's (``camera``), whose images are smaller than
-    ``MIN_SIDE`` pixels (``shape``), or that fails in any other way (``internal``), is
-    counted in ``rejected`` by reason and logged at a bounded rate; the next one is received
-    as usual. A wait for data that times out says how many frames arrived and why each kind
+    duplicate keeps a dropped connection open until that look, a fraction of a millisecond:
+    frames its sender had queued behind the oversize part go into it and are lost with it
+    (before, they went out on the reconnect). Every frame that does not decode, whose camera
+    is not the run's (``camera``), whose images are smaller than ``MIN_SIDE`` pixels
+    (``shape``), or that fails in any other way (``internal``), is counted in ``rejected`` by
+    reason and logged at a bounded rate; the next one is received as usual. A wait for data that times out says how many frames arrived and why each kind
     was refused.
 
     ``receive`` says how a frame becomes tensors (``RECEIVE``; by default the message's own

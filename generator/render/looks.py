@@ -30,7 +30,6 @@ What it costs beside the render: benchmarks/render_bench.py (its ``looks`` figur
 
 from __future__ import annotations
 
-import enum
 import functools
 import math
 from collections.abc import Mapping, Sequence
@@ -50,11 +49,13 @@ MIN_BLUR = 0.3  # sigma, output pixels: below it a blur changes nearly nothing
 LUMA = (0.299, 0.587, 0.114)  # RGB to luma (ITU-R BT.601), what saturation keeps
 
 
-class Slot(enum.IntEnum):
+class Slot:
     """Where each number of a look is drawn in its row of ``DRAWS`` uniforms: a per-channel
     value takes four (its base, then one a channel), a ``*_DRAWN`` slot says whether its
     step is drawn at all, the clouds take five (``draw_clouds``). Fixed: a new number goes
-    at the end, so that no seed's looks change."""
+    at the end, so that no seed's looks change. Plain ints, not an ``IntEnum``: a look
+    reads sixteen of them, and an enum member's lookup cost 1.5 us a look (20 % of
+    ``look_of``)."""
 
     GAIN = 0  # to 3
     CONTRAST = 4  # to 7
@@ -74,7 +75,7 @@ class Slot(enum.IntEnum):
     PHOTOMETRIC_DRAWN = 28
 
 
-DRAWS = 29  # the uniforms a look is drawn from (``Slot``)
+DRAWS = Slot.PHOTOMETRIC_DRAWN + 1  # the uniforms a look is drawn from (``Slot``)
 STATS_PIXELS = 8  # the footprint's width at the level the transfer's statistics are read
 MIN_SD = 2.0  # a channel flatter than this is not stretched to another date's sd
 
