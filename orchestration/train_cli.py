@@ -218,9 +218,10 @@ def _train(s: TrainerSettings) -> int:
     import torch
     import torch.distributed as dist
 
+    from trainer.checkpoint import CHECKPOINT
     from trainer.data import StreamSource, offset_port
     from trainer.errors import Interrupted, TrainerError
-    from trainer.train import CHECKPOINT, Trainer
+    from trainer.train import Trainer
 
     if s.threads is not None:
         torch.set_num_threads(s.threads)
@@ -388,6 +389,7 @@ def _evaluate(
 
     from protocols import Split
     from protocols.predictions import NAME_6DOF, TRAJECTORIES
+    from trainer.checkpoint import model_from_checkpoint
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
     from trainer.image_index import write_image_index
@@ -399,7 +401,6 @@ def _evaluate(
         write_predictions,
         write_trajectories,
     )
-    from trainer.train import model_from_checkpoint
 
     if s.threads is not None:
         torch.set_num_threads(s.threads)

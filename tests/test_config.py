@@ -18,10 +18,11 @@ import torch
 from orchestration.experiment.config import ExperimentConfig
 from protocols import Batch, BatchHeader, Camera, SampleInfo
 from protocols.settings import load
+from trainer.checkpoint import model_from_checkpoint
 from trainer.config import GROUPS, DataSource, RunFields, TrainConfig, upgrade
 from trainer.data import LocalSource
 from trainer.settings import TrainerSettings
-from trainer.train import Trainer, model_from_checkpoint
+from trainer.train import Trainer
 
 CAM = Camera(width=32, height=32)
 

@@ -96,8 +96,9 @@ def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> N
 
 def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from protocols import Batch, BatchHeader, Camera, SampleInfo
+    from trainer.checkpoint import load_checkpoint
     from trainer.data import LocalSource
-    from trainer.train import TrainConfig, Trainer, load_checkpoint
+    from trainer.train import TrainConfig, Trainer
 
     def make(i: int) -> Batch:
         rng = np.random.default_rng(i)

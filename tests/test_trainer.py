@@ -459,8 +459,8 @@ def test_hinted_eval_on_a_checkpoint(
 
 
 def test_a_checkpoint_that_would_run_code_is_refused(tmp_path: Path) -> None:
+    from trainer.checkpoint import load_checkpoint
     from trainer.errors import CheckpointError
-    from trainer.train import load_checkpoint
 
     class Payload:
         def __reduce__(self) -> tuple[object, tuple[str]]:

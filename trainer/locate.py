@@ -39,6 +39,7 @@ import numpy.typing as npt
 import torch
 
 from protocols import Camera, Pose, footprint_corners, wrap_angle
+from trainer.checkpoint import load_checkpoint, model_from_checkpoint
 from trainer.errors import (
     CheckpointError,
     FixError,
@@ -48,7 +49,6 @@ from trainer.errors import (
 )
 from trainer.hints import Prior, RefineConfig, first_hints, hypotheses, refine
 from trainer.models import PoseNet
-from trainer.train import load_checkpoint, model_from_checkpoint
 from trainer.whitening import targets
 
 if TYPE_CHECKING:

@@ -13,7 +13,6 @@ import json
 import logging
 import math
 import os
-import pickle
 import random
 import sys
 import threading
@@ -25,14 +24,14 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from pydantic import ValidationError
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from protocols import Augmentation, Camera, first_error
+from protocols import Augmentation, Camera
 from trainer.board import log_crops, log_row, open_board
-from trainer.config import DataSource, RefineConfig, TrainConfig, upgrade
+from trainer.checkpoint import CHECKPOINT, from_dict, load_checkpoint
+from trainer.config import DataSource, RefineConfig, TrainConfig
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
@@ -43,7 +42,6 @@ from trainer.precision import use_bfloat16
 from trainer.whitening import Whitening, targets
 
 log = logging.getLogger("hinted.train")
-CHECKPOINT = "checkpoint.pt"
 
 
 # What a resumed run may change without saying so: budgets, bookkeeping, the refinement at
@@ -61,27 +59,6 @@ region is within a factor ten of it, and one such value poisons the loss."""
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
     """What a checkpoint stores of the run: ``TrainConfig``'s fields as JSON values."""
     return cfg.model_dump(mode="json")
-
-
-def from_dict(d: Any, source: str = "the config") -> TrainConfig:
-    """The ``TrainConfig`` of a checkpoint's ``config``, by ``model_validate``: one written
-    before the config was this model is upgraded first (``trainer.config.upgrade``), a
-    setting added since takes its default (the value that run trained with), and one this
-    version does not know, or a malformed entry, is a ``CheckpointError`` naming ``source``."""
-    if not isinstance(d, dict):
-        raise CheckpointError(f"{source} is {type(d).__name__}, not a mapping of settings")
-    try:
-        return TrainConfig.model_validate(upgrade(d))
-    except ValidationError as e:
-        unknown = sorted(
-            ".".join(map(str, err["loc"])) for err in e.errors() if err["type"] == "extra_forbidden"
-        )
-        if unknown:
-            raise CheckpointError(
-                f"{source} has settings this version does not know: {', '.join(unknown)}; it "
-                "was written by a newer hinted-networks: upgrade it to read this checkpoint"
-            ) from None
-        raise CheckpointError(f"{source} is malformed ({first_error(e, 'the config')})") from None
 
 
 def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -632,27 +609,3 @@ class Trainer:
             if self._stop.is_set() and main:
                 log.warning("stopped: %s holds step %d", self.ckpt_path, self._saved_step)
         return rows
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        # tensors, numbers, strings and containers only: nothing in a checkpoint runs code
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint ({e}); train again or restore a backup"
-        ) from e
-    if not isinstance(state, dict) or state.get("format") != 1:
-        raise CheckpointError(f"{path}: not a hinted-train checkpoint")
-    return state
-
-
-def model_from_checkpoint(
-    path: Path, device: str = "cpu", state: dict[str, Any] | None = None
-) -> tuple[PoseNet, TrainConfig, int]:
-    """The model of a checkpoint (``state``: the checkpoint already loaded, not read again)."""
-    state = load_checkpoint(path) if state is None else state
-    cfg = from_dict(state["config"], f"{path}'s config")
-    model = PoseNet(cfg.model, Whitening(cfg.model.pose))
-    model.load_state_dict(state["model"])
-    return model.to(device).eval(), cfg, int(state["step"])
