@@ -51,7 +51,7 @@ def synthetic_rate(backbone: str, batch: int, size: int, steps: int, tmp: Path) 
 
     from benchmarks.trainer_bench import fixed_batch
     from trainer.data import LocalSource
-    from trainer.models import ModelConfig
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     b = fixed_batch(batch, size)
@@ -82,7 +82,7 @@ def stream_rate(
     ``n_gen`` local generators (the default filter)."""
     from orchestration.processes import spawn_generators, stop
     from trainer.data import StreamSource
-    from trainer.models import ModelConfig
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     src = StreamSource("tcp://127.0.0.1:*", timeout_s=600)

@@ -218,9 +218,9 @@ def _train(s: TrainerSettings) -> int:
     import torch
     import torch.distributed as dist
 
-    from trainer.checkpoint import CHECKPOINT
     from trainer.data import StreamSource, offset_port
     from trainer.errors import Interrupted, TrainerError
+    from trainer.nets.checkpoint import CHECKPOINT
     from trainer.train import Trainer
 
     if s.threads is not None:
@@ -389,11 +389,11 @@ def _evaluate(
 
     from protocols import Split
     from protocols.predictions import NAME_6DOF, TRAJECTORIES
-    from trainer.checkpoint import model_from_checkpoint
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
     from trainer.image_index import write_image_index
     from trainer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
+    from trainer.nets.checkpoint import model_from_checkpoint
     from trainer.posed import read_dataset
     from trainer.predictions import (
         prediction_rows,

@@ -142,7 +142,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from generator.serve.batches import BatchMaker, batch_seeds
     from protocols import Batch, Camera, decode_batch, encode_batch
     from trainer.data import LocalSource
-    from trainer.models import ModelConfig
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     tmp = tmp_path_factory.mktemp("tiny-model")

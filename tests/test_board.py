@@ -49,7 +49,7 @@ def test_training_writes_the_board(tmp_path: Path) -> None:
 
     from trainer.data import LocalSource
     from trainer.hints import RefineConfig
-    from trainer.models import ModelConfig
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     b = _make(99)

@@ -12,8 +12,8 @@ import torch
 from orchestration.experiment.diagnose import follow, jacobian
 from protocols import to_targets
 from trainer.config import ModelConfig
-from trainer.models import PoseNet
-from trainer.whitening import Whitening
+from trainer.nets.models import PoseNet
+from trainer.nets.whitening import Whitening
 
 
 def _model(kind: str) -> tuple[PoseNet, np.ndarray]:

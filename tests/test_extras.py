@@ -136,7 +136,7 @@ def test_the_trainer_extra_alone_trains_evaluates_and_names_the_missing_extras(
         from protocols import Batch, BatchHeader, Camera, SampleInfo
         from trainer.data import BatchDataset, LocalSource
         from trainer.hints import RefineConfig
-        from trainer.models import ModelConfig
+        from trainer.nets.models import ModelConfig
         from trainer.train import TrainConfig, Trainer
 
         def make(i):

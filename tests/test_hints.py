@@ -22,8 +22,8 @@ from trainer.hints import (
     refine,
     self_hints,
 )
-from trainer.models import ModelConfig, PoseNet, mlp
-from trainer.whitening import Whitening, targets
+from trainer.nets.models import ModelConfig, PoseNet, mlp
+from trainer.nets.whitening import Whitening, targets
 
 HILLS = (3.0, 7.0)
 
@@ -96,8 +96,8 @@ def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> N
 
 def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from protocols import Batch, BatchHeader, Camera, SampleInfo
-    from trainer.checkpoint import load_checkpoint
     from trainer.data import LocalSource
+    from trainer.nets.checkpoint import load_checkpoint
     from trainer.train import TrainConfig, Trainer
 
     def make(i: int) -> Batch:

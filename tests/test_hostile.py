@@ -38,11 +38,11 @@ from protocols import (
     encode_request,
 )
 from tests.conftest import small_region
-from trainer.checkpoint import CHECKPOINT, load_checkpoint
 from trainer.data import LocalSource, StreamSource
 from trainer.errors import CheckpointError, DivergedError, NoDataError
 from trainer.hints import RefineConfig
-from trainer.models import ModelConfig
+from trainer.nets.checkpoint import CHECKPOINT, load_checkpoint
+from trainer.nets.models import ModelConfig
 from trainer.train import TrainConfig, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -314,7 +314,7 @@ def test_a_checkpoint_from_a_newer_version_is_refused_by_name(tmp_path: Path) ->
     """A setting this version does not know (written by a newer one), or a malformed config,
     is a CheckpointError naming the checkpoint and the setting, both on resume and in
     hinted-eval's loading; an older checkpoint without a newer setting still loads."""
-    from trainer.checkpoint import model_from_checkpoint
+    from trainer.nets.checkpoint import model_from_checkpoint
 
     path = tmp_path / "run" / CHECKPOINT
     Trainer(_cfg(2), LocalSource(batch), tmp_path / "run").train()

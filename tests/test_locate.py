@@ -32,7 +32,7 @@ from trainer.data import LocalSource
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.hints import RefineConfig
 from trainer.locate import Locator, decode_frame
-from trainer.models import ModelConfig
+from trainer.nets.models import ModelConfig
 from trainer.train import TrainConfig, Trainer
 
 CAM = Camera(width=32, height=32)

@@ -285,10 +285,10 @@ def test_the_preview_shows_what_training_sees(region: Region) -> None:
 
 
 def test_a_checkpoint_says_what_its_crops_went_through(region: Region, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from trainer.checkpoint import CHECKPOINT, load_checkpoint
     from trainer.data import LocalSource
     from trainer.hints import RefineConfig
-    from trainer.models import ModelConfig
+    from trainer.nets.checkpoint import CHECKPOINT, load_checkpoint
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     aug = Augmentation(noise=(0.0, 2.0))

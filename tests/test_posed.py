@@ -423,7 +423,7 @@ def test_hinted_train_and_eval_on_a_folder_and_fine_tuning_from_a_checkpoint(
     aerial_frames: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from orchestration.train_cli import eval_main, train_main
-    from trainer.checkpoint import load_checkpoint
+    from trainer.nets.checkpoint import load_checkpoint
 
     data = f"folder:{aerial_frames}"
     run = tmp_path / "run"
@@ -514,7 +514,7 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
 ) -> None:
 
     from orchestration.train_cli import eval_main, train_main
-    from trainer.checkpoint import load_checkpoint
+    from trainer.nets.checkpoint import load_checkpoint
 
     root = plane_scene(tmp_path / "Plane")
     data = f"cambridge:{root}"

@@ -14,9 +14,9 @@ from torch import nn
 from generator.render.context import RenderContext
 from trainer.errors import TrainerError
 from trainer.hints import HintNoise, RefineConfig, noisy_hints, refine
-from trainer.loss import PoseLoss
-from trainer.models import ModelConfig, PoseNet, mlp
-from trainer.whitening import Whitening, targets
+from trainer.nets.loss import PoseLoss
+from trainer.nets.models import ModelConfig, PoseNet, mlp
+from trainer.nets.whitening import Whitening, targets
 
 
 def _poses(n: int, seed: int = 0) -> np.ndarray:
@@ -251,7 +251,7 @@ def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded
     bound: how well emulated bfloat16 kernels learn in 150 steps depends on the CPU (the
     float32 learning check is test_cpu_smoke_training_lowers_the_loss)."""
     from trainer.data import LocalSource
-    from trainer.models import PoseNet
+    from trainer.nets.models import PoseNet
     from trainer.train import Trainer
 
     model = PoseNet(ModelConfig(kind="hinted_residual", backbone="small", hidden=(64,)))
@@ -317,7 +317,7 @@ def test_auto_precision_picks_bfloat16_only_where_the_cpu_has_it(
     why; one with either trains bfloat16. Explicit settings are honoured either way."""
     import logging
 
-    import trainer.precision as precision
+    import trainer.nets.precision as precision
 
     monkeypatch.delenv(precision.OVERRIDE)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
@@ -459,8 +459,8 @@ def test_hinted_eval_on_a_checkpoint(
 
 
 def test_a_checkpoint_that_would_run_code_is_refused(tmp_path: Path) -> None:
-    from trainer.checkpoint import load_checkpoint
     from trainer.errors import CheckpointError
+    from trainer.nets.checkpoint import load_checkpoint
 
     class Payload:
         def __reduce__(self) -> tuple[object, tuple[str]]:
@@ -512,7 +512,7 @@ def test_pretrained_weights_that_cannot_be_fetched_get_a_clear_message(
     import torchvision
 
     from trainer.errors import WeightsError
-    from trainer.models import make_backbone
+    from trainer.nets.models import make_backbone
 
     def offline(*a: object, **k: object) -> None:
         raise urllib.error.URLError("no network")
@@ -535,7 +535,7 @@ def test_pretrained_weights_that_cannot_be_fetched_get_a_clear_message(
 
 
 def test_googlenet_backbone_gives_the_1024_d_embedding_with_transform_input_off() -> None:
-    from trainer.models import make_backbone
+    from trainer.nets.models import make_backbone
 
     net, dim = make_backbone("googlenet")
     assert dim == 1024 and net.transform_input is False and net.aux1 is None
@@ -571,7 +571,7 @@ def test_without_torchvision_the_small_cnn_trains_and_the_other_backbones_say_wh
     import sys
 
     from trainer.errors import BackboneUnavailableError
-    from trainer.models import make_backbone
+    from trainer.nets.models import make_backbone
 
     monkeypatch.setitem(sys.modules, "torchvision", None)  # import torchvision raises
     net, dim = make_backbone("small", pretrained=False)

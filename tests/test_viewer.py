@@ -342,7 +342,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     from protocols import decode_batch, encode_batch
     from trainer.data import LocalSource
     from trainer.locate import Locator
-    from trainer.models import ModelConfig
+    from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
     # a tiny hinted model for the localize zone (its answer's quality is not the point here)

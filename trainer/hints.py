@@ -29,8 +29,8 @@ import torch
 from torch import Tensor
 
 from trainer.config import Choose, HintNoise, RefineConfig, SelfHints
-from trainer.models import PoseNet
-from trainer.whitening import POSE_DIM, Whitening, targets, unit_quaternions
+from trainer.nets.models import PoseNet
+from trainer.nets.whitening import POSE_DIM, Whitening, targets, unit_quaternions
 
 
 def hint_sigma(noise: HintNoise, dim: int) -> tuple[float, ...]:

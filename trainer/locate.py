@@ -39,7 +39,6 @@ import numpy.typing as npt
 import torch
 
 from protocols import Camera, Pose, footprint_corners, wrap_angle
-from trainer.checkpoint import load_checkpoint, model_from_checkpoint
 from trainer.errors import (
     CheckpointError,
     FixError,
@@ -48,8 +47,9 @@ from trainer.errors import (
     NotAnImageError,
 )
 from trainer.hints import Prior, RefineConfig, first_hints, hypotheses, refine
-from trainer.models import PoseNet
-from trainer.whitening import targets
+from trainer.nets.checkpoint import load_checkpoint, model_from_checkpoint
+from trainer.nets.models import PoseNet
+from trainer.nets.whitening import targets
 
 if TYPE_CHECKING:
     from PIL import Image

@@ -30,16 +30,16 @@ from tqdm import tqdm
 
 from protocols import Augmentation, Camera
 from trainer.board import log_crops, log_row, open_board
-from trainer.checkpoint import CHECKPOINT, from_dict, load_checkpoint
 from trainer.config import DataSource, RefineConfig, TrainConfig
 from trainer.data import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
 from trainer.hints import SelfHintPlan, hint_targets, noisy_hints, plan_self_hints, self_hints
-from trainer.loss import PoseLoss
-from trainer.models import PoseNet
-from trainer.precision import use_bfloat16
-from trainer.whitening import Whitening, targets
+from trainer.nets.checkpoint import CHECKPOINT, from_dict, load_checkpoint
+from trainer.nets.loss import PoseLoss
+from trainer.nets.models import PoseNet
+from trainer.nets.precision import use_bfloat16
+from trainer.nets.whitening import Whitening, targets
 
 log = logging.getLogger("hinted.train")
 

@@ -159,7 +159,7 @@ class ExperimentConfig(BaseModel):
     backbone: Backbone = "small"
     pretrained: bool = False
     # the training step's arithmetic (hinted-train --precision): auto is bfloat16 where the
-    # hardware does it natively, float32 elsewhere (trainer/precision.py)
+    # hardware does it natively, float32 elsewhere (trainer/nets/precision.py)
     precision: Precision = "auto"
     steps: int = Field(2000, ge=1)
     lr: float = 1e-4

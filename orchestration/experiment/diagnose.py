@@ -32,9 +32,9 @@ import torch
 
 from protocols import heading_error_deg, to_targets, wrap_angles
 from protocols.predictions import predictions_file, read_rows
-from trainer.checkpoint import model_from_checkpoint
 from trainer.errors import TrainerError
-from trainer.models import PoseNet
+from trainer.nets.checkpoint import model_from_checkpoint
+from trainer.nets.models import PoseNet
 
 POSITION_M = (0.0, 250.0, 500.0, 1000.0, 2000.0, 4000.0)
 ALTITUDE_M = (0.0, 125.0, 250.0, 500.0)

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from trainer.config import BACKBONES, ModelConfig
 from trainer.errors import BackboneUnavailableError, WeightsError
-from trainer.whitening import Whitening
+from trainer.nets.whitening import Whitening
 
 
 class SmallCNN(nn.Module):

@@ -17,8 +17,8 @@ from pydantic import ValidationError
 from protocols import first_error
 from trainer.config import TrainConfig, upgrade
 from trainer.errors import CheckpointError
-from trainer.models import PoseNet
-from trainer.whitening import Whitening
+from trainer.nets.models import PoseNet
+from trainer.nets.whitening import Whitening
 
 CHECKPOINT = "checkpoint.pt"
 

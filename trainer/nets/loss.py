@@ -29,7 +29,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from trainer.whitening import Whitening, targets
+from trainer.nets.whitening import Whitening, targets
 
 
 class PoseLoss(nn.Module):
