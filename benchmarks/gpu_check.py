@@ -50,7 +50,7 @@ def synthetic_rate(backbone: str, batch: int, size: int, steps: int, tmp: Path) 
     import torch
 
     from benchmarks.trainer_bench import fixed_batch
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 
@@ -81,7 +81,7 @@ def stream_rate(
     """(images/s, fraction of step time waiting, the generators' busy cores) trained from
     ``n_gen`` local generators (the default filter)."""
     from orchestration.processes import spawn_generators, stop
-    from trainer.data import StreamSource
+    from trainer.data.stream import StreamSource
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 

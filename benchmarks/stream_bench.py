@@ -10,7 +10,7 @@ rank takes them. The rank is the trainer's own ``StreamSource`` (its receive thr
 decodes every frame, checks its camera and makes the batch's tensors) and a main thread
 that takes batches with ``next()`` and does nothing else, so what it measures is what the
 receive path can deliver to a step. For each transport (tcp on loopback, ZeroMQ's ipc), each
-way of making the tensors (``trainer.data.RECEIVE``: ``copy``, the path before issue 37;
+way of making the tensors (``trainer.data.stream.RECEIVE``: ``copy``, the path before issue 37;
 ``view``, the message's own memory) and each number of senders, over ``--seconds`` after a
 warm-up, in alternating rounds:
 
@@ -95,7 +95,7 @@ def measure(
 ) -> dict[str, float]:
     """One configuration: what the rank received in ``seconds`` after a warm-up, the senders
     unpaced or, with ``paced``, sending that many crops a second together."""
-    from trainer.data import StreamSource
+    from trainer.data.stream import StreamSource
 
     addr = (
         "tcp://127.0.0.1:0"

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks import record  # noqa: E402
 from benchmarks.record import table  # noqa: E402
 from protocols import Batch, BatchHeader, Camera, Pose, SampleInfo, poses_array  # noqa: E402
-from trainer.data import LocalSource, StreamSource  # noqa: E402
+from trainer.data.stream import LocalSource, StreamSource  # noqa: E402
 from trainer.nets.models import ModelConfig  # noqa: E402
 from trainer.train import TrainConfig, Trainer, make_optimizer  # noqa: E402
 

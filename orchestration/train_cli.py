@@ -40,7 +40,7 @@ if TYPE_CHECKING:  # torch loads only once the command line is known to be good
     import numpy as np
     import torch
 
-    from trainer.posed import PosedSet
+    from trainer.data.posed import PosedSet
 
 log = logging.getLogger("hinted.trainer")
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -112,7 +112,7 @@ def eval_set(
     import numpy as np
     import torch
 
-    from trainer.data import request_eval_set
+    from trainer.data.stream import request_eval_set
 
     gone = exited(procs[:1], "the local render server") if procs else None
     b = request_eval_set(
@@ -128,7 +128,7 @@ def posed_train(s: TrainerSettings, rank: int, world: int) -> tuple[Any, Any]:
     """The ``--dataset``'s training source for this rank, and its evaluation set (the test
     split, ``--eval-count`` of it drawn with ``--eval-seed``) or None."""
     from protocols import Split
-    from trainer.posed import PosedSource, has_test_split, preprocess_for, read_dataset
+    from trainer.data.posed import PosedSource, has_test_split, preprocess_for, read_dataset
 
     assert s.dataset is not None
     train = read_dataset(s.dataset, Split.train)
@@ -162,7 +162,7 @@ def _check_start(s: TrainerSettings, kind: str) -> None:
 def posed_test(s: TrainerSettings) -> PosedSet:
     """The ``--dataset``'s test split: ``--eval-count`` of it, drawn with ``--eval-seed``."""
     from protocols import Split
-    from trainer.posed import read_dataset
+    from trainer.data.posed import read_dataset
 
     assert s.dataset is not None
     test = read_dataset(s.dataset, Split.test).sample(s.eval_count, s.eval_seed)
@@ -175,7 +175,7 @@ def posed_eval(
 ) -> tuple[torch.Tensor, np.ndarray, list[str]]:
     """The ``--dataset``'s test split (``posed_test``, or ``test``): images centre-cropped,
     poses, scene ids."""
-    from trainer.posed import load_eval_set, preprocess_for
+    from trainer.data.posed import load_eval_set, preprocess_for
 
     test = posed_test(s) if test is None else test
     pre = preprocess_for(test, s.image_size, s.resize, train=False)
@@ -190,7 +190,7 @@ def footprints(
     scene with most of them, from the render server's overview. A plot that cannot be drawn
     (no overview) is a warning, not a failed evaluation."""
     from orchestration.experiment.plots import draw_footprints
-    from trainer.data import request_overview
+    from trainer.data.stream import request_overview
     from trainer.errors import TrainerError
 
     scene = max(set(scenes), key=lambda x: (scenes.count(x), x))
@@ -218,7 +218,7 @@ def _train(s: TrainerSettings) -> int:
     import torch
     import torch.distributed as dist
 
-    from trainer.data import StreamSource, offset_port
+    from trainer.data.stream import StreamSource, offset_port
     from trainer.errors import Interrupted, TrainerError
     from trainer.nets.checkpoint import CHECKPOINT
     from trainer.train import Trainer
@@ -389,12 +389,12 @@ def _evaluate(
 
     from protocols import Split
     from protocols.predictions import NAME_6DOF, TRAJECTORIES
+    from trainer.data.image_index import write_image_index
+    from trainer.data.posed import read_dataset
     from trainer.errors import TrainerError
     from trainer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
-    from trainer.image_index import write_image_index
     from trainer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
     from trainer.nets.checkpoint import model_from_checkpoint
-    from trainer.posed import read_dataset
     from trainer.predictions import (
         prediction_rows,
         prediction_rows_6dof,

@@ -1,7 +1,7 @@
 """The images of a 6-DoF run (``images.json`` and ``thumbs/`` beside ``predictions_6dof.csv``):
 what the viewer shows of a posed-image evaluation, read with the standard library only.
 
-``hinted-eval --out`` on a posed-image set (trainer/posed.py) writes it; the generator's
+``hinted-eval --out`` on a posed-image set (trainer/data/posed.py) writes it; the generator's
 viewer reads it, without importing the trainer or opening the dataset (which may live on
 another machine, and whose paths a request must never name). The index says:
 

@@ -42,7 +42,7 @@ OPTIONAL = [
     "extra",
 ]
 NAME = "predictions.csv"
-# 6-DoF results (posed images: position and unit quaternion, trainer/posed.py) have their own
+# 6-DoF results (posed images: position and unit quaternion, trainer/data/posed.py) have their own
 # file and columns, so that every reader of predictions.csv keeps reading aerial rows only
 FIELDS_6DOF = ["seed", "model", "start", "index", "scene", "x", "y", "z", "qw", "qx", "qy", "qz",
                "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",

@@ -141,7 +141,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from generator.scenes.sources import SceneSource
     from generator.serve.batches import BatchMaker, batch_seeds
     from protocols import Batch, Camera, decode_batch, encode_batch
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 

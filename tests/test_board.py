@@ -47,7 +47,7 @@ def test_training_writes_the_board(tmp_path: Path) -> None:
     pytest.importorskip("tensorboard", reason="pip install tensorboard (the dev extra)")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.hints import RefineConfig
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer

@@ -98,7 +98,7 @@ def test_the_trainer_imports_and_runs_without_the_generator() -> None:
         for m in {[m for m in modules("trainer") + modules("orchestration") + modules("protocols") if m not in SERVED]!r}:
             importlib.import_module(m)
         import torch
-        from trainer.data import BatchDataset, BatchSource, LocalSource
+        from trainer.data.stream import BatchDataset, BatchSource, LocalSource
         from trainer.train import TrainConfig
         from orchestration.experiment.cli import main
         assert main(["table", "results/oscd-pisa", "--check"]) == 0

@@ -19,7 +19,7 @@ from orchestration.experiment.config import ExperimentConfig
 from protocols import Batch, BatchHeader, Camera, SampleInfo
 from protocols.settings import load
 from trainer.config import GROUPS, DataSource, RunFields, TrainConfig, upgrade
-from trainer.data import LocalSource
+from trainer.data.stream import LocalSource
 from trainer.nets.checkpoint import model_from_checkpoint
 from trainer.settings import TrainerSettings
 from trainer.train import Trainer

@@ -22,7 +22,7 @@ from orchestration.farm import main as farm_main
 from protocols import Camera, Split
 from protocols.curve import CurveError, create_keys, load_keys, start_authenticator
 from tests.conftest import small_region
-from trainer.data import StreamSource, request_eval_set
+from trainer.data.stream import StreamSource, request_eval_set
 from trainer.errors import NoDataError
 
 CAMERA = Camera(width=32, height=32)

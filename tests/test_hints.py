@@ -96,7 +96,7 @@ def test_inference_matched_hints_include_the_far_off_ones_inference_meets() -> N
 
 def test_training_with_self_hints_runs_and_records_the_option(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from protocols import Batch, BatchHeader, Camera, SampleInfo
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.nets.checkpoint import load_checkpoint
     from trainer.train import TrainConfig, Trainer
 

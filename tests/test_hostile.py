@@ -38,7 +38,7 @@ from protocols import (
     encode_request,
 )
 from tests.conftest import small_region
-from trainer.data import LocalSource, StreamSource
+from trainer.data.stream import LocalSource, StreamSource
 from trainer.errors import CheckpointError, DivergedError, NoDataError
 from trainer.hints import RefineConfig
 from trainer.nets.checkpoint import CHECKPOINT, load_checkpoint
@@ -712,7 +712,7 @@ def test_frames_over_the_size_limit_are_counted_and_the_timeout_says_why(tmp_pat
     nothing else ends with a message that says how many frames arrived and why they were
     refused, not that no generator sent anything. (Spaced so that each goes out on its own
     connection, ZeroMQ's reconnect after the drop before it: one queued behind an oversize
-    part on the same connection is lost with it, trainer/data.py says why.)"""
+    part on the same connection is lost with it, trainer/data/stream.py says why.)"""
     with _stream(linger_ms=0, timeout_s=6, max_message_mib=0.01) as (_, src, push):
         big = parts(batch(0))  # 24 KiB of images: over 0.01 MiB
         for _ in range(8):
@@ -866,9 +866,9 @@ def test_a_connection_closed_before_the_source_looked_is_judged_by_its_frames(
     counted as ``too-large``: its frames are still read after ZeroMQ says it closed. One
     whose first frame was over the limit left nothing and is counted (CI once counted the
     first kind, which failed tests/test_trainer_stream.py)."""
-    import trainer.data
+    import trainer.data.stream
 
-    monkeypatch.setattr(trainer.data, "_duplicate", lambda fd: None)  # every race lost
+    monkeypatch.setattr(trainer.data.stream, "_duplicate", lambda fd: None)  # every race lost
     with _stream(timeout_s=20, max_message_mib=1, hold_for_camera=True) as (ctx, src, push):
         # frames wait unread while the source holds for its camera; its events do not
         quick = ctx.socket(zmq.PUSH)

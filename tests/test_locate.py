@@ -28,7 +28,7 @@ from orchestration.locate_api import create_app
 from orchestration.locate_cli import main
 from protocols import Batch, Camera, decode_batch, encode_batch
 from tests.conftest import write_fake_tile
-from trainer.data import LocalSource
+from trainer.data.stream import LocalSource
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
 from trainer.hints import RefineConfig
 from trainer.locate import Locator, decode_frame

@@ -1,4 +1,4 @@
-"""Posed image folders (trainer/posed.py): the three layouts parsed exactly, every bad input a
+"""Posed image folders (trainer/data/posed.py): the three layouts parsed exactly, every bad input a
 one-line error naming its file and line, epochs that resume exactly mid-epoch, and a short
 training on aerial frames rendered from the fake tile that beats the mean pose."""
 
@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from protocols import Split
-from trainer.posed import (
+from trainer.data.posed import (
     DatasetError,
     PosedSource,
     Preprocess,

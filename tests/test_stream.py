@@ -202,7 +202,7 @@ def test_render_server_draws_a_fixed_evaluation_set_from_test_scenes(
 
 def test_render_server_sends_a_scene_overview_spanning_its_bounds(region: Region, server) -> None:  # type: ignore[no-untyped-def]
     from generator.render.renderer import overview
-    from trainer.data import request_overview
+    from trainer.data.stream import request_overview
 
     _, srv = server
     scene = region.scenes[1]

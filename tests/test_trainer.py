@@ -224,7 +224,7 @@ def _cfg(steps: int, **kw: object):  # type: ignore[no-untyped-def]
 
 
 def test_cpu_smoke_training_lowers_the_loss(fake_source, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.train import Trainer
 
     _, make = fake_source
@@ -250,7 +250,7 @@ def test_bfloat16_on_a_cpu_autocasts_keeps_the_output_in_float32_and_is_recorded
     steps of 1/64), and the checkpoint records the setting, so a resume keeps it. No loss
     bound: how well emulated bfloat16 kernels learn in 150 steps depends on the CPU (the
     float32 learning check is test_cpu_smoke_training_lowers_the_loss)."""
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.nets.models import PoseNet
     from trainer.train import Trainer
 
@@ -355,7 +355,7 @@ def test_auto_precision_picks_bfloat16_only_where_the_cpu_has_it(
 def test_resume_gives_identical_parameters_and_the_same_next_batch(
     fake_source, tmp_path: Path
 ) -> None:  # type: ignore[no-untyped-def]
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.train import Trainer
 
     _, make = fake_source
@@ -382,7 +382,7 @@ def test_hinted_eval_on_a_checkpoint(
     from generator.serve.stream import RenderServer, SocketOptions
     from orchestration.train_cli import eval_main
     from protocols import Camera, Split
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.train import Trainer
 
     region, make = fake_source
@@ -475,7 +475,7 @@ def test_a_checkpoint_that_would_run_code_is_refused(tmp_path: Path) -> None:
 def test_the_dataset_adapter_feeds_a_loop_of_ones_own(fake_source) -> None:  # type: ignore[no-untyped-def]
     from torch.utils.data import DataLoader
 
-    from trainer.data import BatchDataset, BatchSource, LocalSource
+    from trainer.data.stream import BatchDataset, BatchSource, LocalSource
 
     _, make = fake_source
     source = LocalSource(make)
@@ -611,7 +611,7 @@ def test_the_progress_bar_shows_what_is_left_the_rate_and_the_loss(
     import re
     import sys
 
-    from trainer.data import LocalSource
+    from trainer.data.stream import LocalSource
     from trainer.train import Trainer
 
     _, make = fake_source

@@ -13,7 +13,7 @@ from generator.scenes.synthetic import DEFAULT_DATES, SyntheticConfig, synthetic
 from generator.serve.batches import BatchMaker
 from generator.serve.stream import SampleStream, SocketOptions
 from protocols import Camera, Split
-from trainer.data import StreamSource
+from trainer.data.stream import StreamSource
 from trainer.errors import NoDataError
 
 
@@ -79,7 +79,7 @@ def test_receive_modes_view_the_message_copy_it_or_refuse() -> None:
     import numpy as np
 
     from protocols import decode_batch
-    from trainer.data import to_train_batch
+    from trainer.data.stream import to_train_batch
     from trainer.errors import TrainerError
 
     parts = _one_batch_parts()
@@ -142,7 +142,7 @@ def test_local_generators_reach_a_tcp_source_over_its_private_ipc_endpoint() -> 
 
 
 def test_offset_port_gives_each_rank_its_stream() -> None:
-    from trainer.data import offset_port
+    from trainer.data.stream import offset_port
     from trainer.errors import TrainerError
 
     assert offset_port("tcp://10.0.0.5:5555", 0) == "tcp://10.0.0.5:5555"

@@ -82,8 +82,8 @@ def six_dof_runs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_6dof_evaluation_writes_an_index_of_its_images_and_their_nearest_training_ones(
     six_dof_runs: Path,
 ) -> None:
-    from trainer.image_index import nearest_training
-    from trainer.posed import quaternion_angle_deg
+    from trainer.data.image_index import nearest_training
+    from trainer.data.posed import quaternion_angle_deg
 
     folder = six_dof_runs / "plane"
     doc = read_index(folder)

@@ -240,7 +240,7 @@ class DataSource(Frozen):
 
     dataset: str | None = Field(
         None,
-        description="posed images instead of the stream (trainer/posed.py): cambridge:PATH, "
+        description="posed images instead of the stream (trainer/data/posed.py): cambridge:PATH, "
         "sevenscenes:PATH or folder:PATH (train.csv, test.csv); the train split trains, the "
         "test split is the evaluation set. Aerial poses (x, y, altitude, yaw) or 6-DoF ones "
         "(position and quaternion): the model predicts the data's kind",

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from protocols import Augmentation, Camera
 from trainer.board import log_crops, log_row, open_board
 from trainer.config import DataSource, RefineConfig, TrainConfig
-from trainer.data import BatchSource, TrainBatch, collect_poses
+from trainer.data.stream import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
 from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
 from trainer.hints import SelfHintPlan, hint_targets, noisy_hints, plan_self_hints, self_hints

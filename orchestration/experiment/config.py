@@ -85,7 +85,7 @@ class ModelSpec(HintNoise, SelfHints, Head):
 
 class DatasetSection(BaseModel):
     """``dataset:``: posed images instead of the generators (``hinted-train --dataset``,
-    ``trainer/posed.py``): the train split trains every row, the test split is the test set."""
+    ``trainer/data/posed.py``): the train split trains every row, the test split is the test set."""
 
     model_config = ConfigDict(extra="forbid")
 

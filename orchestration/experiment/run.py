@@ -50,7 +50,8 @@ from orchestration.experiment.results import (
 from orchestration.processes import any_exited, free_port, generator_flags, spawn_generators, stop
 from protocols import Split
 from trainer.config import RefineConfig
-from trainer.data import StreamSource, request_eval_set, request_overview
+from trainer.data.posed import PosedSet, PosedSource
+from trainer.data.stream import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
 from trainer.evaluate import (
     EvalResult,
@@ -60,7 +61,6 @@ from trainer.evaluate import (
     trivial_baseline,
 )
 from trainer.modes import add_mode_columns
-from trainer.posed import PosedSet, PosedSource
 from trainer.predictions import predictions_in, read_predictions, rows_of
 from trainer.train import Trainer
 
@@ -116,7 +116,7 @@ class Runner:
         self.extra: EvalSet | None = None
         self.extra_modes: list[tuple[tuple[float, float], ...]] = []
         if cfg.dataset is not None:
-            from trainer.posed import has_test_split, read_dataset
+            from trainer.data.posed import has_test_split, read_dataset
 
             if not has_test_split(cfg.dataset.path):
                 raise TrainerError(
@@ -188,7 +188,7 @@ class Runner:
         of its training ones, which are seen in training, not held out) drawn with
         ``eval_seed``, all where fewer, centre-cropped."""
         if split not in self.posed:
-            from trainer.posed import load_eval_set, preprocess_for, read_dataset
+            from trainer.data.posed import load_eval_set, preprocess_for, read_dataset
 
             d = self.cfg.dataset
             assert d is not None
@@ -328,7 +328,7 @@ class Runner:
         if d is None:
             source = StreamSource(self.stream, timeout_s=self.cfg.timeout, gone=self.watch)
             return source, {"stream_address": self.stream, "eval_address": self.reply}
-        from trainer.posed import preprocess_for
+        from trainer.data.posed import preprocess_for
 
         train = self.train_set
         assert train is not None
@@ -528,7 +528,7 @@ class Runner:
         write_results(self.out, cfg, rows, runs)
         test = self.posed_data.get(Split.test)
         if self.kind == "6dof" and test is not None and self.train_set is not None:
-            from trainer.image_index import write_image_index
+            from trainer.data.image_index import write_image_index
 
             assert cfg.dataset is not None
             layout = cfg.dataset.path.partition(":")[0]

@@ -15,7 +15,7 @@ planar and altitude spread of the training poses, from the whitening), and s_q
 at log(sqrt(2)), the error of a random heading. In whitened units every error
 starts near 1 and the s start at 0.
 
-6-DoF poses (x, y, z and a unit quaternion q, trainer/posed.py): the paper's terrestrial
+6-DoF poses (x, y, z and a unit quaternion q, trainer/data/posed.py): the paper's terrestrial
 loss, |x - x^| exp(-s_x) + s_x + |q - q^/|q^|| exp(-s_q) + s_q with x in 3-D and the
 predicted quaternion normalised; s_x starts at the log of the position's rms spread and s_q
 at that of the quaternion's. There is no altitude term: s_z stays 0 and is not trained

@@ -24,7 +24,7 @@ from protocols import from_targets, to_targets
 BLOCKS = ((0, 1), (2,), (3, 4))
 POSE_DIM = 5
 MIN_POSES = 10_000
-# 6-DoF poses (trainer/posed.py: x, y, z and a unit quaternion w, x, y, z with its first
+# 6-DoF poses (trainer/data/posed.py: x, y, z and a unit quaternion w, x, y, z with its first
 # non-zero component positive) are their own targets, whitened as (x, y, z) and the quaternion
 BLOCKS_6DOF = ((0, 1, 2), (3, 4, 5, 6))
 POSE_DIM_6DOF = 7

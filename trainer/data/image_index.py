@@ -20,7 +20,7 @@ import numpy.typing as npt
 from PIL import Image
 
 from protocols.posed_images import MAX_POSITIONS, NAME, ROTATION_OF, THUMB_PX, thumb_path
-from trainer.posed import PosedSet, quaternion_angle_deg
+from trainer.data.posed import PosedSet, quaternion_angle_deg
 
 log = logging.getLogger("hinted.posed")
 

@@ -48,7 +48,7 @@ from PIL import Image
 from torch.utils.data import DataLoader, Dataset
 
 from protocols import Split
-from trainer.data import TrainBatch
+from trainer.data.stream import TrainBatch
 from trainer.errors import TrainerError
 
 log = logging.getLogger("hinted.posed")
