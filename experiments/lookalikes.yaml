@@ -1,7 +1,7 @@
 # Issue 26's first many-valued experiment: the synthetic region at 10 km (1024 px) with three
 # exact copies of one 4 km patch, terrain and all, their centres 5.12 km apart (about 1.7
 # whitened units of x or y); at 300-600 m 148 of the 500 test samples' footprints lie inside
-# a copy, so their truth has three modes (trainer/modes.py; the tables' "Many-valued truth"
+# a copy, so their truth has three modes (trainer/infer/modes.py; the tables' "Many-valued truth"
 # part). (A first try at 20 km, 2048 px, with 8 km copies: PoseNet2's median test error was
 # still 6.9 km at step 1,000, so the region was made smaller to be learnable in this budget.)
 # PoseNet2 against the Hinted Residual at the paper's hint noise (0.2) and at 0.5 and 1, all

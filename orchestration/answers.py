@@ -9,7 +9,7 @@ import math
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from trainer.locate import Location
+    from trainer.infer.locate import Location
 
 log = logging.getLogger("hinted.locate")
 

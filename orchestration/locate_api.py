@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from orchestration.answers import answer, projected
 from protocols.serving import Refusal, RequestLimits, ServerLimits, document_limits
 from trainer.errors import FixError, ImageError, ImageTooLargeError, NotAnImageError
-from trainer.locate import Fix, Locator, decode_frame
+from trainer.infer.locate import Fix, Locator, decode_frame
 
 
 class LocatedPose(BaseModel):
@@ -77,7 +77,7 @@ def serve_limits(per_client: int = 8) -> ServerLimits:
     once), 8 requests processed at once (inference runs one frame at a time anyway) and
     ``per_client`` per client address, a minute for a body (64 MiB at about 1 MiB/s) which
     must keep 8 KiB/s after its first 5 s, 10 s for headers."""
-    from trainer.locate import MAX_IMAGE_BYTES  # read when called: tests lower it
+    from trainer.infer.locate import MAX_IMAGE_BYTES  # read when called: tests lower it
 
     cap = MAX_IMAGE_BYTES
     return ServerLimits(

@@ -8,7 +8,7 @@ with latitude and longitude where the CRS is known (recorded in the checkpoint, 
 ``--crs``) and rasterio can transform it; hinted models add their other hypotheses. The
 footprint is written as GeoJSON (RFC 7946 longitude/latitude where the CRS is known,
 otherwise the CRS's own metres under a named ``crs`` member). The input's assumptions
-are in ``trainer/locate.py``.
+are in ``trainer/infer/locate.py``.
 
 This lives in the orchestration layer: the generator and its image stay free of torch.
 """
@@ -126,7 +126,7 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
 
     from orchestration.answers import projected
     from trainer.errors import TrainerError
-    from trainer.locate import Fix, Locator, decode_frame
+    from trainer.infer.locate import Fix, Locator, decode_frame
 
     if not args.checkpoint.is_file():
         raise OrchestrationError(

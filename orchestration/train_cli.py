@@ -316,7 +316,7 @@ def _train(s: TrainerSettings) -> int:
 def _run(trainer: Any, cfg: Any, got: list[int], rejected: Mapping[str, int]) -> int:
     """Train, then evaluate; OUT/train_summary.json either way. 128 + the signal when one
     stopped it (the checkpoint is saved)."""
-    from trainer.evaluate import fmt
+    from trainer.infer.evaluate import fmt
 
     t = time.perf_counter()
     trainer.train()
@@ -392,15 +392,15 @@ def _evaluate(
     from trainer.data.image_index import write_image_index
     from trainer.data.posed import read_dataset
     from trainer.errors import TrainerError
-    from trainer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
-    from trainer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
-    from trainer.nets.checkpoint import model_from_checkpoint
-    from trainer.predictions import (
+    from trainer.infer.evaluate import evaluate, fix_result, plot, table, trivial_baseline
+    from trainer.infer.modes import MODE_RADIUS_M, add_mode_columns, many_valued, mode_table
+    from trainer.infer.predictions import (
         prediction_rows,
         prediction_rows_6dof,
         write_predictions,
         write_trajectories,
     )
+    from trainer.nets.checkpoint import model_from_checkpoint
 
     if s.threads is not None:
         torch.set_num_threads(s.threads)

@@ -1,7 +1,7 @@
 """The per-sample predictions file (``predictions.csv``, or ``.csv.gz``): its columns, and
 reading it back with the standard library only.
 
-``trainer/predictions.py`` writes it (``hinted-eval --out``, ``hinted-experiment``); the
+``trainer/infer/predictions.py`` writes it (``hinted-eval --out``, ``hinted-experiment``); the
 generator's viewer reads it to draw a run's results. One row per (image, first hint):
 which run (seed, model, start), the sample (index, scene, true pose), the prediction in
 target form (``pred_cos``/``pred_sin`` as the network gave them), its errors and the
@@ -23,7 +23,7 @@ FIELDS = ["seed", "model", "start", "index", "scene", "x", "y", "altitude", "yaw
 # written by a multi-hint evaluation with a choice rule (hinted-eval --choose), blank
 # otherwise; readers need only FIELDS: "top" is up to three hypotheses, "; "-separated,
 # each "x y altitude heading_deg support"; where the evaluation set knows a many-valued truth
-# (look-alike places, trainer/modes.py): the sample's modes, the error to the nearest and
+# (look-alike places, trainer/infer/modes.py): the sample's modes, the error to the nearest and
 # the distance from their centroid, and with a choice rule the fraction of its modes that
 # a hypothesis reaches and the best hypothesis' error to the nearest mode, and the same of
 # every one of the K answers ("mode_recall_k", "best_answer_m"); "extra" 1 marks a

@@ -162,7 +162,7 @@ def test_every_localize_answer_is_one_its_openapi_document_promises(
     found an undocumented 415, and no request body at all)."""
     from orchestration.locate_api import create_app as locate_app
     from orchestration.locate_api import serve_limits
-    from trainer.locate import Locator
+    from trainer.infer.locate import Locator
 
     limits = serve_limits()
     app = locate_app(Locator(tiny_checkpoint, device="cpu"), "EPSG:32632", limits)

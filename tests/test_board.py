@@ -48,7 +48,7 @@ def test_training_writes_the_board(tmp_path: Path) -> None:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from trainer.data.stream import LocalSource
-    from trainer.hints import RefineConfig
+    from trainer.infer.hints import RefineConfig
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 

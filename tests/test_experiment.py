@@ -310,7 +310,7 @@ def test_hinted_rows_are_also_evaluated_from_several_hints_by_each_rule(
 ) -> None:
     """multi_hints K: each hinted row gets one row per rule of multi_choose, on the uninformed
     starts, with the hypotheses kept per image; PoseNet2 (no hint) gets none."""
-    from trainer.predictions import read_predictions
+    from trainer.infer.predictions import read_predictions
 
     monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
     tiny = {
@@ -448,7 +448,7 @@ def test_extra_many_valued_samples_prior_rows_and_cloudy_sets_go_where_they_belo
     the many-valued tables, never in the all-sample ones. multi_choose prior runs on the
     informed starts; cloudy row sets hold the clear sets' samples under clouds."""
     from orchestration.experiment.tables import summarize, summarize_modes
-    from trainer.predictions import read_predictions
+    from trainer.infer.predictions import read_predictions
 
     monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
     tiny = {

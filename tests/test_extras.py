@@ -135,7 +135,7 @@ def test_the_trainer_extra_alone_trains_evaluates_and_names_the_missing_extras(
         from torch.utils.data import DataLoader
         from protocols import Batch, BatchHeader, Camera, SampleInfo
         from trainer.data.stream import BatchDataset, LocalSource
-        from trainer.hints import RefineConfig
+        from trainer.infer.hints import RefineConfig
         from trainer.nets.models import ModelConfig
         from trainer.train import TrainConfig, Trainer
 

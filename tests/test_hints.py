@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from trainer.hints import (
+from trainer.infer.hints import (
     HintNoise,
     RefineConfig,
     SelfHints,
@@ -174,7 +174,7 @@ def test_eight_first_hints_recall_both_hills_of_the_trained_toy() -> None:
     right over a landmark have both hills as modes; refined from K = 8 unit-normal first
     hints, the answers reach both within 0.3 (a tenth of the hills' spacing) for more
     than 90 % of the modes, and the best of the eight is on a hill for every view."""
-    from trainer.modes import recall_and_best
+    from trainer.infer.modes import recall_and_best
 
     model, w = hills_model()
     _, finals = refined_from_random_starts(model, w, n=200, k=8, seed=5, max_iter=50)
@@ -244,8 +244,8 @@ def test_hypotheses_group_answers_within_the_radius() -> None:
 
 
 def test_a_multi_hint_evaluation_answers_once_per_image_with_its_hypotheses(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from trainer.evaluate import evaluate
-    from trainer.predictions import prediction_rows, read_predictions, write_predictions
+    from trainer.infer.evaluate import evaluate
+    from trainer.infer.predictions import prediction_rows, read_predictions, write_predictions
 
     rng = np.random.default_rng(0)
     poses = np.column_stack(
@@ -340,7 +340,7 @@ def test_the_prior_rule_picks_the_hypothesis_the_fix_makes_likely() -> None:
     """Views over a landmark both hills explain: the consensus takes the better supported
     hill; a fix near the other hill makes the prior rule take that one, and orders the
     hypotheses by its weight."""
-    from trainer.hints import Prior
+    from trainer.infer.hints import Prior
 
     model, w = hills_model()
     obs, finals = refined_from_random_starts(model, w, n=40, k=16, seed=3, max_iter=50)

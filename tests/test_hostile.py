@@ -40,7 +40,7 @@ from protocols import (
 from tests.conftest import small_region
 from trainer.data.stream import LocalSource, StreamSource
 from trainer.errors import CheckpointError, DivergedError, NoDataError
-from trainer.hints import RefineConfig
+from trainer.infer.hints import RefineConfig
 from trainer.nets.checkpoint import CHECKPOINT, load_checkpoint
 from trainer.nets.models import ModelConfig
 from trainer.train import TrainConfig, Trainer

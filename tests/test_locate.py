@@ -30,8 +30,8 @@ from protocols import Batch, Camera, decode_batch, encode_batch
 from tests.conftest import write_fake_tile
 from trainer.data.stream import LocalSource
 from trainer.errors import ImageError, ImageTooLargeError, NotAnImageError
-from trainer.hints import RefineConfig
-from trainer.locate import Locator, decode_frame
+from trainer.infer.hints import RefineConfig
+from trainer.infer.locate import Locator, decode_frame
 from trainer.nets.models import ModelConfig
 from trainer.train import TrainConfig, Trainer
 
@@ -294,7 +294,7 @@ def test_the_command_prints_the_pose_and_writes_geojson(
 def test_post_localize_answers_and_refuses_bad_uploads(
     trained: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import trainer.locate
+    import trainer.infer.locate
 
     loc = Locator(trained["runs"]["posenet2"])
     client = TestClient(create_app(loc, loc.crs))
@@ -323,7 +323,7 @@ def test_post_localize_answers_and_refuses_bad_uploads(
     assert client.get("/health").json()["model"] == "posenet2"
     # still answering after all that
     assert client.post("/localize", content=png(images[0])).status_code == 200
-    monkeypatch.setattr(trainer.locate, "MAX_IMAGE_BYTES", 1000)
+    monkeypatch.setattr(trainer.infer.locate, "MAX_IMAGE_BYTES", 1000)
     small = TestClient(create_app(loc, loc.crs))
     r = small.post("/localize", content=b"\0" * 5000)
     assert r.status_code == 413 and "limit" in r.json()["detail"]
@@ -364,7 +364,7 @@ def test_a_fix_draws_the_hints_weighs_the_hypotheses_and_is_refused_outside_the_
     trained: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from trainer.errors import FixError
-    from trainer.locate import Fix
+    from trainer.infer.locate import Fix
 
     loc = Locator(trained["runs"]["hinted_residual"], hints=12)
     images, truth = _crops(trained["region"], trained["maker"], 1)

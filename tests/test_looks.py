@@ -286,7 +286,7 @@ def test_the_preview_shows_what_training_sees(region: Region) -> None:
 
 def test_a_checkpoint_says_what_its_crops_went_through(region: Region, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from trainer.data.stream import LocalSource
-    from trainer.hints import RefineConfig
+    from trainer.infer.hints import RefineConfig
     from trainer.nets.checkpoint import CHECKPOINT, load_checkpoint
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer

@@ -1,6 +1,6 @@
 """A many-valued truth known by construction (issue 26, first part): the synthetic region's
 look-alike patches recorded in its scene descriptor, each evaluation sample's modes, and
-the errors against them (trainer/modes.py)."""
+the errors against them (trainer/infer/modes.py)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from generator.scenes.synthetic import (
 )
 from generator.serve.batches import BatchMaker
 from protocols import Camera, Lookalikes, Pose, modes_of
-from trainer.modes import mode_errors, recall_and_best
+from trainer.infer.modes import mode_errors, recall_and_best
 
 CAM = Camera(width=64, height=64)
 CFG = SyntheticConfig(size=1024, lookalike_px=320, n_towns=1, dates=DEFAULT_DATES[2:3])
@@ -190,8 +190,8 @@ def test_a_sample_s_modes_travel_in_the_header_and_a_one_valued_one_stays_as_it_
 
 def test_hinted_eval_s_table_of_the_many_valued_samples() -> None:
     from protocols import to_targets
-    from trainer.evaluate import EvalResult, errors, trivial_baseline
-    from trainer.modes import mode_table
+    from trainer.infer.evaluate import EvalResult, errors, trivial_baseline
+    from trainer.infer.modes import mode_table
 
     poses = np.array([[0.0, 0.0, 500.0, 0.0], [5000.0, 0.0, 500.0, 0.0], [90.0, 0.0, 500.0, 0.0]])
     modes = [((0.0, 0.0), (1000.0, 0.0)), (), ((90.0, 0.0), (1090.0, 0.0))]
@@ -221,7 +221,7 @@ def test_an_experiment_on_a_many_valued_region_tables_its_modes(
     import yaml
 
     from orchestration.experiment.cli import main
-    from trainer.predictions import read_predictions
+    from trainer.infer.predictions import read_predictions
 
     monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
     config = {

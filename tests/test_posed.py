@@ -352,7 +352,7 @@ def test_a_short_training_on_an_aerial_folder_beats_the_mean_pose(
 ) -> None:
     """Trained on through PosedSource, evaluated on the held-out frames."""
     from trainer.config import ModelConfig
-    from trainer.evaluate import mean_target, trivial_baseline
+    from trainer.infer.evaluate import mean_target, trivial_baseline
     from trainer.train import TrainConfig, Trainer
 
     train = read_dataset(f"folder:{aerial_frames}", Split.train)
@@ -546,7 +546,7 @@ def test_a_6dof_model_learns_a_generated_scene_and_is_evaluated_in_the_papers_te
         assert model[key] < 0.5 * base[key], (model, base)
     assert (out / "error_distributions.png").is_file()
     from trainer.errors import CheckpointError
-    from trainer.locate import Locator
+    from trainer.infer.locate import Locator
 
     with pytest.raises(CheckpointError, match=r"a 6dof model .* localizes no aerial frame"):
         Locator(run / "checkpoint.pt")
@@ -615,7 +615,7 @@ def test_hinted_experiment_runs_a_6dof_dataset_with_the_papers_numbers_as_refere
     from orchestration.experiment.cli import main
     from orchestration.experiment.tables import summarize
     from protocols.predictions import FIELDS_6DOF, NAME, NAME_6DOF
-    from trainer.predictions import read_predictions
+    from trainer.infer.predictions import read_predictions
 
     root = plane_scene(tmp_path / "Plane", n_train=200, n_test=48)
     config, out = tmp_path / "plane.yaml", tmp_path / "out"

@@ -38,7 +38,7 @@ from orchestration.locate_api import serve_limits
 from protocols import Camera
 from protocols.serving import RequestLimits, ServerLimits
 from tests.test_serving import serve
-from trainer.locate import Locator
+from trainer.infer.locate import Locator
 
 CAM = Camera(width=32, height=32)
 ALT = (120.0, 200.0)

@@ -13,7 +13,7 @@ from torch import nn
 
 from generator.render.context import RenderContext
 from trainer.errors import TrainerError
-from trainer.hints import HintNoise, RefineConfig, noisy_hints, refine
+from trainer.infer.hints import HintNoise, RefineConfig, noisy_hints, refine
 from trainer.nets.loss import PoseLoss
 from trainer.nets.models import ModelConfig, PoseNet, mlp
 from trainer.nets.whitening import Whitening, targets
@@ -118,7 +118,7 @@ class Counting(nn.Module):
 
 
 def test_refinement_computes_the_embedding_once() -> None:
-    from trainer.evaluate import evaluate
+    from trainer.infer.evaluate import evaluate
 
     torch.manual_seed(0)
     model = PoseNet(
@@ -425,7 +425,7 @@ def test_hinted_eval_on_a_checkpoint(
         assert "mean pose (trivial)" in text and "hinted_residual" in text
         assert (out / "results.json").exists() and (out / "median_vs_iteration.png").exists()
         # one schema with hinted-experiment's: the mean pose's rows, then the model's
-        from trainer.predictions import FIELDS, read_predictions
+        from trainer.infer.predictions import FIELDS, read_predictions
 
         assert (out / "predictions.csv").read_text().splitlines()[0] == ",".join(FIELDS)
         rows = read_predictions(out / "predictions.csv")
@@ -545,7 +545,7 @@ def test_googlenet_backbone_gives_the_1024_d_embedding_with_transform_input_off(
 
 
 def test_the_table_stays_aligned_whatever_the_names() -> None:
-    from trainer.evaluate import EvalResult, table
+    from trainer.infer.evaluate import EvalResult, table
 
     med = {"lateral_m": 11314.2, "heading_deg": 84.61, "altitude_m": 312.0}
     results = [

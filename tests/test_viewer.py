@@ -341,7 +341,7 @@ def test_the_viewer_in_a_browser(region: Region, tmp_path: Path, served: Any) ->
     from orchestration.locate_api import create_app as locate_app
     from protocols import decode_batch, encode_batch
     from trainer.data.stream import LocalSource
-    from trainer.locate import Locator
+    from trainer.infer.locate import Locator
     from trainer.nets.models import ModelConfig
     from trainer.train import TrainConfig, Trainer
 

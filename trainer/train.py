@@ -33,8 +33,8 @@ from trainer.board import log_crops, log_row, open_board
 from trainer.config import DataSource, RefineConfig, TrainConfig
 from trainer.data.stream import BatchSource, TrainBatch, collect_poses
 from trainer.errors import CheckpointError, DivergedError, Interrupted, TrainerError
-from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
-from trainer.hints import SelfHintPlan, hint_targets, noisy_hints, plan_self_hints, self_hints
+from trainer.infer.evaluate import KEYS, KEYS_6DOF, EvalResult, evaluate
+from trainer.infer.hints import SelfHintPlan, hint_targets, noisy_hints, plan_self_hints, self_hints
 from trainer.nets.checkpoint import CHECKPOINT, from_dict, load_checkpoint
 from trainer.nets.loss import PoseLoss
 from trainer.nets.models import PoseNet

@@ -21,7 +21,7 @@ import numpy as np
 from orchestration.experiment.config import FIX, TRIVIAL, read_config
 from orchestration.experiment.tables import COLUMNS, COLUMNS_6DOF, error_keys, summarize
 from trainer.errors import TrainerError
-from trainer.predictions import predictions_in, read_predictions
+from trainer.infer.predictions import predictions_in, read_predictions
 
 START = "uninformed"  # the test set's uninformed first hint: the table the paper averages
 

@@ -63,7 +63,7 @@ def merge(out: Path, sources: list[Path]) -> str:
         write_results,
     )
     from trainer.errors import TrainerError
-    from trainer.predictions import predictions_in, read_predictions
+    from trainer.infer.predictions import predictions_in, read_predictions
 
     if not sources:
         raise TrainerError("merge: name the --out folders to join after the folder to write")
@@ -100,7 +100,7 @@ def rewrite(out: Path, text: str) -> None:
     from orchestration.experiment.config import read_config
     from orchestration.experiment.results import draw_plots, read_runs, with_curves
     from trainer.errors import TrainerError
-    from trainer.predictions import predictions_in, read_predictions
+    from trainer.infer.predictions import predictions_in, read_predictions
 
     if not (out / "config.yaml").is_file():
         raise TrainerError(f"{out}: no config.yaml; the plots need the config the runs used")
@@ -115,7 +115,7 @@ def altitude_bands(out: Path, edges: list[float]) -> str:
     """``table --by-altitude``: the median errors by altitude band, from the predictions."""
     from orchestration.experiment.results import read_runs
     from orchestration.experiment.tables import by_altitude
-    from trainer.predictions import predictions_in, read_predictions
+    from trainer.infer.predictions import predictions_in, read_predictions
 
     return by_altitude(read_predictions(predictions_in(out)), read_runs(out), edges)
 

@@ -111,7 +111,7 @@ class DatasetSection(BaseModel):
         }  # fmt: skip
 
 
-# the error columns a reference row may give, by pose kind (trainer/evaluate.py)
+# the error columns a reference row may give, by pose kind (trainer/infer/evaluate.py)
 REFERENCE_KEYS = {"lateral_m", "heading_deg", "altitude_m", "position_m", "orientation_deg"}
 
 

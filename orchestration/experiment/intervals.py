@@ -23,7 +23,7 @@ import numpy.typing as npt
 from orchestration.experiment.tables import error_keys
 from protocols.predictions import is_extra
 from trainer.errors import TrainerError
-from trainer.predictions import predictions_in, read_predictions
+from trainer.infer.predictions import predictions_in, read_predictions
 
 RESAMPLES = 2000
 LEVEL = 0.95

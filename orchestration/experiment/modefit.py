@@ -35,7 +35,7 @@ from orchestration.experiment.results import read_overview
 from orchestration.experiment.tables import TITLES
 from protocols import Pose, copy_of
 from trainer.errors import TrainerError
-from trainer.predictions import predictions_in, read_predictions
+from trainer.infer.predictions import predictions_in, read_predictions
 
 F64 = npt.NDArray[np.float64]
 

@@ -13,8 +13,8 @@ import numpy as np
 
 from orchestration.experiment.config import TRIVIAL, ModelSpec
 from protocols import Camera, Overview, footprint_corners, from_targets, poses_from_array
-from trainer.evaluate import KEYS, EvalResult
-from trainer.modes import top_positions
+from trainer.infer.evaluate import KEYS, EvalResult
+from trainer.infer.modes import top_positions
 
 
 def _plt() -> Any:

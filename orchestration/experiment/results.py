@@ -23,8 +23,8 @@ from orchestration.experiment.tables import recompute, summarize
 from protocols import Camera, Overview, OverviewHeader
 from protocols.predictions import is_extra
 from trainer.errors import TrainerError
-from trainer.evaluate import KEYS, KEYS_6DOF, EvalResult, plot
-from trainer.predictions import NAME, NAME_6DOF, SIX_DOF_NAMES, is_6dof, write_predictions
+from trainer.infer.evaluate import KEYS, KEYS_6DOF, EvalResult, plot
+from trainer.infer.predictions import NAME, NAME_6DOF, SIX_DOF_NAMES, is_6dof, write_predictions
 
 log = logging.getLogger("hinted.experiment")
 

@@ -53,15 +53,15 @@ from trainer.config import RefineConfig
 from trainer.data.posed import PosedSet, PosedSource
 from trainer.data.stream import StreamSource, request_eval_set, request_overview
 from trainer.errors import Interrupted, TrainerError
-from trainer.evaluate import (
+from trainer.infer.evaluate import (
     EvalResult,
     evaluate,
     fix_result,
     mean_target,
     trivial_baseline,
 )
-from trainer.modes import add_mode_columns
-from trainer.predictions import predictions_in, read_predictions, rows_of
+from trainer.infer.modes import add_mode_columns
+from trainer.infer.predictions import predictions_in, read_predictions, rows_of
 from trainer.train import Trainer
 
 EvalSet = tuple[torch.Tensor, np.ndarray, list[str]]  # images, poses, scene ids
@@ -109,7 +109,7 @@ class Runner:
         self.posed: dict[Split, EvalSet] = {}
         self.posed_data: dict[Split, PosedSet] = {}  # their images, for the viewer's index
         self.train_set: PosedSet | None = None
-        # each evaluation sample's modes, by split (a many-valued truth: trainer/modes.py)
+        # each evaluation sample's modes, by split (a many-valued truth: trainer/infer/modes.py)
         self.modes: dict[Split, list[tuple[tuple[float, float], ...]]] = {}
         self.cloudy: dict[str, EvalSet] = {}  # the cloudy row sets' samples (cloudy_sets)
         # the many-valued samples drawn beyond the test set (ambiguous_count), their modes

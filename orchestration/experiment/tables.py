@@ -23,8 +23,8 @@ from orchestration.experiment.config import (
 )
 from protocols.predictions import is_extra
 from trainer.errors import TrainerError
-from trainer.evaluate import KEYS, KEYS_6DOF
-from trainer.predictions import predictions_in, read_predictions
+from trainer.infer.evaluate import KEYS, KEYS_6DOF
+from trainer.infer.predictions import predictions_in, read_predictions
 
 BEATS = 0.75  # "clearly beats the mean pose": at most this fraction of its lateral error
 

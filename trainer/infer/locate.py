@@ -12,7 +12,7 @@ What the input is taken to be (the README's "Localize your own frame" says the s
 
 A hinted model answers from several first hints (``hints``, drawn as at evaluation):
 the refined answers are grouped into hypotheses as ``hinted-eval --choose consensus``
-groups them (``trainer.hints.hypotheses``: answers within ``CONSENSUS_RADIUS`` whitened
+groups them (``trainer.infer.hints.hypotheses``: answers within ``CONSENSUS_RADIUS`` whitened
 units agree), each with its support (the fraction of first hints that ended there); the
 best-supported is the answer. PoseNet2 has one answer.
 
@@ -46,7 +46,7 @@ from trainer.errors import (
     ImageTooLargeError,
     NotAnImageError,
 )
-from trainer.hints import Prior, RefineConfig, first_hints, hypotheses, refine
+from trainer.infer.hints import Prior, RefineConfig, first_hints, hypotheses, refine
 from trainer.nets.checkpoint import load_checkpoint, model_from_checkpoint
 from trainer.nets.models import PoseNet
 from trainer.nets.whitening import targets

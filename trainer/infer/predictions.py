@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from protocols.predictions import FIELDS, FIELDS_6DOF, NAME, NAME_6DOF, OPTIONAL, read_rows
 from trainer.errors import TrainerError
-from trainer.evaluate import EvalResult
+from trainer.infer.evaluate import EvalResult
 
 Row = dict[str, Any]
 SIX_DOF_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")  # a 6-DoF row's pose columns

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:
-    from trainer.evaluate import EvalResult
+    from trainer.infer.evaluate import EvalResult
 
 F64 = npt.NDArray[np.float64]
 Modes = Sequence[tuple[float, float]]

@@ -18,7 +18,7 @@ import torch
 
 from protocols import from_targets, heading_error_deg, to_targets
 from protocols.defaults import FIX_NAME, TRIVIAL_NAME
-from trainer.hints import Prior, RefineConfig, choose, draw_fix, first_hints, refine
+from trainer.infer.hints import Prior, RefineConfig, choose, draw_fix, first_hints, refine
 from trainer.nets.models import PoseNet
 
 F64 = npt.NDArray[np.float64]
