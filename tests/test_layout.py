@@ -161,3 +161,56 @@ def test_an_arrow_up_between_rooms_is_found() -> None:
         "generator.render.ladder (render) imports generator.fetch.safe (fetch)",
         "generator.scenes.cache (scenes) imports generator.render.ladder (render)",
     ]
+
+
+# trainer/'s rooms, by concept: the ground (the run's config, errors, settings), then the
+# networks and the data side by side, then inference (which uses the networks), then the
+# training loop and its log on top
+TRAINER_GROUND = {"trainer.config", "trainer.errors", "trainer.settings"}
+TRAINER_ROOMS = {"nets": 1, "data": 1, "infer": 2}
+
+
+def trainer_room(module: str) -> tuple[str, int]:
+    """A trainer module's room and floor."""
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[1] in TRAINER_ROOMS:
+        return parts[1], TRAINER_ROOMS[parts[1]]
+    if module in TRAINER_GROUND:
+        return "ground", GROUND
+    return "top", TOP
+
+
+def trainer_arrows_up(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a trainer module by one on its floor in another room, or below."""
+    bad = []
+    for a, wanted in sorted(graph.items()):
+        if not a.startswith("trainer."):
+            continue
+        for b in sorted(wanted):
+            if b.startswith("trainer.") and b != "trainer":
+                (ra, fa), (rb, fb) = trainer_room(a), trainer_room(b)
+                if ra != rb and fb >= fa:
+                    bad.append(f"{a} ({ra}) imports {b} ({rb})")
+    return bad
+
+
+def test_the_trainers_rooms_import_only_downward() -> None:
+    graph = import_graph(ROOT, ("trainer", "protocols"))
+    rooms = {trainer_room(m)[0] for m in graph if m.startswith("trainer.")}
+    assert rooms == {*TRAINER_ROOMS, "ground", "top"}
+    assert "trainer.nets.models" in graph["trainer.infer.hints"]  # the graph sees rooms
+    assert trainer_arrows_up(graph) == []
+
+
+def test_an_arrow_up_between_the_trainers_rooms_is_found() -> None:
+    graph = {
+        "trainer.nets.models": {"trainer.infer.hints"},  # up a floor
+        "trainer.data.stream": {"trainer.nets.loss"},  # across, on one floor
+        "trainer.infer.locate": {"trainer.train"},  # up to the loop
+        "trainer.train": {"trainer.infer.hints", "trainer.config"},  # down: fine
+    }
+    assert trainer_arrows_up(graph) == [
+        "trainer.data.stream (data) imports trainer.nets.loss (nets)",
+        "trainer.infer.locate (infer) imports trainer.train (top)",
+        "trainer.nets.models (nets) imports trainer.infer.hints (infer)",
+    ]
