@@ -87,6 +87,9 @@ def test_the_generator_imports_and_runs_without_torch(tmp_path: Path) -> None:
 # (protocols/serving.py): imported only to serve, where FastAPI must be installed
 # (``hinted-locate serve`` says so in one line without it, tests/test_extras.py)
 SERVED = {"orchestration.locate_api", "protocols.serving"}
+# answers checked against the map (orchestration/mapcheck.py): the generator's renderer and
+# the trainer's hypotheses together, imported only where both sides are installed
+BOTH_SIDES = {"orchestration.mapcheck"}
 
 
 @pytest.mark.slow
@@ -95,7 +98,7 @@ def test_the_trainer_imports_and_runs_without_the_generator() -> None:
         {"generator", "rasterio", "cv2", "fastapi", "uvicorn", "starlette"},
         f"""
         import importlib
-        for m in {[m for m in modules("trainer") + modules("orchestration") + modules("protocols") if m not in SERVED]!r}:
+        for m in {[m for m in modules("trainer") + modules("orchestration") + modules("protocols") if m not in SERVED | BOTH_SIDES]!r}:
             importlib.import_module(m)
         import torch
         from trainer.data.stream import BatchDataset, BatchSource, LocalSource

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import re
 import shutil
@@ -105,6 +106,26 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     assert "posenet2 (" not in diagnosis  # no hint to follow
     assert "d answer / d hint" in diagnosis and "| PoseNet2 |" in diagnosis
     assert main(["diagnose", str(tmp_path / "nothing")]) == 1
+    # every row checked against the map, beside the matcher, on the same samples
+    args = ["verify", str(out), "--count", "6", "--tune", "4", "--match-count", "2"]
+    assert main([*args, "--scores", "ncc,gradient"]) == 0
+    verified = (out / "verify.md").read_text()
+    for row in (
+        "| matcher (NCC, 5 altitudes x 36 headings, whole map) |",
+        "| seed-0/posenet2 (posenet2) |",
+        "| seed-0/posenet2 (posenet2) + refine |",
+        "| seed-1/hinted-residual (hinted_residual) + verify |",
+        "| seed-1/hinted-residual (hinted_residual) + verify + refine |",
+    ):
+        assert row in verified, row
+    assert "## The first 2 samples, beside the matcher" in verified
+    assert "## All 6 samples" in verified
+    with gzip.open(out / "verify_predictions.csv.gz", "rt") as fh:
+        answers = list(csv.DictReader(fh))
+    assert len(answers) == 2 * (2 + 3) * 6 + 2  # seeds x (PoseNet2 rows + hinted rows) + matcher
+    hinted = [a for a in answers if a["row"].endswith("+ verify")]
+    assert all(json.loads(a["hypotheses"]) and a["score"] for a in hinted)
+    assert main([*args, "--scores", "sift"]) == 1  # an unknown score, in one line
     assert (out / "config.yaml").is_file() and (out / "runs.json").is_file()
     log = (out / "runs" / "seed-1" / "hinted-residual" / "train_log.csv").read_text()
     header = log.splitlines()[0]

@@ -112,11 +112,12 @@ def test_a_circle_is_found(tmp_path: Path) -> None:
 
 # generator/'s rooms, each a stage that may use those below it and nothing above: the
 # ground (errors), then scenes (from files to a prepared, cached scene), then render
-# (crops of a prepared scene) and fetch (downloads into a tiles folder) side by side, then
+# (crops of a prepared scene), fetch (downloads into a tiles folder) and match (a frame found
+# in the map, no network) side by side, then
 # serve (the stream, the batches, the preview and the viewer), then the commands and their
 # settings on top
 GROUND, TOP = 0, 4
-ROOMS = {"scenes": 1, "render": 2, "fetch": 2, "serve": 3}
+ROOMS = {"scenes": 1, "render": 2, "fetch": 2, "match": 2, "serve": 3}
 
 
 def room(module: str) -> tuple[str, int]:

@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from generator.errors import PoseError
 from generator.render.camera import check_inside, check_valid
 from generator.render.context import Filter, RenderContext
 from generator.render.ladder import LADDER_STEPS, rung_index
@@ -238,6 +239,21 @@ class Renderer:
         for i, p in enumerate(poses):
             self.render(p, out=out[i], max_invalid=max_invalid)
         return out
+
+    def draw(self, poses: Sequence[Pose]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+        """((N, H, W, 3) uint8, (N,) bool): the crop at each pose whose footprint lies inside
+        the scene, and which did; the others are left black. What a check against the map
+        renders its hypotheses with (trainer/infer/verify.py's ``Render``): a search's
+        candidates may step off the map's edge, and that must cost a candidate, not the search."""
+        out = np.zeros((len(poses), self.camera.height, self.camera.width, 3), np.uint8)
+        drawn = np.zeros(len(poses), bool)
+        for i, p in enumerate(poses):
+            try:
+                self.render(p, out=out[i], max_invalid=None)
+            except PoseError:
+                continue
+            drawn[i] = True
+        return out, drawn
 
 
 def overview(scene: PreparedScene, max_side: int) -> npt.NDArray[np.uint8]:

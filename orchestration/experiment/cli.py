@@ -8,6 +8,7 @@
   hinted-experiment intervals runs/exp-synthetic        # 95 % bootstrap intervals of the medians
   hinted-experiment modes runs/exp-lookalikes           # averaging or mode seeking, measured
   hinted-experiment average runs/terrestrial-chess runs/terrestrial-fire ...  # scenes' mean
+  hinted-experiment verify runs/exp-lookalikes          # checked against the map; the matcher
 
 ``run`` trains every model of the config (PoseNet2, Hinted Embedding, Hinted
 Residual, the capacity control and any tuned rows) for the same number of steps
@@ -223,6 +224,24 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     a.add_argument("folders", type=Path, nargs="+", help="--out folders (or config folders)")
     a.add_argument("--out", type=Path, default=None, help="also write OUT/table.md")
+    v = sub.add_parser(
+        "verify", help="the rows checked against the map, beside the classic matcher",
+        description="For an --out folder with runs/: every model's answers on the test set, "
+        "then refined by render-and-compare against the training date's map, a hinted model's "
+        "hypotheses verified by their rendered views (and refined), and the NCC matcher on the "
+        "first --match-count samples, with each row's time per query on one core. The score "
+        "and the 'not found' threshold are chosen on a tuning set of its own. Writes verify.md "
+        "and verify_predictions.csv.gz in the folder.",
+    )  # fmt: skip
+    v.add_argument("folder", type=Path, help="a hinted-experiment --out folder (with runs/)")
+    v.add_argument("--count", type=int, default=500, help="test samples to use")
+    v.add_argument("--tune", type=int, default=100, help="tuning samples (their own seed)")
+    v.add_argument("--match-count", type=int, default=40, help="test samples for the matcher")
+    v.add_argument("--hints", type=int, default=16, help="first hints per query (hinted models)")
+    v.add_argument(
+        "--scores", default=None,
+        help="the scores to choose from on the tuning set (comma-separated; default: all)",
+    )  # fmt: skip
     return p
 
 
@@ -290,6 +309,21 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 args.out.mkdir(parents=True, exist_ok=True)
                 report(args.out / "table.md", text)
+            return 0
+        if args.command == "verify":
+            from orchestration.experiment.verify import verify_folder
+
+            for flag, n, low in (("--count", args.count, 1), ("--tune", args.tune, 2),
+                                 ("--match-count", args.match_count, 0), ("--hints", args.hints, 1)):  # fmt: skip
+                if n < low:
+                    raise TrainerError(f"{flag} {n}: give at least {low}")
+            scores = tuple(args.scores.split(",")) if args.scores else None
+            report(
+                args.folder / "verify.md",
+                verify_folder(
+                    args.folder, args.count, args.tune, args.match_count, args.hints, scores
+                ),
+            )
             return 0
         if args.command == "intervals":
             from orchestration.experiment.intervals import intervals

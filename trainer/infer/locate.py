@@ -248,6 +248,11 @@ class Locator:
         self.model: PoseNet
         self.model, cfg, self.step = model_from_checkpoint(checkpoint, device, state)
         self.kind = cfg.model.kind
+        # the loss's learned uncertainties (log of the mean position and heading-vector
+        # errors it trained to): what sets a check against the map's search window
+        loss = state.get("loss") or {}
+        self.s_x = float(loss["s_x"]) if "s_x" in loss else math.log(300.0)
+        self.s_q = float(loss["s_q"]) if "s_q" in loss else math.log(0.5)
         self.refine_cfg = RefineConfig(
             tol=cfg.refine.tol, max_iter=cfg.refine.max_iter, start="normal"
         )

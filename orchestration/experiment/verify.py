@@ -1,0 +1,329 @@
+"""``hinted-experiment verify``: an experiment's rows checked against the map, beside the
+classic matcher, on the same samples, with each row's time per query on one core.
+
+For an experiment folder (its ``config.yaml``, ``eval_set.npz`` and ``runs/``'s
+checkpoints), on the test set (queries from the other date, the map the training date):
+
+- each model's own answer (PoseNet2; a hinted model's best-supported hypothesis);
+- ``+ refine``: a render-and-compare search from that answer (``trainer.infer.verify``);
+- a hinted model ``+ verify``: the hypothesis whose rendered view matches the query best, and
+  ``+ verify + refine``;
+- the matcher (``generator.match.ncc``) over the whole map, on the first ``match_count``
+  samples (it costs seconds a query), and every other row again on those same samples.
+
+The score (``ncc``, ``gradient``, ``orientation``) and the calibration of "not found" are
+chosen on a tuning set: ``tune`` samples drawn from the test dates by the render server's own
+rule from a seed of their own (``TUNE_SEED_OFFSET`` past the config's ``eval_seed``), never
+the test set's. Writes ``verify.md`` and ``verify_predictions.csv.gz`` (every answer, its
+score and its hypotheses with their scores).
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import numpy.typing as npt
+
+from protocols import Pose, Split
+from trainer.errors import TrainerError
+
+log = logging.getLogger("hinted.verify")
+
+TUNE_SEED_OFFSET = 7_000_001
+NEAR_M, FAR_M = 100.0, 1000.0
+PREDICTIONS = "verify_predictions.csv.gz"
+
+
+@dataclass
+class Answer:
+    pose: Pose
+    seconds: float
+    score: float | None = None
+    found: bool | None = None
+    hypotheses: list[dict[str, float]] | None = None
+
+
+def _stats(err: npt.NDArray[np.float64]) -> dict[str, float]:
+    return {
+        "median": float(np.median(err)),
+        "mean": float(np.mean(err)),
+        "p90": float(np.percentile(err, 90)),
+        "near": float(np.mean(err <= NEAR_M)),
+    }
+
+
+def _poses(a: npt.NDArray[np.float64]) -> list[Pose]:
+    return [Pose(x=float(p[0]), y=float(p[1]), altitude=float(p[2]), yaw=float(p[3])) for p in a]
+
+
+def _err(answers: list[Answer], truth: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    return np.array(
+        [math.hypot(a.pose.x - t[0], a.pose.y - t[1]) for a, t in zip(answers, truth, strict=True)]
+    )
+
+
+def _checkpoints(out: Path) -> list[tuple[str, Path]]:
+    found = sorted(out.glob("runs/seed-*/*/checkpoint.pt"))
+    if not found:
+        raise TrainerError(f"{out}: no runs/seed-*/MODEL/checkpoint.pt; run the models first")
+    return [(f"{p.parent.parent.name}/{p.parent.name}", p) for p in found]
+
+
+class Evaluation:
+    """The map, the test and tuning sets of one experiment folder, and the rows' answers."""
+
+    def __init__(self, out: Path, count: int, tune: int, hints: int) -> None:
+        from generator.loader import open_region
+        from generator.serve.batches import BatchMaker, eval_seeds
+        from generator.settings import load_settings
+        from orchestration.experiment.config import load_config
+
+        cfg = load_config(out / "config.yaml")
+        if not (out / "eval_set.npz").is_file():
+            raise TrainerError(f"{out}: no eval_set.npz; not a hinted-experiment --out folder")
+        z = np.load(out / "eval_set.npz", allow_pickle=False)
+        self.out, self.cfg, self.hints = out, cfg, hints
+        self.images = np.asarray(z["images"][:count])
+        self.truth = np.asarray(z["poses"][:count], np.float64)
+        settings = load_settings(**cfg.generator)
+        region = open_region(settings)
+        maps = region.split(Split.train)
+        if not maps:
+            raise TrainerError(f"{out}: its region has no training scene to check answers on")
+        self.map = maps[0]  # the date the models learned: the map a user holds
+        self.render = replace(settings.render, augmentation=None)
+        maker = BatchMaker(region, self.render, split=Split.test)
+        cam = self.render.camera
+        self.tune_images = np.empty((tune, cam.height, cam.width, 3), np.uint8)
+        self.tune_seed = cfg.eval_seed + TUNE_SEED_OFFSET
+        _, tp = maker.batch(
+            eval_seeds(self.tune_seed, tune), self.tune_images, replica="verify-tuning",
+            sequence=0, even=True,
+        )  # fmt: skip
+        self.tune_truth = np.asarray(tp, np.float64)
+
+
+def _network(locator: Any, images: npt.NDArray[np.uint8]) -> tuple[list[Any], list[float]]:
+    out, secs = [], []
+    for img in images:
+        t0 = time.perf_counter()
+        out.append(locator.locate(img))
+        secs.append(time.perf_counter() - t0)
+    return out, secs
+
+
+def _hyps(loc: Any, scores: tuple[float, ...] = ()) -> list[dict[str, float]]:
+    return [
+        {
+            "x": h.pose.x,
+            "y": h.pose.y,
+            "altitude": h.pose.altitude,
+            "yaw": h.pose.yaw,
+            "support": h.support,
+            **({"score": scores[i]} if i < len(scores) else {}),
+        }
+        for i, h in enumerate(loc.hypotheses)
+    ]
+
+
+def _checked(
+    check: Any,
+    locator: Any,
+    images: npt.NDArray[np.uint8],
+    locs: list[Any],
+    secs: list[float],
+    hinted: bool,
+) -> tuple[list[Answer], list[Answer]]:
+    """Each sample's answers after the map check: a hinted model's hypotheses verified (the
+    chosen one as proposed, and where its search ended), or PoseNet2's answer refined (the
+    answer itself, and refined)."""
+    first, refined = [], []
+    for img, loc, t in zip(images, locs, secs, strict=True):
+        if hinted:
+            c = check.verified(img, [h.pose for h in loc.hypotheses], locator.s_x, locator.s_q)
+        else:
+            c = check.refined(img, loc.pose, locator.s_x, locator.s_q)
+        hyps = _hyps(loc, c.scores)
+        first.append(Answer(c.start, t + c.seconds, c.score, c.found, hyps))
+        refined.append(Answer(c.pose, t + c.seconds, c.score, c.found, hyps))
+    return first, refined
+
+
+def verify_folder(
+    out: Path,
+    count: int = 500,
+    tune: int = 100,
+    match_count: int = 40,
+    hints: int = 16,
+    scores: tuple[str, ...] | None = None,
+) -> str:
+    """The verification report of an experiment folder, as markdown (and its predictions
+    written beside it)."""
+    import cv2
+    import torch
+
+    from orchestration.mapcheck import MapCheck
+    from trainer.infer.locate import Locator
+    from trainer.infer.verify import SCORES, Calibration, Score
+
+    # one core for every row, the matcher's OpenCV included: times compare side by side
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    ev = Evaluation(out, count, tune, hints)
+    scores = scores or SCORES
+    unknown = [s for s in scores if s not in SCORES]
+    if unknown:
+        raise TrainerError(f"--scores {', '.join(unknown)}: choose from {', '.join(SCORES)}")
+    check = MapCheck(ev.map, ev.render)
+    rows: dict[str, list[Answer]] = {}
+    notes: list[str] = []
+    chosen: dict[str, Any] = {}
+    for name, ckpt in _checkpoints(out):
+        locator = Locator(ckpt, hints=hints)
+        hinted = locator.model.cfg.hinted
+        label = f"{name} ({locator.kind})"
+        locs, secs = _network(locator, ev.images)
+        rows[label] = [
+            Answer(loc.pose, t, hypotheses=_hyps(loc)) for loc, t in zip(locs, secs, strict=True)
+        ]
+        # the score and calibration, on the tuning set (never the test set)
+        tl, ts = _network(locator, ev.tune_images)
+        best: tuple[float, float, str] | None = None
+        for sc in scores:
+            c = check.with_score(cast(Score, sc))
+            tuned = _checked(c, locator, ev.tune_images, tl, ts, hinted)[1]
+            e = _err(tuned, ev.tune_truth)
+            key = (float(np.mean(e <= NEAR_M)), -float(np.median(e)), sc)
+            if best is None or key > best:
+                best = key
+                calib = Calibration.fit(np.array([a.score for a in tuned]), e, NEAR_M, FAR_M)
+        assert best is not None
+        score = best[2]
+        c = check.with_score(cast(Score, score), calib)
+        chosen[label] = {"score": score, "calibration": calib, "tune_near": best[0]}
+        first, refined = _checked(c, locator, ev.images, locs, secs, hinted)
+        if hinted:
+            rows[f"{label} + verify"] = first
+            rows[f"{label} + verify + refine"] = refined
+        else:
+            rows[f"{label} + refine"] = refined
+        log.info("verify: %s done", label)
+    m = min(match_count, len(ev.images))
+    matched = []
+    for img in ev.images[:m]:
+        r = check.matched(img)
+        matched.append(Answer(r.pose, r.seconds, r.score))
+    return _report(ev, rows, matched, chosen, notes)
+
+
+def _row(name: str, err: npt.NDArray[np.float64], answers: list[Answer]) -> str:
+    s = _stats(err)
+    ms = 1000 * float(np.mean([a.seconds for a in answers]))
+    return (
+        f"| {name} | {s['median']:,.0f} | {s['mean']:,.0f} | {s['p90']:,.0f} | "
+        f"{100 * s['near']:.0f} % | {ms:,.1f} |"
+    )
+
+
+HEAD = [
+    "| row | median (m) | mean (m) | 90th pct (m) | within 100 m | time per query (ms) |",
+    "|---|---:|---:|---:|---:|---:|",
+]
+
+
+def _report(
+    ev: Evaluation,
+    rows: dict[str, list[Answer]],
+    matched: list[Answer],
+    chosen: dict[str, Any],
+    notes: list[str],
+) -> str:
+    m = len(matched)
+    lines = [
+        f"# {ev.out.name}: answers checked against the map",
+        "",
+        f"Queries: the test set's first {len(ev.truth)} samples (`eval_set.npz`, the other "
+        f"date); the map: scene `{ev.map.id}` (the training date). Times are per query on one "
+        "core (torch and OpenCV at one thread), measured in this run side by side; a row's time "
+        "includes the network's answer. Score and calibration chosen on a tuning set of "
+        f"{len(ev.tune_truth)} test-date samples drawn from seed {ev.tune_seed} (not the "
+        "test set's).",
+        "",
+    ]
+    if m:
+        lines += [f"## The first {m} samples, beside the matcher", "", *HEAD]
+        t = ev.truth[:m]
+        lines.append(
+            _row("matcher (NCC, 5 altitudes x 36 headings, whole map)", _err(matched, t), matched)
+        )
+        for name, ans in rows.items():
+            lines.append(_row(name, _err(ans[:m], t), ans[:m]))
+        lines.append("")
+    lines += [f"## All {len(ev.truth)} samples", "", *HEAD]
+    for name, ans in rows.items():
+        lines.append(_row(name, _err(ans, ev.truth), ans))
+    lines += ["", "## Not found: the calibrated score's threshold (set on the tuning set)", ""]
+    lines += [
+        "| row | score | threshold | flagged of those > 1 km off | flagged of those within 100 m |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for name, ans in rows.items():
+        if ans[0].found is None:
+            continue
+        base = name.split(" + ")[0]
+        c = chosen[base]
+        e = _err(ans, ev.truth)
+        found = np.array([bool(a.found) for a in ans])
+        far, near = e > FAR_M, e <= NEAR_M
+        fl_far = (
+            f"{100 * float(np.mean(~found[far])):.0f} % of {int(far.sum())}"
+            if far.any()
+            else "none"
+        )
+        fl_near = (
+            f"{100 * float(np.mean(~found[near])):.0f} % of {int(near.sum())}"
+            if near.any()
+            else "none"
+        )
+        lines.append(
+            f"| {name} | {c['score']} | {c['calibration'].threshold:.3f} | {fl_far} | {fl_near} |"
+        )
+    lines += ["", *notes]
+    _write_predictions(ev, rows, matched)
+    return "\n".join(lines) + "\n"
+
+
+def _write_predictions(
+    ev: Evaluation, rows: dict[str, list[Answer]], matched: list[Answer]
+) -> None:
+    path = ev.out / PREDICTIONS
+    tmp = path.with_name(path.name + ".tmp")
+    fields = ["row", "index", "true_x", "true_y", "true_altitude", "true_yaw", "pred_x", "pred_y",
+              "pred_altitude", "pred_yaw", "error_m", "score", "found", "seconds", "hypotheses"]  # fmt: skip
+    with gzip.open(tmp, "wt", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for name, ans in [*rows.items(), ("matcher", matched)]:
+            for i, a in enumerate(ans):
+                t = ev.truth[i]
+                w.writerow({
+                    "row": name, "index": i, "true_x": f"{t[0]:.2f}", "true_y": f"{t[1]:.2f}",
+                    "true_altitude": f"{t[2]:.2f}", "true_yaw": f"{t[3]:.5f}",
+                    "pred_x": f"{a.pose.x:.2f}", "pred_y": f"{a.pose.y:.2f}",
+                    "pred_altitude": f"{a.pose.altitude:.2f}", "pred_yaw": f"{a.pose.yaw:.5f}",
+                    "error_m": f"{math.hypot(a.pose.x - t[0], a.pose.y - t[1]):.2f}",
+                    "score": "" if a.score is None else f"{a.score:.5f}",
+                    "found": "" if a.found is None else int(a.found),
+                    "seconds": f"{a.seconds:.5f}",
+                    "hypotheses": json.dumps(a.hypotheses or []),
+                })  # fmt: skip
+    tmp.replace(path)

@@ -1,0 +1,191 @@
+"""A located frame checked against the map, in process: the network's hypotheses
+(``trainer.infer.locate``), the generator's renderer, the comparison
+(``trainer.infer.verify``), and the classic matcher beside them (``generator.match.ncc``).
+
+``MapCheck`` holds the map (the scene the model was trained on) and answers three ways:
+
+- ``network``: the network's own answer (the best-supported hypothesis);
+- ``verify``: the hypothesis whose rendered view matches the frame best, then a local
+  render-and-compare search from it (``refine``, on by default), in a window the network's
+  learned uncertainty sets; its score, calibrated, says whether to trust it;
+- ``match``: the matcher over the whole map (or a fix's window), no network.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from generator.match.ncc import NCCMatcher
+from generator.render.context import RenderContext
+from generator.render.renderer import Renderer
+from generator.render.rungs import prepare_rungs
+from generator.scenes.cache import PreparedScene
+from protocols import Camera, Pose
+from trainer.infer.locate import Fix, Location
+from trainer.infer.verify import (
+    Calibration,
+    Score,
+    Search,
+    footprint_m,
+    refine_pose,
+    verify,
+)
+
+Method = Literal["network", "verify", "match"]
+METHODS: tuple[str, ...] = ("network", "verify", "match")
+
+
+@dataclass(frozen=True)
+class Checked:
+    """One frame's answer by one method, with what it cost."""
+
+    pose: Pose
+    start: Pose  # what the check began from: the chosen hypothesis as the network proposed it
+    score: float | None  # the view's similarity to the frame (None: the network alone)
+    confidence: float | None  # the calibrated score: P(within the calibration's near_m)
+    found: bool | None  # the score at or above the calibration's threshold
+    hypothesis: int | None  # which of the network's hypotheses verification kept
+    scores: tuple[float, ...]  # each hypothesis's score, in the network's order
+    renders: int  # views drawn
+    seconds: float  # the method's own time (the network's answer not counted for verify)
+
+
+class MapCheck:
+    """The map of one scene, ready to check answers against; ``render`` is the generator's
+    context the model was trained with (its camera, altitudes and filter)."""
+
+    def __init__(
+        self,
+        scene: PreparedScene,
+        render: RenderContext,
+        score: Score = "gradient",
+        calibration: Calibration | None = None,
+        refine: bool = True,
+        search: Search | None = None,
+    ) -> None:
+        self.scene, self.camera = scene, render.camera
+        prepare_rungs(scene, render)  # the ladder's rungs for these altitudes, built once
+        self.renderer = Renderer(scene, render)
+        self.altitude_range = render.altitude_range
+        self.score: Score = score
+        self.calibration = calibration
+        self.refine = refine
+        self.search = search
+        self._matcher: NCCMatcher | None = None
+
+    def with_score(self, score: Score, calibration: Calibration | None = None) -> MapCheck:
+        """The same map (one renderer, one matcher) under another score and calibration."""
+        c = copy.copy(self)
+        c.score, c.calibration = score, calibration
+        return c
+
+    @property
+    def matcher(self) -> NCCMatcher:
+        """The classic matcher over this map (its turned canvases made on first use)."""
+        if self._matcher is None:
+            self._matcher = NCCMatcher(self.scene, self.camera, self.altitude_range)
+        return self._matcher
+
+    def _calibrated(self, score: float) -> tuple[float | None, bool | None]:
+        if self.calibration is None:
+            return None, None
+        return float(self.calibration.confidence(score)), bool(self.calibration.found(score))
+
+    def window(self, s_x: float, s_q: float, pose: Pose) -> Search:
+        """The refinement's search window: this check's own, or the network's uncertainty's."""
+        if self.search is not None:
+            return self.search
+        return Search.of_model(s_x, s_q, footprint_m(self.camera, pose.altitude))
+
+    def verified(
+        self,
+        image: npt.NDArray[np.uint8],
+        candidates: list[Pose],
+        s_x: float,
+        s_q: float,
+        refine: bool | None = None,
+    ) -> Checked:
+        """The best of ``candidates`` against ``image`` (the camera's own pixels), each
+        searched in the window of the network's uncertainty; where ``refine`` (default: the
+        check's) the answer is where the winner's search ended, else the winner as proposed."""
+        t0 = time.perf_counter()
+        windows = [self.window(s_x, s_q, c) for c in candidates]
+        best = verify(image, candidates, self.renderer.draw, self.camera, windows, self.score)
+        refine = self.refine if refine is None else refine
+        pose = best.pose if refine else best.start
+        confidence, found = self._calibrated(best.score)
+        return Checked(
+            pose, best.start, best.score, confidence, found, best.index, best.scores,
+            best.renders, time.perf_counter() - t0,
+        )  # fmt: skip
+
+    def refined(self, image: npt.NDArray[np.uint8], start: Pose, s_x: float, s_q: float) -> Checked:
+        """A render-and-compare search from one answer (PoseNet2's: ``+ refine``)."""
+        t0 = time.perf_counter()
+        r = refine_pose(
+            image, start, self.renderer.draw, self.camera, self.window(s_x, s_q, start), self.score
+        )
+        confidence, found = self._calibrated(r.score)
+        return Checked(
+            r.pose, start, r.score, confidence, found, 0, (r.score,), r.renders,
+            time.perf_counter() - t0,
+        )  # fmt: skip
+
+    def located(
+        self,
+        image: npt.NDArray[np.uint8],
+        location: Location,
+        s_x: float,
+        s_q: float,
+        hfov_deg: float | None = None,
+    ) -> Checked:
+        """``verified`` over every hypothesis of a ``Locator``'s answer; ``image`` is the frame
+        fitted to the training camera, ``hfov_deg`` its own lens where the answer's
+        altitudes were given for it (the check's pose is then for that lens too)."""
+        scale = lens_scale(self.camera, hfov_deg)
+        candidates = [
+            Pose(x=h.pose.x, y=h.pose.y, altitude=h.pose.altitude / scale, yaw=h.pose.yaw)
+            for h in location.hypotheses
+        ]
+        c = self.verified(image, candidates, s_x, s_q)
+        p = c.pose
+        return replace(c, pose=Pose(x=p.x, y=p.y, altitude=p.altitude * scale, yaw=p.yaw))
+
+    def matched(self, image: npt.NDArray[np.uint8], fix: Fix | None = None) -> Checked:
+        """The matcher's answer: over the whole map, or within three of the fix's standard
+        deviations of it."""
+        t0 = time.perf_counter()
+        near = None if fix is None else (fix.x, fix.y, 3.0 * fix.sigma_m)
+        m = self.matcher.match(image, near)
+        confidence, found = None, None
+        return Checked(
+            m.pose, m.pose, m.score, confidence, found, None, (), m.templates,
+            time.perf_counter() - t0,
+        )  # fmt: skip
+
+
+def distance_m(a: Pose, b: Pose) -> float:
+    """The lateral distance between two poses, in metres."""
+    return math.hypot(a.x - b.x, a.y - b.y)
+
+
+def errors_m(answers: list[Pose], truth: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(N,) lateral errors of ``answers`` against (N, 4) true poses."""
+    return np.array(
+        [math.hypot(p.x - t[0], p.y - t[1]) for p, t in zip(answers, truth, strict=True)]
+    )
+
+
+def lens_scale(camera: Camera, hfov_deg: float | None) -> float:
+    """How much higher a camera of ``hfov_deg`` flies than ``camera`` to see the same ground
+    (``trainer.infer.locate``'s rule)."""
+    if hfov_deg is None:
+        return 1.0
+    return math.tan(math.radians(camera.hfov_deg) / 2) / math.tan(math.radians(hfov_deg) / 2)

@@ -1,0 +1,349 @@
+"""Answers checked against the map: the view drawn at each hypothesis, compared with the query.
+
+A network's answer is a guess that nothing checks: where places look alike, the hinted
+network proposes each of them (its K refined answers fall into several hypotheses) and
+PoseNet2 answers between them. The map can tell them apart. For each hypothesis the view a
+camera there would see is rendered from the map the model was trained on (``Render``: the
+generator's renderer in process, or its render server), scored against the query, and the
+best-scoring one is kept (``verify``). A local render-and-compare search then moves it to the
+pose whose view matches best (``refine_pose``): coarse to fine over position and heading,
+then altitude, in a window the network's own uncertainty sets (``Search.of_model``).
+
+The scores compare two 8-bit RGB views of one camera (``features``, then a dot product):
+
+- ``ncc``: normalized cross-correlation of the grey images;
+- ``gradient``: NCC of the grey images' gradients, each divided by a robust scale of the
+  image's own gradient magnitude (the view's median): contrast and brightness changes between
+  dates, and the gain of a season's haze, cancel;
+- ``orientation``: the same gradients as doubled-angle orientations (cos 2t, sin 2t,
+  weighted by saturated magnitude), blind to a reversal of contrast (a field dry on one date,
+  wet on the other).
+
+Which to use is chosen on a tuning set, never on the test set (``hinted-experiment
+verify``). A score is a similarity in [-1, 1]; ``Calibration`` maps it to the probability that
+the answer lies within ``near_m`` of the truth, and a threshold below which the answer is
+"not found".
+
+Nothing here imports the generator: a ``Render`` is any callable that draws poses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Literal, get_args
+
+import numpy as np
+import numpy.typing as npt
+
+from protocols import Camera, Pose, wrap_angle
+
+Render = Callable[[Sequence[Pose]], tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]]
+"""Draws the views at poses: ((N, H, W, 3) uint8 RGB, (N,) bool: False where a pose's footprint
+leaves the map and its view was not drawn)."""
+
+Score = Literal["ncc", "gradient", "orientation"]
+SCORES: tuple[str, ...] = get_args(Score)
+
+
+def _grey(images: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
+    """(N, H, W) float32 luma of (N, H, W, 3) RGB."""
+    x = images.astype(np.float32)
+    return 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
+
+
+def _unit(f: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """Each row zero-mean and of unit norm (a flat row stays zero: it matches nothing)."""
+    f = f - f.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(f, axis=1, keepdims=True)
+    return np.divide(f, norm, out=np.zeros_like(f), where=norm > 1e-6)
+
+
+def _pooled(g: npt.NDArray[np.float32], pool: int) -> npt.NDArray[np.float32]:
+    """(N, H // pool, W // pool): each pool x pool block's mean (the remainder cut)."""
+    if pool <= 1:
+        return g
+    n, h, w = g.shape
+    h, w = h - h % pool, w - w % pool
+    return g[:, :h, :w].reshape(n, h // pool, pool, w // pool, pool).mean(axis=(2, 4))
+
+
+def features(
+    images: npt.NDArray[np.uint8], score: Score = "gradient", pool: int = 1
+) -> npt.NDArray[np.float32]:
+    """(N, D) rows whose dot products are the ``score`` between views (module docstring);
+    ``images`` is (N, H, W, 3) uint8, or one (H, W, 3) view as N = 1; ``pool``: each
+    pool x pool block averaged first (a coarse level of a search: views a few pixels apart
+    still correlate)."""
+    if score not in SCORES:
+        raise ValueError(f"unknown score {score!r}; choose one of {', '.join(SCORES)}")
+    if images.ndim == 3:
+        images = images[None]
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"expected (N, H, W, 3) RGB views, got shape {images.shape}")
+    g = _pooled(_grey(images), pool)
+    n = g.shape[0]
+    if score == "ncc":
+        return _unit(g.reshape(n, -1))
+    gy, gx = np.gradient(g, axis=(1, 2))
+    mag2 = gx * gx + gy * gy
+    # the view's own gradient scale: a date's contrast, or a haze's, divides out
+    scale2 = np.median(mag2.reshape(n, -1), axis=1)[:, None, None] + 1e-3
+    if score == "gradient":
+        s = np.sqrt(mag2 + scale2)
+        f = np.concatenate([(gx / s).reshape(n, -1), (gy / s).reshape(n, -1)], axis=1)
+    else:
+        d = mag2 + scale2
+        f = np.concatenate(
+            [((gx * gx - gy * gy) / d).reshape(n, -1), (2 * gx * gy / d).reshape(n, -1)], axis=1
+        )
+    return _unit(f.astype(np.float32))
+
+
+def similarity(query: npt.NDArray[np.float32], views: npt.NDArray[np.float32]) -> npt.NDArray:
+    """(N,) scores of ``views`` (N, D) against one ``query`` (D,) or (1, D)."""
+    return views @ query.reshape(-1)
+
+
+def footprint_m(camera: Camera, altitude: float) -> float:
+    """The ground width the camera sees at ``altitude``, in metres."""
+    return camera.gsd(altitude) * camera.width
+
+
+@dataclass(frozen=True)
+class Search:
+    """A render-and-compare search's window and schedule around a start pose.
+
+    The first level lays a square grid over +-``radius_m`` (points ``spacing`` footprints
+    apart, at most ``max_side`` a side) and headings over +-``heading_deg`` (``heading_step_deg``
+    apart, at most ``max_headings`` of them), compared on views averaged in blocks of about half the grid's spacing (so that a
+    view one grid step off still correlates: the coarse level sees the coarse picture); the
+    best view's pose is the next level's centre, with both windows halved (the grid keeps its
+    number of points, so its spacing halves too), then altitude over +-``altitude_frac`` of
+    itself. ``levels`` levels; the answer's score is its full-resolution view's.
+    """
+
+    radius_m: float = 300.0
+    heading_deg: float = 15.0
+    altitude_frac: float = 0.15
+    levels: int = 5
+    spacing: float = 0.125
+    heading_step_deg: float = 5.0
+    max_side: int = 9
+    max_headings: int = 9
+    altitudes: int = 3
+    screen: int = 2  # verify: the levels each hypothesis is searched before one is chosen
+
+    def __post_init__(self) -> None:
+        for name in ("radius_m", "heading_deg", "altitude_frac", "spacing", "heading_step_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"a search's {name} of {v}; give a finite value of 0 or more")
+        if self.spacing <= 0 or self.heading_step_deg <= 0:
+            raise ValueError("a search's spacing and heading step must be above 0")
+        if min(self.levels, self.max_side, self.max_headings, self.altitudes, self.screen) < 1:
+            raise ValueError("a search needs at least one level, grid point and altitude")
+
+    @classmethod
+    def of_model(cls, s_x: float, s_q: float, footprint: float, **kw: float) -> Search:
+        """The window a network's learned uncertainties set: ``exp(s_x)`` metres (the L1
+        loss's scale, the mean position error it trained to) and the heading a cos/sin error of
+        ``exp(s_q)`` is, each at least the footprint's quarter (a view's own basin) and 10
+        degrees, at most two footprints and 90 degrees (the cost stays bounded)."""
+        radius = min(max(math.exp(s_x), footprint / 4), 2 * footprint)
+        chord = min(math.exp(s_q), 2.0)
+        heading = min(max(math.degrees(2 * math.asin(chord / 2)), 10.0), 90.0)
+        return cls(radius_m=radius, heading_deg=heading, **kw)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Refined:
+    pose: Pose
+    score: float  # the full-resolution view's (-inf: no view of the search could be drawn)
+    renders: int
+
+
+def _axis(half: float, step: float, limit: int) -> npt.NDArray[np.float64]:
+    """Offsets over +-``half`` at most ``step`` apart, at most ``limit`` of them (odd: 0 in)."""
+    n = min(limit // 2, math.ceil(half / step - 1e-9)) if half > 0 else 0
+    return np.linspace(-half, half, 2 * n + 1) if n else np.zeros(1)
+
+
+class _Query:
+    """A query's features at each pooling a search asks for, made once each."""
+
+    def __init__(self, image: npt.NDArray[np.uint8], score: Score) -> None:
+        self.image, self.score = image, score
+        self._f: dict[int, npt.NDArray[np.float32]] = {}
+
+    def at(self, pool: int) -> npt.NDArray[np.float32]:
+        if pool not in self._f:
+            self._f[pool] = features(self.image, self.score, pool)[0]
+        return self._f[pool]
+
+    def best(self, poses: list[Pose], render: Render, pool: int = 1) -> tuple[int, float]:
+        """The index and score of the pose whose view matches best (-inf: none drawn)."""
+        images, drawn = render(poses)
+        s = np.full(len(poses), -np.inf)
+        if drawn.any():
+            s[drawn] = similarity(self.at(pool), features(images[drawn], self.score, pool))
+        k = int(np.argmax(s))
+        return k, float(s[k])
+
+
+def refine_pose(
+    query: npt.NDArray[np.uint8] | _Query,
+    start: Pose,
+    render: Render,
+    camera: Camera,
+    search: Search = Search(),
+    score: Score = "gradient",
+) -> Refined:
+    """The pose near ``start`` whose view best matches ``query`` ((H, W, 3) uint8, the
+    camera's pixels): coarse to fine over position and heading, then altitude, at each of
+    ``search``'s levels (the class says how). The centre of every level's grid is its
+    start, so no level moves to a worse view of its own resolution."""
+    q = query if isinstance(query, _Query) else _Query(query, score)
+    pose = start
+    renders = 0
+    radius, heading = search.radius_m, search.heading_deg
+    alt = search.altitude_frac
+    side = min(camera.width, camera.height)
+    for _level in range(search.levels):
+        fp = footprint_m(camera, pose.altitude)
+        step = search.spacing * fp
+        xs = _axis(radius, step, search.max_side)
+        spacing_px = (xs[1] - xs[0]) / fp * camera.width if len(xs) > 1 else 0.0
+        pool = int(max(1, min(spacing_px // 2, side // 8)))
+        hstep = max(search.heading_step_deg, 2 * heading / max(search.max_headings - 1, 1))
+        hs = np.radians(_axis(heading, hstep, search.max_headings))
+        cands = [
+            Pose(
+                x=pose.x + dx, y=pose.y + dy, altitude=pose.altitude, yaw=wrap_angle(pose.yaw + dh)
+            )
+            for dh in hs
+            for dy in xs
+            for dx in xs
+        ]
+        k, s = q.best(cands, render, pool)
+        renders += len(cands)
+        if s > -math.inf:
+            pose = cands[k]
+        if alt > 0 and search.altitudes > 1:
+            fs = np.linspace(1 - alt, 1 + alt, search.altitudes)
+            cands = [
+                Pose(x=pose.x, y=pose.y, altitude=pose.altitude * float(f), yaw=pose.yaw)
+                for f in fs
+            ]
+            k, s = q.best(cands, render, pool)
+            renders += len(cands)
+            if s > -math.inf:
+                pose = cands[k]
+        radius, heading, alt = radius / 2, heading / 2, alt / 2
+    _, final = q.best([pose], render)
+    return Refined(pose, final, renders + 1)
+
+
+@dataclass(frozen=True)
+class Checked:
+    """The hypothesis whose view matched the query best, and every hypothesis's score."""
+
+    start: Pose  # the chosen hypothesis as proposed
+    pose: Pose  # where its search ended
+    score: float  # that pose's full-resolution view's
+    index: int  # which of the candidates
+    scores: tuple[float, ...]  # each candidate's, after its search (-inf: no view drawn)
+    renders: int
+
+
+def verify(
+    query: npt.NDArray[np.uint8],
+    candidates: Sequence[Pose],
+    render: Render,
+    camera: Camera,
+    search: Search | Sequence[Search],
+    score: Score = "gradient",
+) -> Checked:
+    """The candidate whose view, after a short search around it (``search``'s first
+    ``screen`` levels; one search for all, or one each), best matches ``query`` ((H, W, 3)
+    uint8), and where the rest of its search ends. A hypothesis a few hundred metres off the
+    truth shows another picture at full resolution; searched, the right one finds the
+    truth's view and a look-alike's does not."""
+    if not candidates:
+        raise ValueError("verify needs at least one hypothesis")
+    searches = [search] * len(candidates) if isinstance(search, Search) else list(search)
+    q = _Query(query, score)
+    found = [
+        refine_pose(q, c, render, camera, replace(w, levels=min(w.screen, w.levels)), score)
+        for c, w in zip(candidates, searches, strict=True)
+    ]
+    k = int(np.argmax([r.score for r in found]))
+    w = searches[k]
+    best, renders = found[k], sum(r.renders for r in found)
+    rest = w.levels - min(w.screen, w.levels)
+    if rest > 0 and best.score > -math.inf:
+        f = 2.0 ** min(w.screen, w.levels)
+        w = replace(
+            w, radius_m=w.radius_m / f, heading_deg=w.heading_deg / f,
+            altitude_frac=w.altitude_frac / f, levels=rest,
+        )  # fmt: skip
+        more = refine_pose(q, best.pose, render, camera, w, score)
+        renders += more.renders
+        if more.score >= best.score:
+            best = more
+    return Checked(candidates[k], best.pose, best.score, k, tuple(r.score for r in found), renders)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A score as a confidence: P(the answer lies within ``near_m`` of the truth) =
+    sigmoid(a * score + b), fitted on a tuning set; below ``threshold`` the answer is "not
+    found"."""
+
+    a: float
+    b: float
+    threshold: float
+    near_m: float = 100.0
+
+    def confidence(self, score: float | npt.NDArray) -> npt.NDArray:
+        z = self.a * np.nan_to_num(np.asarray(score, dtype=np.float64), neginf=-10.0) + self.b
+        return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
+
+    def found(self, score: float | npt.NDArray) -> npt.NDArray:
+        return np.asarray(score) >= self.threshold
+
+    @classmethod
+    def fit(
+        cls,
+        scores: npt.NDArray,
+        errors_m: npt.NDArray,
+        near_m: float = 100.0,
+        far_m: float = 1000.0,
+        keep: float = 0.9,
+    ) -> Calibration:
+        """A logistic fit of (score, error within ``near_m``) by Newton's method, and the
+        threshold: the lowest score that still keeps ``keep`` of the tuning answers within
+        ``near_m`` (so at most 1 - keep of the good answers are flagged); where none is near,
+        the highest score of an answer farther than ``far_m``."""
+        s = np.nan_to_num(np.asarray(scores, np.float64), neginf=-1.0)
+        y = (np.asarray(errors_m) <= near_m).astype(np.float64)
+        if len(s) == 0:
+            raise ValueError("a calibration needs tuning answers")
+        a, b = 0.0, 0.0
+        x = np.stack([s, np.ones_like(s)], axis=1)
+        for _ in range(50):  # Newton's method on the log-likelihood, a small ridge for a split set
+            p = 1.0 / (1.0 + np.exp(-np.clip(x @ [a, b], -50, 50)))
+            grad = x.T @ (y - p) - 1e-3 * np.array([a, 0.0])
+            hess = (x * (p * (1 - p))[:, None]).T @ x + np.diag([1e-3, 1e-6])
+            da, db = np.linalg.solve(hess, grad)
+            a, b = a + da, b + db
+            if abs(da) + abs(db) < 1e-9:
+                break
+        near = np.sort(s[y > 0])
+        if len(near):
+            threshold = float(near[math.floor((1 - keep) * len(near))])
+        else:
+            far = s[np.asarray(errors_m) > far_m]
+            threshold = float(far.max()) + 1e-6 if len(far) else float(s.min())
+        return cls(float(a), float(b), threshold, near_m)
