@@ -20,7 +20,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from orchestration.answers import answer, feature_collection
 from orchestration.errors import OrchestrationError
@@ -42,8 +42,21 @@ def _line(a: dict[str, Any]) -> str:
             f"heading {h['heading_deg']:.1f} deg, support {100 * h['support']:.0f} %"
             + (f", {h['distance_m']:.0f} m from the fix" if "distance_m" in h else "")
             + (f", weight {h['weight']:.2f}" if "weight" in h else "")
+            + (f", score {h['score']:.3f}" if h.get("score") is not None else "")
             for i, h in enumerate(hyps)
         )
+    c = a.get("check")
+    if c is not None:
+        text += f"\n  checked against the map ({c['method']}): score {c['score']:.3f}"
+        if c.get("hypothesis"):
+            text += f", hypothesis {c['hypothesis']} kept"
+        if c["found"] is None:
+            text += " (no calibration.json beside the checkpoint: no confidence)"
+        else:
+            text += f", confidence {100 * c['confidence']:.0f} %"
+            text += (
+                "" if c["found"] else f": NOT FOUND (below {c['threshold']:.3f}; do not trust it)"
+            )
     return text
 
 
@@ -77,6 +90,30 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fix-sigma", type=float, default=None, metavar="M",
         help="how far off the fix may be: one standard deviation in metres, each of x and y",
+    )  # fmt: skip
+    m = p.add_argument_group(
+        "checking against the map",
+        "With the map the model was trained on (--tiles and --region, as the generator takes "
+        "them), each answer is checked against it: every hypothesis's view rendered and "
+        "compared with the frame, the best kept and refined by render-and-compare (--method "
+        "verify, the default with a map), with its score and, where hinted-experiment verify "
+        "left a calibration.json beside the checkpoint, its confidence and 'not found' below "
+        "the threshold; --method match runs the classic NCC matcher instead (seconds a frame).",
+    )
+    m.add_argument("--tiles", type=Path, default=None, help="the tiles folder of the map")
+    m.add_argument("--region", default=None, help="the region of --tiles the model learned")
+    m.add_argument(
+        "--map-scene", default=None,
+        help="the scene (date) to check against (default: the region's first training scene)",
+    )  # fmt: skip
+    m.add_argument(
+        "--method", choices=("network", "verify", "match"), default=None,
+        help="network: the network's answer alone; verify (default with a map): checked and "
+        "refined; match: the NCC matcher, no network",
+    )  # fmt: skip
+    m.add_argument(
+        "--score", choices=("ncc", "gradient", "orientation"), default=None,
+        help="how views are compared (default: the calibration's, else gradient)",
     )  # fmt: skip
     p.add_argument("--geojson", type=Path, default=None, help="write the footprints here")
     p.add_argument("--json", action="store_true", help="print JSON, one object per frame")
@@ -113,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--fix-sigma without a fix: give --fix X Y or --fix-lonlat LON LAT")
     if serve and given:
         p.error("serve takes each request's fix (POST /localize?fix_x=...), not --fix")
+    if (args.tiles is None) != (args.region is None):
+        p.error("the map needs both --tiles DIR and --region NAME")
+    if args.method in ("verify", "match") and args.tiles is None:
+        p.error(f"--method {args.method} checks against the map: give --tiles and --region")
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
     try:
         return _run(args, serve)
@@ -167,6 +208,8 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
             locator.check_fix(fix)
     except TrainerError as e:
         raise OrchestrationError(str(e)) from e
+    check = open_map(args, locator) if args.tiles is not None else None
+    method = args.method or ("verify" if check is not None else "network")
     answers, failed = [], 0
     for path in args.images:
         try:
@@ -183,7 +226,12 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
             print(f"hinted-locate: {e}", file=sys.stderr)
             failed += 1
             continue
-        a = answer(loc, crs)
+        if check is not None and method != "network":
+            from orchestration.mapcheck import Method, checked_answer
+
+            a = checked_answer(check, locator, image, loc, crs, cast(Method, method), args.hfov_deg)
+        else:
+            a = answer(loc, crs)
         answers.append(a)
         print(json.dumps(a) if args.json else _line(a), flush=True)
     if args.geojson is not None and answers:
@@ -195,6 +243,39 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
     if answers and not crs and not args.json:
         print("(no CRS known: give --crs EPSG:... for latitude and longitude)", file=sys.stderr)
     return 1 if failed else 0
+
+
+def open_map(args: argparse.Namespace, locator: Any) -> Any:
+    """The map check of ``--tiles``/``--region`` (its scene: ``--map-scene`` or the first
+    training one) through the checkpoint's camera and altitudes, with the calibration beside
+    the checkpoint where there is one."""
+    from generator.errors import GeneratorError
+    from generator.loader import open_region
+    from generator.render.context import RenderContext
+    from generator.settings import load_settings
+    from orchestration.mapcheck import MapCheck, read_calibration
+    from protocols import Split
+    from protocols.settings import SettingsError
+
+    try:
+        region = open_region(load_settings(tiles=args.tiles, region=args.region))
+        scene = (
+            region.scene(args.map_scene)
+            if args.map_scene is not None
+            else next(iter(region.split(Split.train) or region.scenes))
+        )
+    except (GeneratorError, SettingsError) as e:
+        raise OrchestrationError(f"the map: {e}") from e
+    if locator.crs and scene.descriptor.crs != locator.crs:
+        raise OrchestrationError(
+            f"the map {scene.id!r} is in {scene.descriptor.crs}, the checkpoint's region in "
+            f"{locator.crs}: give the tiles and region the model was trained on"
+        )
+    calibrated = read_calibration(args.checkpoint)
+    score = args.score or (calibrated[0] if calibrated else "gradient")
+    calibration = calibrated[1] if calibrated and calibrated[0] == score else None
+    ctx = RenderContext(locator.camera, locator.altitudes())
+    return MapCheck(scene, ctx, score=score, calibration=calibration)
 
 
 if __name__ == "__main__":

@@ -14,10 +14,12 @@
 from __future__ import annotations
 
 import copy
+import json
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -27,9 +29,12 @@ from generator.render.context import RenderContext
 from generator.render.renderer import Renderer
 from generator.render.rungs import prepare_rungs
 from generator.scenes.cache import PreparedScene
-from protocols import Camera, Pose
-from trainer.infer.locate import Fix, Location
+from orchestration.answers import answer
+from orchestration.errors import OrchestrationError
+from protocols import Camera, Pose, footprint_corners
+from trainer.infer.locate import Fix, Location, Locator
 from trainer.infer.verify import (
+    SCORES,
     Calibration,
     Score,
     Search,
@@ -171,6 +176,45 @@ class MapCheck:
         )  # fmt: skip
 
 
+CALIBRATION = "calibration.json"
+"""Beside a checkpoint: the score and calibration ``hinted-experiment verify`` chose for it on
+its tuning set, which ``hinted-locate`` then uses."""
+
+
+def write_calibration(checkpoint_dir: Path, score: str, c: Calibration, tuned_on: str) -> None:
+    """``calibration.json`` beside a checkpoint, written whole (a temporary file renamed)."""
+    doc = {"score": score, "a": c.a, "b": c.b, "threshold": c.threshold, "near_m": c.near_m,
+           "tuned_on": tuned_on}  # fmt: skip
+    path = checkpoint_dir / CALIBRATION
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def read_calibration(checkpoint: Path) -> tuple[Score, Calibration] | None:
+    """The score and calibration beside ``checkpoint`` (None where there is none); a damaged
+    file is an ``OrchestrationError`` naming it."""
+    path = checkpoint.parent / CALIBRATION
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        score = doc["score"]
+        c = Calibration(float(doc["a"]), float(doc["b"]), float(doc["threshold"]),
+                        float(doc.get("near_m", 100.0)))  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise OrchestrationError(
+            f"{path}: not a readable calibration ({type(e).__name__}: {e}); run hinted-experiment "
+            "verify again, or remove it to check answers uncalibrated"
+        ) from None
+    if score not in SCORES or not all(map(math.isfinite, (c.a, c.b, c.threshold))):
+        raise OrchestrationError(
+            f"{path}: a score of {score!r} or a non-finite calibration; run hinted-experiment "
+            "verify again, or remove it"
+        )
+    return cast(Score, score), c
+
+
 def distance_m(a: Pose, b: Pose) -> float:
     """The lateral distance between two poses, in metres."""
     return math.hypot(a.x - b.x, a.y - b.y)
@@ -189,3 +233,47 @@ def lens_scale(camera: Camera, hfov_deg: float | None) -> float:
     if hfov_deg is None:
         return 1.0
     return math.tan(math.radians(camera.hfov_deg) / 2) / math.tan(math.radians(hfov_deg) / 2)
+
+
+def checked_answer(
+    check: MapCheck,
+    locator: Locator,
+    image: npt.NDArray[np.uint8],
+    loc: Location,
+    crs: str | None,
+    method: Method,
+    hfov_deg: float | None = None,
+) -> dict[str, Any]:
+    """The JSON of a located frame checked against the map (``answers.answer``'s, its pose
+    the check's, with a ``check`` member: the method, the score, the confidence and whether
+    it was found, and each hypothesis's score)."""
+    if method == "match":
+        c = check.matched(image, loc.fix)
+        scale = lens_scale(check.camera, hfov_deg)
+        p = c.pose
+        c = replace(c, pose=Pose(x=p.x, y=p.y, altitude=p.altitude * scale, yaw=p.yaw))
+    else:
+        c = check.located(image, loc, locator.s_x, locator.s_q, hfov_deg)
+    fitted = Pose(
+        x=c.pose.x,
+        y=c.pose.y,
+        altitude=c.pose.altitude / lens_scale(check.camera, hfov_deg),
+        yaw=c.pose.yaw,
+    )
+    moved = replace(loc, pose=c.pose, corners=footprint_corners(fitted, loc.camera))
+    out = answer(moved, crs)
+    for h, s in zip(out["hypotheses"], c.scores, strict=False):
+        h["score"] = round(s, 4) if math.isfinite(s) else None
+    doc: dict[str, Any] = {"method": method, "score": round(float(c.score or 0.0), 4),
+                           "renders": c.renders, "seconds": round(c.seconds, 4)}  # fmt: skip
+    if c.hypothesis is not None:
+        doc["hypothesis"] = c.hypothesis + 1
+    if c.confidence is not None:
+        doc["confidence"] = round(c.confidence, 4)
+        doc["found"] = bool(c.found)
+        assert check.calibration is not None
+        doc["threshold"] = round(check.calibration.threshold, 4)
+    else:
+        doc["found"] = None  # no calibration beside the checkpoint: the score alone
+    out["check"] = doc
+    return out

@@ -231,3 +231,73 @@ def test_map_check_answers_each_way_from_a_checkpoint(
     calibrated = check.with_score("ncc", Calibration(a=10.0, b=-5.0, threshold=0.5))
     c2 = calibrated.located(image, location, loc.s_x, loc.s_q)
     assert c2.confidence is not None and c2.found == (c2.score >= 0.5)
+
+
+def test_hinted_locate_checks_its_answer_against_the_map(
+    tiny_checkpoint: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """hinted-locate with --tiles/--region: the answer is verified and refined (its score,
+    no confidence without a calibration), a calibration.json beside the checkpoint adds the
+    confidence and 'not found', --method match runs the matcher, and a bad map or
+    calibration is one line."""
+    import json
+    import shutil
+
+    import cv2
+
+    from orchestration.locate_cli import main
+    from orchestration.mapcheck import CALIBRATION, write_calibration
+    from tests.conftest import write_fake_tile
+
+    monkeypatch.setenv("HINTED_CACHE_DIR", str(tmp_path / "cache"))
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    shutil.copy(tiny_checkpoint, ckpt)
+    area = tmp_path / "tiles" / "fake"
+    area.mkdir(parents=True)
+    write_fake_tile(area / "fake.tif")
+    write_fake_tile(area / "other.tif")
+    (area / "region.yaml").write_text(
+        "scenes:\n  - {path: fake.tif, id: fake, split: train}\n"
+        "  - {path: other.tif, id: other, split: test}\n"
+    )
+    from generator.scenes.tiles import region_from_tiles
+
+    region = region_from_tiles(tmp_path / "tiles", "fake", cache=SceneCache(tmp_path / "cache"))
+    cam = Camera(width=32, height=32)
+    left, bottom, right, top = region.grid.bounds
+    truth = Pose(x=(left + right) / 2, y=(bottom + top) / 2, altitude=150.0, yaw=0.3)
+    crop = Renderer(region.scenes[0], RenderContext(cam, (120.0, 200.0))).render(truth)
+    frame = tmp_path / "frame.png"
+    cv2.imwrite(str(frame), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+    base = [str(frame), "--checkpoint", str(ckpt), "--tiles", str(tmp_path / "tiles"),
+            "--region", "fake", "--json"]  # fmt: skip
+    assert main(base) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert a["check"]["method"] == "verify" and a["check"]["found"] is None
+    assert a["check"]["renders"] > 1 and -1 <= a["check"]["score"] <= 1
+    assert left <= a["pose"]["x"] <= right and bottom <= a["pose"]["y"] <= top
+    assert a["hypotheses"][0]["score"] is not None
+    write_calibration(ckpt.parent, "gradient", Calibration(a=10.0, b=-5.0, threshold=2.0), "a test")
+    assert main(base) == 0
+    c = json.loads(capsys.readouterr().out)["check"]
+    assert c["found"] is False and c["threshold"] == 2.0 and 0 <= c["confidence"] <= 1
+    assert main(base[:-1]) == 0
+    assert "NOT FOUND (below 2.000; do not trust it)" in capsys.readouterr().out
+    assert main([*base, "--method", "match"]) == 0
+    m = json.loads(capsys.readouterr().out)["check"]
+    assert m["method"] == "match" and m["renders"] == 5 * 36
+    assert main([*base, "--method", "network"]) == 0
+    assert "check" not in json.loads(capsys.readouterr().out)
+    (ckpt.parent / CALIBRATION).write_text("{not json")
+    assert main(base) == 1
+    assert "calibration.json: not a readable calibration" in capsys.readouterr().err
+    (ckpt.parent / CALIBRATION).unlink()
+    assert main([*base[:5], "--region", "nowhere", "--json"]) == 1
+    assert "the map:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(frame), "--checkpoint", str(ckpt), "--method", "verify"])
+    assert "checks against the map: give --tiles and --region" in capsys.readouterr().err

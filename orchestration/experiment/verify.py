@@ -171,7 +171,7 @@ def verify_folder(
     import cv2
     import torch
 
-    from orchestration.mapcheck import MapCheck
+    from orchestration.mapcheck import MapCheck, write_calibration
     from trainer.infer.locate import Locator
     from trainer.infer.verify import SCORES, Calibration, Score
 
@@ -210,6 +210,10 @@ def verify_folder(
         score = best[2]
         c = check.with_score(cast(Score, score), calib)
         chosen[label] = {"score": score, "calibration": calib, "tune_near": best[0]}
+        # for hinted-locate: the score and "not found" threshold beside the checkpoint
+        write_calibration(
+            ckpt.parent, score, calib, f"{tune} test-date samples of seed {ev.tune_seed}"
+        )
         first, refined = _checked(c, locator, ev.images, locs, secs, hinted)
         if hinted:
             rows[f"{label} + verify"] = first

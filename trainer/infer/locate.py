@@ -277,6 +277,14 @@ class Locator:
             (float(mean[1]) - half[1], float(mean[1]) + half[1]),
         )
 
+    def altitudes(self) -> tuple[float, float]:
+        """About the training altitudes' range: the mean +- sqrt(3) sd (a uniform spread's
+        edges), from the checkpoint's whitening, at least 1 m."""
+        w = self.model.whitening.on_cpu()
+        mean = float(w.mean[2])
+        half = math.sqrt(3.0 * float((w.w_inv @ w.w_inv.T)[2, 2]))
+        return max(1.0, mean - half), max(1.0, mean + half)
+
     def check_fix(self, fix: Fix) -> None:
         """``FixError`` where ``fix`` lies outside the region the model learned."""
         mean, cov = self._positions()
