@@ -8,7 +8,7 @@ import asyncio
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -94,13 +94,19 @@ def serve_limits(per_client: int = 8) -> ServerLimits:
 
 
 def create_app(
-    locator: Locator, crs: str | None = None, limits: ServerLimits | None = None
+    locator: Locator,
+    crs: str | None = None,
+    limits: ServerLimits | None = None,
+    check: Any = None,
 ) -> FastAPI:
     """``POST /localize``: the body is the image file itself (any content type); query
     parameters ``hfov_deg`` (the lens's field of view), ``name``, and a position fix
     (``fix_x`` and ``fix_y`` in the CRS's metres, or ``fix_lon`` and ``fix_lat``, with
     ``fix_sigma_m``). ``limits`` bound the
-    requests and their bodies (``serve_limits()`` by default).
+    requests and their bodies (``serve_limits()`` by default). With ``check`` (an
+    ``orchestration.mapcheck.MapCheck``: ``hinted-locate serve --tiles --region``), each
+    answer is checked against the map by default (``method=verify``; ``network``: the
+    network alone; ``match``: the NCC matcher) and carries a ``check`` member.
 
     Frames are decoded one at a time, on one thread: the pixels decoded at once are one
     frame's, at most ``MAX_IMAGE_PIXELS`` (256 MB), whatever the number of uploads. (On
@@ -109,6 +115,7 @@ def create_app(
     Inference is one frame at a time anyway (``Locator``'s lock)."""
     limits = limits or serve_limits()
     decoder = ThreadPoolExecutor(1, thread_name_prefix="decode")
+    check_lock = asyncio.Lock()  # one renderer: one check at a time, the loop never blocked
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -184,6 +191,12 @@ def create_app(
         fix_sigma_m: float | None = Query(
             None, gt=0, le=1e7, description="how far off the fix may be (one sd, metres)"
         ),
+        method: Literal["network", "verify", "match"] | None = Query(
+            None,
+            description="with a map (serve --tiles --region): verify (the default: every "
+            "hypothesis rendered and compared, the best refined), network, or match (the NCC "
+            "matcher, seconds a frame); without one, network only",
+        ),
     ) -> Any:
         body = await request.body()  # read whole, within the limits, by RequestLimits
         try:
@@ -201,7 +214,18 @@ def create_app(
         except (ImageError, FixError) as e:
             code = next(c for t, c in status.items() if isinstance(e, t))
             return JSONResponse({"detail": str(e), "error": type(e).__name__}, code)
-        return answer(loc, crs)
+        chosen = method or ("verify" if check is not None else "network")
+        if chosen == "network":
+            return answer(loc, crs)
+        if check is None:
+            detail = f"method={chosen} checks against the map; serve with --tiles and --region"
+            return JSONResponse({"detail": detail, "error": "NoMapError"}, 422)
+        from orchestration.mapcheck import checked_answer
+
+        async with check_lock:
+            return await run_in_threadpool(
+                checked_answer, check, locator, image, loc, crs, chosen, hfov_deg
+            )
 
     def _fix(
         x: float | None, y: float | None, lon: float | None, lat: float | None,

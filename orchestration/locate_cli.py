@@ -193,7 +193,8 @@ def _run(args: argparse.Namespace, serve: bool) -> int:
         from protocols.serving import server_config
 
         limits = serve_limits(args.max_per_client)
-        app = create_app(locator, crs, limits)
+        check = open_map(args, locator) if args.tiles is not None else None
+        app = create_app(locator, crs, limits, check)
         print(f"hinted-locate: POST frames to http://{args.host}:{args.port}/localize", flush=True)
         uvicorn.Server(server_config(app, args.host, args.port, limits, log_level="warning")).run()
         return 0

@@ -301,3 +301,42 @@ def test_hinted_locate_checks_its_answer_against_the_map(
     with pytest.raises(SystemExit):
         main([str(frame), "--checkpoint", str(ckpt), "--method", "verify"])
     assert "checks against the map: give --tiles and --region" in capsys.readouterr().err
+
+
+def test_post_localize_checks_against_the_map_when_served_with_one(
+    tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    import cv2
+    from fastapi.testclient import TestClient
+
+    from generator.scenes.regions import build_region
+    from generator.scenes.sources import SceneSource
+    from orchestration.locate_api import create_app
+    from orchestration.mapcheck import MapCheck
+    from tests.conftest import write_fake_tile
+    from trainer.infer.locate import Locator
+
+    cam = Camera(width=32, height=32)
+    region = build_region(
+        "fake",
+        [SceneSource(write_fake_tile(tmp_path / "fake.tif"), scene_id="fake")],
+        cache=SceneCache(tmp_path / "c"),
+    )
+    ctx = RenderContext(cam, (120.0, 200.0))
+    left, bottom, right, top = region.grid.bounds
+    truth = Pose(x=(left + right) / 2, y=(bottom + top) / 2, altitude=150.0, yaw=0.3)
+    ok, png = cv2.imencode(".png", Renderer(region.scenes[0], ctx).render(truth)[..., ::-1])
+    assert ok
+    loc = Locator(tiny_checkpoint)
+    client = TestClient(create_app(loc, loc.crs, check=MapCheck(region.scenes[0], ctx)))
+    r = client.post("/localize", content=png.tobytes())
+    assert r.status_code == 200 and r.json()["check"]["method"] == "verify"
+    r = client.post("/localize?method=network", content=png.tobytes())
+    assert r.status_code == 200 and "check" not in r.json()
+    r = client.post("/localize?method=match", content=png.tobytes())
+    assert r.status_code == 200 and r.json()["check"]["renders"] == 5 * 36
+    assert client.post("/localize?method=sift", content=png.tobytes()).status_code == 422
+    plain = TestClient(create_app(loc, loc.crs))
+    r = plain.post("/localize?method=verify", content=png.tobytes())
+    assert r.status_code == 422 and "serve with --tiles and --region" in r.json()["detail"]
+    assert "check" not in plain.post("/localize", content=png.tobytes()).json()

@@ -123,6 +123,7 @@ class Renderer:
         self._tile = np.empty(0, np.uint8)
         self._fine = np.empty(0, np.uint8)  # the exact filter's supersampled crop
         self._fine_cams: dict[int, Camera] = {}
+        self._coarser: dict[int, Renderer] = {}  # draw's coarse views, by pool
 
     def render(
         self, pose: Pose, out: npt.NDArray[np.uint8] | None = None, max_invalid: float | None = 0.0
@@ -240,20 +241,43 @@ class Renderer:
             self.render(p, out=out[i], max_invalid=max_invalid)
         return out
 
-    def draw(self, poses: Sequence[Pose]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
-        """((N, H, W, 3) uint8, (N,) bool): the crop at each pose whose footprint lies inside
-        the scene, and which did; the others are left black. What a check against the map
-        renders its hypotheses with (trainer/infer/verify.py's ``Render``): a search's
-        candidates may step off the map's edge, and that must cost a candidate, not the search."""
-        out = np.zeros((len(poses), self.camera.height, self.camera.width, 3), np.uint8)
+    def draw(
+        self, poses: Sequence[Pose], pool: int = 1
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+        """((N, H // pool, W // pool, 3) uint8, (N,) bool): the crop at each pose whose
+        footprint lies inside the scene, and which did; the others are left black. What a
+        check against the map renders its hypotheses with (trainer/infer/verify.py's
+        ``Render``): a search's candidates may step off the map's edge, and that must cost a
+        candidate, not the search. ``pool`` (a divisor of the camera's width and height):
+        the same footprints through a camera of 1/pool the pixels, with the fast filter (a
+        search's coarse levels compare coarse views: fewer pixels, the same ground)."""
+        r = self if pool == 1 else self._coarse(pool)
+        cam = r.camera
+        out = np.zeros((len(poses), cam.height, cam.width, 3), np.uint8)
         drawn = np.zeros(len(poses), bool)
         for i, p in enumerate(poses):
             try:
-                self.render(p, out=out[i], max_invalid=None)
+                r.render(p, out=out[i], max_invalid=None)
             except PoseError:
                 continue
             drawn[i] = True
         return out, drawn
+
+    def _coarse(self, pool: int) -> Renderer:
+        """A renderer of this scene through this camera at 1/pool of its pixels (kept)."""
+        cam = self.camera
+        if pool < 1 or cam.width % pool or cam.height % pool:
+            raise ValueError(
+                f"pool {pool}: give a divisor of the camera's {cam.width} x {cam.height} pixels"
+            )
+        coarse = self._coarser.get(pool)
+        if coarse is None:
+            small = Camera(
+                width=cam.width // pool, height=cam.height // pool, hfov_deg=cam.hfov_deg
+            )
+            coarse = Renderer(self.scene, RenderContext(small, filter="fast"))
+            self._coarser[pool] = coarse
+        return coarse
 
 
 def overview(scene: PreparedScene, max_side: int) -> npt.NDArray[np.uint8]:

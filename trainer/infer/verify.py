@@ -12,8 +12,8 @@ then altitude, in a window the network's own uncertainty sets (``Search.of_model
 The scores compare two 8-bit RGB views of one camera (``features``, then a dot product):
 
 - ``ncc``: normalized cross-correlation of the grey images;
-- ``gradient``: NCC of the grey images' gradients, each divided by a robust scale of the
-  image's own gradient magnitude (the view's median): contrast and brightness changes between
+- ``gradient``: NCC of the grey images' gradients, each saturated by the scale of the
+  image's own gradient magnitude (the view's mean square): contrast and brightness changes between
   dates, and the gain of a season's haze, cancel;
 - ``orientation``: the same gradients as doubled-angle orientations (cos 2t, sin 2t,
   weighted by saturated magnitude), blind to a reversal of contrast (a field dry on one date,
@@ -39,18 +39,21 @@ import numpy.typing as npt
 
 from protocols import Camera, Pose, wrap_angle
 
-Render = Callable[[Sequence[Pose]], tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]]
-"""Draws the views at poses: ((N, H, W, 3) uint8 RGB, (N,) bool: False where a pose's footprint
-leaves the map and its view was not drawn)."""
+Render = Callable[[Sequence[Pose], int], tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]]
+"""Draws the views at poses, through the camera at 1/pool of its pixels (pool: a divisor of its
+width and height; 1: the camera itself): ((N, H // pool, W // pool, 3) uint8 RGB, (N,) bool:
+False where a pose's footprint leaves the map and its view was not drawn)."""
 
 Score = Literal["ncc", "gradient", "orientation"]
 SCORES: tuple[str, ...] = get_args(Score)
 
 
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
 def _grey(images: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
     """(N, H, W) float32 luma of (N, H, W, 3) RGB."""
-    x = images.astype(np.float32)
-    return 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
+    return images @ _LUMA  # one pass, float32 out
 
 
 def _unit(f: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
@@ -88,8 +91,9 @@ def features(
         return _unit(g.reshape(n, -1))
     gy, gx = np.gradient(g, axis=(1, 2))
     mag2 = gx * gx + gy * gy
-    # the view's own gradient scale: a date's contrast, or a haze's, divides out
-    scale2 = np.median(mag2.reshape(n, -1), axis=1)[:, None, None] + 1e-3
+    # the view's own gradient scale (its mean square): a date's contrast, or a haze's,
+    # divides out (a median would resist a few strong edges better, at 20 % of a search's time)
+    scale2 = mag2.reshape(n, -1).mean(axis=1)[:, None, None] + 1e-3
     if score == "gradient":
         s = np.sqrt(mag2 + scale2)
         f = np.concatenate([(gx / s).reshape(n, -1), (gy / s).reshape(n, -1)], axis=1)
@@ -117,11 +121,12 @@ class Search:
 
     The first level lays a square grid over +-``radius_m`` (points ``spacing`` footprints
     apart, at most ``max_side`` a side) and headings over +-``heading_deg`` (``heading_step_deg``
-    apart, at most ``max_headings`` of them), compared on views averaged in blocks of about half the grid's spacing (so that a
-    view one grid step off still correlates: the coarse level sees the coarse picture); the
+    apart, at most ``max_headings`` of them), compared on views drawn at about half the
+    grid's spacing a pixel (so that a view one grid step off still correlates: the coarse
+    level sees the coarse picture); the
     best view's pose is the next level's centre, with both windows halved (the grid keeps its
-    number of points, so its spacing halves too), then altitude over +-``altitude_frac`` of
-    itself. ``levels`` levels; the answer's score is its full-resolution view's.
+    number of points, so its spacing halves too), then, once the views are compared at full
+    resolution, altitude over +-``altitude_frac`` of itself. ``levels`` levels; the answer's score is its full-resolution view's.
     """
 
     radius_m: float = 300.0
@@ -131,8 +136,8 @@ class Search:
     spacing: float = 0.125
     heading_step_deg: float = 5.0
     max_side: int = 9
-    max_headings: int = 9
-    altitudes: int = 3
+    max_headings: int = 7
+    altitudes: int = 5
     screen: int = 2  # verify: the levels each hypothesis is searched before one is chosen
 
     def __post_init__(self) -> None:
@@ -183,13 +188,27 @@ class _Query:
         return self._f[pool]
 
     def best(self, poses: list[Pose], render: Render, pool: int = 1) -> tuple[int, float]:
-        """The index and score of the pose whose view matches best (-inf: none drawn)."""
-        images, drawn = render(poses)
+        """The index and score of the pose whose view (drawn at 1/pool of the pixels, as the
+        query is pooled) matches best (-inf: none drawn)."""
+        images, drawn = render(poses, pool)
         s = np.full(len(poses), -np.inf)
         if drawn.any():
-            s[drawn] = similarity(self.at(pool), features(images[drawn], self.score, pool))
+            s[drawn] = similarity(self.at(pool), features(images[drawn], self.score))
         k = int(np.argmax(s))
         return k, float(s[k])
+
+
+def _pool_for(spacing_px: float, camera: Camera) -> int:
+    """The coarse level's pooling: about half the grid's spacing in pixels, a divisor of the
+    camera's width and height, leaving at least 8 pixels a side."""
+    want = max(1, int(spacing_px // 2))
+    side = min(camera.width, camera.height)
+    ok = [
+        k
+        for k in range(1, want + 1)
+        if camera.width % k == 0 and camera.height % k == 0 and side // k >= 8
+    ]
+    return max(ok) if ok else 1
 
 
 def refine_pose(
@@ -209,13 +228,12 @@ def refine_pose(
     renders = 0
     radius, heading = search.radius_m, search.heading_deg
     alt = search.altitude_frac
-    side = min(camera.width, camera.height)
     for _level in range(search.levels):
         fp = footprint_m(camera, pose.altitude)
         step = search.spacing * fp
         xs = _axis(radius, step, search.max_side)
         spacing_px = (xs[1] - xs[0]) / fp * camera.width if len(xs) > 1 else 0.0
-        pool = int(max(1, min(spacing_px // 2, side // 8)))
+        pool = _pool_for(spacing_px, camera)
         hstep = max(search.heading_step_deg, 2 * heading / max(search.max_headings - 1, 1))
         hs = np.radians(_axis(heading, hstep, search.max_headings))
         cands = [
@@ -230,7 +248,9 @@ def refine_pose(
         renders += len(cands)
         if s > -math.inf:
             pose = cands[k]
-        if alt > 0 and search.altitudes > 1:
+        # altitude (a scale) only once the views are fine enough to show it: on coarse
+        # views a wrong scale wins as often as the right one, and biases the levels after
+        if alt > 0 and search.altitudes > 1 and pool == 1:
             fs = np.linspace(1 - alt, 1 + alt, search.altitudes)
             cands = [
                 Pose(x=pose.x, y=pose.y, altitude=pose.altitude * float(f), yaw=pose.yaw)
@@ -240,7 +260,8 @@ def refine_pose(
             renders += len(cands)
             if s > -math.inf:
                 pose = cands[k]
-        radius, heading, alt = radius / 2, heading / 2, alt / 2
+            alt /= 2  # its window halves from the first level that searched it
+        radius, heading = radius / 2, heading / 2
     _, final = q.best([pose], render)
     return Refined(pose, final, renders + 1)
 
