@@ -521,3 +521,20 @@ def test_extra_many_valued_samples_prior_rows_and_cloudy_sets_go_where_they_belo
     table = (out / "table.md").read_text()
     assert "under synthetic clouds (10-30 % cover" in table
     assert main(["table", str(out), "--check"]) == 0
+
+
+def test_a_folder_whose_training_poses_are_the_test_poses_says_so(tmp_path: Path) -> None:
+    """results/oscd-pisa drew its training dates' poses with eval_seed itself (before
+    train_eval_seed): its table calls them the test set's poses, not held out; the same
+    folder with poses of their own seed calls them held out."""
+    from orchestration.experiment.tables import TRAINING_HELD_OUT, TRAINING_SAME_POSES, recompute
+
+    out = tmp_path / "pisa"
+    shutil.copytree(ROOT / "results" / "oscd-pisa", out)
+    text = recompute(out)
+    assert TRAINING_SAME_POSES in text and TRAINING_HELD_OUT not in text
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    cfg["train_eval_seed"] = cfg.get("eval_seed", 12345) + 1
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg))
+    text = recompute(out)
+    assert TRAINING_HELD_OUT in text and TRAINING_SAME_POSES not in text

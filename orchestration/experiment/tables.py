@@ -164,6 +164,11 @@ def _pm(mean: float, sd: float, digits: int) -> str:
     return f"{mean:,.{digits}f} ± {sd:,.{digits}f}"
 
 
+TRAINING_HELD_OUT = "Training scenes (held-out poses of the training dates)"
+TRAINING_SAME_POSES = (
+    "Training scenes (the test set's poses on the training dates: not held out, "
+    "train_eval_seed = eval_seed)"
+)
 TITLES = {
     "uninformed": "Test scenes, uninformed first hint (a unit normal draw), refined until it converges",
     "informed": "Test scenes, informed first hint (a noisy position fix), refined until it converges",
@@ -182,10 +187,13 @@ def render_tables(
     reference: list[Reference] | None = None,
     posed: bool = False,
     modes: dict[str, dict[str, Any]] | None = None,
+    held_out: bool = True,
 ) -> str:
     """The tables of every row set; ``reference`` rows (published numbers) in the test set's
     uninformed table, labelled as not measured here; ``posed``: a posed-image set's titles;
-    ``modes`` (``summarize_modes``): each set's many-valued samples, below its table."""
+    ``modes`` (``summarize_modes``): each set's many-valued samples, below its table;
+    ``held_out`` False: the training dates' poses were the test set's (a folder whose
+    ``train_eval_seed`` is its ``eval_seed``), and the titles say so rather than "held out"."""
     order = [TRIVIAL, FIX, *runs["models"]]
     seeds = sorted(runs["seeds"], key=int)
     six = any("position_m" in v for v in summary.values())
@@ -213,17 +221,15 @@ def render_tables(
                 "until it converges"
             )
         elif cover is not None:
-            where = (
-                "Training scenes (held-out poses of the training dates)"
-                if on_training_dates(start)
-                else "Test scenes"
-            )
+            where = TRAINING_HELD_OUT if on_training_dates(start) else "Test scenes"
             title = (
                 f"{where} under synthetic clouds ({100 * cover[0]:g}-{100 * cover[1]:g} % "
                 "cover, the same samples as the clear set's), uninformed first hint"
             )
         else:
             title = (TITLES_POSED if posed else TITLES)[start]
+        if not held_out:
+            title = title.replace(TRAINING_HELD_OUT, TRAINING_SAME_POSES)
         lines = [
             f"### {title}",
             "",
@@ -281,7 +287,10 @@ def recompute(out: Path) -> str:
     rows = read_predictions(predictions_in(out))
     reference = cfg.reference if cfg is not None else []
     posed = cfg is not None and cfg.dataset is not None
-    return render_tables(summarize(rows, runs), runs, reference, posed, summarize_modes(rows))
+    held_out = cfg is None or posed or cfg.train_eval_seed != cfg.eval_seed
+    return render_tables(
+        summarize(rows, runs), runs, reference, posed, summarize_modes(rows), held_out
+    )
 
 
 def by_altitude(rows: list[dict[str, Any]], runs: dict[str, Any], edges: Sequence[float]) -> str:
