@@ -33,6 +33,7 @@ BENCHES: dict[str, tuple[list[str], list[str]]] = {
     "service_bench.py": ([], ["--batches", "6", "--requests", "60"]),
     "stream_bench.py": ([], ["--rounds", "1", "--seconds", "0.5", "--senders", "1"]),
     "trainer_bench.py": ([], ["--steps", "3"]),
+    "match_scale.py": ([], ["--sides", "928", "--templates", "1", "--queries", "1"]),
 }
 
 

@@ -276,7 +276,8 @@ def open_map(args: argparse.Namespace, locator: Any) -> Any:
     score = args.score or (calibrated[0] if calibrated else "gradient")
     calibration = calibrated[1] if calibrated and calibrated[0] == score else None
     ctx = RenderContext(locator.camera, locator.altitudes())
-    return MapCheck(scene, ctx, score=score, calibration=calibration)
+    reach = calibrated[2] if calibrated else 2.0
+    return MapCheck(scene, ctx, score=score, calibration=calibration, reach=reach)
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ class MapCheck:
         calibration: Calibration | None = None,
         refine: bool = True,
         search: Search | None = None,
+        reach: float = 2.0,
     ) -> None:
         self.scene, self.camera = scene, render.camera
         prepare_rungs(scene, render)  # the ladder's rungs for these altitudes, built once
@@ -83,12 +84,17 @@ class MapCheck:
         self.calibration = calibration
         self.refine = refine
         self.search = search
+        self.reach = reach  # the search window, in the network's mean errors (Search.of_model)
         self._matcher: NCCMatcher | None = None
 
-    def with_score(self, score: Score, calibration: Calibration | None = None) -> MapCheck:
-        """The same map (one renderer, one matcher) under another score and calibration."""
+    def with_score(
+        self, score: Score, calibration: Calibration | None = None, reach: float | None = None
+    ) -> MapCheck:
+        """The same map (one renderer, one matcher) under another score, calibration and
+        reach (the search window in the network's mean errors)."""
         c = copy.copy(self)
         c.score, c.calibration = score, calibration
+        c.reach = self.reach if reach is None else reach
         return c
 
     @property
@@ -107,7 +113,9 @@ class MapCheck:
         """The refinement's search window: this check's own, or the network's uncertainty's."""
         if self.search is not None:
             return self.search
-        return Search.of_model(s_x, s_q, footprint_m(self.camera, pose.altitude))
+        return Search.of_model(
+            s_x, s_q, footprint_m(self.camera, pose.altitude), wide=True, reach=self.reach
+        )
 
     def verified(
         self,
@@ -122,7 +130,10 @@ class MapCheck:
         check's) the answer is where the winner's search ended, else the winner as proposed."""
         t0 = time.perf_counter()
         windows = [self.window(s_x, s_q, c) for c in candidates]
-        best = verify(image, candidates, self.renderer.draw, self.camera, windows, self.score)
+        best = verify(
+            image, candidates, self.renderer.draw, self.camera, windows, self.score,
+            self.renderer.draw_wide,
+        )  # fmt: skip
         refine = self.refine if refine is None else refine
         pose = best.pose if refine else best.start
         confidence, found = self._calibrated(best.score)
@@ -135,8 +146,9 @@ class MapCheck:
         """A render-and-compare search from one answer (PoseNet2's: ``+ refine``)."""
         t0 = time.perf_counter()
         r = refine_pose(
-            image, start, self.renderer.draw, self.camera, self.window(s_x, s_q, start), self.score
-        )
+            image, start, self.renderer.draw, self.camera, self.window(s_x, s_q, start),
+            self.score, self.renderer.draw_wide,
+        )  # fmt: skip
         confidence, found = self._calibrated(r.score)
         return Checked(
             r.pose, start, r.score, confidence, found, 0, (r.score,), r.renders,
@@ -181,19 +193,21 @@ CALIBRATION = "calibration.json"
 its tuning set, which ``hinted-locate`` then uses."""
 
 
-def write_calibration(checkpoint_dir: Path, score: str, c: Calibration, tuned_on: str) -> None:
+def write_calibration(
+    checkpoint_dir: Path, score: str, c: Calibration, tuned_on: str, reach: float = 2.0
+) -> None:
     """``calibration.json`` beside a checkpoint, written whole (a temporary file renamed)."""
     doc = {"score": score, "a": c.a, "b": c.b, "threshold": c.threshold, "near_m": c.near_m,
-           "tuned_on": tuned_on}  # fmt: skip
+           "reach": reach, "tuned_on": tuned_on}  # fmt: skip
     path = checkpoint_dir / CALIBRATION
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
     tmp.replace(path)
 
 
-def read_calibration(checkpoint: Path) -> tuple[Score, Calibration] | None:
-    """The score and calibration beside ``checkpoint`` (None where there is none); a damaged
-    file is an ``OrchestrationError`` naming it."""
+def read_calibration(checkpoint: Path) -> tuple[Score, Calibration, float] | None:
+    """The score, calibration and reach beside ``checkpoint`` (None where there is none); a
+    damaged file is an ``OrchestrationError`` naming it."""
     path = checkpoint.parent / CALIBRATION
     if not path.is_file():
         return None
@@ -202,17 +216,22 @@ def read_calibration(checkpoint: Path) -> tuple[Score, Calibration] | None:
         score = doc["score"]
         c = Calibration(float(doc["a"]), float(doc["b"]), float(doc["threshold"]),
                         float(doc.get("near_m", 100.0)))  # fmt: skip
+        reach = float(doc.get("reach", 2.0))
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise OrchestrationError(
             f"{path}: not a readable calibration ({type(e).__name__}: {e}); run hinted-experiment "
             "verify again, or remove it to check answers uncalibrated"
         ) from None
-    if score not in SCORES or not all(map(math.isfinite, (c.a, c.b, c.threshold))):
+    if (
+        score not in SCORES
+        or not all(map(math.isfinite, (c.a, c.b, c.threshold, reach)))
+        or reach <= 0
+    ):
         raise OrchestrationError(
             f"{path}: a score of {score!r} or a non-finite calibration; run hinted-experiment "
             "verify again, or remove it"
         )
-    return cast(Score, score), c
+    return cast(Score, score), c, reach
 
 
 def distance_m(a: Pose, b: Pose) -> float:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestration.experiment.intervals import _draws, interval
+from orchestration.experiment.intervals import _draws, interval, seed_draws
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,6 +32,15 @@ def test_a_medians_interval_covers_it_as_wide_as_theory_says() -> None:
     both = interval([a, b], [_draws(400, 2000, 0, "a"), _draws(400, 2000, 0, "b")], "median")
     assert both[0] == pytest.approx((np.median(a) + np.median(b)) / 2)
     assert both[2] - both[1] < widths[0]
+    # resampling the seeds too: two seeds that disagree by far more than their samples' error
+    # give an interval as wide as the disagreement, where the samples alone give a narrow one
+    c = rng.normal(200.0, 10.0, 400)
+    draws = [_draws(400, 2000, 0, "a"), _draws(400, 2000, 0, "c")]
+    samples_only = interval([a, c], draws, "median")
+    with_seeds = interval([a, c], draws, "median", seed_draws(2, 2000, 0))
+    assert samples_only[0] == with_seeds[0]
+    assert samples_only[2] - samples_only[1] < 3  # the samples' error only
+    assert with_seeds[1] < np.median(a) + 5 and with_seeds[2] > np.median(c) - 5  # the seeds'
     # a fraction (the right copy) takes the mean
     hits = (rng.random(300) < 0.4).astype(float)
     est, low, high = interval([hits], [_draws(300, 2000, 0, "c")], "mean")

@@ -340,3 +340,39 @@ def test_post_localize_checks_against_the_map_when_served_with_one(
     r = plain.post("/localize?method=verify", content=png.tobytes())
     assert r.status_code == 422 and "serve with --tiles and --region" in r.json()["detail"]
     assert "check" not in plain.post("/localize", content=png.tobytes()).json()
+
+
+def test_the_wide_stage_finds_a_start_far_off_in_one_view_a_heading(
+    renderer: Renderer, scene: PreparedScene
+) -> None:
+    """A start 600 m and 70 degrees off, beyond a grid's reach: the wide stage slides the
+    query over one widened view a heading and lands within a pooled pixel or two; the grid
+    levels after it bring it to the truth."""
+    from trainer.infer.verify import ncc_map, wide_search
+
+    truth = _centre(scene)
+    query = renderer.render(truth, max_invalid=None)
+    start = Pose(x=truth.x - 450, y=truth.y + 400, altitude=350.0, yaw=truth.yaw + math.radians(70))
+    search = Search(radius_m=900, heading_deg=180)
+    pose, score, views, gsd = wide_search(query, start, renderer.draw_wide, CAM, search)
+    assert 0.5 < score <= 1.0
+    assert views == 37  # -180..180 every 10 degrees
+    assert math.hypot(pose.x - truth.x, pose.y - truth.y) < 2.5 * gsd
+    assert abs((math.degrees(pose.yaw - truth.yaw) + 180) % 360 - 180) <= 5
+    r = refine_pose(query, start, renderer.draw, CAM, search, wide=renderer.draw_wide)
+    assert math.hypot(r.pose.x - truth.x, r.pose.y - truth.y) < 15 and r.score > 0.5
+    # verify over hypotheses with the wide stage: the one near the truth wins
+    wrong = _centre(scene, -1700, -1500, yaw=2.0)
+    got = verify(query, [wrong, start], renderer.draw, CAM, search, wide=renderer.draw_wide)
+    assert got.index == 1 and math.hypot(got.pose.x - truth.x, got.pose.y - truth.y) < 15
+    # a window off the map scores nothing; a flat query matches nothing
+    img, inside = renderer.draw_wide(_centre(scene, 2300, 0), 3, 40)
+    assert not inside.all() and inside.any() and img[~inside].mean() < 5  # black but the edge
+    t = np.ones((1, 4, 4), np.float32)
+    assert np.isneginf(
+        ncc_map(
+            np.random.default_rng(0).random((1, 10, 10)).astype(np.float32),
+            np.ones((10, 10), bool),
+            t,
+        )
+    ).all()

@@ -263,6 +263,38 @@ class Renderer:
             drawn[i] = True
         return out, drawn
 
+    def draw_wide(
+        self, pose: Pose, pool: int, margin: int
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+        """((H', W', 3) uint8, (H', W') bool): the view at ``pose`` through this camera at
+        1/pool of its pixels, widened by ``margin`` of those pixels on every side (the same
+        ground a pixel), and which of its pixels lie on the map (the rest black). What a
+        search slides the query over (trainer/infer/verify.py's ``WideRender``): every offset
+        within the margin at once, where a grid of views would draw each. One bilinear warp
+        from the pyramid level whose pixels are no larger than the view's (the fast filter)."""
+        cam = self.camera
+        w, h = cam.width // pool + 2 * margin, cam.height // pool + 2 * margin
+        gsd = cam.gsd(pose.altitude) * pool
+        half = math.degrees(math.atan(w * gsd / (2 * pose.altitude)))
+        if 2 * half > 170.0:
+            raise ValueError(
+                f"a wide view of {w * gsd:.0f} m at {pose.altitude:.0f} m altitude needs a lens "
+                "above 170 degrees; give a smaller margin"
+            )
+        wide = Camera(width=w, height=h, hfov_deg=2 * half)
+        level = fast_plan(wide, pose.altitude, self.grid.pixel_size, len(self._levels))
+        m = warp_matrix(pose, wide, self.grid, level)
+        src = self._levels[level]
+        out = cv2.warpAffine(
+            src, m, (w, h), flags=_FLAGS, borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(0, 0, 0),
+        )  # fmt: skip
+        cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        sc = m[0, 0] * cols + m[0, 1] * rows + m[0, 2]
+        sr = m[1, 0] * cols + m[1, 1] * rows + m[1, 2]
+        inside = (sc >= 0) & (sc <= src.shape[1] - 1) & (sr >= 0) & (sr <= src.shape[0] - 1)
+        return np.asarray(out, np.uint8), inside
+
     def _coarse(self, pool: int) -> Renderer:
         """A renderer of this scene through this camera at 1/pool of its pixels (kept)."""
         cam = self.camera

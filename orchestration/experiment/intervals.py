@@ -3,12 +3,13 @@ samples, as 95 % bootstrap intervals.
 
 A table's median rests on a few hundred samples, and the many-valued table's on the few
 whose footprint lies in a copy: one sample can move it. For each (start, model) row this
-resamples each seed's samples with replacement (the same draws for every row of a seed,
-so that two rows' intervals are comparable), takes each seed's statistic (the median of
-an error, the fraction on the right copy) and the mean over seeds, as the tables do, and
-reports the 2.5th and 97.5th percentiles of that mean over the resamples (the percentile
-bootstrap). The intervals say nothing of seeds the folder does not have: with one seed,
-they are the evaluation set's share of the uncertainty only.
+resamples the seeds with replacement, then each seed's samples with replacement (the same
+draws for every row, so that two rows' intervals are comparable), takes each seed's
+statistic (the median of an error, the fraction on the right copy) and the mean over the
+drawn seeds, as the tables do, and reports the 2.5th and 97.5th percentiles of that mean
+over the resamples (the percentile bootstrap). Three seeds x 300 samples are not 900
+independent draws: the seeds' spread counts. With one seed, the intervals are the
+evaluation set's share of the uncertainty only.
 """
 
 from __future__ import annotations
@@ -48,15 +49,29 @@ def interval(
     per_seed: list[npt.NDArray[np.float64]],
     draws: list[npt.NDArray[np.intp]],
     statistic: str,
+    seed_draws: npt.NDArray[np.intp] | None = None,
 ) -> tuple[float, float, float]:
     """(estimate, low, high): the mean over seeds of each seed's statistic, and the
-    bootstrap interval of it; ``draws[i]`` holds seed i's resampled indices (R, n_i)."""
+    bootstrap interval of it; ``draws[i]`` holds seed i's resampled indices (R, n_i) and
+    ``seed_draws`` (R, S), where given, which seeds each resample takes (with replacement):
+    the seeds resampled first, then the samples within each seed, so that the spread between
+    seeds counts (it is larger than the samples' when seeds disagree)."""
     f = np.median if statistic == "median" else np.mean
     estimate = float(np.mean([f(v) for v in per_seed]))
-    boot = np.mean([f(v[d], axis=1) for v, d in zip(per_seed, draws, strict=True)], axis=0)
+    stats = np.stack([f(v[d], axis=1) for v, d in zip(per_seed, draws, strict=True)])  # (S, R)
+    if seed_draws is None:
+        boot = stats.mean(axis=0)
+    else:
+        boot = stats[seed_draws.T, np.arange(stats.shape[1])].mean(axis=0)
     tail = (1 - LEVEL) / 2 * 100
     low, high = np.percentile(boot, [tail, 100 - tail])
     return estimate, float(low), float(high)
+
+
+def seed_draws(n_seeds: int, resamples: int, seed: int) -> npt.NDArray[np.intp]:
+    """(R, S): the seeds each resample takes, with replacement; the same for every row."""
+    rng = np.random.default_rng([seed, n_seeds, *b"seeds"])
+    return rng.integers(0, n_seeds, size=(resamples, n_seeds))
 
 
 def _draws(n: int, resamples: int, seed: int, key: str) -> npt.NDArray[np.intp]:
@@ -94,11 +109,12 @@ def intervals(folder: Path, resamples: int = RESAMPLES, seed: int = 0) -> str:
     out = [
         f"### {level} bootstrap intervals of the tables' medians",
         "",
-        f"Each seed's samples resampled with replacement {resamples:,} times (the same draws "
-        "for every row of a seed), each seed's median (or fraction) taken and averaged over "
-        "seeds as the tables do; the interval is the percentile bootstrap's. It covers the "
-        "evaluation samples' share of the uncertainty, not the seeds'. `hinted-experiment "
-        "intervals` wrote it from the folder's predictions.",
+        f"Resampled {resamples:,} times in two stages: the seeds with replacement, then each "
+        "seed's samples with replacement (the same draws for every row), each seed's median "
+        "(or fraction) taken and averaged over the drawn seeds as the tables do; the interval "
+        "is the percentile bootstrap's. With several seeds it counts the spread between them "
+        "as well as the samples'; with one, the samples' only. `hinted-experiment intervals` "
+        "wrote it from the folder's predictions.",
     ]
     starts = list(dict.fromkeys(g[0] for g in ordered))
     for start in starts:
@@ -110,10 +126,11 @@ def intervals(folder: Path, resamples: int = RESAMPLES, seed: int = 0) -> str:
             draws = [
                 _draws(len(seeds[s]), resamples, seed, f"{start}|{s}|all") for s in sorted(seeds)
             ]
+            picks = seed_draws(len(seeds), resamples, seed)
             cells = []
             for k in keys:
                 vals = [np.array([float(r[k]) for r in seeds[s]]) for s in sorted(seeds)]
-                cells.append(_fmt(*interval(vals, draws, "median"), k))
+                cells.append(_fmt(*interval(vals, draws, "median", picks), k))
             n = sum(len(v) for v in seeds.values())
             out.append(f"| {g[1]} | {n:,} | {len(seeds)} | " + " | ".join(cells) + " |")
     many = [r for r in rows if str(r.get("modes") or "1") not in ("", "1")]
@@ -140,13 +157,14 @@ def _mode_intervals(
             draws = [
                 _draws(len(seeds[s]), resamples, seed, f"{start}|{s}|modes") for s in sorted(seeds)
             ]
+            picks = seed_draws(len(seeds), resamples, seed)
             cells = []
             for key, statistic, _ in MODE_COLUMNS:
                 vals = [np.array([_value(r, key) for r in seeds[s]]) for s in sorted(seeds)]
                 if any(np.isnan(v).any() for v in vals):  # a column this row does not have
                     cells.append("")
                     continue
-                cells.append(_fmt(*interval(vals, draws, statistic), key))
+                cells.append(_fmt(*interval(vals, draws, statistic, picks), key))
             n = sum(len(v) for v in seeds.values())
             out.append(f"| {g[1]} | {n:,} | " + " | ".join(cells) + " |")
     return out

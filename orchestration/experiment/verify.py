@@ -11,8 +11,9 @@ checkpoints), on the test set (queries from the other date, the map the training
 - the matcher (``generator.match.ncc``) over the whole map, on the first ``match_count``
   samples (it costs seconds a query), and every other row again on those same samples.
 
-The score (``ncc``, ``gradient``, ``orientation``) and the calibration of "not found" are
-chosen on a tuning set: ``tune`` samples drawn from the test dates by the render server's own
+The score (``ncc``, ``gradient``, ``orientation``), the search's reach (its window in the
+network's mean errors, ``REACHES``) and the calibration of "not found" are chosen on a tuning
+set: ``tune`` samples drawn from the test dates by the render server's own
 rule from a seed of their own (``TUNE_SEED_OFFSET`` past the config's ``eval_seed``), never
 the test set's. Writes ``verify.md`` and ``verify_predictions.csv.gz`` (every answer, its
 score and its hypotheses with their scores).
@@ -40,6 +41,7 @@ log = logging.getLogger("hinted.verify")
 
 TUNE_SEED_OFFSET = 7_000_001
 NEAR_M, FAR_M = 100.0, 1000.0
+REACHES = (2.0, 4.0)  # the search windows tried on the tuning set, in the network's mean errors
 PREDICTIONS = "verify_predictions.csv.gz"
 
 
@@ -197,22 +199,23 @@ def verify_folder(
         ]
         # the score and calibration, on the tuning set (never the test set)
         tl, ts = _network(locator, ev.tune_images)
-        best: tuple[float, float, str] | None = None
+        best: tuple[float, float, str, float] | None = None
         for sc in scores:
-            c = check.with_score(cast(Score, sc))
-            tuned = _checked(c, locator, ev.tune_images, tl, ts, hinted)[1]
-            e = _err(tuned, ev.tune_truth)
-            key = (float(np.mean(e <= NEAR_M)), -float(np.median(e)), sc)
-            if best is None or key > best:
-                best = key
-                calib = Calibration.fit(np.array([a.score for a in tuned]), e, NEAR_M, FAR_M)
+            for reach in REACHES:
+                c = check.with_score(cast(Score, sc), reach=reach)
+                tuned = _checked(c, locator, ev.tune_images, tl, ts, hinted)[1]
+                e = _err(tuned, ev.tune_truth)
+                key = (float(np.mean(e <= NEAR_M)), -float(np.median(e)), sc, reach)
+                if best is None or key > best:
+                    best = key
+                    calib = Calibration.fit(np.array([a.score for a in tuned]), e, NEAR_M, FAR_M)
         assert best is not None
-        score = best[2]
-        c = check.with_score(cast(Score, score), calib)
-        chosen[label] = {"score": score, "calibration": calib, "tune_near": best[0]}
+        score, reach = best[2], best[3]
+        c = check.with_score(cast(Score, score), calib, reach)
+        chosen[label] = {"score": score, "reach": reach, "calibration": calib, "tune_near": best[0]}
         # for hinted-locate: the score and "not found" threshold beside the checkpoint
         write_calibration(
-            ckpt.parent, score, calib, f"{tune} test-date samples of seed {ev.tune_seed}"
+            ckpt.parent, score, calib, f"{tune} test-date samples of seed {ev.tune_seed}", reach
         )
         first, refined = _checked(c, locator, ev.images, locs, secs, hinted)
         if hinted:
@@ -277,8 +280,8 @@ def _report(
         lines.append(_row(name, _err(ans, ev.truth), ans))
     lines += ["", "## Not found: the calibrated score's threshold (set on the tuning set)", ""]
     lines += [
-        "| row | score | threshold | flagged of those > 1 km off | flagged of those within 100 m |",
-        "|---|---|---:|---:|---:|",
+        "| row | score | reach | threshold | flagged of those > 1 km off | flagged of those within 100 m |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for name, ans in rows.items():
         if ans[0].found is None:
@@ -299,7 +302,8 @@ def _report(
             else "none"
         )
         lines.append(
-            f"| {name} | {c['score']} | {c['calibration'].threshold:.3f} | {fl_far} | {fl_near} |"
+            f"| {name} | {c['score']} | {c['reach']:g} | {c['calibration'].threshold:.3f} | "
+            f"{fl_far} | {fl_near} |"
         )
     lines += ["", *notes]
     _write_predictions(ev, rows, matched)

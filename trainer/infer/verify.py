@@ -44,6 +44,10 @@ Render = Callable[[Sequence[Pose], int], tuple[npt.NDArray[np.uint8], npt.NDArra
 width and height; 1: the camera itself): ((N, H // pool, W // pool, 3) uint8 RGB, (N,) bool:
 False where a pose's footprint leaves the map and its view was not drawn)."""
 
+WideRender = Callable[[Pose, int, int], tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]]
+"""Draws one view at a pose through the camera at 1/pool of its pixels, widened by a margin of
+those pixels on every side: ((H', W', 3) uint8, (H', W') bool: which pixels lie on the map)."""
+
 Score = Literal["ncc", "gradient", "orientation"]
 SCORES: tuple[str, ...] = get_args(Score)
 
@@ -85,24 +89,58 @@ def features(
         images = images[None]
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"expected (N, H, W, 3) RGB views, got shape {images.shape}")
-    g = _pooled(_grey(images), pool)
-    n = g.shape[0]
+    n = images.shape[0]
+    return _unit(_channels(_pooled(_grey(images), pool), score).reshape(n, -1))
+
+
+def _channels(g: npt.NDArray[np.float32], score: Score) -> npt.NDArray[np.float32]:
+    """(N, C, H, W): what ``score`` correlates of (N, H, W) grey views (the module
+    docstring): the grey itself, or two gradient channels saturated by the view's scale."""
     if score == "ncc":
-        return _unit(g.reshape(n, -1))
+        return g[:, None]
+    n = g.shape[0]
     gy, gx = np.gradient(g, axis=(1, 2))
     mag2 = gx * gx + gy * gy
     # the view's own gradient scale (its mean square): a date's contrast, or a haze's,
     # divides out (a median would resist a few strong edges better, at 20 % of a search's time)
     scale2 = mag2.reshape(n, -1).mean(axis=1)[:, None, None] + 1e-3
     if score == "gradient":
-        s = np.sqrt(mag2 + scale2)
-        f = np.concatenate([(gx / s).reshape(n, -1), (gy / s).reshape(n, -1)], axis=1)
-    else:
-        d = mag2 + scale2
-        f = np.concatenate(
-            [((gx * gx - gy * gy) / d).reshape(n, -1), (2 * gx * gy / d).reshape(n, -1)], axis=1
-        )
-    return _unit(f.astype(np.float32))
+        d = np.sqrt(mag2 + scale2)
+        return np.stack([gx / d, gy / d], axis=1).astype(np.float32)
+    d = mag2 + scale2
+    return np.stack([(gx * gx - gy * gy) / d, 2 * gx * gy / d], axis=1).astype(np.float32)
+
+
+def ncc_map(
+    view: npt.NDArray[np.float32], inside: npt.NDArray[np.bool_], template: npt.NDArray[np.float32]
+) -> npt.NDArray[np.float64]:
+    """(H' - h + 1, W' - w + 1): the NCC of ``template`` (C, h, w) with every window of
+    ``view`` (C, H', W') (over all channels at once, as ``features`` rows correlate), by the
+    FFT; -inf where a window holds a pixel off the map (``inside`` False)."""
+    c, h, w = template.shape
+    hh, ww = view.shape[1:]
+    t0 = template - template.mean()
+    tn = float(np.sqrt((t0 * t0).sum()))
+    num = np.zeros((hh, ww))
+    for k in range(c):
+        f = np.fft.rfft2(view[k]) * np.conj(np.fft.rfft2(t0[k], s=(hh, ww)))
+        num += np.fft.irfft2(f, s=(hh, ww))
+    num = num[: hh - h + 1, : ww - w + 1]
+
+    def box(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        s = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
+        s[1:, 1:] = a.cumsum(0).cumsum(1)
+        return s[h:, w:] - s[:-h, w:] - s[h:, :-w] + s[:-h, :-w]
+
+    v = view.astype(np.float64)
+    s1 = sum(box(v[k]) for k in range(c))
+    s2 = sum(box(v[k] * v[k]) for k in range(c))
+    var = np.maximum(s2 - s1 * s1 / (c * h * w), 0.0)
+    out = num / (tn * np.sqrt(var) + 1e-9)
+    out[box((~inside).astype(np.float64)) > 0.5] = -np.inf
+    if tn < 1e-6:
+        out[:] = -np.inf  # a flat query matches nothing
+    return out
 
 
 def similarity(query: npt.NDArray[np.float32], views: npt.NDArray[np.float32]) -> npt.NDArray:
@@ -139,23 +177,42 @@ class Search:
     max_headings: int = 7
     altitudes: int = 5
     screen: int = 2  # verify: the levels each hypothesis is searched before one is chosen
+    wide_step_deg: float = 10.0  # the wide stage's heading step (where a WideRender is given)
 
     def __post_init__(self) -> None:
-        for name in ("radius_m", "heading_deg", "altitude_frac", "spacing", "heading_step_deg"):
+        for name in ("radius_m", "heading_deg", "altitude_frac", "spacing", "heading_step_deg",
+                     "wide_step_deg"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"a search's {name} of {v}; give a finite value of 0 or more")
-        if self.spacing <= 0 or self.heading_step_deg <= 0:
+        if self.spacing <= 0 or self.heading_step_deg <= 0 or self.wide_step_deg <= 0:
             raise ValueError("a search's spacing and heading step must be above 0")
         if min(self.levels, self.max_side, self.max_headings, self.altitudes, self.screen) < 1:
             raise ValueError("a search needs at least one level, grid point and altitude")
 
     @classmethod
-    def of_model(cls, s_x: float, s_q: float, footprint: float, **kw: float) -> Search:
+    def of_model(
+        cls,
+        s_x: float,
+        s_q: float,
+        footprint: float,
+        wide: bool = False,
+        reach: float = 2.0,
+        **kw: float,
+    ) -> Search:
         """The window a network's learned uncertainties set: ``exp(s_x)`` metres (the L1
         loss's scale, the mean position error it trained to) and the heading a cos/sin error of
         ``exp(s_q)`` is, each at least the footprint's quarter (a view's own basin) and 10
-        degrees, at most two footprints and 90 degrees (the cost stays bounded)."""
+        degrees, at most two footprints and 90 degrees (the cost stays bounded). ``wide``
+        (a search that slides the query over one wide view a heading, where its cost is a few
+        FFTs): ``reach`` times that distance, at least a footprint and at most 2 x ``reach``
+        footprints, and every heading (a network's heading is often off by more than its mean
+        error, or by half a turn)."""
+        if not (math.isfinite(reach) and reach > 0):
+            raise ValueError(f"a reach of {reach}; give a positive factor")
+        if wide:
+            radius = min(max(reach * math.exp(s_x), footprint), 2 * reach * footprint)
+            return cls(radius_m=radius, heading_deg=180.0, **kw)  # type: ignore[arg-type]
         radius = min(max(math.exp(s_x), footprint / 4), 2 * footprint)
         chord = min(math.exp(s_q), 2.0)
         heading = min(max(math.degrees(2 * math.asin(chord / 2)), 10.0), 90.0)
@@ -187,6 +244,13 @@ class _Query:
             self._f[pool] = features(self.image, self.score, pool)[0]
         return self._f[pool]
 
+    def channels(self, pool: int) -> npt.NDArray[np.float32]:
+        """(C, H // pool, W // pool): the pooled query's channels (``_channels``)."""
+        key = -pool  # beside the feature rows, by pool
+        if key not in self._f:
+            self._f[key] = _channels(_pooled(_grey(self.image[None]), pool), self.score)[0]
+        return self._f[key]
+
     def best(self, poses: list[Pose], render: Render, pool: int = 1) -> tuple[int, float]:
         """The index and score of the pose whose view (drawn at 1/pool of the pixels, as the
         query is pooled) matches best (-inf: none drawn)."""
@@ -211,6 +275,60 @@ def _pool_for(spacing_px: float, camera: Camera) -> int:
     return max(ok) if ok else 1
 
 
+WIDE_SIDE = 16  # the wide stage's query: at least this many pixels a side, pooled
+
+
+def _wide_pool(camera: Camera) -> int:
+    side = min(camera.width, camera.height)
+    ok = [k for k in range(1, side + 1)
+          if camera.width % k == 0 and camera.height % k == 0 and side // k >= WIDE_SIDE]  # fmt: skip
+    return max(ok) if ok else 1
+
+
+def wide_search(
+    query: npt.NDArray[np.uint8] | _Query,
+    start: Pose,
+    wide: WideRender,
+    camera: Camera,
+    search: Search,
+    score: Score = "gradient",
+) -> tuple[Pose, float, int, float]:
+    """The wide stage of a search: at each heading over +-``search.heading_deg`` (every
+    ``wide_step_deg``), one view widened by ``search.radius_m`` on every side, the pooled query
+    slid over all of it (``ncc_map``), the best window's pose kept: (pose, its pooled score,
+    views drawn, the pooled view's metres a pixel). Every offset within the radius is tried
+    at the cost of one view a heading, where a grid of views would draw each."""
+    q = query if isinstance(query, _Query) else _Query(query, score)
+    pool = _wide_pool(camera)
+    gsd = camera.gsd(start.altitude) * pool
+    w0 = camera.width // pool
+    # the widened lens below 170 degrees: half its width at most altitude x tan(84 deg)
+    most = int(start.altitude * math.tan(math.radians(84.0)) / gsd - w0 / 2)
+    margin = max(1, min(math.ceil(search.radius_m / gsd), most))
+    template = q.channels(pool)
+    best_pose, best, n = start, -math.inf, 0
+    for dh in np.radians(_axis(search.heading_deg, search.wide_step_deg, 10_000)):
+        yaw = wrap_angle(start.yaw + float(dh))
+        img, inside = wide(
+            Pose(x=start.x, y=start.y, altitude=start.altitude, yaw=yaw), pool, margin
+        )
+        n += 1
+        r = ncc_map(_channels(_grey(img[None]), q.score)[0], inside, template)
+        k = int(np.argmax(r))
+        v, u = divmod(k, r.shape[1])
+        if r.flat[k] > best:
+            du, dv = u - margin, v - margin  # the window's offset from the centred one, pixels
+            c, s = math.cos(yaw), math.sin(yaw)
+            best = float(r.flat[k])
+            best_pose = Pose(
+                x=start.x + gsd * (c * du - s * dv),
+                y=start.y - gsd * (s * du + c * dv),
+                altitude=start.altitude,
+                yaw=yaw,
+            )
+    return best_pose, best, n, gsd
+
+
 def refine_pose(
     query: npt.NDArray[np.uint8] | _Query,
     start: Pose,
@@ -218,16 +336,22 @@ def refine_pose(
     camera: Camera,
     search: Search = Search(),
     score: Score = "gradient",
+    wide: WideRender | None = None,
 ) -> Refined:
     """The pose near ``start`` whose view best matches ``query`` ((H, W, 3) uint8, the
     camera's pixels): coarse to fine over position and heading, then altitude, at each of
     ``search``'s levels (the class says how). The centre of every level's grid is its
-    start, so no level moves to a worse view of its own resolution."""
+    start, so no level moves to a worse view of its own resolution. ``wide``: the first stage
+    is ``wide_search`` over the whole window instead, the grid levels then refine around its
+    answer within two of its pixels and half its heading step."""
     q = query if isinstance(query, _Query) else _Query(query, score)
     pose = start
     renders = 0
     radius, heading = search.radius_m, search.heading_deg
     alt = search.altitude_frac
+    if wide is not None:  # the wide stage first; the grid levels refine what it found
+        pose, _, renders, gsd = wide_search(q, start, wide, camera, search, score)
+        radius, heading = 2 * gsd, search.wide_step_deg / 2
     for _level in range(search.levels):
         fp = footprint_m(camera, pose.altitude)
         step = search.spacing * fp
@@ -285,23 +409,36 @@ def verify(
     camera: Camera,
     search: Search | Sequence[Search],
     score: Score = "gradient",
+    wide: WideRender | None = None,
 ) -> Checked:
     """The candidate whose view, after a short search around it (``search``'s first
-    ``screen`` levels; one search for all, or one each), best matches ``query`` ((H, W, 3)
-    uint8), and where the rest of its search ends. A hypothesis a few hundred metres off the
-    truth shows another picture at full resolution; searched, the right one finds the
-    truth's view and a look-alike's does not."""
+    ``screen`` levels, or with ``wide`` its wide stage; one search for all, or one each),
+    best matches ``query`` ((H, W, 3) uint8), and where the rest of its search ends. A
+    hypothesis a few hundred metres off the truth shows another picture at full resolution;
+    searched, the right one finds the truth's view and a look-alike's does not."""
     if not candidates:
         raise ValueError("verify needs at least one hypothesis")
     searches = [search] * len(candidates) if isinstance(search, Search) else list(search)
     q = _Query(query, score)
-    found = [
+    if wide is not None:
+        found = [
+            wide_search(q, c, wide, camera, w, score)
+            for c, w in zip(candidates, searches, strict=True)
+        ]
+        k = int(np.argmax([f[1] for f in found]))
+        pose, _, _, gsd = found[k]
+        w = searches[k]
+        fine = replace(w, radius_m=2 * gsd, heading_deg=w.wide_step_deg / 2)
+        r = refine_pose(q, pose, render, camera, fine, score)
+        renders = sum(f[2] for f in found) + r.renders
+        return Checked(candidates[k], r.pose, r.score, k, tuple(f[1] for f in found), renders)
+    screened = [
         refine_pose(q, c, render, camera, replace(w, levels=min(w.screen, w.levels)), score)
         for c, w in zip(candidates, searches, strict=True)
     ]
-    k = int(np.argmax([r.score for r in found]))
+    k = int(np.argmax([r.score for r in screened]))
     w = searches[k]
-    best, renders = found[k], sum(r.renders for r in found)
+    best, renders = screened[k], sum(r.renders for r in screened)
     rest = w.levels - min(w.screen, w.levels)
     if rest > 0 and best.score > -math.inf:
         f = 2.0 ** min(w.screen, w.levels)
@@ -313,7 +450,9 @@ def verify(
         renders += more.renders
         if more.score >= best.score:
             best = more
-    return Checked(candidates[k], best.pose, best.score, k, tuple(r.score for r in found), renders)
+    return Checked(
+        candidates[k], best.pose, best.score, k, tuple(r.score for r in screened), renders
+    )
 
 
 @dataclass(frozen=True)
