@@ -126,6 +126,12 @@ def test_tiny_experiment_end_to_end_and_its_table_recomputes(
     hinted = [a for a in answers if a["row"].endswith("+ verify")]
     assert all(json.loads(a["hypotheses"]) and a["score"] for a in hinted)
     assert main([*args, "--scores", "sift"]) == 1  # an unknown score, in one line
+    # the tables recompute from the predictions and verify.json alone, and --check holds them
+    assert main(["verify", str(out), "--check"]) == 0
+    (out / "verify.md").write_text(verified.replace("| 2 |", "| 3 |", 1) + "x")
+    assert main(["verify", str(out), "--check"]) == 1
+    assert main(["verify", str(tmp_path / "nothing"), "--table"]) == 1
+    assert json.loads((out / "verify.json").read_text())["matcher"] == 2
     assert (out / "config.yaml").is_file() and (out / "runs.json").is_file()
     log = (out / "runs" / "seed-1" / "hinted-residual" / "train_log.csv").read_text()
     header = log.splitlines()[0]

@@ -234,6 +234,13 @@ def _parser() -> argparse.ArgumentParser:
         "and verify_predictions.csv.gz in the folder.",
     )  # fmt: skip
     v.add_argument("folder", type=Path, help="a hinted-experiment --out folder (with runs/)")
+    vm = v.add_mutually_exclusive_group()
+    vm.add_argument(
+        "--table", action="store_true",
+        help="recompute verify.md from the folder's verify_predictions.csv.gz and verify.json "
+        "alone (no checkpoint, no map) and print it",
+    )  # fmt: skip
+    vm.add_argument("--check", action="store_true", help="fail unless verify.md matches")
     v.add_argument("--count", type=int, default=500, help="test samples to use")
     v.add_argument("--tune", type=int, default=100, help="tuning samples (their own seed)")
     v.add_argument("--match-count", type=int, default=40, help="test samples for the matcher")
@@ -311,7 +318,16 @@ def main(argv: list[str] | None = None) -> int:
                 report(args.out / "table.md", text)
             return 0
         if args.command == "verify":
-            from orchestration.experiment.verify import verify_folder
+            from orchestration.experiment.verify import render, verify_folder
+
+            if args.table or args.check:
+                text = render(args.folder)
+                print(text)
+                if args.check and (args.folder / "verify.md").read_text() != text:
+                    print("hinted-experiment: verify.md differs from the recomputed one",
+                          file=sys.stderr)  # fmt: skip
+                    return 1
+                return 0
 
             for flag, n, low in (("--count", args.count, 1), ("--tune", args.tune, 2),
                                  ("--match-count", args.match_count, 0), ("--hints", args.hints, 1)):  # fmt: skip

@@ -232,9 +232,13 @@ def verify_folder(
     return _report(ev, rows, matched, chosen, notes)
 
 
-def _row(name: str, err: npt.NDArray[np.float64], answers: list[Answer]) -> str:
+MATCHER = "matcher (NCC, 5 altitudes x 36 headings, whole map)"
+META = "verify.json"
+
+
+def _row(name: str, err: npt.NDArray[np.float64], seconds: npt.NDArray[np.float64]) -> str:
     s = _stats(err)
-    ms = 1000 * float(np.mean([a.seconds for a in answers]))
+    ms = 1000 * float(np.mean(seconds))
     return (
         f"| {name} | {s['median']:,.0f} | {s['mean']:,.0f} | {s['p90']:,.0f} | "
         f"{100 * s['near']:.0f} % | {ms:,.1f} |"
@@ -254,43 +258,83 @@ def _report(
     chosen: dict[str, Any],
     notes: list[str],
 ) -> str:
-    m = len(matched)
+    """Write the predictions and what the tables need beside them, then the tables from
+    those files alone (``render``: ``verify --table`` recomputes them the same way)."""
+    _write_predictions(ev, rows, matched)
+    meta = {
+        "folder": ev.out.name, "map": ev.map.id, "count": len(ev.truth),
+        "tune": len(ev.tune_truth), "tune_seed": ev.tune_seed, "matcher": len(matched),
+        "rows": {
+            name: {"score": c["score"], "reach": c["reach"],
+                   "threshold": c["calibration"].threshold}
+            for name, c in chosen.items()
+        },
+        "notes": notes,
+    }  # fmt: skip
+    tmp = ev.out / (META + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1) + "\n")
+    tmp.replace(ev.out / META)
+    return render(ev.out)
+
+
+def render(out: Path) -> str:
+    """``verify.md`` from a folder's ``verify_predictions.csv.gz`` and ``verify.json``."""
+    try:
+        meta = json.loads((out / META).read_text())
+        with gzip.open(out / PREDICTIONS, "rt", newline="") as fh:
+            found_rows = list(csv.DictReader(fh))
+    except (OSError, ValueError) as e:
+        raise TrainerError(
+            f"{out}: no readable {META} and {PREDICTIONS} ({e}); run hinted-experiment verify"
+        ) from None
+    by: dict[str, list[dict[str, str]]] = {}
+    for r in found_rows:
+        by.setdefault(r["row"], []).append(r)
+
+    def col(name: str, key: str, n: int | None = None) -> npt.NDArray[np.float64]:
+        return np.array([float(r[key]) for r in by[name][:n]])
+
+    m = int(meta["matcher"])
+    names = [n for n in by if n != "matcher"]
     lines = [
-        f"# {ev.out.name}: answers checked against the map",
+        f"# {meta['folder']}: answers checked against the map",
         "",
-        f"Queries: the test set's first {len(ev.truth)} samples (`eval_set.npz`, the other "
-        f"date); the map: scene `{ev.map.id}` (the training date). Times are per query on one "
+        f"Queries: the test set's first {meta['count']} samples (`eval_set.npz`, the other "
+        f"date); the map: scene `{meta['map']}` (the training date). Times are per query on one "
         "core (torch and OpenCV at one thread), measured in this run side by side; a row's time "
-        "includes the network's answer. Score and calibration chosen on a tuning set of "
-        f"{len(ev.tune_truth)} test-date samples drawn from seed {ev.tune_seed} (not the "
-        "test set's).",
+        "includes the network's answer. Score, reach and calibration chosen on a tuning set of "
+        f"{meta['tune']} test-date samples drawn from seed {meta['tune_seed']} (not the test "
+        "set's).",
         "",
     ]
     if m:
         lines += [f"## The first {m} samples, beside the matcher", "", *HEAD]
-        t = ev.truth[:m]
-        lines.append(
-            _row("matcher (NCC, 5 altitudes x 36 headings, whole map)", _err(matched, t), matched)
-        )
-        for name, ans in rows.items():
-            lines.append(_row(name, _err(ans[:m], t), ans[:m]))
+        lines.append(_row(MATCHER, col("matcher", "error_m"), col("matcher", "seconds")))
+        for name in names:
+            lines.append(_row(name, col(name, "error_m", m), col(name, "seconds", m)))
         lines.append("")
-    lines += [f"## All {len(ev.truth)} samples", "", *HEAD]
-    for name, ans in rows.items():
-        lines.append(_row(name, _err(ans, ev.truth), ans))
-    lines += ["", "## Not found: the calibrated score's threshold (set on the tuning set)", ""]
+    lines += [f"## All {meta['count']} samples", "", *HEAD]
+    for name in names:
+        lines.append(_row(name, col(name, "error_m"), col(name, "seconds")))
     lines += [
-        "| row | score | reach | threshold | flagged of those > 1 km off | flagged of those within 100 m |",
-        "|---|---|---:|---:|---:|---:|",
+        "",
+        "## Not found: the calibrated score's threshold (set on the tuning set)",
+        "",
+        "Each checked row's answers flagged 'not found' (score below the threshold) among "
+        "those more than 1 km off and those within 100 m, and the answers it keeps (found): "
+        "how many, and how far off.",
+        "",
+        "| row | score | reach | threshold | flagged of > 1 km off | flagged of within 100 m "
+        "| found | found: median (m) | mean (m) | 90th pct (m) | within 100 m |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, ans in rows.items():
-        if ans[0].found is None:
+    for name in names:
+        if by[name][0]["found"] == "":
             continue
-        base = name.split(" + ")[0]
-        c = chosen[base]
-        e = _err(ans, ev.truth)
-        found = np.array([bool(a.found) for a in ans])
-        far, near = e > FAR_M, e <= NEAR_M
+        c = meta["rows"][name.split(" + ")[0]]
+        err = col(name, "error_m")
+        found = np.array([r["found"] == "1" for r in by[name]])
+        far, near = err > FAR_M, err <= NEAR_M
         fl_far = (
             f"{100 * float(np.mean(~found[far])):.0f} % of {int(far.sum())}"
             if far.any()
@@ -301,13 +345,19 @@ def _report(
             if near.any()
             else "none"
         )
-        lines.append(
-            f"| {name} | {c['score']} | {c['reach']:g} | {c['calibration'].threshold:.3f} | "
-            f"{fl_far} | {fl_near} |"
+        kept = (
+            "{median:,.0f} | {mean:,.0f} | {p90:,.0f} | {near_pct:.0f} %".format(
+                **_stats(err[found]), near_pct=100 * _stats(err[found])["near"]
+            )
+            if found.any()
+            else "| | |"
         )
-    lines += ["", *notes]
-    _write_predictions(ev, rows, matched)
-    return "\n".join(lines) + "\n"
+        lines.append(
+            f"| {name} | {c['score']} | {c['reach']:g} | {c['threshold']:.3f} | {fl_far} | "
+            f"{fl_near} | {100 * float(found.mean()):.0f} % | {kept} |"
+        )
+    lines += ["", *meta.get("notes", [])]
+    return "\n".join(lines).rstrip() + "\n"
 
 
 def _write_predictions(
@@ -331,7 +381,7 @@ def _write_predictions(
                     "error_m": f"{math.hypot(a.pose.x - t[0], a.pose.y - t[1]):.2f}",
                     "score": "" if a.score is None else f"{a.score:.5f}",
                     "found": "" if a.found is None else int(a.found),
-                    "seconds": f"{a.seconds:.5f}",
+                    "seconds": f"{a.seconds:.6f}",
                     "hypotheses": json.dumps(a.hypotheses or []),
                 })  # fmt: skip
     tmp.replace(path)
