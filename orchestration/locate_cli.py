@@ -250,11 +250,17 @@ def open_map(args: argparse.Namespace, locator: Any) -> Any:
     """The map check of ``--tiles``/``--region`` (its scene: ``--map-scene`` or the first
     training one) through the checkpoint's camera and altitudes, with the calibration beside
     the checkpoint where there is one."""
-    from generator.errors import GeneratorError
-    from generator.loader import open_region
-    from generator.render.context import RenderContext
-    from generator.settings import load_settings
-    from orchestration.mapcheck import MapCheck, read_calibration
+    try:
+        from generator.errors import GeneratorError
+        from generator.loader import open_region
+        from generator.render.context import RenderContext
+        from generator.settings import load_settings
+        from orchestration.mapcheck import MapCheck, read_calibration
+    except ImportError as e:
+        raise OrchestrationError(
+            f"checking against the map renders it with the generator (no module {e.name!r}): "
+            "pip install 'hinted-networks[trainer,generator]', or leave out --tiles"
+        ) from e
     from protocols import Split
     from protocols.settings import SettingsError
 
