@@ -44,7 +44,6 @@ from trainer.infer.verify import (
 )
 
 Method = Literal["network", "verify", "match"]
-METHODS: tuple[str, ...] = ("network", "verify", "match")
 
 
 @dataclass(frozen=True)
@@ -232,18 +231,6 @@ def read_calibration(checkpoint: Path) -> tuple[Score, Calibration, float] | Non
             "verify again, or remove it"
         )
     return cast(Score, score), c, reach
-
-
-def distance_m(a: Pose, b: Pose) -> float:
-    """The lateral distance between two poses, in metres."""
-    return math.hypot(a.x - b.x, a.y - b.y)
-
-
-def errors_m(answers: list[Pose], truth: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """(N,) lateral errors of ``answers`` against (N, 4) true poses."""
-    return np.array(
-        [math.hypot(p.x - t[0], p.y - t[1]) for p, t in zip(answers, truth, strict=True)]
-    )
 
 
 def lens_scale(camera: Camera, hfov_deg: float | None) -> float:

@@ -8,6 +8,7 @@ ones too: deferring an import hides a circle from Python, not from the reader.
 from __future__ import annotations
 
 import ast
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,15 +131,19 @@ def room(module: str) -> tuple[str, int]:
     return "top", TOP
 
 
-def arrows_up(graph: dict[str, set[str]]) -> list[str]:
-    """Every import of a generator module by one on its floor in another room, or below."""
+def arrows_up(
+    graph: dict[str, set[str]],
+    package: str = "generator",
+    room_of: Callable[[str], tuple[str, int]] = room,
+) -> list[str]:
+    """Every import of a ``package`` module by one on its floor in another room, or below."""
     bad = []
     for a, wanted in sorted(graph.items()):
-        if not a.startswith("generator."):
+        if not a.startswith(f"{package}."):
             continue
         for b in sorted(wanted):
-            if b.startswith("generator.") and b != "generator":
-                (ra, fa), (rb, fb) = room(a), room(b)
+            if b.startswith(f"{package}.") and b != package:
+                (ra, fa), (rb, fb) = room_of(a), room_of(b)
                 if ra != rb and fb >= fa:
                     bad.append(f"{a} ({ra}) imports {b} ({rb})")
     return bad
@@ -182,17 +187,7 @@ def trainer_room(module: str) -> tuple[str, int]:
 
 
 def trainer_arrows_up(graph: dict[str, set[str]]) -> list[str]:
-    """Every import of a trainer module by one on its floor in another room, or below."""
-    bad = []
-    for a, wanted in sorted(graph.items()):
-        if not a.startswith("trainer."):
-            continue
-        for b in sorted(wanted):
-            if b.startswith("trainer.") and b != "trainer":
-                (ra, fa), (rb, fb) = trainer_room(a), trainer_room(b)
-                if ra != rb and fb >= fa:
-                    bad.append(f"{a} ({ra}) imports {b} ({rb})")
-    return bad
+    return arrows_up(graph, "trainer", trainer_room)
 
 
 def test_the_trainers_rooms_import_only_downward() -> None:

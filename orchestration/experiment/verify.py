@@ -83,7 +83,7 @@ def _checkpoints(out: Path) -> list[tuple[str, Path]]:
 class Evaluation:
     """The map, the test and tuning sets of one experiment folder, and the rows' answers."""
 
-    def __init__(self, out: Path, count: int, tune: int, hints: int) -> None:
+    def __init__(self, out: Path, count: int, tune: int) -> None:
         from generator.loader import open_region
         from generator.serve.batches import BatchMaker, eval_seeds
         from generator.settings import load_settings
@@ -93,7 +93,7 @@ class Evaluation:
         if not (out / "eval_set.npz").is_file():
             raise TrainerError(f"{out}: no eval_set.npz; not a hinted-experiment --out folder")
         z = np.load(out / "eval_set.npz", allow_pickle=False)
-        self.out, self.cfg, self.hints = out, cfg, hints
+        self.out, self.cfg = out, cfg
         self.images = np.asarray(z["images"][:count])
         self.truth = np.asarray(z["poses"][:count], np.float64)
         settings = load_settings(**cfg.generator)
@@ -180,14 +180,13 @@ def verify_folder(
     # one core for every row, the matcher's OpenCV included: times compare side by side
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    ev = Evaluation(out, count, tune, hints)
+    ev = Evaluation(out, count, tune)
     scores = scores or SCORES
     unknown = [s for s in scores if s not in SCORES]
     if unknown:
         raise TrainerError(f"--scores {', '.join(unknown)}: choose from {', '.join(SCORES)}")
     check = MapCheck(ev.map, ev.render)
     rows: dict[str, list[Answer]] = {}
-    notes: list[str] = []
     chosen: dict[str, Any] = {}
     for name, ckpt in _checkpoints(out):
         locator = Locator(ckpt, hints=hints)
@@ -229,7 +228,7 @@ def verify_folder(
     for img in ev.images[:m]:
         r = check.matched(img)
         matched.append(Answer(r.pose, r.seconds, r.score))
-    return _report(ev, rows, matched, chosen, notes)
+    return _report(ev, rows, matched, chosen)
 
 
 MATCHER = "matcher (NCC, 5 altitudes x 36 headings, whole map)"
@@ -256,7 +255,6 @@ def _report(
     rows: dict[str, list[Answer]],
     matched: list[Answer],
     chosen: dict[str, Any],
-    notes: list[str],
 ) -> str:
     """Write the predictions and what the tables need beside them, then the tables from
     those files alone (``render``: ``verify --table`` recomputes them the same way)."""
@@ -269,7 +267,6 @@ def _report(
                    "threshold": c["calibration"].threshold}
             for name, c in chosen.items()
         },
-        "notes": notes,
     }  # fmt: skip
     tmp = ev.out / (META + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1) + "\n")
@@ -356,7 +353,6 @@ def render(out: Path) -> str:
             f"| {name} | {c['score']} | {c['reach']:g} | {c['threshold']:.3f} | {fl_far} | "
             f"{fl_near} | {100 * float(found.mean()):.0f} % | {kept} |"
         )
-    lines += ["", *meta.get("notes", [])]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -262,27 +262,29 @@ class _Query:
         return k, float(s[k])
 
 
-def _pool_for(spacing_px: float, camera: Camera) -> int:
-    """The coarse level's pooling: about half the grid's spacing in pixels, a divisor of the
-    camera's width and height, leaving at least 8 pixels a side."""
-    want = max(1, int(spacing_px // 2))
+def _pool(camera: Camera, most: int, min_side: int) -> int:
+    """The largest pooling up to ``most`` that divides the camera's width and height and
+    leaves at least ``min_side`` pixels a side (1 where none does)."""
     side = min(camera.width, camera.height)
     ok = [
         k
-        for k in range(1, want + 1)
-        if camera.width % k == 0 and camera.height % k == 0 and side // k >= 8
+        for k in range(1, max(1, most) + 1)
+        if camera.width % k == 0 and camera.height % k == 0 and side // k >= min_side
     ]
     return max(ok) if ok else 1
+
+
+def _pool_for(spacing_px: float, camera: Camera) -> int:
+    """A grid level's pooling: about half its spacing in pixels, at least 8 pixels a side."""
+    return _pool(camera, int(spacing_px // 2), 8)
 
 
 WIDE_SIDE = 16  # the wide stage's query: at least this many pixels a side, pooled
 
 
 def _wide_pool(camera: Camera) -> int:
-    side = min(camera.width, camera.height)
-    ok = [k for k in range(1, side + 1)
-          if camera.width % k == 0 and camera.height % k == 0 and side // k >= WIDE_SIDE]  # fmt: skip
-    return max(ok) if ok else 1
+    """The wide stage's pooling: as coarse as leaves ``WIDE_SIDE`` pixels a side."""
+    return _pool(camera, min(camera.width, camera.height), WIDE_SIDE)
 
 
 def wide_search(
@@ -329,6 +331,12 @@ def wide_search(
     return best_pose, best, n, gsd
 
 
+def _after_wide(search: Search, gsd: float) -> Search:
+    """The grid levels' window after the wide stage: two of its pooled pixels (``gsd``
+    metres each) and half its heading step."""
+    return replace(search, radius_m=2 * gsd, heading_deg=search.wide_step_deg / 2)
+
+
 def refine_pose(
     query: npt.NDArray[np.uint8] | _Query,
     start: Pose,
@@ -351,7 +359,8 @@ def refine_pose(
     alt = search.altitude_frac
     if wide is not None:  # the wide stage first; the grid levels refine what it found
         pose, _, renders, gsd = wide_search(q, start, wide, camera, search, score)
-        radius, heading = 2 * gsd, search.wide_step_deg / 2
+        after = _after_wide(search, gsd)
+        radius, heading = after.radius_m, after.heading_deg
     for _level in range(search.levels):
         fp = footprint_m(camera, pose.altitude)
         step = search.spacing * fp
@@ -428,7 +437,7 @@ def verify(
         k = int(np.argmax([f[1] for f in found]))
         pose, _, _, gsd = found[k]
         w = searches[k]
-        fine = replace(w, radius_m=2 * gsd, heading_deg=w.wide_step_deg / 2)
+        fine = _after_wide(w, gsd)
         r = refine_pose(q, pose, render, camera, fine, score)
         renders = sum(f[2] for f in found) + r.renders
         return Checked(candidates[k], r.pose, r.score, k, tuple(f[1] for f in found), renders)
